@@ -1,0 +1,1 @@
+"""World models (operators): FNO, MLP and LSTM over (state, action) histories."""

@@ -1,0 +1,1 @@
+"""Control policies: TD3, CQL, hybrid FNO-TD3, and baselines."""
