@@ -27,8 +27,10 @@ DIST_SCALES = np.array([0.03, 0.25, 1500.0, 300.0, 0.2, 300000.0, 100.0, 0.02])
 BASE_NAMES = ("mu_p", "mu_x", "alpha_kla", "N_conc_paa", "PAA_c")
 
 
-def _draw(b: int) -> float:
-    return float(np.random.RandomState(b).randn(1)[0])
+def _draw(rs: np.random.RandomState, b: int) -> float:
+    # re-seeding a legacy generator equals a fresh RandomState(b), and is 40x cheaper
+    rs.seed(b)
+    return float(rs.randn(1)[0])
 
 
 @dataclass(frozen=True)
@@ -58,27 +60,29 @@ def seeded(seed: int) -> Seeded:
     if seed < 0 or seed > 2**32 - 1 - 64:
         raise ValueError(f"seed {seed} is out of range (0 .. 4294967231)")
     b = 31 + seed
-    x_init = 0.5 + 0.05 * _draw(b)
-    mux = 0.41 + 0.025 * _draw(b)
-    mup = 0.041 + 0.0025 * _draw(b + 1)
+    rs = np.random.RandomState()
+    x_init = 0.5 + 0.05 * _draw(rs, b)
+    mux = 0.41 + 0.025 * _draw(rs, b)
+    mup = 0.041 + 0.0025 * _draw(rs, b + 1)
     y0 = np.zeros(m.N_STATES)
-    y0[m.S] = 1 + 0.1 * _draw(b + 2)
-    y0[m.DO2] = 15 + 0.5 * _draw(b + 3)
+    y0[m.S] = 1 + 0.1 * _draw(rs, b + 2)
+    y0[m.DO2] = 15 + 0.5 * _draw(rs, b + 3)
     # b + 4 draws an initial total biomass that IndPenSim logs but does not integrate
-    y0[m.V] = 5.800e4 + 500 * _draw(b + 5)
-    y0[m.WT] = 6.2e4 + 500 * _draw(b + 6)
-    y0[m.CO2OUT] = 0.038 + 0.001 * _draw(b + 7)
-    y0[m.O2] = 0.20 + 0.05 * _draw(b + 8)
-    y0[m.H] = 10 ** (-(6.5 + 0.1 * _draw(b + 9)))
-    y0[m.T] = 297 + 0.5 * _draw(b + 10)
+    y0[m.V] = 5.800e4 + 500 * _draw(rs, b + 5)
+    y0[m.WT] = 6.2e4 + 500 * _draw(rs, b + 6)
+    y0[m.CO2OUT] = 0.038 + 0.001 * _draw(rs, b + 7)
+    y0[m.O2] = 0.20 + 0.05 * _draw(rs, b + 8)
+    y0[m.H] = 10 ** (-(6.5 + 0.1 * _draw(rs, b + 9)))
+    y0[m.T] = 297 + 0.5 * _draw(rs, b + 10)
     y0[m.VISC] = 4.0
     y0[m.A0] = x_init * (1.0 / 3.0)
     y0[m.A1] = x_init * (2.0 / 3.0)
-    y0[m.PAA] = 1400 + 50 * _draw(b + 12)
-    y0[m.NH3] = 1700 + 50 * _draw(b + 13)
-    alpha_kla = 85 + 10 * _draw(b + 14)
-    paa_c = 530000 + 20000 * _draw(b + 15)
-    n_conc_paa = 150000 + 2000 * _draw(b + 16)
-    white = np.random.RandomState(seed).randn(N_DIST)
+    y0[m.PAA] = 1400 + 50 * _draw(rs, b + 12)
+    y0[m.NH3] = 1700 + 50 * _draw(rs, b + 13)
+    alpha_kla = 85 + 10 * _draw(rs, b + 14)
+    paa_c = 530000 + 20000 * _draw(rs, b + 15)
+    n_conc_paa = 150000 + 2000 * _draw(rs, b + 16)
+    rs.seed(seed)
+    white = rs.randn(N_DIST)  # PenSimPy draws randn(1151, 1): the same stream
     dist = lfilter([0.005], [1.0, -0.995], white[:, None] * DIST_SCALES[None, :], axis=0)
     return Seeded(seed, y0, np.array([mup, mux, alpha_kla, n_conc_paa, paa_c]), np.ascontiguousarray(dist))

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import control as ctl
 from . import model as m
-from .disturbances import DIST_STEP_H, seeded
+from .disturbances import seeded
 from .recipes import BOUNDS
 
 BATCH_HOURS = 230.0
@@ -53,7 +53,6 @@ RK4_H = 0.005
 #: the accuracy/speed trade-off is measured by scripts/bench_sim.py
 RTOL = 1e-5
 
-_DIST_S = int(DIST_STEP_H * 3600.0 + 0.5)
 
 
 class SimulationError(ValueError):
@@ -183,8 +182,8 @@ def _etdrk4(t0, t1, y, p, work, integ, rtol):
     Cox & Matthews' ETDRK4; every other state reduces exactly to classic RK4.
     The local error is estimated FSAL-style against the embedded third-order
     solution that replaces the last stage by f(y_new) (for RK4: h/6 (k4 - k5)),
-    measured against rtol x ERR_SCALE; steps whose stiff states leave the
-    positive range are rejected too. integ = [last step size, RHS evaluations].
+    measured against rtol x ERR_SCALE; a step whose estimate is not finite is
+    rejected like an inaccurate one. integ = [last step size, RHS evaluations].
     """
     f0, fa, fb, fc, ya, yb, yc, y1, f1, nn = (work[0], work[1], work[2], work[3], work[4], work[5], work[6],
                                                work[7], work[10], work[11])
@@ -247,9 +246,6 @@ def _etdrk4(t0, t1, y, p, work, integ, rtol):
                      + c3[j] * (fc[i] - dg[j] * yc[i]))
         nfe += 3
         bad = False
-        for j in range(ns):
-            if not (y1[stiff[j]] > 0.0 and ya[stiff[j]] > 0.0 and yb[stiff[j]] > 0.0 and yc[stiff[j]] > 0.0):
-                bad = True
         err = 0.0
         if not bad:
             m.rhs(t + h_use, y1, p, f1, dg1, True)
@@ -288,53 +284,93 @@ def _etdrk4(t0, t1, y, p, work, integ, rtol):
 
 
 @nb.njit(cache=True, nogil=True)
-def _prepare(k, dt_s, y, c, mu_ring, st, u_in, u):
-    """Run the plant's loops for step k: fill the applied inputs u; return the fault flag."""
-    for i in range(7):
-        u[i] = u_in[i]
-    ctl.growth_cap(c, mu_ring, k)
-    fault = ctl.apply_loops(u, c, st, k, k * dt_s / 3600.0, dt_s / 3600.0)
-    y[m.MUP_INT] = 0.0
-    y[m.MUX_INT] = 0.0
-    return fault
+def _fail(y, row):
+    for i in range(row.shape[0]):
+        row[i] = np.nan
+    row[_R_FAILED] = 1.0
+    y[m.V] = np.nan
 
 
 @nb.njit(cache=True, nogil=True)
-def _finish(k, dt_s, y, c, mu_ring, u, paa_meas, vp_prev, fault, row):
-    """Guards, loop memory and the record row after step k's integration."""
-    dt_h = dt_s / 3600.0
-    ok = y[m.H] > 0.0
-    for i in range(m.N_STATES):
-        if not math.isfinite(y[i]):
-            ok = False
-    if not ok:
-        for i in range(row.shape[0]):
-            row[i] = np.nan
-        row[_R_FAILED] = 1.0
-        y[m.V] = np.nan
-        return
-    # IndPenSim's numerical guards after every control step
+def _end_loop_step(j, y, c, mu_ring, u):
+    """End of IndPenSim step j + 1: its numerical guards and the loops' memory."""
     for i in range(m.N_FLOORED):
         if y[i] <= 0.0:
             y[i] = 0.001
     if y[m.DO2] < 2.0:
         y[m.DO2] = 1.0
+    mu_ring[j % mu_ring.shape[0]] = y[m.MUX_INT] / ctl.IND_STEP_H
+    ctl.remember(c, u[ctl.U_FPAA], -math.log10(y[m.H]), y[m.T], y[m.PAA], j == 0)
 
-    mu_x = y[m.MUX_INT] / dt_h
-    mu_ring[(k - 1) % mu_ring.shape[0]] = mu_x
-    ph = -math.log10(y[m.H])
-    ctl.remember(c, u, ph, y[m.T], y[m.PAA] if paa_meas != paa_meas else paa_meas, k == 1)
 
+@nb.njit(cache=True, nogil=True)
+def _step_one(k, dt_s, extra, method, rtol, y, c, mu_ring, integ, base, dist, st, u_in, paa_meas,
+              row, p, work):
+    """Advance one batch by control step k (1-based) under held inputs u_in; write its row.
+
+    The step is integrated in segments bounded by the control grid and the
+    loops' 12-min clock: at every tick the loops act and the guards apply.
+    """
+    if not math.isfinite(y[m.V]):  # failed in an earlier step
+        _fail(y, row)
+        return
+    u = work[8, :ctl.N_APPLIED]
+    acc = work[8, ctl.N_APPLIED:2 * ctl.N_APPLIED]
+    for i in range(ctl.N_APPLIED):
+        acc[i] = 0.0
+    if paa_meas == paa_meas:
+        c[ctl.C_PAA0] = paa_meas  # the PAA loop sees this estimate instead of the truth
+    vp_prev = y[m.V] * y[m.P]
+    mu_p_acc = 0.0
+    mu_x_acc = 0.0
+    fault = 0
+    tick = ctl.IND_STEP_S
+    s = (k - 1) * dt_s
+    t1 = k * dt_s
+    while s < t1:
+        j = s // tick                      # IndPenSim step j + 1 spans (j, j + 1] ticks
+        e = min(t1, (j + 1) * tick)
+        if s == j * tick:
+            ctl.growth_cap(c, mu_ring, j + 1)
+            ctl.loop_outputs(c, st, j + 1)
+            y[m.MUP_INT] = 0.0
+            y[m.MUX_INT] = 0.0
+        fault |= ctl.applied_inputs(u_in, c, st, j + 1, u)
+        _segment_params(p, base, dist, c, st, u, j)
+        mup0 = y[m.MUP_INT]
+        mux0 = y[m.MUX_INT]
+        t_b = e + (extra[j] if e == (j + 1) * tick and j < extra.shape[0] else 0)
+        if method == RK4:
+            _rk4(s / 3600.0, t_b / 3600.0, y, p, work)
+            integ[1] += 4 * max(1, int(math.ceil((t_b - s) / 3600.0 / RK4_H - 1e-9)))
+        else:
+            _etdrk4(s / 3600.0, t_b / 3600.0, y, p, work, integ, rtol)
+        ok = y[m.H] > 0.0
+        for i in range(m.N_STATES):
+            if not math.isfinite(y[i]):
+                ok = False
+        if not ok:
+            _fail(y, row)
+            return
+        mu_p_acc += y[m.MUP_INT] - mup0
+        mu_x_acc += y[m.MUX_INT] - mux0
+        for i in range(ctl.N_APPLIED):
+            acc[i] += u[i] * (e - s)
+        if e == (j + 1) * tick:
+            _end_loop_step(j, y, c, mu_ring, u)
+        s = e
+
+    dt_h = dt_s / 3600.0
     row[_R_S] = y[m.S]
     row[_R_DO2] = y[m.DO2]
     row[_R_X] = y[m.A0] + y[m.A1] + y[m.A3] + y[m.A4]
     row[_R_P] = y[m.P]
     row[_R_V] = y[m.V]
     row[_R_WT] = y[m.WT]
-    row[_R_PH] = ph
+    row[_R_PH] = -math.log10(y[m.H])
     row[_R_T] = y[m.T]
-    for i in range(ctl.N_APPLIED):
-        row[_R_U0 + i] = u[i]
+    for i in range(ctl.N_APPLIED):  # time-averaged over the step (equal to the held value at 12 min)
+        row[_R_U0 + i] = acc[i] / dt_s
     row[_R_CO2OUT] = y[m.CO2OUT]
     row[_R_O2] = y[m.O2]
     row[_R_PAA] = y[m.PAA]
@@ -346,56 +382,26 @@ def _finish(k, dt_s, y, c, mu_ring, u, paa_meas, vp_prev, fault, row):
     row[_R_A4] = y[m.A4]
     row[_R_CO2D] = y[m.CO2D]
     row[_R_AGE] = y[m.AGE]
-    row[_R_MUP] = y[m.MUP_INT] / dt_h
-    row[_R_MUX] = mu_x
+    row[_R_MUP] = mu_p_acc / dt_h
+    row[_R_MUX] = mu_x_acc / dt_h
     # off-gas OUR and CER as IndPenSim logs them
     o2_air = 0.204
     o2, co2 = y[m.O2], y[m.CO2OUT]
-    fg = u[ctl.U_FG]
+    fg = row[_R_U0 + ctl.U_FG]
     row[_R_OUR] = 1.4285714285714286 * fg * (o2_air - o2 * (0.7902 / (1.0 - o2 - co2 / 100.0)))
     row[_R_CER] = 1.9642857142857144 * fg * (0.0065 * co2 * (0.7902 / (1.0 - o2_air - co2 / 100.0) - 0.0330))
-    # penicillin gained: in the broth plus what the discharge carried out
-    row[_R_YIELD] = (y[m.V] * y[m.P] - vp_prev + u[ctl.U_DISCHARGE] * y[m.P] * dt_h) / 1000.0
+    # penicillin gained: in the broth plus what the discharge carried out (IndPenSim's bookkeeping)
+    row[_R_YIELD] = (y[m.V] * y[m.P] - vp_prev + row[_R_U0 + ctl.U_DISCHARGE] * y[m.P] * dt_h) / 1000.0
     row[_R_FAULT] = fault
     row[_R_FAILED] = 0.0
 
 
-@nb.njit(cache=True, nogil=True)
-def _step_one(k, dt_s, extra_s, method, rtol, y, c, mu_ring, integ, base, dist, st, u_in, paa_meas,
-              row, p, work):
-    """Advance one batch by control step k (1-based) and write its record row."""
-    if not math.isfinite(y[m.V]):  # failed in an earlier step
-        for i in range(row.shape[0]):
-            row[i] = np.nan
-        row[_R_FAILED] = 1.0
-        return
-    u = work[8, :ctl.N_APPLIED]
-    fault = _prepare(k, dt_s, y, c, mu_ring, st, u_in, u)
-    vp_prev = y[m.V] * y[m.P]
-    # the step spans one or more of the 12-min disturbance intervals
-    s = (k - 1) * dt_s
-    t1_s = k * dt_s
-    while s < t1_s:
-        j = s // _DIST_S
-        e = min(t1_s, (j + 1) * _DIST_S)
-        _segment_params(p, base, dist, c, st, u, j)
-        t_a = s / 3600.0
-        t_b = (e + (extra_s if e == t1_s else 0)) / 3600.0
-        if method == RK4:
-            _rk4(t_a, t_b, y, p, work)
-            integ[1] += 4 * max(1, int(math.ceil((t_b - t_a) / RK4_H - 1e-9)))
-        else:
-            _etdrk4(t_a, t_b, y, p, work, integ, rtol)
-        s = e
-    _finish(k, dt_s, y, c, mu_ring, u, paa_meas, vp_prev, fault, row)
-
-
 @nb.njit(cache=True, parallel=True)
-def _step_kernel(k, dt_s, extra_s, method, rtol, Y, C, MU, INTEG, BASE, DIST, ST, U, PAA_MEAS, ROWS):
+def _step_kernel(k, dt_s, EXTRA, method, rtol, Y, C, MU, INTEG, BASE, DIST, ST, U, PAA_MEAS, ROWS):
     for b in nb.prange(Y.shape[0]):
         p = np.empty(m.N_PARAMS)
         work = np.empty((13, m.N_STATES))
-        _step_one(k, dt_s, extra_s, method, rtol, Y[b], C[b], MU[b], INTEG[b], BASE[b], DIST[b], ST[b], U[b],
+        _step_one(k, dt_s, EXTRA, method, rtol, Y[b], C[b], MU[b], INTEG[b], BASE[b], DIST[b], ST[b], U[b],
                   PAA_MEAS[b], ROWS[b], p, work)
 
 
@@ -405,7 +411,7 @@ def _run_kernel(k0, dt_s, EXTRA, method, rtol, Y, C, MU, INTEG, BASE, DIST, ST, 
         p = np.empty(m.N_PARAMS)
         work = np.empty((13, m.N_STATES))
         for s in range(UTAB.shape[1]):
-            _step_one(k0 + s, dt_s, EXTRA[s], method, rtol, Y[b], C[b], MU[b], INTEG[b], BASE[b], DIST[b],
+            _step_one(k0 + s, dt_s, EXTRA, method, rtol, Y[b], C[b], MU[b], INTEG[b], BASE[b], DIST[b],
                       ST[b], UTAB[b, s], np.nan, REC[b, s], p, work)
 
 
@@ -451,7 +457,6 @@ class Engine:
         self.dt_s = check_dt_minutes(dt_minutes)
         self.dt_h = self.dt_s / 3600.0
         self.n_steps = BATCH_SECONDS // self.dt_s
-        self.cap_window = max(3, round(ctl.GROWTH_CAP_WINDOW_H / self.dt_h))
         if method not in METHODS:
             raise SimulationError(f"unknown integration method {method!r} (choose {', '.join(METHODS)})")
         self.method = METHODS[method]
@@ -459,8 +464,10 @@ class Engine:
             raise SimulationError(f"rtol must be a number in (0, 1) (got {rtol!r})")
         self.rtol = float(rtol)
         if timing == "exact":
-            self.extra = np.zeros(self.n_steps, dtype=np.int64)
+            self.extra = np.zeros(BATCH_SECONDS // ctl.IND_STEP_S, dtype=np.int64)
         elif timing == "pensimpy":
+            if self.dt_s != ctl.IND_STEP_S:
+                raise SimulationError("timing='pensimpy' reproduces PenSimPy's 12-min steps only")
             self.extra = pensimpy_extra_seconds(self.dt_s)
         else:
             raise SimulationError(f"unknown timing {timing!r} (choose exact or pensimpy)")
@@ -488,7 +495,7 @@ class Engine:
             self.C[:, i] = self.Y[:, m.T]
         # IndPenSim's PAA history starts empty (zero); the loop starts at 10 h anyway
         self.C[:, ctl.C_MUX] = self.BASE[:, 1]
-        self.MU = np.zeros((n, self.cap_window))
+        self.MU = np.zeros((n, ctl.GROWTH_CAP_WINDOW))
         self.INTEG = np.zeros((n, 2))  # last adaptive step size (h), RHS evaluations
         self.k = 0
         self.initial_conditions = [s.initial_conditions() for s in sd]
@@ -554,7 +561,7 @@ class Engine:
         meas = np.full(n, np.nan) if paa_measurement is None else np.asarray(paa_measurement, dtype=float)
         rows = np.zeros((n, N_RECORD))
         self.k += 1
-        _step_kernel(self.k, self.dt_s, self.extra[self.k - 1], self.method, self.rtol, self.Y, self.C,
+        _step_kernel(self.k, self.dt_s, self.extra, self.method, self.rtol, self.Y, self.C,
                      self.MU, self.INTEG, self.BASE, self.DIST, self.settings, u, meas, rows)
         return rows
 
@@ -564,7 +571,7 @@ class Engine:
         utab = self._check_u(utab, n_left)
         n = self.Y.shape[0]
         rec = np.zeros((n, n_left, N_RECORD))
-        _run_kernel(self.k + 1, self.dt_s, self.extra[self.k:], self.method, self.rtol, self.Y, self.C,
+        _run_kernel(self.k + 1, self.dt_s, self.extra, self.method, self.rtol, self.Y, self.C,
                     self.MU, self.INTEG, self.BASE, self.DIST, self.settings, utab, rec)
         self.k = self.n_steps
         return rec

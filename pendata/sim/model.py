@@ -186,8 +186,16 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     With want_diag, also write into diag the diagonal Jacobian entries
     d(dy_i)/d(y_i) of the STIFF states (their dominant terms), for the
     exponential integrator.
+
+    One deliberate difference from IndPenSim: the uptake kinetics see the
+    available sugar max(S, 0). Under starvation maintenance drives S below
+    zero within a step (IndPenSim floors it after the step), and there the
+    published terms s / (K + s) have poles at S = -K that change sign; their
+    solution depends on the integrator (LSODA steps across them). With S > 0,
+    i.e. in every non-starved batch, nothing changes.
     """
-    s = y[S]
+    s_broth = y[S]
+    s = s_broth if s_broth > 0.0 else 0.0
     a_0 = y[A0]
     a_1 = y[A1]
     a_3 = y[A3]
@@ -314,7 +322,7 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     variable_power = p_g / 1000.0
 
     dy[S] = (-r_se1 - r_sb0 - r_m0 - r_m1 - _Y_SP * mu_p * _RHO_A0 * v_a1 * prod_inhib
-             + fs * c_s / vol + foil * p[P_C_OIL] / vol - s * dil)
+             + fs * c_s / vol + foil * p[P_C_OIL] / vol - s_broth * dil)
 
     # oxygen transfer
     v_s = fg / (_PI * _R_VESSEL ** 2)
@@ -390,14 +398,17 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     dy[MUX_INT] = mu_e
 
     if want_diag:
+        if s_broth <= 0.0:  # uptake is flat below zero sugar
+            diag[0] = -dil
         ke = (_K_E + s) * (_K_E + s)
         kb = (_K_B + s) * (_K_B + s)
         kd = (k_diff + s) * (k_diff + s)
         kv = (_K_V + s) * (_K_V + s)
         dp_inhib = -p_inhib * (s - _MEAN_P) / (_P_STD_DEV * _P_STD_DEV)
-        diag[0] = (-_Y_SX * mu_e * a_0 * _K_E / ke - _Y_SX * mu_a0 * a_1 * _K_B / kb + _M_S * a_0 / kd
-                   - _M_S * _RHO_A0 * v_a1 * _K_V / kv
-                   - _Y_SP * mu_p * _RHO_A0 * v_a1 * do2_inhib_p * paa_inhib_p * dp_inhib - dil)
+        if s_broth > 0.0:
+            diag[0] = (-_Y_SX * mu_e * a_0 * _K_E / ke - _Y_SX * mu_a0 * a_1 * _K_B / kb + _M_S * a_0 / kd
+                       - _M_S * _RHO_A0 * v_a1 * _K_V / kv
+                       - _Y_SP * mu_p * _RHO_A0 * v_a1 * do2_inhib_p * paa_inhib_p * dp_inhib - dil)
         diag[1] = -kla - dil
         diag[2] = -q_out * (1.0 + y[O2] / (1.0 - y[O2] - y[CO2OUT] / 100.0)) / (vg * _GAS_HOLDUP)
         diag[3] = -_GAS_CO2 * fg / (vg * _GAS_HOLDUP)

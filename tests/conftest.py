@@ -1,0 +1,19 @@
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).parent / "data"
+
+
+def read_reference(seed: int) -> dict[str, np.ndarray]:
+    """A PenSimPy 1.2.5 reference trajectory (copied from ../shared/reference/pensimpy)."""
+    with open(DATA / f"seed{seed}_slow.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+@pytest.fixture(scope="session")
+def reference():
+    return {s: read_reference(s) for s in (1, 2)}
