@@ -304,6 +304,45 @@ def _end_loop_step(j, y, c, mu_ring, u):
 
 
 @nb.njit(cache=True, nogil=True)
+def _write_row(y, acc, mu_p_acc, mu_x_acc, vp_prev, fault, dt_s, row):
+    """The record row at the end of a control step."""
+    dt_h = dt_s / 3600.0
+    row[_R_S] = y[m.S]
+    row[_R_DO2] = y[m.DO2]
+    row[_R_X] = y[m.A0] + y[m.A1] + y[m.A3] + y[m.A4]
+    row[_R_P] = y[m.P]
+    row[_R_V] = y[m.V]
+    row[_R_WT] = y[m.WT]
+    row[_R_PH] = -math.log10(y[m.H])
+    row[_R_T] = y[m.T]
+    for i in range(ctl.N_APPLIED):  # time-averaged over the step (equal to the held value at 12 min)
+        row[_R_U0 + i] = acc[i] / dt_s
+    row[_R_CO2OUT] = y[m.CO2OUT]
+    row[_R_O2] = y[m.O2]
+    row[_R_PAA] = y[m.PAA]
+    row[_R_NH3] = y[m.NH3]
+    row[_R_VISC] = y[m.VISC]
+    row[_R_A0] = y[m.A0]
+    row[_R_A1] = y[m.A1]
+    row[_R_A3] = y[m.A3]
+    row[_R_A4] = y[m.A4]
+    row[_R_CO2D] = y[m.CO2D]
+    row[_R_AGE] = y[m.AGE]
+    row[_R_MUP] = mu_p_acc / dt_h
+    row[_R_MUX] = mu_x_acc / dt_h
+    # off-gas OUR and CER as IndPenSim logs them
+    o2_air = 0.204
+    o2, co2 = y[m.O2], y[m.CO2OUT]
+    fg = row[_R_U0 + ctl.U_FG]
+    row[_R_OUR] = 1.4285714285714286 * fg * (o2_air - o2 * (0.7902 / (1.0 - o2 - co2 / 100.0)))
+    row[_R_CER] = 1.9642857142857144 * fg * (0.0065 * co2 * (0.7902 / (1.0 - o2_air - co2 / 100.0) - 0.0330))
+    # penicillin gained: in the broth plus what the discharge carried out (IndPenSim's bookkeeping)
+    row[_R_YIELD] = (y[m.V] * y[m.P] - vp_prev + row[_R_U0 + ctl.U_DISCHARGE] * y[m.P] * dt_h) / 1000.0
+    row[_R_FAULT] = fault
+    row[_R_FAILED] = 0.0
+
+
+@nb.njit(cache=True, nogil=True)
 def _step_one(k, dt_s, extra, method, rtol, y, c, mu_ring, integ, base, dist, st, u_in, paa_meas,
               row, p, work):
     """Advance one batch by control step k (1-based) under held inputs u_in; write its row.
@@ -360,40 +399,7 @@ def _step_one(k, dt_s, extra, method, rtol, y, c, mu_ring, integ, base, dist, st
             _end_loop_step(j, y, c, mu_ring, u)
         s = e
 
-    dt_h = dt_s / 3600.0
-    row[_R_S] = y[m.S]
-    row[_R_DO2] = y[m.DO2]
-    row[_R_X] = y[m.A0] + y[m.A1] + y[m.A3] + y[m.A4]
-    row[_R_P] = y[m.P]
-    row[_R_V] = y[m.V]
-    row[_R_WT] = y[m.WT]
-    row[_R_PH] = -math.log10(y[m.H])
-    row[_R_T] = y[m.T]
-    for i in range(ctl.N_APPLIED):  # time-averaged over the step (equal to the held value at 12 min)
-        row[_R_U0 + i] = acc[i] / dt_s
-    row[_R_CO2OUT] = y[m.CO2OUT]
-    row[_R_O2] = y[m.O2]
-    row[_R_PAA] = y[m.PAA]
-    row[_R_NH3] = y[m.NH3]
-    row[_R_VISC] = y[m.VISC]
-    row[_R_A0] = y[m.A0]
-    row[_R_A1] = y[m.A1]
-    row[_R_A3] = y[m.A3]
-    row[_R_A4] = y[m.A4]
-    row[_R_CO2D] = y[m.CO2D]
-    row[_R_AGE] = y[m.AGE]
-    row[_R_MUP] = mu_p_acc / dt_h
-    row[_R_MUX] = mu_x_acc / dt_h
-    # off-gas OUR and CER as IndPenSim logs them
-    o2_air = 0.204
-    o2, co2 = y[m.O2], y[m.CO2OUT]
-    fg = row[_R_U0 + ctl.U_FG]
-    row[_R_OUR] = 1.4285714285714286 * fg * (o2_air - o2 * (0.7902 / (1.0 - o2 - co2 / 100.0)))
-    row[_R_CER] = 1.9642857142857144 * fg * (0.0065 * co2 * (0.7902 / (1.0 - o2_air - co2 / 100.0) - 0.0330))
-    # penicillin gained: in the broth plus what the discharge carried out (IndPenSim's bookkeeping)
-    row[_R_YIELD] = (y[m.V] * y[m.P] - vp_prev + row[_R_U0 + ctl.U_DISCHARGE] * y[m.P] * dt_h) / 1000.0
-    row[_R_FAULT] = fault
-    row[_R_FAILED] = 0.0
+    _write_row(y, acc, mu_p_acc, mu_x_acc, vp_prev, fault, dt_s, row)
 
 
 @nb.njit(cache=True, parallel=True)
