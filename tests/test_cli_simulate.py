@@ -109,3 +109,9 @@ def test_help_works_for_every_command():
     for args in (["--help"], ["simulate", "--help"]):
         r = pendata(*args)
         assert r.returncode == 0 and "usage" in r.stdout
+
+
+def test_all_three_console_scripts_answer():
+    for mod in ("pendata.cli", "operators.cli", "policies.cli"):
+        r = subprocess.run([sys.executable, "-m", mod, "--version"], capture_output=True, text=True)
+        assert r.returncode == 0 and r.stdout.split()[-1] == "0.1.0"

@@ -1,0 +1,21 @@
+"""The ``operators`` command line (world models)."""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from pendata import __version__
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``operators``."""
+    parser = argparse.ArgumentParser(prog="operators", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    parser.parse_args(argv)
+    parser.print_help()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
