@@ -142,7 +142,10 @@ def _write_raman(path: Path, seeds: np.ndarray, spectra: np.ndarray) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``pendata`` command."""
+    from . import __version__
+
     p = _Parser(prog="pendata", description="IndPenSim penicillin plant: simulate batches, build datasets.")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     s = sub.add_parser("simulate", help="simulate batches and write one row per control step",
                        description="Simulate IndPenSim batches (one per seed) and write one row per control "
