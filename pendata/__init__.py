@@ -5,10 +5,11 @@ import importlib
 from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["Engine", "Recipe", "Settings", "SimResult", "simulate", "__version__"]
+__all__ = ["Engine", "Recipe", "Settings", "SimResult", "arrays", "load", "simulate", "__version__"]
 
 _LAZY = {"Engine": "pendata.sim", "Recipe": "pendata.sim", "Settings": "pendata.sim",
-         "SimResult": "pendata.sim", "simulate": "pendata.sim"}
+         "SimResult": "pendata.sim", "simulate": "pendata.sim", "load": "pendata.loader",
+         "arrays": "pendata.loader"}
 
 
 def __getattr__(name: str) -> Any:

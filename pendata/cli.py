@@ -140,6 +140,161 @@ def _write_raman(path: Path, seeds: np.ndarray, spectra: np.ndarray) -> None:
             h5.attrs["layout"] = "intensity[batch, row, wavenumber]; rows as in the step table"
 
 
+def _root(args: argparse.Namespace) -> Path:
+    from .store import default_root
+
+    return Path(args.root) if getattr(args, "root", None) else default_root()
+
+
+def _parse_split(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        vals = tuple(float(p) for p in parts)
+    except ValueError:
+        raise UsageError(f"--split {text!r}: expected three fractions like 0.8,0.1,0.1") from None
+    if len(vals) != 3:
+        raise UsageError(f"--split {text!r}: expected three fractions (train,val,test)")
+    return vals
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from . import store
+    from .generate import ConfigError, GenerateConfig, generate
+
+    root = _root(args)
+    try:
+        config = GenerateConfig(batches=args.batches, seed=args.seed, strategy=args.strategy,
+                                dt_minutes=args.dt_minutes, raman=args.raman, split=_parse_split(args.split))
+        store.check_name(args.name)
+        store.check_root(root, create=False)
+        _check_creatable(root)
+    except (ConfigError, store.StoreError) as exc:
+        raise UsageError(str(exc)) from None
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: must be at least 1")
+    show = sys.stderr.isatty() and not args.quiet
+    bar = tqdm(total=config.batches, desc="batches", unit="batch", disable=not show)
+    t0 = time.perf_counter()
+    try:
+        out = generate(config, root, name=args.name, workers=args.workers, resume=args.resume,
+                       backend=args.backend, address=args.address, progress=bar.update,
+                       log=lambda m: None if args.quiet else print(m, file=sys.stderr))
+    except store.LockedError as exc:
+        bar.close()
+        print(f"pendata generate: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    except (ConfigError, store.StoreError) as exc:
+        bar.close()
+        raise UsageError(str(exc)) from None
+    except KeyboardInterrupt:
+        bar.close()
+        print("pendata generate: interrupted; the partial build is kept: rerun with --resume to finish it",
+              file=sys.stderr)
+        return 130
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    m = out.manifest
+    print(f"{out.id}{'  (already built with this config)' if out.reused else ''}")
+    print(f"path: {out.path.resolve()}")
+    print(f"fingerprint: {m['fingerprint']}")
+    s = m["summary"]
+    print(f"batches: {s['batches']} ({', '.join(f'{k} {v}' for k, v in s['batches_per_split'].items())}), "
+          f"rows per batch: {s['rows_per_batch']}" + ("" if out.reused else f", built in {elapsed:.1f} s"))
+    _print_yields(s)
+    return EXIT_OK
+
+
+def _print_yields(summary: dict) -> None:
+    print("yield by strategy (kg):")
+    for strat, d in summary["by_strategy"].items():
+        mean = "-" if d["yield_mean_kg"] is None else f"{d['yield_mean_kg']:.1f}"
+        std = "-" if d["yield_std_kg"] is None else f"{d['yield_std_kg']:.1f}"
+        failed = f", {d['failed']} failed" if d["failed"] else ""
+        print(f"  {strat:<9} {d['batches']:>5} batches  mean {mean:>8}  std {std:>7}{failed}")
+
+
+def _check_creatable(root: Path) -> None:
+    import os
+
+    from .store import StoreError
+
+    probe = root
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+        raise StoreError(f"root {root} is not writable")
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    from . import store
+
+    root = _root(args)
+    try:
+        store.check_root(root, create=False)
+    except store.StoreError as exc:
+        raise UsageError(str(exc)) from None
+    found = store.entries(root)
+    if not found:
+        print(f"no datasets under {root}")
+        return EXIT_OK
+    print(f"{'id':<36} {'batches':>8} {'size MB':>9}  created")
+    for e in found:
+        size = store.folder_size(e.path) / 1e6
+        if not e.complete:
+            print(f"{e.id:<36} {'-':>8} {size:>9.1f}  (interrupted: finish with generate --resume)")
+            continue
+        try:
+            m = store.read_manifest(e.path)
+            print(f"{e.id:<36} {m['summary']['batches']:>8} {size:>9.1f}  {m['created_utc']}")
+        except (store.StoreError, KeyError):
+            print(f"{e.id:<36} {'?':>8} {size:>9.1f}  (manifest corrupt: run pendata verify)")
+    return EXIT_OK
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from . import store
+
+    try:
+        folder = store.resolve(args.dataset, _root(args))
+        m = store.read_manifest(folder)
+    except store.StoreError as exc:
+        raise UsageError(str(exc)) from None
+    c = m["config"]
+    s = m["summary"]
+    print(m["id"])
+    print(f"path: {folder.resolve()}")
+    print(f"created: {m['created_utc']}  by {c['generator']}")
+    print(f"fingerprint: {m['fingerprint']}")
+    print(f"config: batches {c['batches']}, strategy {c['strategy']}, seed {c['seed']}, "
+          f"dt {c['dt_minutes']:g} min, raman {c['raman']}, split {','.join(f'{v:g}' for v in c['split'])}")
+    print(f"batches: {s['batches']} ({', '.join(f'{k} {v}' for k, v in s['batches_per_split'].items())}), "
+          f"rows per batch: {s['rows_per_batch']}, size {store.folder_size(folder) / 1e6:.1f} MB")
+    _print_yields(s)
+    if s.get("faults"):
+        print("faults: " + ", ".join(f"mode {k}: {v}" for k, v in s["faults"].items()))
+    return EXIT_OK
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from . import store
+
+    try:
+        folder = store.resolve(args.dataset, _root(args))
+    except store.StoreError as exc:
+        raise UsageError(str(exc)) from None
+    try:
+        m = store.verify(folder)
+    except store.StoreError as exc:
+        print(f"pendata verify: FAILED: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    print(f"{m['id']}: OK ({len(m['files'])} files match the manifest; fingerprint {m['fingerprint']})")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``pendata`` command."""
     from . import __version__
@@ -163,6 +318,43 @@ def build_parser() -> argparse.ArgumentParser:
                    help="reproduce PenSimPy's step lengths (its float-arange defect), to compare with its files")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_simulate)
+
+    root_help = "dataset root (default $PENDATA_HOME, else ./datasets)"
+    g = sub.add_parser("generate", help="build a versioned batch dataset",
+                       description="Simulate batches and build a versioned dataset folder (Parquet per split, "
+                                   "per-batch table, card, manifest) under the root; print its id, path and "
+                                   "yields by strategy. A config already built under the name is reported, not "
+                                   "rebuilt; a new config gets the next version.")
+    g.add_argument("--batches", type=int, default=100, help="number of batches (default 100)")
+    g.add_argument("--out", dest="root", help=root_help)
+    g.add_argument("--name", default="indpensim", help="dataset name; the id is pensim/<name>-v<N> (default indpensim)")
+    g.add_argument("--seed", type=int, default=0, help="dataset seed 0-3999; seed 0 uses simulator seeds 1..N")
+    g.add_argument("--strategy", default="mix", help="mix (IndPenSim's 30/30/30/10), recipe, operator, apc, fault")
+    g.add_argument("--dt-minutes", type=_positive_minutes, default=12.0, help="control interval (default 12)")
+    g.add_argument("--raman", action="store_true", help="also generate Raman spectra (raman.h5); APC batches "
+                   "then control PAA from a PLS estimate")
+    g.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU for large jobs, one for small ones)")
+    g.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions by batch (default 0.8,0.1,0.1)")
+    g.add_argument("--resume", action="store_true", help="finish an interrupted build of the same config")
+    g.add_argument("--backend", default="local", choices=["local", "ray"], help="local processes or Ray tasks")
+    g.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
+    g.set_defaults(func=_cmd_generate)
+
+    ls = sub.add_parser("list", help="list the datasets under a root", description="List dataset ids, "
+                        "batch counts, sizes and creation times under a root.")
+    ls.add_argument("--root", help=root_help)
+    ls.set_defaults(func=_cmd_list)
+    inf = sub.add_parser("info", help="summarise a dataset", description="Print a dataset's card summary.")
+    inf.add_argument("dataset", help="id (pensim/<name>[-v<N>]) or folder")
+    inf.add_argument("--root", help=root_help)
+    inf.set_defaults(func=_cmd_info)
+    ver = sub.add_parser("verify", help="re-hash a dataset's files against its manifest",
+                         description="Re-hash every file of a dataset against its manifest; name the first "
+                                     "mismatch and exit 1.")
+    ver.add_argument("dataset", help="id (pensim/<name>[-v<N>]) or folder")
+    ver.add_argument("--root", help=root_help)
+    ver.set_defaults(func=_cmd_verify)
     return p
 
 

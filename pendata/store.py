@@ -1,13 +1,241 @@
-"""On-disk artefacts: atomic writes (the dataset layout builds on these)."""
+"""On-disk datasets: layout, ids, manifest, content fingerprint, verify, atomic writes, locks.
+
+A dataset root holds dataset folders ``<name>-v<N>/`` (complete: they carry a
+``manifest.json``), interrupted builds ``.<name>-v<N>.partial/`` and lock
+files ``.<name>.lock``. A dataset folder::
+
+    manifest.json     id, generator config, seeds, package versions, sha256 per file, fingerprint
+    README.md         dataset card (YAML front matter with `configs:` for datasets.load_dataset)
+    data/steps-<split>.parquet    per-step rows, one row group per batch
+    data/batches-<split>.parquet  per-batch table
+    trajectories.png  typical trajectories
+    raman.h5          optional spectra
+
+Ids are ``pensim/<name>-v<N>``; ``pensim/<name>`` means its latest version.
+The fingerprint hashes the data itself (column names, types and values in a
+fixed order), not the file encoding, so one config gives one fingerprint
+wherever it is built.
+"""
 from __future__ import annotations
 
 import contextlib
+import fcntl
+import hashlib
+import json
 import os
+import re
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
+
+import numpy as np
+
+NAMESPACE = "pensim"
+MANIFEST = "manifest.json"
+SPLITS = ("train", "validation", "test")
+_NAME_RE = re.compile(r"[a-z0-9][a-z0-9_.-]{0,63}")
+_DIR_RE = re.compile(r"(?P<name>[a-z0-9][a-z0-9_.-]*)-v(?P<version>[1-9][0-9]*)")
+_PARTIAL_RE = re.compile(r"\.(?P<name>[a-z0-9][a-z0-9_.-]*)-v(?P<version>[1-9][0-9]*)\.partial")
+_LOCK_RE = re.compile(r"\.[a-z0-9][a-z0-9_.-]*\.lock")
+ENV_HOME = "PENDATA_HOME"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
+class StoreError(Exception):
+    """A dataset or root that cannot be used; the message names it."""
+
+
+class LockedError(StoreError):
+    """Another process holds the lock of a dataset name."""
+
+
+def default_root() -> Path:
+    """``$PENDATA_HOME`` if set, else ``./datasets``."""
+    return Path(os.environ.get(ENV_HOME) or "datasets")
+
+
+def check_name(name: str) -> str:
+    """A dataset name: lower-case letters, digits, '_', '.', '-'."""
+    if not _NAME_RE.fullmatch(name) or re.search(r"-v\d+$", name):
+        raise StoreError(f"dataset name {name!r} must be lower-case letters, digits, '_', '.' or '-' "
+                         "(at most 64, not ending in -v<N>)")
+    return name
+
+
+def dataset_id(name: str, version: int) -> str:
+    """The id of a version of a named dataset."""
+    return f"{NAMESPACE}/{name}-v{version}"
+
+
+# ---------------------------------------------------------------- roots
+def check_root(root: Path, create: bool) -> Path:
+    """Validate a dataset root (and create it when asked); return it."""
+    if root.exists() and not root.is_dir():
+        raise StoreError(f"root {root} is a file, not a folder")
+    if (root / MANIFEST).exists():
+        raise StoreError(f"root {root} is itself a dataset folder; give the folder that holds datasets")
+    if root.is_dir():
+        for entry in root.iterdir():
+            if _DIR_RE.fullmatch(entry.name) and entry.is_dir() and (entry / MANIFEST).exists():
+                continue
+            if _PARTIAL_RE.fullmatch(entry.name) and entry.is_dir():
+                continue
+            if _LOCK_RE.fullmatch(entry.name) and entry.is_file():
+                continue
+            raise StoreError(f"root {root} holds {entry.name!r}, which is not a pendata dataset; "
+                             "use an empty folder or a dataset root")
+    if create:
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"root {root}: cannot create it ({exc.strerror})") from None
+    if root.is_dir() and not os.access(root, os.W_OK | os.X_OK):
+        raise StoreError(f"root {root} is not writable")
+    return root
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A dataset folder under a root."""
+
+    name: str
+    version: int
+    path: Path
+    complete: bool
+
+    @property
+    def id(self) -> str:
+        return dataset_id(self.name, self.version)
+
+
+def entries(root: Path) -> list[Entry]:
+    """Dataset folders (complete and interrupted) under a root, by name and version."""
+    out = []
+    if not root.is_dir():
+        return out
+    for entry in root.iterdir():
+        m = _DIR_RE.fullmatch(entry.name)
+        if m and entry.is_dir() and (entry / MANIFEST).exists():
+            out.append(Entry(m["name"], int(m["version"]), entry, True))
+            continue
+        m = _PARTIAL_RE.fullmatch(entry.name)
+        if m and entry.is_dir():
+            out.append(Entry(m["name"], int(m["version"]), entry, False))
+    return sorted(out, key=lambda e: (e.name, e.version, e.complete))
+
+
+def resolve(id_or_path: str | Path, root: Path | None = None) -> Path:
+    """The folder of a dataset given by id (``pensim/<name>[-v<N>]``) or path."""
+    text = str(id_or_path)
+    p = Path(text)
+    if p.is_dir():
+        if not (p / MANIFEST).exists():
+            raise StoreError(f"{text} is not a dataset (no {MANIFEST})")
+        return p
+    m = re.fullmatch(rf"{NAMESPACE}/(?P<name>[a-z0-9][a-z0-9_.-]*?)(?:-v(?P<version>[1-9][0-9]*))?", text)
+    if not m:
+        raise StoreError(f"{text!r} is neither a dataset folder nor an id like {NAMESPACE}/<name>-v<N>")
+    root = root or default_root()
+    found = [e for e in entries(root) if e.complete and e.name == m["name"]]
+    if m["version"]:
+        found = [e for e in found if e.version == int(m["version"])]
+    if not found:
+        raise StoreError(f"no dataset {text} under {root}")
+    return found[-1].path
+
+
+# ---------------------------------------------------------------- hashing
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Fingerprint:
+    """Streaming content hash: table columns by name, type and value bytes, in order."""
+
+    def __init__(self) -> None:
+        self._h = hashlib.sha256(b"pendata-fingerprint-v1")
+
+    def add_table(self, label: str, table) -> None:
+        """Hash an Arrow table's content (not its file encoding)."""
+        self._h.update(f"table:{label}:{table.num_rows}".encode())
+        for name in table.column_names:
+            col = table.column(name)
+            self._h.update(f"col:{name}:{col.type}".encode())
+            if col.type in ("string", "large_string", "bool"):
+                self._h.update(json.dumps(col.to_pylist()).encode())
+            else:
+                values = col.to_numpy()
+                self._h.update(np.ascontiguousarray(values, dtype=values.dtype.newbyteorder("<")).tobytes())
+
+    def add_array(self, label: str, arr: np.ndarray) -> None:
+        """Hash an array (e.g. spectra) by shape, type and bytes."""
+        a = np.ascontiguousarray(arr)
+        self._h.update(f"array:{label}:{a.shape}:{a.dtype.str}".encode())
+        self._h.update(a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes())
+
+    def hexdigest(self) -> str:
+        return self._h.hexdigest()
+
+
+# ---------------------------------------------------------------- manifest
+def _canonical(obj) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def write_manifest(folder: Path, manifest: dict) -> None:
+    """Write manifest.json with a self-hash, so a flipped byte in it is detected too."""
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    body["manifest_sha256"] = hashlib.sha256(_canonical(body)).hexdigest()
+    with atomic_path(folder / MANIFEST) as tmp:
+        tmp.write_text(json.dumps(body, indent=2, sort_keys=True) + "\n")
+
+
+def read_manifest(folder: Path) -> dict:
+    """Read and self-check manifest.json."""
+    path = folder / MANIFEST
+    try:
+        body = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        raise StoreError(f"{path}: manifest is missing or corrupt") from None
+    if not isinstance(body, dict) or "manifest_sha256" not in body:
+        raise StoreError(f"{path}: manifest is corrupt")
+    claimed = body.pop("manifest_sha256")
+    if hashlib.sha256(_canonical(body)).hexdigest() != claimed:
+        raise StoreError(f"{path}: manifest is corrupt (its self-hash does not match)")
+    return body
+
+
+def verify(folder: Path) -> dict:
+    """Re-hash every file against the manifest; raise naming the first mismatch."""
+    manifest = read_manifest(folder)
+    files = manifest.get("files", {})
+    for rel in sorted(files):
+        path = folder / rel
+        if not path.is_file():
+            raise StoreError(f"{path}: missing")
+        if sha256_file(path) != files[rel]:
+            raise StoreError(f"{path}: sha256 does not match the manifest")
+    listed = set(files) | {MANIFEST}
+    extra = sorted(str(p.relative_to(folder)) for p in folder.rglob("*") if p.is_file()
+                   and str(p.relative_to(folder)) not in listed)
+    if extra:
+        raise StoreError(f"{folder / extra[0]}: not listed in the manifest")
+    return manifest
+
+
+def folder_size(folder: Path) -> int:
+    """Bytes in a folder."""
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+# ---------------------------------------------------------------- atomic writes and locks
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success fsync it and rename it into place.
@@ -18,18 +246,20 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual mode
     try:
         yield tmp_path
         with open(tmp_path, "rb+") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp_path, target)
-        _fsync_dir(target.parent)
+        fsync_dir(target.parent)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
 
 
-def _fsync_dir(path: Path) -> None:
+def fsync_dir(path: Path) -> None:
+    """fsync a directory (so a rename inside it is durable)."""
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
@@ -40,3 +270,40 @@ def _fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def fsync_tree(folder: Path) -> None:
+    """fsync every file and folder under ``folder``."""
+    for p in folder.rglob("*"):
+        if p.is_file():
+            with open(p, "rb") as fh:
+                os.fsync(fh.fileno())
+    for d in [folder, *[p for p in folder.rglob("*") if p.is_dir()]]:
+        fsync_dir(d)
+
+
+@contextlib.contextmanager
+def name_lock(root: Path, name: str) -> Iterator[None]:
+    """Hold the exclusive lock of a dataset name under a root (non-blocking)."""
+    path = root / f".{name}.lock"
+    fh = open(path, "a+")
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another process"
+            raise LockedError(f"another `pendata generate` is writing {NAMESPACE}/{name} under {root} "
+                              f"(lock held by {holder}); wait for it to finish") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()}")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
+
+
+def file_table(folder: Path, rels: Iterable[str]) -> dict[str, str]:
+    """sha256 of the given files of a folder."""
+    return {rel: sha256_file(folder / rel) for rel in sorted(rels)}

@@ -1,10 +1,15 @@
 import csv
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 DATA = Path(__file__).parent / "data"
+# keep Hugging Face's dataset cache out of the user's home and apart between runs
+os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="pendata-hf-cache-")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 
 def read_reference(seed: int) -> dict[str, np.ndarray]:

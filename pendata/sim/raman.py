@@ -20,8 +20,11 @@ trajectory.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.ndimage import uniform_filter1d
+from scipy.signal import savgol_filter
 
 WAVENUMBERS = np.arange(200.0, 2400.0, 1.0)
 N_WAVENUMBERS = WAVENUMBERS.size
@@ -56,22 +59,70 @@ def _basis() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 _BANDS_B, _WATER_B, _FLUOR_B = _basis()
 
 
-def spectra(columns: dict[str, np.ndarray], seed: int) -> np.ndarray:
-    """Spectra (rows x N_WAVENUMBERS, float32) for one batch's rows.
+def spectra(columns: dict[str, np.ndarray], seed: int, first_row: int = 0) -> np.ndarray:
+    """Spectra (rows x N_WAVENUMBERS, float32) for rows of one batch.
 
-    ``columns`` holds per-row S, PAA, P, X (and viscosity) of the batch.
+    ``columns`` holds per-row S, PAA, P, X and viscosity; ``first_row`` is the
+    index of its first row in the batch. Row r's noise comes from its own
+    stream (seed, r), so spectra made step by step equal those made at once.
     """
     conc = np.stack([np.nan_to_num(np.asarray(columns[name], dtype=float)) for name in SPECIES], axis=1)
     n = conc.shape[0]
-    rng = np.random.default_rng([int(seed), _STREAM])
     x = np.nan_to_num(np.asarray(columns["X"], dtype=float))
     visc = np.nan_to_num(np.asarray(columns["viscosity"], dtype=float))
     background = (1.0 + 0.02 * x + 0.004 * visc)[:, None] * _FLUOR_B[None, :]
+    draws = np.empty((2, n, N_WAVENUMBERS))
+    for r in range(n):
+        rng = np.random.default_rng([int(seed), _STREAM, first_row + r])
+        draws[:, r, :] = rng.standard_normal((2, N_WAVENUMBERS))
     # baseline wander: a smoothed random walk along the wavenumber axis, per spectrum
-    steps = rng.standard_normal((n, N_WAVENUMBERS))
-    walk = np.cumsum(steps, axis=1)
-    wander = uniform_filter1d(walk, 51, axis=1)
+    wander = uniform_filter1d(np.cumsum(draws[0], axis=1), 51, axis=1)
     wander -= wander.mean(axis=1, keepdims=True)
-    noise = rng.standard_normal((n, N_WAVENUMBERS)) * 15.0
-    out = conc @ _BANDS_B + _WATER_B[None, :] + background + 3.0 * wander + noise
+    out = conc @ _BANDS_B + _WATER_B[None, :] + background + 3.0 * wander + 15.0 * draws[1]
     return out.astype(np.float32)
+
+
+# ---------------------------------------------------------------- calibration
+def preprocess(spec: np.ndarray) -> np.ndarray:
+    """Savitzky-Golay first derivative (window 15, order 2): removes the smooth background."""
+    return savgol_filter(np.asarray(spec, dtype=np.float64), 15, 2, deriv=1, axis=-1)
+
+
+@dataclass(frozen=True)
+class PLS:
+    """A PLS1 calibration (NIPALS) from preprocessed spectra to one concentration."""
+
+    x_mean: np.ndarray
+    y_mean: float
+    coef: np.ndarray
+    n_components: int
+
+    @classmethod
+    def fit(cls, spec: np.ndarray, y: np.ndarray, n_components: int = 6) -> "PLS":
+        """Fit on spectra (samples x wavenumbers) and reference values y."""
+        x = preprocess(spec)
+        x_mean = x.mean(axis=0)
+        y = np.asarray(y, dtype=np.float64)
+        y_mean = float(y.mean())
+        xr = x - x_mean
+        yr = y - y_mean
+        w_all, p_all, q_all = [], [], []
+        for _ in range(n_components):
+            w = xr.T @ yr
+            w /= np.linalg.norm(w)
+            t = xr @ w
+            tt = t @ t
+            p = xr.T @ t / tt
+            q = yr @ t / tt
+            xr = xr - np.outer(t, p)
+            yr = yr - q * t
+            w_all.append(w)
+            p_all.append(p)
+            q_all.append(q)
+        w_m, p_m, q_v = np.array(w_all).T, np.array(p_all).T, np.array(q_all)
+        coef = w_m @ np.linalg.solve(p_m.T @ w_m, q_v)
+        return cls(x_mean, y_mean, coef, n_components)
+
+    def predict(self, spec: np.ndarray) -> np.ndarray:
+        """Concentrations of spectra (samples x wavenumbers)."""
+        return (preprocess(spec) - self.x_mean) @ self.coef + self.y_mean

@@ -34,7 +34,7 @@ class SimResult:
 
 def simulate(seeds: Sequence[int] | np.ndarray, recipe: Recipe | Sequence[Recipe] | None = None,
              dt_minutes: float = 12.0, fault: int | Sequence[int] = 0, raman: bool = False,
-             paa_control: bool = True, timing: str = "exact", include_initial: bool = True,
+             paa_control: bool | Sequence[bool] = True, timing: str = "exact", include_initial: bool = True,
              rtol: float = RTOL, method: str = "etdrk4", inputs: np.ndarray | None = None) -> SimResult:
     """Simulate whole batches, one per seed, under a recipe (IndPenSim's default if None).
 
@@ -45,7 +45,7 @@ def simulate(seeds: Sequence[int] | np.ndarray, recipe: Recipe | Sequence[Recipe
     """
     seeds = np.atleast_1d(np.asarray(seeds, dtype=np.int64))
     engine = Engine(dt_minutes, method=method, rtol=rtol, timing=timing)
-    rows0 = engine.reset(seeds, Settings(fault=np.asarray(fault), paa_control=paa_control))
+    rows0 = engine.reset(seeds, Settings(fault=np.asarray(fault), paa_control=np.asarray(paa_control)))
     n = seeds.size
     if inputs is None:
         if recipe is None or isinstance(recipe, Recipe):
@@ -57,22 +57,38 @@ def simulate(seeds: Sequence[int] | np.ndarray, recipe: Recipe | Sequence[Recipe
         cache: dict[int, np.ndarray] = {}
         inputs = np.stack([cache.setdefault(id(r), r.table(engine.dt_h, engine.n_steps)) for r in recipes])
     rec = engine.run(inputs)
-    if include_initial:
-        rec = np.concatenate([rows0[:, None, :], rec], axis=1)
+    return finish(engine, rows0, rec, raman, include_initial)
+
+
+_RAMAN_INPUTS = ("S", "PAA", "P", "X", "viscosity")
+
+
+def finish(engine: Engine, rows0: np.ndarray, rec: np.ndarray, raman: bool | np.ndarray = False,
+           include_initial: bool = True) -> SimResult:
+    """A SimResult from an engine's t = 0 rows and step rows (batches x steps x record).
+
+    ``raman`` is False, True (synthesise spectra now) or spectra already made
+    for every row including t = 0 (batches x steps + 1 x wavenumbers).
+    """
+    seeds = engine.seeds
+    rec_all = np.concatenate([rows0[:, None, :], rec], axis=1)
+    if not include_initial:
+        rec_all = rec_all[:, 1:]
     k0 = 0 if include_initial else 1
     t_h = np.arange(k0, engine.n_steps + 1) * engine.dt_s / 3600.0
     dt_h = np.full(t_h.size, engine.dt_h)
     if include_initial:
         dt_h[0] = 0.0
-
-    failed = rec[:, :, RECORD.index("failed")] > 0.5
-    yields = np.where(failed.any(axis=1), np.nan, np.nansum(rec[:, :, RECORD.index("yield_kg")], axis=1))
+    failed = rec_all[:, :, RECORD.index("failed")] > 0.5
+    yields = np.where(failed.any(axis=1), np.nan, np.nansum(rec_all[:, :, RECORD.index("yield_kg")], axis=1))
     first = np.where(failed.any(axis=1), t_h[np.argmax(failed, axis=1)], np.nan)
-    table = to_table(seeds, t_h, dt_h, rec)
+    table = to_table(seeds, t_h, dt_h, rec_all)
     spectra = None
-    if raman:
-        spectra = np.stack([raman_mod.spectra({c: rec[i, :, RECORD.index(c)] for c in ("S", "PAA", "P", "X",
-                                                                                        "viscosity")}, int(s))
+    if isinstance(raman, np.ndarray):
+        spectra = raman if include_initial else raman[:, 1:]
+    elif raman:
+        spectra = np.stack([raman_mod.spectra({c: rec_all[i, :, RECORD.index(c)] for c in _RAMAN_INPUTS}, int(s),
+                                              first_row=k0)
                             for i, s in enumerate(seeds)])
     return SimResult(seeds, yields, first, table, spectra)
 
