@@ -225,3 +225,29 @@ def test_config_validation_and_round_trip():
     for bad in (dict(batches=0), dict(seed=-1), dict(strategy="x"), dict(split=(1, 0)), dict(dt_minutes=0)):
         with pytest.raises(ConfigError):
             GenerateConfig(**bad)
+
+
+def test_raman_datasets_store_spectra_and_apc_controls_from_the_estimate(tmp_path):
+    import h5py
+
+    out = generate(GenerateConfig(batches=3, strategy="apc", raman=True, split=(1.0, 0.0, 0.0)), tmp_path)
+    folder = out.path
+    assert "raman.h5" in store.verify(folder)["files"]
+    with h5py.File(folder / "raman.h5") as h5:
+        assert h5["intensity"].shape == (3, 1151, 2200) and h5["intensity"].dtype == np.float32
+        assert h5["intensity"].compression == "gzip" and h5["intensity"].chunks[0] == 1
+        assert list(h5["batch"][:]) == out.manifest["seeds"]
+    b = pq.read_table(folder / "data" / "batches-train.parquet").to_pydict()
+    assert all(0 < r < 40 for r in b["paa_estimate_rmse"])          # mg/L, PLS on the spectra
+    steps = pq.read_table(folder / "data" / "steps-train.parquet", columns=["t_h", "PAA"]).to_pydict()
+    late = np.asarray(steps["t_h"]) > 50
+    assert abs(np.mean(np.asarray(steps["PAA"])[late]) - 1200) < 40
+    assert out.manifest["summary"]["raman_paa_calibration_rmse"] < 40
+
+
+def test_the_ray_backend_gives_the_local_fingerprint(tmp_path):
+    pytest.importorskip("ray")
+    cfg = GenerateConfig(batches=60)
+    ray_out = generate(cfg, tmp_path / "ray", backend="ray")
+    local = generate(cfg, tmp_path / "local", workers=1)
+    assert ray_out.manifest["fingerprint"] == local.manifest["fingerprint"]
