@@ -54,7 +54,7 @@ def test_initial_conditions_match_pensimpy_seeding():
 
 
 def test_pensimpy_float_arange_defect_is_what_the_reference_integrates():
-    extra = pensimpy_extra_seconds(720)
+    extra = pensimpy_extra_seconds()
     assert extra.shape == (1150,)
     assert (extra > 0).sum() == 381 and set(np.unique(extra)) == {0, 18}
     assert list(np.nonzero(extra)[0][:4] + 1) == [3, 6, 11, 12]

@@ -54,7 +54,6 @@ RK4_H = 0.005
 RTOL = 1e-5
 
 
-
 class SimulationError(ValueError):
     """Bad simulation input; the message names it."""
 
@@ -71,18 +70,17 @@ def check_dt_minutes(dt_minutes: float) -> int:
     return dt_s
 
 
-def pensimpy_extra_seconds(dt_s: int) -> np.ndarray:
-    """Extra integration time per step of PenSimPy's Python path (its float-arange defect).
+def pensimpy_extra_seconds() -> np.ndarray:
+    """Extra integration time per 12-min step of PenSimPy's Python path (its float-arange defect).
 
-    PenSimPy integrates step k over np.arange(t[k-1], t[k] + h, h) with h = dt/40;
+    PenSimPy integrates step k over np.arange(t[k-1], t[k] + h, h) with h = 0.2/40 h;
     on about a third of the steps that range has one point too many, so the
-    step lasts dt + h. Only for reproducing PenSimPy's reference files.
+    step lasts 0.205 h. Only for reproducing PenSimPy's reference files.
     """
-    dt_h = dt_s / 3600.0
-    n = BATCH_SECONDS // dt_s
+    dt_h = ctl.IND_STEP_H
     t = np.arange(0, BATCH_HOURS + dt_h, dt_h)
     h = dt_h / 40
-    pts = np.array([len(np.arange(t[k - 1], t[k] + h, h)) for k in range(1, n + 1)])
+    pts = np.array([len(np.arange(t[k - 1], t[k] + h, h)) for k in range(1, BATCH_SECONDS // ctl.IND_STEP_S + 1)])
     return np.where(pts > 41, round(h * 3600), 0).astype(np.int64)
 
 
@@ -474,7 +472,7 @@ class Engine:
         elif timing == "pensimpy":
             if self.dt_s != ctl.IND_STEP_S:
                 raise SimulationError("timing='pensimpy' reproduces PenSimPy's 12-min steps only")
-            self.extra = pensimpy_extra_seconds(self.dt_s)
+            self.extra = pensimpy_extra_seconds()
         else:
             raise SimulationError(f"unknown timing {timing!r} (choose exact or pensimpy)")
         self.k = 0
@@ -504,7 +502,6 @@ class Engine:
         self.MU = np.zeros((n, ctl.GROWTH_CAP_WINDOW))
         self.INTEG = np.zeros((n, 2))  # last adaptive step size (h), RHS evaluations
         self.k = 0
-        self.initial_conditions = [s.initial_conditions() for s in sd]
         return self.initial_rows()
 
     def initial_rows(self) -> np.ndarray:
