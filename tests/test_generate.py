@@ -209,6 +209,9 @@ def test_default_hundred_batch_dataset_has_indpensim_proportions(tmp_path):
                                                                         "fault": 10}
     assert s["batches_per_split"] == {"train": 80, "validation": 10, "test": 10}
     assert sum(s["step_rows"].values()) == 100 * 1151
+    import datasets
+
+    assert sum(len(v) for v in datasets.load_dataset(str(out.path)).values()) == 100 * 1151
     assert sorted(s["faults"]) == [str(i) for i in range(1, 9)] or sorted(s["faults"]) == list(range(1, 9))
     # APC holds PAA, so its yields are the highest and tightest (IndPenSim's PAT benefit)
     by = s["by_strategy"]
