@@ -13,7 +13,7 @@ import pytest
 
 import pendata
 from pendata import store
-from pendata.generate import ConfigError, GenerateConfig, Job, generate
+from pendata.generate import ConfigError, GenerateConfig, GenerateSpec, generate
 
 
 def run(*args, env=None):
@@ -222,9 +222,9 @@ def test_default_hundred_batch_dataset_has_indpensim_proportions(tmp_path):
 def test_config_validation_and_round_trip():
     cfg = GenerateConfig(batches=7, seed=3, strategy="fault", dt_minutes=24, raman=True, split=(0.5, 0.25, 0.25))
     assert GenerateConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    job = Job.plan(cfg)
-    assert [p.fault for p in job.plans] == [1, 2, 3, 4, 5, 6, 7]
-    assert len(job.units) == 1 and cfg.seeds[0] == 3_000_001
+    spec = GenerateSpec(cfg)
+    assert [p.fault for p in spec.plans] == [1, 2, 3, 4, 5, 6, 7]
+    assert len(spec.units()) == 1 and cfg.seeds[0] == 3_000_001
     for bad in (dict(batches=0), dict(seed=-1), dict(strategy="x"), dict(split=(1, 0)), dict(dt_minutes=0)):
         with pytest.raises(ConfigError):
             GenerateConfig(**bad)
