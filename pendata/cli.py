@@ -229,6 +229,84 @@ def _check_creatable(root: Path) -> None:
         raise StoreError(f"root {root} is not writable")
 
 
+def _cmd_variant(args: argparse.Namespace) -> int:
+    import time
+
+    from tqdm import tqdm
+
+    from . import store
+    from .build import ConfigError
+    from .variants import make_variant, parse_rate
+
+    root = _root(args)
+    chosen = [name for name, on in (("resample", args.resample is not None), ("irregular", args.irregular),
+                                    ("kalman", args.kalman is not None)) if on]
+    if len(chosen) != 1:
+        raise UsageError("give exactly one transform: --resample RATE, --irregular or --kalman ukf|ekf"
+                         if not chosen else f"give one transform at a time (got {', '.join(chosen)})")
+    transform = chosen[0]
+    options: dict = {}
+    try:
+        if transform == "resample":
+            options["dt_minutes"] = parse_rate(args.resample)
+        elif transform == "irregular":
+            options.update(jitter=args.jitter, dropout=args.dropout, seed=args.seed)
+        else:
+            options.update(method=args.kalman, smooth=args.smooth)
+        if args.name:
+            store.check_name(args.name)
+        store.check_root(root, create=False)
+        _check_creatable(root)
+    except (ConfigError, store.StoreError) as exc:
+        raise UsageError(str(exc)) from None
+    show = sys.stderr.isatty() and not args.quiet
+    bar = tqdm(desc="batches", unit="batch", disable=not show)
+    t0 = time.perf_counter()
+    try:
+        out = make_variant(args.source, transform, root, name=args.name, workers=args.workers, resume=args.resume,
+                           progress=bar.update, **options)
+    except store.LockedError as exc:
+        bar.close()
+        print(f"pendata variant: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    except (ConfigError, store.StoreError) as exc:
+        bar.close()
+        raise UsageError(str(exc)) from None
+    except KeyboardInterrupt:
+        bar.close()
+        print("pendata variant: interrupted; the partial build is kept: rerun with --resume to finish it",
+              file=sys.stderr)
+        return 130
+    bar.close()
+    m = out.manifest
+    print(f"{out.id}{'  (already built with this config)' if out.reused else ''}")
+    print(f"path: {out.path.resolve()}")
+    print(f"parent: {m['parent']['id']} ({m['parent']['transform']})")
+    print(f"fingerprint: {m['fingerprint']}" + ("" if out.reused else f", built in {time.perf_counter() - t0:.1f} s"))
+    s = m["summary"]
+    if "yield_diff_pct" in s:
+        print(f"yield vs parent: median |diff| {s['yield_diff_pct']['median_abs']:.4f} %, "
+              f"max {s['yield_diff_pct']['max_abs']:.4f} % ({s['resample_mode']})")
+    if "kalman" in s:
+        stats = s["kalman"].get("test") or s["kalman"]["all batches"]
+        which = "test split" if "test" in s["kalman"] else "all batches"
+        for c in ("X", "P", "S"):
+            if c in stats:
+                d = stats[c]
+                ratio = f", {d['ratio']:.1f}x better than the held last assay" if d["ratio"] else ""
+                print(f"{c}: RMSE {d['rmse']:.4g} {schema_unit(c)}{ratio}, 95 % coverage {d['coverage95']:.3f} "
+                      f"({which})")
+    if "mean_dt_h" in s:
+        print(f"mean sampling interval {s['mean_dt_h'] * 60:.1f} min, {s['assays_per_batch']:.1f} assays per batch")
+    return EXIT_OK
+
+
+def schema_unit(name: str) -> str:
+    from .schema import unit
+
+    return unit(name)
+
+
 def _cmd_list(args: argparse.Namespace) -> int:
     from . import store
 
@@ -341,6 +419,25 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--quiet", action="store_true", help="no progress bar or notes")
     g.set_defaults(func=_cmd_generate)
 
+    v = sub.add_parser("variant", help="derive a dataset variant (resample, irregular, Kalman estimates)",
+                       description="Derive a variant of a dataset: --resample to another control interval, "
+                                   "--irregular sampling with noise and late assays, or --kalman state "
+                                   "estimates. The variant is a dataset of its own, naming its parent.")
+    v.add_argument("source", help="parent dataset: id (pensim/<name>[-v<N>], resolved under --out) or folder")
+    v.add_argument("--out", dest="root", help=root_help)
+    v.add_argument("--name", help="variant name (default <parent name>-<transform>)")
+    v.add_argument("--resample", metavar="RATE", help="another sampling rate, e.g. 6min, 24min, 60min")
+    v.add_argument("--irregular", action="store_true", help="jittered, noisy online samples; uneven late assays")
+    v.add_argument("--jitter", type=float, default=0.3, help="irregular: +- fraction of the interval (default 0.3)")
+    v.add_argument("--dropout", type=float, default=0.05, help="irregular: fraction of samples lost (default 0.05)")
+    v.add_argument("--seed", type=int, default=0, help="irregular: seed of timing and noise (default 0)")
+    v.add_argument("--kalman", choices=["ukf", "ekf"], help="state estimates of X, P, S, PAA, NH3, viscosity")
+    v.add_argument("--smooth", action="store_true", help="kalman: add RTS-smoothed estimates")
+    v.add_argument("--workers", type=int, default=None, help="worker processes")
+    v.add_argument("--resume", action="store_true", help="finish an interrupted build of the same variant")
+    v.add_argument("--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_cmd_variant)
+
     ls = sub.add_parser("list", help="list the datasets under a root", description="List dataset ids, "
                         "batch counts, sizes and creation times under a root.")
     ls.add_argument("--root", help=root_help)
@@ -370,6 +467,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"pendata {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. piped into `head`
+        sys.stderr.close()
+        return EXIT_OK
 
 
 if __name__ == "__main__":

@@ -579,3 +579,50 @@ class Engine:
         self.k = self.n_steps
         return rec
 
+
+
+# ---------------------------------------------------------------- open-loop propagation
+@nb.njit(cache=True, parallel=True)
+def _propagate_kernel(t0, t1, Y, P, rtol, OK):
+    for i in nb.prange(Y.shape[0]):
+        work = np.empty((13, m.N_STATES))
+        integ = np.zeros(2)
+        y = Y[i]
+        _etdrk4(t0, t1, y, P[i], work, integ, rtol)
+        ok = True
+        for j in range(m.N_STATES):
+            if not math.isfinite(y[j]):
+                ok = False
+        OK[i] = ok
+
+
+def propagate(y: np.ndarray, params: np.ndarray, t0_h: float, t1_h: float, rtol: float = 1e-4) -> np.ndarray:
+    """Integrate states (n x 33) open loop from t0 to t1 under fixed parameters (n x N_PARAMS), in place.
+
+    No loops and no guards act: this is the model a state estimator propagates
+    with the logged inputs. Returns a boolean mask of rows that stayed finite.
+    """
+    ok = np.zeros(y.shape[0], dtype=np.bool_)
+    _propagate_kernel(float(t0_h), float(t1_h), y, params, rtol, ok)
+    return ok
+
+
+def nominal_params(base: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Parameter rows (n x N_PARAMS) with seeded/estimated base (n x 5) and applied inputs (n x 11), no disturbance."""
+    n = base.shape[0]
+    p = np.empty((n, m.N_PARAMS))
+    p[:, m.P_MUP] = base[:, 0]
+    p[:, m.P_MUX] = base[:, 1]
+    p[:, m.P_ALPHA_KLA] = base[:, 2]
+    p[:, m.P_N_CONC_PAA] = base[:, 3]
+    p[:, m.P_PAA_C] = base[:, 4]
+    p[:, m.P_C_S] = m.C_S_NOMINAL
+    p[:, m.P_C_OIL] = m.C_OIL_NOMINAL
+    p[:, m.P_ABC] = m.ABC_NOMINAL
+    p[:, m.P_TCIN] = m.TCIN_NOMINAL
+    p[:, m.P_O2_IN] = m.O2_IN_NOMINAL
+    for j, k in ((ctl.U_FS, m.P_FS), (ctl.U_FOIL, m.P_FOIL), (ctl.U_FG, m.P_FG), (ctl.U_PRESSURE, m.P_PRESSURE),
+                 (ctl.U_DISCHARGE, m.P_DISCHARGE), (ctl.U_FW, m.P_FW), (ctl.U_FPAA, m.P_FPAA), (ctl.U_FA, m.P_FA),
+                 (ctl.U_FB, m.P_FB), (ctl.U_FC, m.P_FC), (ctl.U_FH, m.P_FH)):
+        p[:, k] = u[:, j]
+    return p
