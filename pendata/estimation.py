@@ -148,7 +148,7 @@ class Process:
         base[:, 2] = prm[:, 2]
         base[:, 3] = self.n_conc_paa
         base[:, 4] = prm[:, 3]
-        p = nominal_params(base, np.tile(u, (k, 1)))
+        p = nominal_params(base, np.tile(u, (k, 1)), SWITCH_WIDTH)
         if t1 > t0:
             ok = propagate(y, p, t0, t1, self.rtol)
             if not ok.all():  # a diverging point keeps its start (the filter's Q covers the rest)
@@ -169,13 +169,38 @@ class Process:
 CONSIDER = np.array([_I["S"]])
 
 
+#: physical bounds of the filter's states and parameters (model units); the mean is
+#: projected onto them after every update (a linearised update can overshoot wildly)
+BOUNDS = {"S": (0.0, S_MAX), "DO2": (-5.0, 60.0), "O2": (0.0, 0.25), "CO2outgas": (0.0, 10.0),
+          "CO2_d": (0.0, 50.0), "P": (0.0, 80.0), "a0": (1e-4, 50.0), "a1": (1e-4, 80.0), "a3": (0.0, 50.0),
+          "a4": (0.0, 50.0), "PAA": (1.0, 20000.0), "NH3": (1.0, 20000.0), "viscosity": (1.0, 500.0)}
+_PARAM_RANGE = (0.25, 4.0)   # times the nominal value
+
+
+def project(x: np.ndarray) -> np.ndarray:
+    """The filter mean moved into the physical bounds."""
+    vals, prm = to_model(x[None, :])
+    for i, (name, _, _) in enumerate(STATE):
+        lo, hi = BOUNDS[name]
+        vals[0, i] = min(max(vals[0, i], lo), hi)
+    nominal = np.array([p[2] for p in PARAMS])
+    prm[0] = np.clip(prm[0], nominal * _PARAM_RANGE[0], nominal * _PARAM_RANGE[1])
+    return from_model(vals, prm)[0]
+
+
 def consider_update(x, P, Pxz, S, y):
     """Kalman update whose gain leaves the CONSIDER states alone (covariance in the any-gain form)."""
     K = Pxz @ np.linalg.inv(S)
     K[CONSIDER] = 0.0
-    x = x + K @ y
+    x = project(x + K @ y)
     P = P - K @ Pxz.T - Pxz @ K.T + K @ S @ K.T
     return K, x, 0.5 * (P + P.T)
+
+
+#: the filter's model smooths IndPenSim's PAA (1 mg/L wide) and CO2 inhibition switches
+#: to about its own uncertainty in PAA (tens of mg/L) and dissolved CO2: with a step,
+#: a PAA estimate a few mg/L off the 2400 threshold stops or starts all growth
+SWITCH_WIDTH = (50.0, 50.0)
 
 
 def _q(dt_h: float) -> np.ndarray:
@@ -421,10 +446,17 @@ class Estimator:
         for j in range(len(hist) - 1, -1, -1):
             if j < len(hist) - 1:
                 nxt = hist[j + 1]
-                G = nxt.C @ np.linalg.pinv(nxt.P_pred)
+                # smooth as if the consider states' prior held no information (+ a huge
+                # variance): their fast spikes otherwise give gains in the hundreds. The form
+                # G = C (P^- + L)^-1 keeps P - G P^- G^T positive semi-definite.
+                Pp = nxt.P_pred.copy()
+                Pp[CONSIDER, CONSIDER] += 1e6
+                G = np.linalg.solve(Pp, nxt.C.T).T
+                G[CONSIDER, :] = 0.0          # and they keep their filtered value
                 x_s = xs[j] + G @ (x_s - nxt.x_pred)
                 P_s = Ps[j] + G @ (P_s - nxt.P_pred) @ G.T
-                P_s = 0.5 * (P_s + P_s.T)
+                w, v = np.linalg.eigh(0.5 * (P_s + P_s.T))
+                P_s = (v * np.maximum(w, 1e-12)) @ v.T
             if row_of_record[j] >= 0:
                 sm[row_of_record[j]], ss[row_of_record[j]] = self._moments(x_s, P_s)
         return sm, ss

@@ -110,6 +110,8 @@ def _segment_params(p, base, dist, c, st, u, j):
     p[m.P_FB] = u[ctl.U_FB]
     p[m.P_FC] = u[ctl.U_FC]
     p[m.P_FH] = u[ctl.U_FH]
+    p[m.P_W_PAA] = 1.0
+    p[m.P_W_CO2] = 1.0
 
 
 @nb.njit(cache=True, nogil=True)
@@ -607,10 +609,15 @@ def propagate(y: np.ndarray, params: np.ndarray, t0_h: float, t1_h: float, rtol:
     return ok
 
 
-def nominal_params(base: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Parameter rows (n x N_PARAMS) with seeded/estimated base (n x 5) and applied inputs (n x 11), no disturbance."""
+def nominal_params(base: np.ndarray, u: np.ndarray, switch_width: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """Parameter rows (n x N_PARAMS) with seeded/estimated base (n x 5) and applied inputs (n x 11), no disturbance.
+
+    ``switch_width`` widens the PAA and dissolved-CO2 inhibition switches (1 = IndPenSim's).
+    """
     n = base.shape[0]
     p = np.empty((n, m.N_PARAMS))
+    p[:, m.P_W_PAA] = switch_width[0]
+    p[:, m.P_W_CO2] = switch_width[1]
     p[:, m.P_MUP] = base[:, 0]
     p[:, m.P_MUX] = base[:, 1]
     p[:, m.P_ALPHA_KLA] = base[:, 2]

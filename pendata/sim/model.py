@@ -35,10 +35,13 @@ N_FLOORED = 31
 # ------------------------------------------------------------ parameter vector
 # Everything that is constant over one integration segment: seeded kinetic
 # parameters (with the disturbance already added), and the held inputs.
-N_PARAMS = 21
+N_PARAMS = 23
 (P_MUP, P_MUX, P_ALPHA_KLA, P_N_CONC_PAA, P_PAA_C, P_C_S, P_C_OIL, P_ABC,
  P_TCIN, P_O2_IN, P_FS, P_FG, P_FC, P_FH, P_FB, P_FA, P_FW, P_PRESSURE,
- P_DISCHARGE, P_FPAA, P_FOIL) = range(N_PARAMS)
+ P_DISCHARGE, P_FPAA, P_FOIL, P_W_PAA, P_W_CO2) = range(N_PARAMS)
+#: P_W_PAA, P_W_CO2: widths of the PAA and dissolved-CO2 inhibition switches, in
+#: units of IndPenSim's (1 mg/L PAA; 0.001 mg/L CO2). The plant uses 1, exactly
+#: IndPenSim; a state estimator smooths them to its own uncertainty.
 
 # ---------------------------------------------------------------- constants
 # nominal values of the quantities the disturbances act on
@@ -241,11 +244,11 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     ph_inhib = 1.0 / (1.0 + h_ion / _K1 + _K2 / h_ion)
     nh3_inhib = 0.5 * (1.0 - math.tanh(_A_INHIB * (_X_CRIT_N - y[NH3])))
     t_inhib = _K_G * math.exp(-_EG / (_R_GAS * temp)) - _K_D * math.exp(-_ED / (_R_GAS * temp))
-    co2_inhib = 0.5 * (1.0 + math.tanh(_A_INHIB * (_X_CRIT_CO2 - y[CO2D] * 1000.0)))
+    co2_inhib = 0.5 * (1.0 + math.tanh(_A_INHIB * (_X_CRIT_CO2 - y[CO2D] * 1000.0) / p[P_W_CO2]))
     do2_inhib_x = 0.5 * (1.0 - math.tanh(_A_INHIB * (_X_CRIT_DO2 * do_star - y[DO2])))
     do2_inhib_p = 0.5 * (1.0 - math.tanh(_A_INHIB * (_P_CRIT_DO2 * do_star - y[DO2])))
-    paa_inhib_x = 0.5 * (1.0 + math.tanh(_X_CRIT_PAA - y[PAA]))
-    paa_inhib_p = 0.5 * (1.0 + math.tanh(y[PAA] - _P_CRIT_PAA))
+    paa_inhib_x = 0.5 * (1.0 + math.tanh((_X_CRIT_PAA - y[PAA]) / p[P_W_PAA]))
+    paa_inhib_p = 0.5 * (1.0 + math.tanh((y[PAA] - _P_CRIT_PAA) / p[P_W_PAA]))
     mu_h = math.exp(_B1 + _B2 * ph + _B3 * temp + _B4 * ph * ph + _B5 * temp * temp)
 
     # substrate inhibition of production (a Gaussian in S)
