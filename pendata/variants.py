@@ -206,10 +206,15 @@ class VariantSpec(Spec):
     def card_sections(self, summary: dict) -> list[str]:
         t = self.cfg.transform
         if t == "resample":
-            return _resample_card(self, summary)
-        if t == "irregular":
-            return _irregular_card(self, summary)
-        return _kalman_card(self, summary)
+            lines = _resample_card(self, summary)
+        elif t == "irregular":
+            lines = _irregular_card(self, summary)
+        else:
+            lines = _kalman_card(self, summary)
+        carried = t == "resample" and (self.mode == "decimate" or self.pm["config"].get("raman"))
+        if (self.parent / "raman.h5").exists() and not carried:
+            lines += [f"Raman spectra are not carried by this transform; the parent's `raman.h5` holds them.", ""]
+        return lines
 
     # -- transforms
     def _plans(self, meta: pa.Table) -> list[Plan]:
@@ -233,11 +238,19 @@ class VariantSpec(Spec):
         factor = int(round(self.cfg.dt_minutes / self.parent_dt))
         parent = _parent_rows(self.parent, meta)
         pieces = []
+        keep = None
         for b in meta.column("batch").to_pylist():
             rows = parent[b]
             keep = np.arange(0, rows.num_rows, factor)
             pieces.append(_aggregate(rows, keep))
-        return pa.concat_tables(pieces), _with_parent_yield(_strip_yield(meta, pieces), meta), None
+        spectra = None
+        if (self.parent / "raman.h5").exists():     # the spectra of the kept rows
+            import h5py
+
+            with h5py.File(self.parent / "raman.h5") as h5:
+                pos = {int(b): i for i, b in enumerate(h5["batch"][:])}
+                spectra = np.stack([h5["intensity"][pos[b]][keep] for b in meta.column("batch").to_pylist()])
+        return pa.concat_tables(pieces), _with_parent_yield(_with_yields(meta, pieces), meta), spectra
 
     def _irregular(self, meta: pa.Table):
         from .generate import GenerateConfig, compute_unit
@@ -254,7 +267,7 @@ class VariantSpec(Spec):
             pieces.append(table)
             for k in extra:
                 extra[k].append(info[k])
-        batches = _strip_yield(fine_meta, pieces)
+        batches = _with_yields(fine_meta, pieces)
         for k, v in extra.items():
             batches = batches.append_column(k, pa.array(v, type=pa.float64()))
         return pa.concat_tables(pieces), batches, None
@@ -360,8 +373,8 @@ def _move_assays(arr: np.ndarray, keep, starts, ends) -> np.ndarray:
     return out
 
 
-def _strip_yield(meta: pa.Table, pieces: list[pa.Table]) -> pa.Table:
-    """Per-batch table with the yields of the new rows."""
+def _with_yields(meta: pa.Table, pieces: list[pa.Table]) -> pa.Table:
+    """The per-batch table with the yields of the new rows."""
     y = [float(np.sum(p.column("yield_kg").to_numpy())) if not p.column("failed").to_numpy().any() else np.nan
          for p in pieces]
     i = meta.column_names.index("yield_kg")
@@ -378,8 +391,6 @@ def _with_parent_yield(batches: pa.Table, parent_meta: pa.Table) -> pa.Table:
 
 def _observe(rows: pa.Table, dt_min: float, jitter: float, dropout: float, rng) -> tuple[pa.Table, dict]:
     """Irregular, noisy online samples and uneven, late, noisy assays of one finely simulated batch."""
-    from .sim.assays import FIRST_ASSAY_H  # noqa: F401  (the regular scheme this replaces)
-
     cols = {n: rows.column(n).to_numpy(zero_copy_only=False).copy() for n in rows.column_names}
     t_fine = cols["t_h"]
     n_fine = len(t_fine)

@@ -179,3 +179,13 @@ def test_sources_that_cannot_be_used(root, tmp_path):
     r = run("variant", str(fake), "--out", str(out), "--kalman", "ukf")
     assert r.returncode == 2 and "lacks the column(s) DO2, O2" in r.stderr
     assert not out.exists()
+
+
+def test_decimation_carries_the_spectra_of_the_kept_rows(tmp_path):
+    import h5py
+
+    parent = generate(GenerateConfig(batches=2, strategy="recipe", raman=True, split=(1.0, 0.0, 0.0)), tmp_path)
+    out = make_variant(parent.id, "resample", tmp_path, dt_minutes=60.0)
+    with h5py.File(parent.path / "raman.h5") as a, h5py.File(out.path / "raman.h5") as b:
+        assert b["intensity"].shape == (2, 231, 2200)
+        assert np.array_equal(b["intensity"][1], a["intensity"][1][::5])
