@@ -193,6 +193,7 @@ class VariantSpec(Spec):
     def extra_summary(self, batches: pa.Table) -> dict:
         t = self.cfg.transform
         if t == "resample":
+            self._card_batches = batches.to_pydict()
             d = np.asarray(batches.column("yield_diff_pct"))
             ok = np.isfinite(d)
             return {"yield_diff_pct": {"median_abs": float(np.median(np.abs(d[ok]))) if ok.any() else None,
@@ -542,10 +543,20 @@ def _describe(cfg: VariantConfig) -> str:
 
 
 def _resample_card(spec: VariantSpec, summary: dict) -> list[str]:
-    return ["## Yield against the parent", "",
-            f"Mode: {summary['resample_mode']}. Median |difference| "
-            f"{summary['yield_diff_pct']['median_abs']:.4f} %, largest {summary['yield_diff_pct']['max_abs']:.4f} % "
-            "(per batch in `yield_diff_pct` of the batch table).", ""]
+    why = ("A finer interval re-simulates: the plant's loops keep IndPenSim's 12-min clock, so only the "
+           "control hold and the sampling change and the batches are the parent's, seen more often."
+           if summary["resample_mode"] == "resimulate" else
+           "A coarser interval decimates: each batch stays the very batch of the parent (states at the coarse "
+           "times, inputs averaged over each interval, yields summed); re-simulating with a coarser control "
+           "hold would change the batches themselves.")
+    lines = ["## Yield against the parent", "", why, "",
+             f"Median |difference| {summary['yield_diff_pct']['median_abs']:.4f} %, largest "
+             f"{summary['yield_diff_pct']['max_abs']:.4f} %.", "",
+             "| batch | parent yield (kg) | yield (kg) | difference (%) |", "|---:|---:|---:|---:|"]
+    b = spec._card_batches
+    for i, p, y, d in zip(b["batch"], b["parent_yield_kg"], b["yield_kg"], b["yield_diff_pct"]):
+        lines.append(f"| {i} | {p:,.2f} | {y:,.2f} | {d:+.4f} |")
+    return lines + [""]
 
 
 def _irregular_card(spec: VariantSpec, summary: dict) -> list[str]:
