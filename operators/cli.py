@@ -1,20 +1,156 @@
-"""The ``operators`` command line (world models)."""
+"""The ``operators`` command line: train, benchmark and transfer world models."""
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
 
+EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _root(args) -> Path | None:
+    return Path(args.root) if args.root else None
+
+
+def _cmd_train(args) -> int:
+    from .train import TrainConfig, train
+    from .card import write_model_card
+    from .data import load_trajectories
+    from .evaluate import benchmark
+
+    cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
+                      rollout_steps=args.rollout_steps, input_noise=args.input_noise)
+    out = Path(args.out or f"{args.family}-model")
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(f"--out {out}: the folder exists and is not empty")
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    model, record = train(args.dataset, cfg, root=_root(args), log=log)
+    test = load_trajectories(args.dataset, "test", root=_root(args))
+    metrics = benchmark(model, test, out.name, timing=False)
+    model.save(out)
+    write_model_card(out, model, record, metrics)
+    print(f"{out}: {args.family}, {model.n_params()} parameters, {record['epochs_run']} epochs in "
+          f"{record['train_seconds']:.0f} s; test rollout nRMSE (full) X {metrics['rollout_nrmse']['full']['X']:.3f} "
+          f"P {metrics['rollout_nrmse']['full']['P']:.3f} V {metrics['rollout_nrmse']['full']['V']:.3f}, "
+          f"median yield error {metrics['yield_error_pct_median']:.1f} %")
+    return EXIT_OK
+
+
+def _table(records: list[dict]) -> str:
+    lines = ["| model | params | 1-step nRMSE X/P/V | full rollout nRMSE X/P/V | yield err % (median) | "
+             "steps/s b=1 | steps/s b=1024 | x PenSimPy |", "|---|---:|---|---|---:|---:|---:|---:|"]
+    for r in records:
+        o, f = r["one_step_nrmse"], r["rollout_nrmse"]["full"]
+        lines.append(f"| {r['model']} | {r['params']:,} | {o['X']:.4f}/{o['P']:.4f}/{o['V']:.4f} | "
+                     f"{f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | {r['yield_error_pct_median']:.2f} | "
+                     f"{r.get('steps_per_s_batch1', float('nan')):,.0f} | {r.get('steps_per_s_batch1024', float('nan')):,.0f} | "
+                     f"{r.get('pensimpy_speedup', float('nan')):,.0f} |")
+    return "\n".join(lines)
+
+
+def _cmd_benchmark(args) -> int:
+    from .data import load_trajectories
+    from .evaluate import benchmark, simulator_steps_per_s
+    from .zoo import load_pretrained
+
+    test = load_trajectories(args.dataset, "test", root=_root(args))
+    sim = simulator_steps_per_s()
+    records = [benchmark(load_pretrained(m), test, m, sim_steps_per_s=sim) for m in args.models.split(",")]
+    print(_table(records))
+    print(f"\nsimulator: {sim:,.0f} batch-steps/s (pendata, 100 batches, this machine)")
+    _write_json(args.json, records)
+    return EXIT_OK
+
+
+def _cmd_transfer(args) -> int:
+    from .data import load_trajectories
+    from .evaluate import rollout_metrics
+    from .zoo import load_pretrained
+
+    model = load_pretrained(args.model)
+    records = []
+    for ds in args.datasets.split(","):
+        tr = load_trajectories(ds, "test", root=_root(args))
+        rec = {"model": args.model, "dataset": tr.source["id"], "dt_h": tr.dt_h, "train_dt_h": model.config.train_dt_h}
+        rec.update(rollout_metrics(model, tr))
+        records.append(rec)
+    base = next((r for r in records if abs(r["dt_h"] - model.config.train_dt_h) < 1e-9), records[0])
+    print("| dataset | dt (min) | full nRMSE X/P/V | vs training rate X/P/V | yield err % (median) |")
+    print("|---|---:|---|---|---:|")
+    for r in records:
+        f, b = r["rollout_nrmse"]["full"], base["rollout_nrmse"]["full"]
+        r["ratio_to_training_rate"] = {c: f[c] / b[c] for c in f}
+        print(f"| {r['dataset']} | {r['dt_h'] * 60:g} | {f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | "
+              f"{f['X'] / b['X']:.2f}/{f['P'] / b['P']:.2f}/{f['V'] / b['V']:.2f} | "
+              f"{r['yield_error_pct_median']:.2f} |")
+    _write_json(args.json, records)
+    return EXIT_OK
+
+
+def _write_json(path, records) -> None:
+    if path:
+        from pendata.store import atomic_path
+
+        with atomic_path(path) as tmp:
+            tmp.write_text(json.dumps(records, indent=2))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="operators", description="World models of the IndPenSim plant: train, benchmark, transfer.")
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    t = sub.add_parser("train", help="train a world model on a dataset", description="Train a world model "
+                       "(fno, mlp or lstm) on a dataset's train split, early-stopped on its validation split; "
+                       "write a checkpoint folder with weights, config and a card whose test metrics the code writes.")
+    t.add_argument("family", choices=["fno", "mlp", "lstm"])
+    t.add_argument("--dataset", required=True, help="dataset id or folder")
+    t.add_argument("--root", help="dataset root for ids")
+    t.add_argument("--history-hours", type=float, default=4.0)
+    t.add_argument("--epochs", type=int, default=12)
+    t.add_argument("--rollout-steps", type=int, default=8, help="steps of the open-loop training loss (1: one-step)")
+    t.add_argument("--input-noise", type=float, default=0.0, help="history noise in training (channel stds)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--out", help="checkpoint folder (default <family>-model)")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_cmd_train)
+    b = sub.add_parser("benchmark", help="benchmark models on a dataset's test split")
+    b.add_argument("--dataset", required=True)
+    b.add_argument("--root")
+    b.add_argument("--models", required=True, help="checkpoint folders or zoo names, comma-separated")
+    b.add_argument("--json", help="write the records here")
+    b.set_defaults(func=_cmd_benchmark)
+    tr = sub.add_parser("transfer", help="one model's rollout error on datasets at other sampling rates")
+    tr.add_argument("--model", required=True)
+    tr.add_argument("--datasets", required=True, help="dataset ids or folders, comma-separated")
+    tr.add_argument("--root")
+    tr.add_argument("--json")
+    tr.set_defaults(func=_cmd_transfer)
+    return p
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``operators``."""
-    parser = argparse.ArgumentParser(prog="operators", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.parse_args(argv)
-    parser.print_help()
-    return 0
+    from .base import ModelError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ModelError, ValueError) as exc:
+        print(f"operators {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"operators {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

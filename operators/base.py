@@ -1,0 +1,213 @@
+"""The world-model contract shared by every family (FNO, MLP, LSTM).
+
+A world model W maps a history of (state, action) pairs and a query interval
+to the next state:
+
+    W([(s_i, a_i, t_i)], i = k-n+1 .. k ;  dt) -> s(t_k + dt)
+
+where a_i is the action held over (t_i, t_i+1] (so a_k is the action for the
+interval being predicted) and the history spans ``history_hours`` on a uniform
+grid (n points at the data's sampling interval; the families meet other
+intervals each in their own way). A model predicts the state's mean rate of
+change over the interval, so the interval is an input and a model can be asked
+about other rates. Everything is a torch module: whole batches of histories
+go through at once and rollouts are differentiable in the actions.
+
+State and action channels, normalisation statistics, the training data's
+fingerprint and the schema version travel with the model (``config.json``
+next to ``model.safetensors``; no pickle anywhere).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from pendata import schema
+
+#: the default world-model state: what the reward (V, P) and the plant's
+#: dynamics need, all of it measured or assayed in a real plant; the acid and
+#: base flows are the pH loop's (the plant's), and V integrates them
+STATES = ("S", "DO2", "X", "P", "V", "pH", "T", "PAA", "NH3", "viscosity", "CO2outgas", "O2", "Fa", "Fb")
+#: the agent's actions: IndPenSim's manipulated inputs (the plant's own loops are part of the plant)
+ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa")
+#: per-point time features: culture time (h / 230) and the sampling interval (h / 0.2)
+N_TIME = 2
+
+
+class ModelError(ValueError):
+    """A checkpoint or input that cannot be used; the message names it."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """What a world model was built with; round-trips through config.json."""
+
+    family: str
+    hyper: dict
+    states: tuple[str, ...] = STATES
+    actions: tuple[str, ...] = ACTIONS
+    history_hours: float = 4.0
+    train_dt_h: float = 0.2
+    stats: dict = field(default_factory=dict)       # state/action mean+std, rate std
+    dataset: dict = field(default_factory=dict)     # id and fingerprint of the training data
+    training: dict = field(default_factory=dict)    # the training config
+    schema_version: int = schema.SCHEMA_VERSION
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        d["states"] = list(self.states)
+        d["actions"] = list(self.actions)
+        return json.dumps(d, indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "ModelConfig":
+        d = json.loads(text)
+        d["states"] = tuple(d["states"])
+        d["actions"] = tuple(d["actions"])
+        return cls(**d)
+
+    @property
+    def n_history(self) -> int:
+        """History points at the training interval."""
+        return int(round(self.history_hours / self.train_dt_h)) + 1
+
+
+@dataclass
+class History:
+    """A batch of histories: states (B, n, S), actions (B, n, A), times (B, n), physical units."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    t: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.states.ndim != 3 or self.actions.ndim != 3 or self.t.ndim != 2:
+            raise ModelError("history tensors must be (batch, points, channels) and times (batch, points)")
+        if self.states.shape[:2] != self.actions.shape[:2] or self.states.shape[:2] != self.t.shape:
+            raise ModelError(f"history shapes disagree: states {tuple(self.states.shape)}, actions "
+                             f"{tuple(self.actions.shape)}, times {tuple(self.t.shape)}")
+
+
+class WorldModel(nn.Module):
+    """Base class: normalisation, the rate formulation, rollouts, save and load."""
+
+    family = "base"
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        s, a = len(config.states), len(config.actions)
+        st = config.stats
+        for name, size, default in (("state_mean", s, 0.0), ("state_std", s, 1.0), ("action_mean", a, 0.0),
+                                    ("action_std", a, 1.0), ("rate_std", s, 1.0)):
+            vals = st.get(name, [default] * size)
+            self.register_buffer(name, torch.tensor(vals, dtype=torch.float32))
+
+    # -- to override
+    def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
+        """Normalised history (B, n, S + A + N_TIME) and interval (B, 1) -> normalised rate (B, S)."""
+        raise NotImplementedError
+
+    # -- the contract
+    @property
+    def n_states(self) -> int:
+        return len(self.config.states)
+
+    def encode(self, h: History) -> torch.Tensor:
+        """The normalised history tensor (B, n, S + A + N_TIME)."""
+        zs = (h.states - self.state_mean) / self.state_std
+        za = (h.actions - self.action_mean) / self.action_std
+        dt = torch.diff(h.t, dim=1, prepend=h.t[:, :1] - self.config.train_dt_h)
+        time = torch.stack([h.t / 230.0, dt / 0.2], dim=-1)
+        return torch.cat([zs, za, time], dim=-1)
+
+    def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
+        """The state (B, S) at t_k + dt_next after the history's last point."""
+        dt = dt_next.reshape(-1, 1).to(h.states.dtype)
+        rate = self.core(self.encode(h), dt / 0.2) * self.rate_std
+        return h.states[:, -1] + dt * rate
+
+    def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
+        """Open-loop predictions (B, T, S) under future_actions (B, T, A) over intervals dts (B, T).
+
+        future_actions[:, j] is held over the j-th predicted interval (the
+        history's last action slot is replaced by future_actions[:, 0]).
+        Differentiable with respect to the actions.
+        """
+        states, actions, t = h.states, h.actions.clone(), h.t
+        out = []
+        for j in range(future_actions.shape[1]):
+            actions = torch.cat([actions[:, :-1], future_actions[:, j:j + 1]], dim=1)
+            nxt = self.forward(History(states, actions, t), dts[:, j])
+            out.append(nxt)
+            t_next = t[:, -1:] + dts[:, j:j + 1]
+            states = torch.cat([states[:, 1:], nxt[:, None]], dim=1)
+            actions = torch.cat([actions[:, 1:], future_actions[:, j:j + 1]], dim=1)
+            t = torch.cat([t[:, 1:], t_next], dim=1)
+        return torch.stack(out, dim=1)
+
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    # -- persistence
+    def save(self, folder: str | Path) -> None:
+        """Write model.safetensors and config.json into folder."""
+        from safetensors.torch import save_file
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        save_file(tensors, str(folder / "model.safetensors"), metadata={"family": self.family})
+        (folder / "config.json").write_text(self.config.to_json() + "\n")
+
+
+def load(folder: str | Path) -> WorldModel:
+    """A world model from a checkpoint folder (config.json + model.safetensors), in eval mode."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from .registry import FAMILIES
+
+    folder = Path(folder)
+    try:
+        config = ModelConfig.from_json((folder / "config.json").read_text())
+    except FileNotFoundError:
+        raise ModelError(f"{folder}: no config.json (not a model checkpoint)") from None
+    except (json.JSONDecodeError, TypeError, KeyError) as exc:
+        raise ModelError(f"{folder}/config.json: corrupt ({exc})") from None
+    if config.schema_version != schema.SCHEMA_VERSION:
+        raise ModelError(f"{folder}: schema version {config.schema_version}, this pendata reads "
+                         f"{schema.SCHEMA_VERSION}")
+    if config.family not in FAMILIES:
+        raise ModelError(f"{folder}: unknown model family {config.family!r}")
+    model = FAMILIES[config.family](config)
+    try:
+        tensors = load_file(str(folder / "model.safetensors"))
+    except FileNotFoundError:
+        raise ModelError(f"{folder}: no model.safetensors") from None
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ModelError(f"{folder}/model.safetensors: corrupt ({exc})") from None
+    try:
+        model.load_state_dict(tensors, strict=True)
+    except RuntimeError as exc:
+        raise ModelError(f"{folder}/model.safetensors does not fit config.json ({str(exc).splitlines()[0]})") from None
+    return model.eval()
+
+
+def compute_stats(states: np.ndarray, actions: np.ndarray, rates: np.ndarray) -> dict:
+    """Normalisation statistics from training arrays (rows x channels)."""
+    def ms(a):
+        mean = np.nanmean(a, axis=0)
+        std = np.nanstd(a, axis=0)
+        return mean, np.where(std > 1e-8 * np.maximum(np.abs(mean), 1.0), std, 1.0)
+
+    sm, ss = ms(states)
+    am, asd = ms(actions)
+    _, rs = ms(rates)
+    return {"state_mean": sm.tolist(), "state_std": ss.tolist(), "action_mean": am.tolist(),
+            "action_std": asd.tolist(), "rate_std": rs.tolist()}

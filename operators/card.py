@@ -1,0 +1,60 @@
+"""Model cards: README.md with typed YAML metadata (``model-index``) written from measured metrics."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pendata.card import _yaml
+
+from .base import WorldModel
+
+
+def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dict) -> None:
+    """Write folder/README.md for a trained model and its test-split metrics."""
+    cfg = model.config
+    full = metrics["rollout_nrmse"]["full"]
+    results = [{"name": f"full-rollout nRMSE {c}", "type": "nrmse", "value": round(full[c], 5)} for c in ("X", "P", "V")]
+    results += [{"name": f"one-step nRMSE {c}", "type": "nrmse", "value": round(metrics["one_step_nrmse"][c], 6)}
+                for c in ("X", "P", "V")]
+    results.append({"name": "median final-yield error (%)", "type": "mape",
+                    "value": round(metrics["yield_error_pct_median"], 4)})
+    front = {
+        "library_name": "pendata",
+        "license": "mit",
+        "tags": ["world-model", "neural-operator" if cfg.family == "fno" else cfg.family, "indpensim",
+                 "penicillin", "bioprocess", "time-series"],
+        "datasets": [cfg.dataset.get("id", "")],
+        "pendata": {"family": cfg.family, "parameters": model.n_params(), "dataset": cfg.dataset,
+                    "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
+                    "states": list(cfg.states), "actions": list(cfg.actions), "training": cfg.training,
+                    "schema_version": cfg.schema_version},
+        "model-index": [{"name": folder.name, "results": [{
+            "task": {"type": "time-series-forecasting", "name": "IndPenSim one-step and open-loop prediction"},
+            "dataset": {"type": cfg.dataset.get("id", ""), "name": cfg.dataset.get("id", ""), "split": "test",
+                        "revision": cfg.dataset.get("fingerprint", "")},
+            "metrics": results}]}],
+    }
+    lines = ["---", _yaml(front), "---", "", f"# {folder.name}", "",
+             f"A {cfg.family.upper()} world model of the IndPenSim penicillin plant ({model.n_params():,} "
+             f"parameters): from {cfg.history_hours:g} h of (state, action) history it predicts the state "
+             f"after the next interval. Trained on `{cfg.dataset.get('id')}` (fingerprint "
+             f"`{cfg.dataset.get('fingerprint')}`), {record['epochs_run']} epochs in "
+             f"{record['train_seconds']:.0f} s, best validation loss {record['best_val_loss']:.5f}.", "",
+             "## Test-split metrics", "", "nRMSE = RMSE / range of the channel in the test batches. Rollouts are "
+             "open loop over whole batches from their first hours, under the logged actions.", "",
+             "| channel | one-step | 1 h | 10 h | full batch |", "|---|---:|---:|---:|---:|"]
+    for c in cfg.states:
+        r = metrics["rollout_nrmse"]
+        lines.append(f"| {c} | {metrics['one_step_nrmse'][c]:.5f} | {r['1h'][c]:.4f} | {r['10h'][c]:.4f} | "
+                     f"{r['full'][c]:.4f} |")
+    lines += ["", f"Final-yield error of full rollouts: median |error| {metrics['yield_error_pct_median']:.2f} % "
+              f"over {len(metrics['yield_error_pct'])} test batches "
+              f"({', '.join(f'{e:+.1f}' for e in metrics['yield_error_pct'])} %).", ""]
+    if "steps_per_s_batch1024" in metrics:
+        lines += [f"Throughput on this machine's CPU: {metrics['steps_per_s_batch1']:,.0f} steps/s at batch 1, "
+                  f"{metrics['steps_per_s_batch1024']:,.0f} batch-steps/s at batch 1024 "
+                  f"({metrics['pensimpy_speedup']:,.0f}x PenSimPy's 421).", ""]
+    lines += ["## Use", "", "```python", "import operators", f"model = operators.load_pretrained(\"{folder}\")",
+              "```", "", "## Training config", "", "```json", json.dumps(cfg.training, indent=2), "```", ""]
+    (folder / "README.md").write_text("\n".join(lines))
+    (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics}, indent=2))

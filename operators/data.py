@@ -1,0 +1,107 @@
+"""Batches of a pendata dataset as world-model training and evaluation arrays.
+
+Row k of a dataset holds the state at t_k and the inputs held over
+(t_{k-1}, t_k]; a world model pairs the state s_k with the action a_k held
+*after* it, i.e. row k+1's inputs. Irregularly sampled batches are put on a
+uniform grid at their median interval first (states interpolated linearly,
+actions held), so every family reads uniform windows.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import pendata
+from pendata import store
+
+from .base import ACTIONS, STATES, ModelError
+
+
+@dataclass
+class Trajectories:
+    """Whole batches: states (B, n, S), actions (B, n, A) (action after each state), t (B, n)."""
+
+    states: np.ndarray
+    actions: np.ndarray
+    t: np.ndarray
+    discharge: np.ndarray        # (B, n) the discharge over (t_{k-1}, t_k], for yields
+    batch_ids: np.ndarray
+    dt_h: float
+    source: dict                 # id and fingerprint
+
+    @property
+    def n_batches(self) -> int:
+        return self.states.shape[0]
+
+
+def load_trajectories(dataset: str | Path, split: str | None, states=STATES, actions=ACTIONS,
+                      root: Path | None = None) -> Trajectories:
+    """The batches of a dataset split as uniform-grid trajectories."""
+    try:
+        folder = store.resolve(dataset, root)
+        manifest = store.read_manifest(folder)
+        arr = pendata.arrays(folder, split=split, channels=[*states, *actions], dtype=np.float64)
+    except store.StoreError as exc:
+        raise ModelError(str(exc)) from None
+    s = arr.values[:, :, :len(states)].copy()
+    u = arr.values[:, :, len(states):]
+    # flows in the state (the loops' acid and base) have not acted at t = 0: take the first step's
+    first = np.isnan(s[:, 0]) & np.isfinite(s[:, 1])
+    s[:, 0][first] = s[:, 1][first]
+    t = arr.t_h
+    lengths = arr.lengths
+    dts = np.concatenate([np.diff(t[i, :lengths[i]]) for i in range(len(lengths))])
+    regular = np.allclose(dts, dts[0], rtol=1e-6) and len(set(lengths.tolist())) == 1
+    if not regular:
+        s, u, t, lengths = _to_uniform(s, u, t, lengths, float(np.median(dts)))
+    dt = float(t[0, 1] - t[0, 0])
+    n = t.shape[1]
+    # the action after state k is the input of row k + 1; the last state has none (hold it)
+    act = np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
+    discharge = u[:, :, list(actions).index("discharge")] if "discharge" in actions else np.zeros_like(t)
+    if np.isnan(s).any() or np.isnan(act[:, :n - 1]).any():
+        raise ModelError(f"{folder}: NaN in the state or action channels (failed batches?)")
+    return Trajectories(s.astype(np.float32), act.astype(np.float32), t, discharge, arr.batches["batch"], dt,
+                        {"id": manifest["id"], "fingerprint": manifest["fingerprint"]})
+
+
+def _to_uniform(s, u, t, lengths, dt):
+    n = int(round(230.0 / dt)) + 1
+    grid = np.arange(n) * dt
+    S = np.empty((len(lengths), n, s.shape[2]))
+    U = np.empty((len(lengths), n, u.shape[2]))
+    for i, k in enumerate(lengths):
+        ti = t[i, :k]
+        for c in range(s.shape[2]):
+            S[i, :, c] = np.interp(grid, ti, s[i, :k, c])
+        # the input over (grid[j-1], grid[j]] is that of the row whose interval holds grid[j]
+        idx = np.clip(np.searchsorted(ti, grid, side="left"), 1, k - 1)
+        U[i] = u[i, idx]
+    return S, U, np.tile(grid, (len(lengths), 1)), np.full(len(lengths), n)
+
+
+def windows(tr: Trajectories, n_hist: int, starts: np.ndarray, batches: np.ndarray, steps: int) -> dict:
+    """Training samples: history windows ending at `starts`, and `steps` targets after each."""
+    k = starts
+    off = np.arange(-n_hist + 1, 1)
+    hist_idx = k[:, None] + off[None, :]
+    fut_idx = k[:, None] + np.arange(1, steps + 1)[None, :]
+    b = batches[:, None]
+    return {
+        "states": torch.from_numpy(tr.states[b, hist_idx]),
+        "actions": torch.from_numpy(tr.actions[b, hist_idx]),
+        "t": torch.from_numpy(tr.t[b, hist_idx].astype(np.float32)),
+        "future_actions": torch.from_numpy(tr.actions[b, fut_idx - 1]),
+        "dts": torch.from_numpy((tr.t[b, fut_idx] - tr.t[b, fut_idx - 1]).astype(np.float32)),
+        "targets": torch.from_numpy(tr.states[b, fut_idx]),
+    }
+
+
+def all_starts(tr: Trajectories, n_hist: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every (batch, start) with a full history and `steps` targets."""
+    n = tr.t.shape[1]
+    ks = np.arange(n_hist - 1, n - steps)
+    return np.repeat(np.arange(tr.n_batches), ks.size), np.tile(ks, tr.n_batches)

@@ -1,0 +1,139 @@
+"""Benchmarking world models on held-out batches.
+
+nRMSE = RMSE / range of the channel in the evaluation data. Rollouts are
+open loop over the whole batch from its first ``history_hours`` with the
+logged actions; the yield of a rollout is IndPenSim's bookkeeping on the
+predicted V and P (V_end P_end / 1000 + sum of discharge P dt / 1000) with
+the first hours taken from the data, against the same on the truth.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from .base import History, WorldModel
+from .data import Trajectories, all_starts, windows
+
+PENSIMPY_STEPS_PER_S = 1150 / 2.73      # PenSimPy's C++ path: 1150 steps in 2.73 s per batch
+HORIZONS_H = {"1h": 1.0, "10h": 10.0, "full": None}
+
+
+def _nrmse(pred: np.ndarray, true: np.ndarray, rng_: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.nanmean((pred - true) ** 2, axis=0)) / rng_
+
+
+def channel_range(tr: Trajectories) -> np.ndarray:
+    flat = tr.states.reshape(-1, tr.states.shape[2])
+    r = np.nanmax(flat, axis=0) - np.nanmin(flat, axis=0)
+    return np.where(r > 0, r, 1.0)
+
+
+def n_history(model: WorldModel, tr: Trajectories) -> int:
+    """History points of the model's window at the data's interval."""
+    return int(round(model.config.history_hours / tr.dt_h)) + 1
+
+
+@torch.no_grad()
+def one_step(model: WorldModel, tr: Trajectories, max_samples: int = 20000, seed: int = 0) -> dict:
+    """One-step nRMSE per channel."""
+    n_hist = n_history(model, tr)
+    b, k = all_starts(tr, n_hist, 1)
+    if b.size > max_samples:
+        sel = np.random.default_rng(seed).choice(b.size, max_samples, replace=False)
+        b, k = b[sel], k[sel]
+    preds, trues = [], []
+    for i in range(0, b.size, 2048):
+        w = windows(tr, n_hist, k[i:i + 2048], b[i:i + 2048], 1)
+        preds.append(model(History(w["states"], w["actions"], w["t"]), w["dts"][:, 0]).numpy())
+        trues.append(w["targets"][:, 0].numpy())
+    r = _nrmse(np.concatenate(preds), np.concatenate(trues), channel_range(tr))
+    return dict(zip(model.config.states, r.tolist()))
+
+
+@torch.no_grad()
+def full_rollouts(model: WorldModel, tr: Trajectories) -> np.ndarray:
+    """Open-loop predictions (B, n, S) of whole batches; the first window is the data."""
+    n_hist = n_history(model, tr)
+    k0 = n_hist - 1
+    h = History(torch.from_numpy(tr.states[:, :n_hist]), torch.from_numpy(tr.actions[:, :n_hist]),
+                torch.from_numpy(tr.t[:, :n_hist].astype(np.float32)))
+    fut = torch.from_numpy(tr.actions[:, k0:-1])
+    dts = torch.from_numpy(np.diff(tr.t[:, k0:], axis=1).astype(np.float32))
+    pred = model.rollout(h, fut, dts).numpy()
+    return np.concatenate([tr.states[:, :n_hist], pred], axis=1)
+
+
+def batch_yield(states: np.ndarray, tr: Trajectories, names) -> np.ndarray:
+    """IndPenSim's yield (kg) of trajectories (B, n, S)."""
+    v = states[:, :, list(names).index("V")]
+    p = states[:, :, list(names).index("P")]
+    dt = np.diff(tr.t, axis=1)
+    removed = np.nansum(tr.discharge[:, 1:] * p[:, 1:] * dt, axis=1)
+    return (v[:, -1] * p[:, -1] + removed) / 1000.0
+
+
+def rollout_metrics(model: WorldModel, tr: Trajectories) -> dict:
+    """nRMSE per channel at the horizons of HORIZONS_H, and the final-yield errors."""
+    pred = full_rollouts(model, tr)
+    n_hist = n_history(model, tr)
+    rng_ = channel_range(tr)
+    out = {}
+    for name, hours in HORIZONS_H.items():
+        end = pred.shape[1] if hours is None else n_hist + int(round(hours / tr.dt_h))
+        p = pred[:, n_hist:end].reshape(-1, pred.shape[2])
+        t = tr.states[:, n_hist:end].reshape(-1, pred.shape[2])
+        out[name] = dict(zip(model.config.states, _nrmse(p, t, rng_).tolist()))
+    y_pred = batch_yield(pred, tr, model.config.states)
+    y_true = batch_yield(tr.states.astype(np.float64), tr, model.config.states)
+    err = (y_pred / y_true - 1) * 100
+    return {"rollout_nrmse": out, "yield_error_pct": err.tolist(),
+            "yield_error_pct_median": float(np.median(np.abs(err)))}
+
+
+@torch.no_grad()
+def throughput(model: WorldModel, batch: int, seconds: float = 2.0, n_hist: int | None = None) -> float:
+    """Predicted batch-steps per second (forward passes on batch x history, no grad)."""
+    n_hist = n_hist or model.config.n_history
+    g = torch.Generator().manual_seed(0)
+    h = History(torch.randn(batch, n_hist, model.n_states, generator=g) * model.state_std + model.state_mean,
+                torch.randn(batch, n_hist, len(model.config.actions), generator=g),
+                torch.arange(n_hist, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h)
+    dt = torch.full((batch,), model.config.train_dt_h)
+    model(h, dt)
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        model(h, dt)
+        n += 1
+    return n * batch / (time.perf_counter() - t0)
+
+
+def simulator_steps_per_s(n: int = 100) -> float:
+    """Batch-steps per second of pendata's own simulator on n default batches."""
+    from pendata import Engine, Recipe
+
+    eng = Engine()
+    eng.reset(list(range(1, n + 1)))
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
+    u = np.broadcast_to(tab, (n,) + tab.shape)
+    eng2 = Engine()
+    eng2.reset([1])
+    eng2.run(tab[None])                    # the compiled kernel is loaded
+    t0 = time.perf_counter()
+    eng.run(u)
+    return n * eng.n_steps / (time.perf_counter() - t0)
+
+
+def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: float | None = None,
+              timing: bool = True) -> dict:
+    """The benchmark record of one model on one dataset split."""
+    rec = {"model": name, "family": model.family, "params": model.n_params(), "dataset": tr.source["id"],
+           "one_step_nrmse": one_step(model, tr)}
+    rec.update(rollout_metrics(model, tr))
+    if timing:
+        rec["steps_per_s_batch1"] = throughput(model, 1)
+        rec["steps_per_s_batch1024"] = throughput(model, 1024)
+        rec["simulator_steps_per_s"] = sim_steps_per_s
+        rec["pensimpy_speedup"] = rec["steps_per_s_batch1024"] / PENSIMPY_STEPS_PER_S
+    return rec

@@ -1,0 +1,130 @@
+"""Training a world model on a dataset's train split, early-stopped on its validation batches.
+
+The loss is the mean squared error of normalised states over a short open-loop
+rollout (``rollout_steps`` predictions under the logged actions; 1 gives the
+one-step loss). Everything random comes from the seed: the initial weights
+(torch generator), the sample order (numpy generator).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .base import ACTIONS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
+from .data import Trajectories, all_starts, load_trajectories, windows
+from .registry import FAMILIES
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How a world model is trained (the CLI flags map onto these fields)."""
+
+    family: str = "fno"
+    history_hours: float = 4.0
+    epochs: int = 12
+    batch_size: int = 256
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    rollout_steps: int = 8
+    samples_per_epoch: int = 16384
+    val_samples: int = 4096
+    patience: int = 3
+    #: noise added to the history states in training (in units of each channel's std):
+    #: the model learns to pull its own rollout errors back instead of compounding them
+    input_noise: float = 0.0
+    seed: int = 0
+    threads: int = 2
+    hyper: tuple = ()
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ModelError(f"unknown model family {self.family!r} (choose {', '.join(FAMILIES)})")
+        for name in ("epochs", "batch_size", "rollout_steps", "samples_per_epoch", "val_samples", "threads"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ModelError(f"{name} must be a positive integer (got {v!r})")
+        if not (self.history_hours > 0 and math.isfinite(self.history_hours)):
+            raise ModelError(f"history_hours must be positive (got {self.history_hours})")
+        if not (self.lr > 0):
+            raise ModelError(f"lr must be positive (got {self.lr})")
+
+
+def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generator | None = None) -> torch.Tensor:
+    states = batch["states"]
+    if noise > 0:
+        states = states + noise * model.state_std * torch.randn(states.shape, generator=gen)
+    h = History(states, batch["actions"], batch["t"])
+    pred = model.rollout(h, batch["future_actions"], batch["dts"])
+    return (((pred - batch["targets"]) / model.state_std) ** 2).mean()
+
+
+def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
+          log: Callable[[str], None] = print) -> tuple[WorldModel, dict]:
+    """Train a model; return it (best validation epoch, eval mode) and the training record."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed + 1)
+    rng = np.random.default_rng(cfg.seed)
+    tr = load_trajectories(dataset, "train", root=root)
+    va = load_trajectories(dataset, "validation", root=root)
+    n_hist = int(round(cfg.history_hours / tr.dt_h)) + 1
+    if n_hist >= tr.t.shape[1] - cfg.rollout_steps:
+        raise ModelError(f"history of {cfg.history_hours} h is longer than the batches")
+    rates = np.diff(tr.states, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
+    stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(ACTIONS)),
+                          rates.reshape(-1, rates.shape[2]))
+    config = ModelConfig(family=cfg.family, hyper=dict(cfg.hyper), states=STATES, actions=ACTIONS,
+                         history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
+                         training=json.loads(json.dumps(asdict(cfg))))
+    model = FAMILIES[cfg.family](config)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, cfg.samples_per_epoch // cfg.batch_size)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
+
+    tb, tk = all_starts(tr, n_hist, cfg.rollout_steps)
+    vb, vk = all_starts(va, n_hist, cfg.rollout_steps)
+    vsel = rng.choice(vb.size, size=min(cfg.val_samples, vb.size), replace=False)
+    val = windows(va, n_hist, vk[vsel], vb[vsel], cfg.rollout_steps)
+
+    best, best_state, bad, history = math.inf, None, 0, []
+    t0 = time.perf_counter()
+    for epoch in range(cfg.epochs):
+        model.train()
+        sel = rng.choice(tb.size, size=min(cfg.samples_per_epoch, tb.size), replace=False)
+        losses = []
+        for i in range(0, sel.size, cfg.batch_size):
+            idx = sel[i:i + cfg.batch_size]
+            batch = windows(tr, n_hist, tk[idx], tb[idx], cfg.rollout_steps)
+            loss = _loss(model, batch, cfg.input_noise, gen)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+        model.eval()
+        with torch.no_grad():
+            v = float(np.mean([_loss(model, {k: x[i:i + 1024] for k, x in val.items()}).item()
+                               for i in range(0, len(val["states"]), 1024)]))
+        history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_loss": v,
+                        "seconds": time.perf_counter() - t0})
+        log(f"epoch {epoch + 1:>3}  train {np.mean(losses):.5f}  val {v:.5f}  ({time.perf_counter() - t0:.0f} s)")
+        if v < best - 1e-6:
+            best, bad = v, 0
+            best_state = {k: x.detach().clone() for k, x in model.state_dict().items()}
+        else:
+            bad += 1
+            if bad >= cfg.patience:
+                log(f"early stop: no validation gain in {cfg.patience} epochs")
+                break
+    model.load_state_dict(best_state)
+    record = {"epochs_run": len(history), "best_val_loss": best, "history": history,
+              "train_seconds": time.perf_counter() - t0, "n_params": model.n_params()}
+    return model.eval(), record

@@ -1,0 +1,178 @@
+"""World models: one contract for every family, the CLI, the zoo loader, the surrogate env."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from operators import History, ModelConfig, ModelError, load, load_pretrained
+from operators.data import all_starts, load_trajectories, windows
+from operators.evaluate import benchmark, rollout_metrics
+from operators.registry import FAMILIES
+from operators.surrogate import SurrogateEnv
+from operators.train import TrainConfig, _loss, train
+from pendata.generate import GenerateConfig, generate
+
+FAMS = sorted(FAMILIES)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wm")
+    out = generate(GenerateConfig(batches=10, split=(0.6, 0.2, 0.2)), root)
+    return out.path
+
+
+def _small(family, **kw):
+    return TrainConfig(family=family, epochs=2, samples_per_epoch=512, val_samples=256, rollout_steps=2,
+                       batch_size=128, **kw)
+
+
+@pytest.fixture(scope="module")
+def trained(data):
+    return {f: train(data, _small(f), log=lambda s: None) for f in FAMS}
+
+
+def _history(model, batch=3, n=None):
+    n = n or model.config.n_history
+    g = torch.Generator().manual_seed(1)
+    return History(torch.randn(batch, n, model.n_states, generator=g) * model.state_std + model.state_mean,
+                   torch.randn(batch, n, len(model.config.actions), generator=g) * model.action_std
+                   + model.action_mean,
+                   torch.arange(n, dtype=torch.float32).repeat(batch, 1) * 0.2 + 10.0)
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_shapes_and_other_sampling_rates(trained, family):
+    model, _ = trained[family]
+    h = _history(model)
+    assert model(h, torch.full((3,), 0.2)).shape == (3, model.n_states)
+    # the same 4 h window at 6 and 24 min: every family reads it (FNO and LSTM natively, MLP resampled)
+    for n in (41, 11):
+        assert model(_history(model, n=n), torch.full((3,), 0.2)).shape == (3, model.n_states)
+    out = model.rollout(h, torch.zeros(3, 5, len(model.config.actions)) + model.action_mean, torch.full((3, 5), 0.2))
+    assert out.shape == (3, 5, model.n_states)
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_save_and_load_give_bit_identical_outputs(trained, family, tmp_path):
+    model, _ = trained[family]
+    model.save(tmp_path / family)
+    again = load(tmp_path / family)
+    h = _history(model)
+    assert torch.equal(model(h, torch.full((3,), 0.2)), again(h, torch.full((3,), 0.2)))
+    assert again.config == model.config
+    cfg = json.loads((tmp_path / family / "config.json").read_text())
+    assert cfg["dataset"]["fingerprint"] and cfg["stats"]["state_std"]
+    frozen = load_pretrained(tmp_path / family)
+    assert not frozen.training and not any(p.requires_grad for p in frozen.parameters())
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_training_is_deterministic_under_a_seed(data, trained, family):
+    again, _ = train(data, _small(family), log=lambda s: None)
+    first, _ = trained[family]
+    for (k, a), b in zip(first.state_dict().items(), again.state_dict().values()):
+        assert torch.equal(a, b), k
+    other, _ = train(data, _small(family, seed=1), log=lambda s: None)
+    assert not all(torch.equal(a, b) for a, b in zip(first.state_dict().values(), other.state_dict().values()))
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_a_few_steps_of_training_lower_the_loss(data, family):
+    torch.manual_seed(0)
+    tr = load_trajectories(data, "train")
+    cfg = ModelConfig(family=family, hyper={}, train_dt_h=tr.dt_h, stats=trained_stats(tr))
+    model = FAMILIES[family](cfg)
+    b, k = all_starts(tr, cfg.n_history, 2)
+    sel = np.random.default_rng(0).choice(b.size, 256, replace=False)
+    batch = windows(tr, cfg.n_history, k[sel], b[sel], 2)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    before = _loss(model, batch).item()
+    for _ in range(30):
+        loss = _loss(model, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert _loss(model, batch).item() < 0.8 * before
+
+
+def trained_stats(tr):
+    from operators.base import compute_stats
+
+    rates = np.diff(tr.states, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
+    return compute_stats(tr.states.reshape(-1, tr.states.shape[2]),
+                         tr.actions[:, :-1].reshape(-1, tr.actions.shape[2]), rates.reshape(-1, rates.shape[2]))
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_rollouts_are_differentiable_in_the_actions(trained, family):
+    model, _ = trained[family]
+    acts = (torch.zeros(2, 6, len(model.config.actions)) + model.action_mean).requires_grad_(True)
+    out = model.rollout(_history(model, batch=2), acts, torch.full((2, 6), 0.2))
+    out[:, -1, model.config.states.index("P")].sum().backward()
+    assert acts.grad is not None and torch.isfinite(acts.grad).all() and acts.grad.abs().sum() > 0
+
+
+def test_benchmark_record_and_rollout_metrics(data, trained):
+    model, _ = trained["fno"]
+    te = load_trajectories(data, "test")
+    rec = benchmark(model, te, "fno", timing=True)
+    for key in ("model", "params", "one_step_nrmse", "rollout_nrmse", "yield_error_pct_median",
+                "steps_per_s_batch1", "steps_per_s_batch1024", "pensimpy_speedup"):
+        assert key in rec
+    assert set(rec["rollout_nrmse"]) == {"1h", "10h", "full"}
+    assert rec["rollout_nrmse"]["1h"]["X"] <= rec["rollout_nrmse"]["full"]["X"] + 1e-9
+    assert rec["steps_per_s_batch1024"] > rec["steps_per_s_batch1"]
+
+
+def test_the_surrogate_env_steps_like_the_engine(trained):
+    model, _ = trained["lstm"]
+    env = SurrogateEnv(model)
+    s = env.reset([1, 2])
+    assert s.shape == (2, model.n_states)
+    u = np.tile(np.array([80.0, 30, 60, 0.9, 0, 100, 8]), (2, 1))
+    nxt, reward = env.step(u)
+    assert nxt.shape == (2, model.n_states) and reward.shape == (2,) and np.all(np.isfinite(reward))
+    with pytest.raises(ModelError, match="shape"):
+        env.step(np.zeros((3, 7)))
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "operators.cli", *args], capture_output=True, text=True)
+
+
+def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
+    out = tmp_path / "mlp"
+    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--rollout-steps", "1", "--out", str(out),
+            "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
+    card = (out / "README.md").read_text()
+    assert "model-index" in card and "full-rollout nRMSE X" in card
+    r = run("benchmark", "--dataset", str(data), "--models", str(out), "--json", str(tmp_path / "b.json"))
+    assert r.returncode == 0, r.stderr
+    recs = json.loads((tmp_path / "b.json").read_text())
+    assert recs[0]["simulator_steps_per_s"] > 0 and "| model |" in r.stdout
+
+
+def test_cli_bad_input(data, tmp_path, trained):
+    r = run("train", "gru", "--dataset", str(data))
+    assert r.returncode == 2 and "invalid choice" in r.stderr
+    r = run("train", "fno", "--dataset", str(tmp_path / "nothing"))
+    assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
+    model, _ = trained["fno"]
+    ck = tmp_path / "ck"
+    model.save(ck)
+    cfg = json.loads((ck / "config.json").read_text())
+    cfg["schema_version"] = 99
+    (ck / "config.json").write_text(json.dumps(cfg))
+    r = run("benchmark", "--dataset", str(data), "--models", str(ck))
+    assert r.returncode == 2 and "schema version" in r.stderr
+    model.save(ck)
+    blob = bytearray((ck / "model.safetensors").read_bytes())
+    (ck / "model.safetensors").write_bytes(bytes(blob[: len(blob) // 2]))
+    r = run("benchmark", "--dataset", str(data), "--models", str(ck))
+    assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
