@@ -8,13 +8,9 @@ from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
+from pendata.cli import _Parser
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def _root(args) -> Path | None:

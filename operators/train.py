@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from .base import ACTIONS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
-from .data import Trajectories, all_starts, load_trajectories, windows
+from .data import all_starts, load_trajectories, windows
 from .registry import FAMILIES
 
 

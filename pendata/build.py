@@ -149,7 +149,7 @@ def build(spec: Spec, root: Path, name: str, workers: int | None = None, resume:
         raise ConfigError(f"unknown backend {backend!r} (choose local or ray)")
     if backend == "ray":
         try:
-            import ray  # noqa: F401
+            import ray  # noqa: F401  (only whether it is installed)
         except ImportError:
             raise ConfigError("--backend ray needs Ray: pip install -e '.[distributed]'") from None
     store.check_root(root, create=True)

@@ -157,10 +157,31 @@ def _parse_split(text: str) -> tuple[float, float, float]:
     return vals
 
 
+def _build(command: str, quiet: bool, total: int | None, run):
+    """Run a dataset build with a progress bar; user errors become UsageError, a lost lock exit 1."""
+    from tqdm import tqdm
+
+    from . import store
+    from .build import ConfigError
+
+    bar = tqdm(total=total, desc="batches", unit="batch", disable=not (sys.stderr.isatty() and not quiet))
+    try:
+        return run(bar)
+    except store.LockedError as exc:
+        print(f"pendata {command}: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    except (ConfigError, store.StoreError) as exc:
+        raise UsageError(str(exc)) from None
+    except KeyboardInterrupt:
+        print(f"pendata {command}: interrupted; the partial build is kept: rerun with --resume to finish it",
+              file=sys.stderr)
+        return 130
+    finally:
+        bar.close()
+
+
 def _cmd_generate(args: argparse.Namespace) -> int:
     import time
-
-    from tqdm import tqdm
 
     from . import store
     from .generate import ConfigError, GenerateConfig, generate
@@ -176,26 +197,13 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be at least 1")
-    show = sys.stderr.isatty() and not args.quiet
-    bar = tqdm(total=config.batches, desc="batches", unit="batch", disable=not show)
     t0 = time.perf_counter()
-    try:
-        out = generate(config, root, name=args.name, workers=args.workers, resume=args.resume,
-                       backend=args.backend, address=args.address, progress=bar.update,
-                       log=lambda m: None if args.quiet else print(m, file=sys.stderr))
-    except store.LockedError as exc:
-        bar.close()
-        print(f"pendata generate: error: {exc}", file=sys.stderr)
-        return EXIT_FAIL
-    except (ConfigError, store.StoreError) as exc:
-        bar.close()
-        raise UsageError(str(exc)) from None
-    except KeyboardInterrupt:
-        bar.close()
-        print("pendata generate: interrupted; the partial build is kept: rerun with --resume to finish it",
-              file=sys.stderr)
-        return 130
-    bar.close()
+    out = _build("generate", args.quiet, config.batches,
+                 lambda bar: generate(config, root, name=args.name, workers=args.workers, resume=args.resume,
+                                      backend=args.backend, address=args.address, progress=bar.update,
+                                      log=lambda m: None if args.quiet else print(m, file=sys.stderr)))
+    if isinstance(out, int):
+        return out
     elapsed = time.perf_counter() - t0
     m = out.manifest
     print(f"{out.id}{'  (already built with this config)' if out.reused else ''}")
@@ -232,8 +240,6 @@ def _check_creatable(root: Path) -> None:
 def _cmd_variant(args: argparse.Namespace) -> int:
     import time
 
-    from tqdm import tqdm
-
     from . import store
     from .build import ConfigError
     from .variants import make_variant, parse_rate
@@ -259,25 +265,12 @@ def _cmd_variant(args: argparse.Namespace) -> int:
         _check_creatable(root)
     except (ConfigError, store.StoreError) as exc:
         raise UsageError(str(exc)) from None
-    show = sys.stderr.isatty() and not args.quiet
-    bar = tqdm(desc="batches", unit="batch", disable=not show)
     t0 = time.perf_counter()
-    try:
-        out = make_variant(args.source, transform, root, name=args.name, workers=args.workers, resume=args.resume,
-                           progress=bar.update, **options)
-    except store.LockedError as exc:
-        bar.close()
-        print(f"pendata variant: error: {exc}", file=sys.stderr)
-        return EXIT_FAIL
-    except (ConfigError, store.StoreError) as exc:
-        bar.close()
-        raise UsageError(str(exc)) from None
-    except KeyboardInterrupt:
-        bar.close()
-        print("pendata variant: interrupted; the partial build is kept: rerun with --resume to finish it",
-              file=sys.stderr)
-        return 130
-    bar.close()
+    out = _build("variant", args.quiet, None,
+                 lambda bar: make_variant(args.source, transform, root, name=args.name, workers=args.workers,
+                                          resume=args.resume, progress=bar.update, **options))
+    if isinstance(out, int):
+        return out
     m = out.manifest
     print(f"{out.id}{'  (already built with this config)' if out.reused else ''}")
     print(f"path: {out.path.resolve()}")

@@ -135,12 +135,12 @@ _STREAM_CALIBRATION = 0x43414C  # "CAL"
 CALIBRATION_BATCHES = 4
 
 
-def calibrate_paa(dataset_seed: int, dt_minutes: float) -> tuple["raman.PLS", float]:
+def calibrate_paa(dataset_seed: int, dt_minutes: float):
     """PLS calibration of PAA from Raman spectra, on seeded operator-style batches.
 
-    Returns the model and its prediction error (RMSE, mg/L) on a held-out batch.
+    Returns the model (a ``raman.PLS``) and its prediction error (RMSE, mg/L) on a held-out batch.
     """
-    from .sim import raman, simulate
+    from .sim import raman
 
     base = 2_000_000_000 + (dataset_seed % 100_000) * 10
     seeds = [base + i for i in range(CALIBRATION_BATCHES + 1)]

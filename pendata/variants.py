@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -214,7 +214,7 @@ class VariantSpec(Spec):
             lines = _kalman_card(self, summary)
         carried = t == "resample" and (self.mode == "decimate" or self.pm["config"].get("raman"))
         if (self.parent / "raman.h5").exists() and not carried:
-            lines += [f"Raman spectra are not carried by this transform; the parent's `raman.h5` holds them.", ""]
+            lines += ["Raman spectra are not carried by this transform; the parent's `raman.h5` holds them.", ""]
         return lines
 
     # -- transforms
@@ -274,7 +274,7 @@ class VariantSpec(Spec):
         return pa.concat_tables(pieces), batches, None
 
     def _kalman(self, meta: pa.Table):
-        from .estimation import Estimator, NoiseModel
+        from .estimation import Estimator
 
         noise = _noise_for(self.pm)
         parent = _parent_rows(self.parent, meta)

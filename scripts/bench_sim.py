@@ -79,7 +79,7 @@ def main() -> None:
     print(f"RHS evaluations per 12-min step: ETDRK4 {nfe:.1f} (mean over 100 batches), RK4 160")
 
     t0 = time.perf_counter()
-    res = simulate(range(1, 101))
+    simulate(range(1, 101))
     t_full = time.perf_counter() - t0
     print(f"simulate() 100 batches incl. the Arrow table and assays: {t_full:.2f} s")
 

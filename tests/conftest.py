@@ -13,7 +13,7 @@ os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
 
 
 def read_reference(seed: int) -> dict[str, np.ndarray]:
-    """A PenSimPy 1.2.5 reference trajectory (copied from ../shared/reference/pensimpy)."""
+    """A PenSimPy 1.2.5 reference trajectory (copied into tests/data from the project's reference files)."""
     with open(DATA / f"seed{seed}_slow.csv") as fh:
         rows = list(csv.DictReader(fh))
     return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
