@@ -35,6 +35,11 @@ from pendata import schema
 STATES = ("S", "DO2", "X", "P", "V", "pH", "T", "PAA", "NH3", "viscosity", "CO2outgas", "O2", "Fa", "Fb")
 #: the agent's actions: IndPenSim's manipulated inputs (the plant's own loops are part of the plant)
 ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa")
+#: channels that cannot be negative (concentrations, volume, flows): predictions are
+#: clamped at zero, as the plant floors its states (a learned sugar otherwise drifts
+#: below zero and drags the production it controls with it)
+NONNEGATIVE = frozenset({"S", "DO2", "X", "P", "V", "PAA", "NH3", "viscosity", "CO2outgas", "O2", "Fa", "Fb",
+                         "Fc", "Fh"})
 #: per-point time features: culture time (h / 230) and the sampling interval (h / 0.2)
 N_TIME = 2
 
@@ -107,6 +112,8 @@ class WorldModel(nn.Module):
                                     ("action_std", a, 1.0), ("rate_std", s, 1.0)):
             vals = st.get(name, [default] * size)
             self.register_buffer(name, torch.tensor(vals, dtype=torch.float32))
+        lower = [0.0 if c in NONNEGATIVE else -float("inf") for c in config.states]
+        self.register_buffer("lower", torch.tensor(lower, dtype=torch.float32), persistent=False)
 
     # -- to override
     def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
@@ -130,7 +137,7 @@ class WorldModel(nn.Module):
         """The state (B, S) at t_k + dt_next after the history's last point."""
         dt = dt_next.reshape(-1, 1).to(h.states.dtype)
         rate = self.core(self.encode(h), dt / 0.2) * self.rate_std
-        return h.states[:, -1] + dt * rate
+        return torch.maximum(h.states[:, -1] + dt * rate, self.lower)
 
     def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
         """Open-loop predictions (B, T, S) under future_actions (B, T, A) over intervals dts (B, T).
