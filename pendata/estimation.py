@@ -347,7 +347,48 @@ class Estimator:
         mean, cov = unscented_transform(outputs(sig), pts.Wm, pts.Wc)
         return mean, np.sqrt(np.maximum(np.diag(cov), 0.0))
 
-    # -- one batch
+    # -- one batch, row by row
+    def begin(self, t0: float, online0: np.ndarray, measured0: np.ndarray, capacity: int = 16384):
+        """Start a batch at its first row; return (estimates, stds) of OUTPUTS there."""
+        self._t = np.full(capacity, np.nan)
+        self._u = np.full((capacity, ctl.N_APPLIED), np.nan)
+        self._on = np.full((capacity, len(ONLINE)), np.nan)
+        self._me = np.full((capacity, 4), np.nan)
+        self._t[0], self._on[0], self._me[0] = t0, online0, measured0
+        self._n = 1
+        self._offrow: dict[float, dict] = {}
+        self._applied: dict[float, dict] = {}
+        self._init({})
+        self.process.set_measured(*measured0)
+        self._predict(np.zeros(ctl.N_APPLIED), t0, t0)     # sigma points of the prior, no motion
+        self._update(online0, None)
+        self._hist = [_Record(t0, self.f.x.copy(), self.f.P.copy(), self.process.full.copy())]
+        self._rows = [0]
+        return self._moments(self.f.x, self.f.P)
+
+    def add_row(self, t: float, u: np.ndarray, online: np.ndarray, measured: np.ndarray,
+                assays: list[tuple[float, dict]] = ()):
+        """Add the next row (inputs u held over the interval that ends at t) and the assays
+        reported by t ((sample time, {channel: value})); return (estimates, stds) at t."""
+        k = self._n
+        if k >= self._t.size:
+            raise ValueError("more rows than the estimator's capacity")
+        self._t[k], self._u[k], self._on[k], self._me[k] = t, u, online, measured
+        self._n = k + 1
+        view = self._views()
+        for ts, zs in assays:
+            self._rollback_and_apply(self._hist, self._rows, ts, zs, *view, self._applied, k)
+        self._advance(self._hist, self._rows, k, *view, self._applied)
+        return self._moments(self.f.x, self.f.P)
+
+    def smoothed(self) -> tuple[np.ndarray, np.ndarray]:
+        """RTS-smoothed (estimates, stds) of every row added so far."""
+        return self._rts(self._hist, self._rows, self._n)
+
+    def _views(self):
+        n = self._n
+        return self._t[:n], self._u[:n], self._on[:n], self._me[:n]
+
     def run(self, t: np.ndarray, u: np.ndarray, online: np.ndarray, measured: np.ndarray,
             assays: list[tuple[float, float, dict]], smooth: bool = False) -> dict[str, np.ndarray]:
         """Filter one batch.
@@ -358,32 +399,25 @@ class Estimator:
         Returns {<channel>_hat, <channel>_std} (and _smooth, _smooth_std) per row.
         """
         n = len(t)
-        self._offrow: dict[float, dict] = {}
-        self._init({})
-        self.process.set_measured(*measured[0])
-        self._predict(np.zeros(ctl.N_APPLIED), t[0], t[0])   # sigma points of the prior, no motion
-        self._update(online[0], None)
-        hist: list[_Record] = [_Record(t[0], self.f.x.copy(), self.f.P.copy(), self.process.full.copy())]
-        row_of_record: list[int] = [0]
-        pending = sorted(assays, key=lambda a: a[1])
         hat = np.full((n, len(OUTPUTS)), np.nan)
         std = np.full((n, len(OUTPUTS)), np.nan)
-        hat[0], std[0] = self._moments(self.f.x, self.f.P)
-        applied: dict[float, dict] = {}
+        hat[0], std[0] = self.begin(t[0], online[0], measured[0], capacity=n)
+        pending = sorted(assays, key=lambda a: a[1])
         for k in range(1, n):
+            due = []
             while pending and pending[0][1] <= t[k] + 1e-9:
                 ts, _, zs = pending.pop(0)
-                self._rollback_and_apply(hist, row_of_record, ts, zs, t, u, online, measured, applied, k)
-            self._advance(hist, row_of_record, k, t, u, online, measured, applied)
-            hat[k], std[k] = self._moments(self.f.x, self.f.P)
+                due.append((ts, zs))
+            hat[k], std[k] = self.add_row(t[k], u[k], online[k], measured[k], due)
         out = {}
         for j, name in enumerate(OUTPUTS):
             out[f"{name}_hat"] = hat[:, j]
             out[f"{name}_std"] = std[:, j]
         if smooth:
+            view = self._views()
             for ts, _, zs in pending:   # assays reported after the last row still inform the smoother
-                self._rollback_and_apply(hist, row_of_record, ts, zs, t, u, online, measured, applied, n)
-            sm, ss = self._rts(hist, row_of_record, n)
+                self._rollback_and_apply(self._hist, self._rows, ts, zs, *view, self._applied, n)
+            sm, ss = self.smoothed()
             for j, name in enumerate(OUTPUTS):
                 out[f"{name}_smooth"] = sm[:, j]
                 out[f"{name}_smooth_std"] = ss[:, j]

@@ -533,6 +533,16 @@ class Engine:
         rows[:, _R_CER] = np.nan
         return rows
 
+    def clone(self, copies: int, batch: int = 0) -> "Engine":
+        """An engine of `copies` identical copies of one batch's current plant (a perfect model of it)."""
+        c = Engine.__new__(Engine)
+        c.__dict__.update({k: v for k, v in self.__dict__.items()
+                           if k not in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings", "seeds")})
+        for name in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings"):
+            setattr(c, name, np.repeat(getattr(self, name)[batch:batch + 1], copies, axis=0).copy())
+        c.seeds = np.repeat(self.seeds[batch:batch + 1], copies)
+        return c
+
     # ---- advancing
     def _check_u(self, u: np.ndarray, n_steps: int | None = None) -> np.ndarray:
         n = self.Y.shape[0]

@@ -1,0 +1,214 @@
+"""The plant as a gymnasium environment (one batch) and a vector environment (many).
+
+Actions are the six manipulated inputs Fs, Foil, Fg, pressure, discharge, Fw.
+By default an action is a deviation in [-1, 1] mapped to +-10 % of the recipe
+value at that time (the safety rule of the published PenSimPy benchmark);
+``action_mode="absolute"`` takes physical values within SMPL's bounds. The
+PAA feed follows the recipe under IndPenSim's PAA loop, as in PenSimPy's
+defaults, so the recipe policy reproduces ``pendata simulate`` exactly.
+
+Observations (``obs``): ``online`` is what a plant measures online (time, pH,
+T, DO2, V, Wt, off-gas O2 and CO2, OUR, CER and the flows); ``estimated``
+adds a UKF's estimates and standard deviations of X, P, S, PAA, NH3 and
+viscosity from those measurements and the plant's delayed assays;
+``oracle`` adds the simulator's state. Reward: penicillin gained in the step
+(kg). One episode is one batch; reset by seed is reproducible. A NaN or
+out-of-bounds action is clipped and counted in ``info["constraint_violations"]``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import gymnasium as gym
+    from gymnasium import spaces
+    from gymnasium.vector import AutoresetMode, VectorEnv
+except ImportError as exc:  # pragma: no cover
+    raise ImportError("pendata.env needs gymnasium: pip install gymnasium") from exc
+
+from .sim import control as ctl
+from .sim.engine import RECORD, Engine
+from .sim.recipes import Recipe
+
+ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
+_ACT_IDX = [ctl.MANIPULATED.index(a) for a in ACTIONS]
+#: SMPL PenSimEnv's absolute bounds, in our order
+ABS_LOW = np.array([7.0, 21.0, 29.0, 0.5, 0.0, 0.0])
+ABS_HIGH = np.array([151.0, 36.0, 76.0, 1.2, 4100.0, 510.0])
+DEVIATION = 0.10
+
+ONLINE = ("t_h", "pH", "T", "DO2", "V", "Wt", "O2", "CO2outgas", "OUR", "CER",
+          "Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa", "Fa", "Fb", "Fc", "Fh")
+HIDDEN = ("S", "X", "P", "PAA", "NH3", "viscosity", "a0", "a1", "a3", "a4", "CO2_d", "culture_age", "mu_p", "mu_x")
+ESTIMATED = tuple(f"{c}_{k}" for c in ("X", "P", "S", "PAA", "NH3", "viscosity") for k in ("hat", "std"))
+OBS_SETS = {"online": ONLINE, "estimated": ONLINE + ESTIMATED, "oracle": ONLINE + HIDDEN}
+
+
+class _Batches:
+    """The shared mechanism: many batches, actions mapped to inputs, observations assembled."""
+
+    def __init__(self, n: int, obs: str, action_mode: str, dt_minutes: float) -> None:
+        if obs not in OBS_SETS:
+            raise ValueError(f"unknown observation set {obs!r} (choose {', '.join(OBS_SETS)})")
+        if action_mode not in ("deviation", "absolute"):
+            raise ValueError(f"unknown action mode {action_mode!r} (choose deviation or absolute)")
+        self.n, self.obs_names, self.action_mode = n, OBS_SETS[obs], action_mode
+        self.engine = Engine(dt_minutes)
+        self.recipe = Recipe().table(self.engine.dt_h, self.engine.n_steps)
+        self.estimators = None
+
+    def reset(self, seeds) -> np.ndarray:
+        from .sim.assays import assay_rows
+
+        rows = self.engine.reset(seeds)
+        self.violations = np.zeros(self.n, dtype=np.int64)
+        self.last_rows = rows
+        report, sample = assay_rows(np.arange(self.engine.n_steps + 1) * self.engine.dt_h)
+        self._report = dict(zip(report.tolist(), sample.tolist()))
+        self._rows_seen = [rows]
+        if "X_hat" in self.obs_names:
+            from .estimation import Estimator
+
+            self.estimators = [Estimator("ukf") for _ in range(self.n)]
+            self.est = np.array([np.concatenate(e.begin(0.0, *self._est_inputs(rows[i])[1:])) for i, e
+                                 in enumerate(self.estimators)])
+        return self._obs(rows)
+
+    def inputs(self, action: np.ndarray) -> np.ndarray:
+        """Manipulated inputs (n x 7) of actions (n x 6); clipping counts as a violation."""
+        a = np.array(action, dtype=np.float64).reshape(self.n, len(ACTIONS))
+        bad = ~np.isfinite(a)
+        a[bad] = 0.0
+        lo, hi = (-1.0, 1.0) if self.action_mode == "deviation" else (ABS_LOW, ABS_HIGH)
+        clipped = np.clip(a, lo, hi)
+        self.violations += (bad | (clipped != a)).any(axis=1)
+        u = np.tile(self.recipe[self.engine.k], (self.n, 1))
+        if self.action_mode == "deviation":
+            u[:, _ACT_IDX] = u[:, _ACT_IDX] * (1.0 + DEVIATION * clipped)
+        else:
+            u[:, _ACT_IDX] = clipped
+        return u
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rows = self.engine.step(self.inputs(action))
+        self.last_rows = rows
+        self._rows_seen.append(rows)
+        if self.estimators is not None:
+            for i, e in enumerate(self.estimators):
+                if np.isfinite(rows[i, RECORD.index("V")]):
+                    t, online, measured, u = self._est_inputs(rows[i], with_u=True)
+                    self.est[i] = np.concatenate(e.add_row(t, u, online, measured, self._assays(i)))
+        reward = np.nan_to_num(rows[:, RECORD.index("yield_kg")])
+        return self._obs(rows), reward
+
+    # -- observations
+    def _obs(self, rows: np.ndarray) -> np.ndarray:
+        t = self.engine.k * self.engine.dt_h
+        cols = []
+        for name in self.obs_names:
+            if name == "t_h":
+                cols.append(np.full(self.n, t))
+            elif name in RECORD:
+                cols.append(rows[:, RECORD.index(name)])
+            else:
+                cols.append(self.est[:, ESTIMATED.index(name)])
+        return np.nan_to_num(np.stack(cols, axis=1), nan=0.0).astype(np.float32)
+
+    def _est_inputs(self, row, with_u=False):
+        t = self.engine.k * self.engine.dt_h
+        online = row[[RECORD.index(c) for c in ("DO2", "O2", "CO2outgas")]]
+        measured = row[[RECORD.index(c) for c in ("V", "pH", "T", "Wt")]]
+        if with_u:
+            u = row[[RECORD.index(c) for c in ctl.APPLIED]]
+            return t, online, measured, u
+        return t, online, measured
+
+    def _assays(self, i: int) -> list:
+        """The plant's assays reported at this row: IndPenSim's schedule, as in `pendata simulate`."""
+        sample = self._report.get(self.engine.k)
+        if sample is None:
+            return []
+        row = self._rows_seen[sample][i]
+        return [(sample * self.engine.dt_h, {c: float(row[RECORD.index(c)]) for c in ("X", "P", "PAA", "NH3",
+                                                                                     "viscosity")})]
+
+    @property
+    def done(self) -> bool:
+        return self.engine.k >= self.engine.n_steps
+
+
+def _spaces(obs: str, action_mode: str):
+    n_obs = len(OBS_SETS[obs])
+    obs_space = spaces.Box(-1e7, 1e7, shape=(n_obs,), dtype=np.float32)
+    if action_mode == "deviation":
+        act_space = spaces.Box(-1.0, 1.0, shape=(len(ACTIONS),), dtype=np.float32)
+    else:
+        act_space = spaces.Box(ABS_LOW.astype(np.float32), ABS_HIGH.astype(np.float32), dtype=np.float32)
+    return obs_space, act_space
+
+
+class PenSimEnv(gym.Env):
+    """One IndPenSim batch per episode."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, obs: str = "online", action_mode: str = "deviation", dt_minutes: float = 12.0) -> None:
+        self._b = _Batches(1, obs, action_mode, dt_minutes)
+        self.observation_space, self.action_space = _spaces(obs, action_mode)
+        self.obs_names = self._b.obs_names
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        batch_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
+        obs = self._b.reset([batch_seed])
+        return obs[0], {"seed": batch_seed, "t_h": 0.0}
+
+    def step(self, action):
+        obs, reward = self._b.step(np.asarray(action)[None])
+        terminated = self._b.done
+        failed = bool(self._b.last_rows[0, RECORD.index("failed")] > 0.5)
+        info = {"constraint_violations": int(self._b.violations[0]), "t_h": self._b.engine.k * self._b.engine.dt_h,
+                "failed": failed, "plant_steps": self._b.engine.k}
+        return obs[0], float(reward[0]), bool(terminated or failed), False, info
+
+
+class PenSimVectorEnv(VectorEnv):
+    """Many batches stepped together by the batched engine (one kernel call per step)."""
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int, obs: str = "online", action_mode: str = "deviation",
+                 dt_minutes: float = 12.0) -> None:
+        self.num_envs = num_envs
+        self._b = _Batches(num_envs, obs, action_mode, dt_minutes)
+        self.single_observation_space, self.single_action_space = _spaces(obs, action_mode)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self._needs_reset = False
+
+    def reset(self, *, seed=None, options=None):
+        if seed is None:
+            rng = np.random.default_rng()
+            seeds = rng.integers(0, 2**31 - 1, self.num_envs)
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+        self._seeds = np.asarray(seeds)
+        self._needs_reset = False
+        return self._b.reset(seeds), {"seed": self._seeds.copy()}
+
+    def step(self, actions):
+        if self._needs_reset:     # NEXT_STEP autoreset: every batch ends at the same step
+            obs, info = self.reset(seed=[int(s) + self.num_envs for s in self._seeds])
+            zeros = np.zeros(self.num_envs, dtype=bool)
+            return obs, np.zeros(self.num_envs), zeros, zeros, info
+        obs, reward = self._b.step(actions)
+        failed = self._b.last_rows[:, RECORD.index("failed")] > 0.5
+        terminated = np.full(self.num_envs, self._b.done) | failed
+        self._needs_reset = bool(self._b.done)
+        info = {"constraint_violations": self._b.violations.copy(), "failed": failed}
+        return obs, reward, terminated, np.zeros(self.num_envs, dtype=bool), info
+
+
+gym.register(id="pendata/PenSim-v0", entry_point="pendata.env:PenSimEnv", max_episode_steps=None)

@@ -1,0 +1,67 @@
+"""Benchmark the control environment and the baselines (issue: environment and evaluation).
+
+Prints the time per batch-step of a 64-batch vector environment against 64
+single environments stepped in a Python loop (the baseline, in the same
+process), their ratio, and the perfect-model MPC's compute per batch next to
+the recipe's, with the yield it gains.
+
+    python scripts/bench_env.py [--batches 64] [--steps 200] [--mpc-seeds 3]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from pendata.env import ACTIONS, PenSimEnv, PenSimVectorEnv
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", type=int, default=64)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--mpc-seeds", type=int, default=3)
+    args = ap.parse_args()
+    n, steps = args.batches, args.steps
+    a = np.zeros((n, len(ACTIONS)), dtype=np.float32)
+    warm = PenSimVectorEnv(2)
+    warm.reset(seed=[1, 2])
+    warm.step(a[:2])
+    single = PenSimEnv()
+    single.reset(seed=1)
+    single.step(a[0])
+
+    vec = PenSimVectorEnv(n)
+    vec.reset(seed=list(range(1, n + 1)))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        vec.step(a)
+    t_vec = (time.perf_counter() - t0) / (n * steps)
+
+    envs = [PenSimEnv() for _ in range(n)]
+    for i, e in enumerate(envs):
+        e.reset(seed=i + 1)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        for e in envs:
+            e.step(a[0])
+    t_single = (time.perf_counter() - t0) / (n * steps)
+    print(f"{n} batches x {steps} steps: vector env {t_vec * 1e6:.1f} us per batch-step, "
+          f"{n} single envs in a loop {t_single * 1e6:.1f} us per batch-step: {t_single / t_vec:.1f}x")
+
+    from policies.baselines import MPCPolicy, RecipePolicy
+    from policies.evaluate import run_policy
+
+    seeds = list(range(100, 100 + args.mpc_seeds))
+    rec = run_policy(RecipePolicy(), seeds)
+    mpc = run_policy(MPCPolicy(), seeds)
+    gain = mpc["summary"]["yield_kg"]["mean"] - rec["summary"]["yield_kg"]["mean"]
+    print(f"seeds {seeds[0]}-{seeds[-1]}: recipe {rec['summary']['yield_kg']['mean']:.1f} kg "
+          f"({rec['seconds_per_batch']:.2f} s/batch), MPC {mpc['summary']['yield_kg']['mean']:.1f} kg "
+          f"({mpc['seconds_per_batch']:.1f} s/batch, {mpc['model_steps_per_batch']:,.0f} model steps/batch): "
+          f"{gain:+.1f} kg ({gain / rec['summary']['yield_kg']['mean'] * 100:+.2f} %)")
+
+
+if __name__ == "__main__":
+    main()

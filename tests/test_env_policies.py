@@ -1,0 +1,110 @@
+"""The control environment, the baselines, the metrics and `policies evaluate`."""
+import json
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from pendata import simulate
+from pendata.env import ACTIONS, OBS_SETS, PenSimEnv, PenSimVectorEnv
+from policies.baselines import MPCConfig, MPCPolicy, RecipePolicy
+from policies.evaluate import run_policy
+from policies.metrics import batch_metrics, summarize, tracking
+
+
+@pytest.mark.parametrize("obs", sorted(OBS_SETS))
+def test_check_env_passes(obs):
+    env = gym.make("pendata/PenSim-v0", obs=obs).unwrapped
+    check_env(env, skip_render_check=True)
+    assert env.observation_space.shape == (len(OBS_SETS[obs]),)
+
+
+def test_the_recipe_through_the_env_reproduces_simulate_exactly():
+    env = PenSimEnv()
+    env.reset(seed=7)
+    rewards = []
+    while True:
+        _, r, term, _, info = env.step(np.zeros(len(ACTIONS)))
+        rewards.append(r)
+        if term:
+            break
+    ref = simulate([7]).table.column("yield_kg").to_numpy()[1:]
+    assert np.array_equal(np.array(rewards), ref)
+    assert info["plant_steps"] == 1150 and info["constraint_violations"] == 0
+
+
+def test_the_vector_env_equals_single_envs_and_resets_by_seed():
+    v = PenSimVectorEnv(3)
+    obs, _ = v.reset(seed=[4, 5, 6])
+    single = PenSimEnv()
+    o1, _ = single.reset(seed=5)
+    assert np.array_equal(obs[1], o1)
+    a = np.tile(np.array([0.5, -0.2, 0.1, 0.0, 0.0, 0.3], dtype=np.float32), (3, 1))
+    for _ in range(50):
+        obs, r, *_ = v.step(a)
+        o1, r1, *_ = single.step(a[1])
+    assert np.array_equal(obs[1], o1) and r[1] == r1
+    again = PenSimEnv()
+    assert np.array_equal(again.reset(seed=5)[0], single.reset(seed=5)[0])
+
+
+def test_bad_actions_are_clipped_and_counted_never_a_crash():
+    env = PenSimEnv()
+    env.reset(seed=1)
+    _, r, _, _, info = env.step(np.array([np.nan, 5.0, -3.0, 0, 0, 0]))
+    assert np.isfinite(r) and info["constraint_violations"] == 1
+    _, _, _, _, info = env.step(np.zeros(6))
+    assert info["constraint_violations"] == 1
+    absolute = PenSimEnv(action_mode="absolute")
+    absolute.reset(seed=1)
+    _, _, _, _, info = absolute.step(np.array([1e6, 22, 30, 0.6, 0, 0]))
+    assert info["constraint_violations"] == 1
+
+
+def test_tracking_metrics_match_hand_computed_values():
+    y = np.array([28.0, 29.0, 31.0])
+    t = np.array([1.0, 2.0, 3.0])
+    m = tracking(y, 30.0, t)
+    # errors 2, 1, -1
+    assert m["MAE"] == pytest.approx(4 / 3)
+    assert m["MSE"] == pytest.approx(6 / 3)
+    assert m["ITAE"] == pytest.approx((1 * 2 + 2 * 1 + 3 * 1) / 3)
+    assert m["ITSE"] == pytest.approx((1 * 4 + 2 * 1 + 3 * 1) / 3)
+    rows = {"t_h": np.array([0.0, 1, 2, 3]), "X": np.array([0.5, 24, 25, 26]), "P": np.array([0, 28, 29, 31.0]),
+            "yield_kg": np.array([0, 1, 2, 3.0])}
+    b = batch_metrics(rows, {"P": 30.0}, violations=2)
+    assert b["yield_kg"] == 6 and b["final_P_g_L"] == 31 and b["P_MAE"] == pytest.approx(4 / 3)
+    assert b["plant_steps"] == 3 and b["constraint_violations"] == 2
+    s = summarize([{"a": 1.0}, {"a": 3.0}])
+    assert s["a"]["mean"] == 2 and s["a"]["std"] == pytest.approx(np.sqrt(2))
+    with pytest.raises(ValueError):
+        tracking(np.ones(3), 1.0, np.ones(2))
+
+
+def test_the_perfect_model_mpc_is_never_worse_than_the_recipe_and_here_better():
+    seeds = [111]
+    rec = run_policy(RecipePolicy(), seeds)
+    mpc = run_policy(MPCPolicy(MPCConfig(population=8, iterations=2, every_h=60.0, block_h=60.0)), seeds)
+    gain = mpc["summary"]["yield_kg"]["mean"] - rec["summary"]["yield_kg"]["mean"]
+    assert gain > 10.0
+    assert mpc["model_steps_per_batch"] > 0
+
+
+def test_policies_evaluate_cli(tmp_path):
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", "--policy", "recipe", "--seeds", "3-4",
+                        "--json", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "| recipe |" in r.stdout
+    res = json.loads(out.read_text())
+    assert res[0]["policy"] == "recipe" and len(res[0]["per_batch"]) == 2
+    assert res[0]["per_batch"][0]["yield_kg"] == pytest.approx(simulate([3]).yields[0], rel=1e-12)
+    assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    for args, msg in ((["--policy", "td3", "--seeds", "1"], "choose from"),
+                      (["--policy", "recipe", "--seeds", "1,x"], "malformed seed list"),
+                      (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs")):
+        r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
