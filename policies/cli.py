@@ -28,6 +28,15 @@ def _cmd_evaluate(args) -> int:
     if args.obs not in OBS_SETS:
         raise UsageError(f"--obs {args.obs!r}: choose from {', '.join(OBS_SETS)}")
     inputs = tuple(args.mpc_inputs.split(","))
+    targets = {}
+    for item in args.track.split(","):
+        name, _, value = item.partition("=")
+        try:
+            targets[name.strip()] = float(value)
+        except ValueError:
+            raise UsageError(f"--track {args.track!r}: expected channel=target pairs like X=25,P=30") from None
+        if name.strip() not in ("X", "P", "S", "V"):
+            raise UsageError(f"--track {name!r}: trackable channels are X, P, S, V")
     if "recipe" not in names:
         names = ["recipe"] + names            # the reference every figure and table compares against
     results = []
@@ -36,7 +45,7 @@ def _cmd_evaluate(args) -> int:
             policy = RecipePolicy() if name == "recipe" else MPCPolicy(MPCConfig(inputs=inputs))
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        results.append(run_policy(policy, seeds, obs=args.obs))
+        results.append(run_policy(policy, seeds, obs=args.obs, targets=targets))
     print(table(results))
     base = results[0]["summary"]["yield_kg"]["mean"]
     for r in results[1:]:
@@ -67,6 +76,8 @@ def build_parser():
     e.add_argument("--seeds", required=True, help="seeds, e.g. 100-119")
     e.add_argument("--obs", default="online", help="observation set: online, estimated, oracle")
     e.add_argument("--mpc-inputs", default="Fs", help="inputs the MPC optimises, comma-separated (default Fs)")
+    e.add_argument("--track", default="X=25,P=30",
+                   help="tracked variables and their targets for MAE/MSE/ITAE/ITSE (default X=25,P=30)")
     e.add_argument("--json", help="write the results here (and the figure beside it)")
     e.add_argument("--figure", help="figure path (default: beside --json)")
     e.set_defaults(func=_cmd_evaluate)

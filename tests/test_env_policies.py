@@ -103,8 +103,13 @@ def test_policies_evaluate_cli(tmp_path):
     assert res[0]["policy"] == "recipe" and len(res[0]["per_batch"]) == 2
     assert res[0]["per_batch"][0]["yield_kg"] == pytest.approx(simulate([3]).yields[0], rel=1e-12)
     assert out.with_suffix(".png").read_bytes()[:4] == b"\x89PNG"
+    r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", "--policy", "recipe", "--seeds", "3",
+                        "--track", "P=25", "--json", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0 and "P_MAE" in json.loads(out.read_text())[0]["per_batch"][0]
+    assert "X_MAE" not in json.loads(out.read_text())[0]["per_batch"][0]
     for args, msg in ((["--policy", "td3", "--seeds", "1"], "choose from"),
                       (["--policy", "recipe", "--seeds", "1,x"], "malformed seed list"),
-                      (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs")):
+                      (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs"),
+                      (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target")):
         r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr

@@ -9,7 +9,7 @@ import torch
 
 from operators import History, ModelConfig, ModelError, load, load_pretrained
 from operators.data import all_starts, load_trajectories, windows
-from operators.evaluate import benchmark, rollout_metrics
+from operators.evaluate import benchmark
 from operators.registry import FAMILIES
 from operators.surrogate import SurrogateEnv
 from operators.train import TrainConfig, _loss, train

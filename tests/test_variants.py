@@ -1,6 +1,4 @@
 """`pendata variant`: resampling, irregular sampling, Kalman estimates."""
-import json
-import os
 import subprocess
 import sys
 
@@ -59,7 +57,7 @@ def test_coarser_variant_decimates_the_very_same_batches(root):
     fine = _steps(root / "indpensim-v1").to_pydict()
     b = 11_000_001
     cb, fb = np.asarray(coarse["batch"]) == b, np.asarray(fine["batch"]) == b
-    ct, ft = np.asarray(coarse["t_h"])[cb], np.asarray(fine["t_h"])[fb]
+    ct = np.asarray(coarse["t_h"])[cb]
     assert np.allclose(ct, np.arange(231))
     for c in ("X", "P", "V", "T"):
         assert np.array_equal(np.asarray(coarse[c])[cb], np.asarray(fine[c])[fb][::5])
