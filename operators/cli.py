@@ -8,9 +8,9 @@ from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import _Parser
+from pendata.cli import _Parser, run_cli
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+from pendata.cli import EXIT_OK
 
 
 def _root(args) -> Path | None:
@@ -137,16 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``operators``."""
     from .base import ModelError
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except (ModelError, ValueError) as exc:
-        print(f"operators {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print(f"operators {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_cli("operators", build_parser(), argv, (ModelError, ValueError))
 
 
 if __name__ == "__main__":

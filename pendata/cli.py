@@ -448,21 +448,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``pendata``."""
-    parser = build_parser()
+def run_cli(prog: str, parser: argparse.ArgumentParser, argv: Sequence[str] | None,
+            user_errors: tuple[type[BaseException], ...] = ()) -> int:
+    """Parse, run the chosen command, and turn user errors into one line and exit 2 (shared by every CLI)."""
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except UsageError as exc:
-        print(f"pendata {args.command}: error: {exc}", file=sys.stderr)
+    except (UsageError, *user_errors) as exc:
+        print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"pendata {args.command}: interrupted", file=sys.stderr)
+        print(f"{prog} {args.command}: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # e.g. piped into `head`
         sys.stderr.close()
         return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``pendata``."""
+    return run_cli("pendata", build_parser(), argv)
 
 
 if __name__ == "__main__":

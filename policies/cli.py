@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import UsageError, _Parser, parse_seeds
+from pendata.cli import UsageError, _Parser, parse_seeds, run_cli
 
-EXIT_OK, EXIT_USAGE = 0, 2
+from pendata.cli import EXIT_OK
 POLICIES = ("recipe", "mpc")
 
 
@@ -86,13 +86,7 @@ def build_parser():
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``policies``."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except UsageError as exc:
-        print(f"policies {args.command}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_cli("policies", build_parser(), argv)
 
 
 if __name__ == "__main__":
