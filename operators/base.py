@@ -44,6 +44,11 @@ NONNEGATIVE = frozenset({"S", "DO2", "X", "P", "V", "PAA", "NH3", "viscosity", "
 N_TIME = 2
 
 
+def n_inputs(config: "ModelConfig") -> int:
+    """Channels per history point: states, their rates of change, actions, time features."""
+    return 2 * len(config.states) + len(config.actions) + N_TIME
+
+
 class ModelError(ValueError):
     """A checkpoint or input that cannot be used; the message names it."""
 
@@ -114,6 +119,12 @@ class WorldModel(nn.Module):
             self.register_buffer(name, torch.tensor(vals, dtype=torch.float32))
         lower = [0.0 if c in NONNEGATIVE else -float("inf") for c in config.states]
         self.register_buffer("lower", torch.tensor(lower, dtype=torch.float32), persistent=False)
+        #: a linear path from the current point (its state, rate and action) to the predicted
+        #: rate, zero at first: rate persistence and the linear mass balances (V is an integral
+        #: of the flows) need no network precision
+        self.skip = nn.Linear(n_inputs(config), s)
+        nn.init.zeros_(self.skip.weight)
+        nn.init.zeros_(self.skip.bias)
 
     # -- to override
     def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
@@ -126,17 +137,26 @@ class WorldModel(nn.Module):
         return len(self.config.states)
 
     def encode(self, h: History) -> torch.Tensor:
-        """The normalised history tensor (B, n, S + A + N_TIME)."""
+        """The normalised history tensor (B, n, n_inputs): states, rates, actions, time.
+
+        The rate at point i is the mean rate over the interval before it (the first
+        point repeats the second's), in units of the training rates' spread: a slow
+        channel's change per step is a thousandth of its spread, too fine for a network
+        to difference out of the states themselves.
+        """
         zs = (h.states - self.state_mean) / self.state_std
         za = (h.actions - self.action_mean) / self.action_std
         dt = torch.diff(h.t, dim=1, prepend=h.t[:, :1] - self.config.train_dt_h)
+        rate = torch.diff(h.states, dim=1) / dt[:, 1:, None].clamp_min(1e-6) / self.rate_std
+        zr = torch.cat([rate[:, :1], rate], dim=1) if rate.shape[1] else torch.zeros_like(zs)
         time = torch.stack([h.t / 230.0, dt / 0.2], dim=-1)
-        return torch.cat([zs, za, time], dim=-1)
+        return torch.cat([zs, zr, za, time], dim=-1)
 
     def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """The state (B, S) at t_k + dt_next after the history's last point."""
         dt = dt_next.reshape(-1, 1).to(h.states.dtype)
-        rate = self.core(self.encode(h), dt / 0.2) * self.rate_std
+        z = self.encode(h)
+        rate = (self.core(z, dt / 0.2) + self.skip(z[:, -1])) * self.rate_std
         return torch.maximum(h.states[:, -1] + dt * rate, self.lower)
 
     def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:

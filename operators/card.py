@@ -9,8 +9,14 @@ from pendata.card import _yaml
 from .base import WorldModel
 
 
-def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dict) -> None:
-    """Write folder/README.md for a trained model and its test-split metrics."""
+def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dict,
+                     transfer: list[dict] | None = None, reference: dict | None = None) -> None:
+    """Write folder/README.md (and metrics.json) for a trained model and its test-split metrics.
+
+    ``transfer``: rollout metrics of the same model on other sampling rates
+    (records with ``dt_h``); ``reference``: the mechanistic information floor
+    (``evaluate.mechanistic_reference``) on the same test batches.
+    """
     cfg = model.config
     full = metrics["rollout_nrmse"]["full"]
     results = [{"name": f"full-rollout nRMSE {c}", "type": "nrmse", "value": round(full[c], 5)} for c in ("X", "P", "V")]
@@ -50,6 +56,25 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     lines += ["", f"Final-yield error of full rollouts: median |error| {metrics['yield_error_pct_median']:.2f} % "
               f"over {len(metrics['yield_error_pct'])} test batches "
               f"({', '.join(f'{e:+.1f}' for e in metrics['yield_error_pct'])} %).", ""]
+    if reference:
+        rf = reference["rollout_nrmse"]["full"]
+        lines += ["For scale: IndPenSim's own equations replaying the same logged inputs, without each batch's "
+                  "random parameters (mu_p, mu_x, kLa, feed concentrations) and disturbances, reach full-rollout "
+                  f"nRMSE X {rf['X']:.4f}, P {rf['P']:.4f}, V {rf['V']:.4f} and a median final-yield error of "
+                  f"{reference['yield_error_pct_median']:.2f} % on these batches: no open-loop predictor that "
+                  "does not know the batch can be expected to do much better.", ""]
+    if transfer:
+        base = next((r for r in transfer if abs(r["dt_h"] - cfg.train_dt_h) < 1e-9), None)
+        lines += ["## Other sampling rates (no retraining)", "",
+                  "| dataset | interval (min) | full nRMSE X | P | V | ratio to training rate X/P/V | "
+                  "median yield error (%) |", "|---|---:|---:|---:|---:|---|---:|"]
+        for r in transfer:
+            f = r["rollout_nrmse"]["full"]
+            ratio = ("/".join(f"{f[c] / base['rollout_nrmse']['full'][c]:.2f}" for c in ("X", "P", "V"))
+                     if base else "–")
+            lines.append(f"| `{r['dataset']}` | {r['dt_h'] * 60:g} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+                         f"{ratio} | {r['yield_error_pct_median']:.2f} |")
+        lines.append("")
     if "steps_per_s_batch1024" in metrics:
         lines += [f"Throughput on this machine's CPU: {metrics['steps_per_s_batch1']:,.0f} steps/s at batch 1, "
                   f"{metrics['steps_per_s_batch1024']:,.0f} batch-steps/s at batch 1024 "
@@ -57,4 +82,5 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     lines += ["## Use", "", "```python", "import operators", f"model = operators.load_pretrained(\"{folder}\")",
               "```", "", "## Training config", "", "```json", json.dumps(cfg.training, indent=2), "```", ""]
     (folder / "README.md").write_text("\n".join(lines))
-    (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics}, indent=2))
+    (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics, "transfer": transfer,
+                                                     "reference": reference}, indent=2))

@@ -18,13 +18,14 @@ def _root(args) -> Path | None:
 
 
 def _cmd_train(args) -> int:
-    from .train import TrainConfig, train
     from .card import write_model_card
+    from .train import TrainConfig, train
     from .data import load_trajectories
     from .evaluate import benchmark
 
     cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
-                      rollout_steps=args.rollout_steps, input_noise=args.input_noise)
+                      rollout_steps=args.rollout_steps, input_noise=args.input_noise,
+                      samples_per_epoch=args.samples_per_epoch)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and any(out.iterdir()):
         raise ValueError(f"--out {out}: the folder exists and is not empty")
@@ -44,50 +45,51 @@ def _cmd_train(args) -> int:
 def _table(records: list[dict]) -> str:
     lines = ["| model | params | 1-step nRMSE X/P/V | full rollout nRMSE X/P/V | yield err % (median) | "
              "steps/s b=1 | steps/s b=1024 | x PenSimPy |", "|---|---:|---|---|---:|---:|---:|---:|"]
+    def num(r, key, fmt=",.0f"):
+        return format(r[key], fmt) if r.get(key) is not None else "–"
+
     for r in records:
-        o, f = r["one_step_nrmse"], r["rollout_nrmse"]["full"]
-        lines.append(f"| {r['model']} | {r['params']:,} | {o['X']:.4f}/{o['P']:.4f}/{o['V']:.4f} | "
-                     f"{f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | {r['yield_error_pct_median']:.2f} | "
-                     f"{r.get('steps_per_s_batch1', float('nan')):,.0f} | {r.get('steps_per_s_batch1024', float('nan')):,.0f} | "
-                     f"{r.get('pensimpy_speedup', float('nan')):,.0f} |")
+        o, f = r.get("one_step_nrmse"), r["rollout_nrmse"]["full"]
+        one = f"{o['X']:.4f}/{o['P']:.4f}/{o['V']:.4f}" if o else "–"
+        lines.append(f"| {r['model']} | {r['params']:,} | {one} | {f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | "
+                     f"{r['yield_error_pct_median']:.2f} | {num(r, 'steps_per_s_batch1')} | "
+                     f"{num(r, 'steps_per_s_batch1024')} | {num(r, 'pensimpy_speedup')} |")
     return "\n".join(lines)
 
 
 def _cmd_benchmark(args) -> int:
     from .data import load_trajectories
-    from .evaluate import benchmark, simulator_steps_per_s
+    from .evaluate import benchmark, mechanistic_reference, simulator_steps_per_s
     from .zoo import load_pretrained
 
     test = load_trajectories(args.dataset, "test", root=_root(args))
     sim = simulator_steps_per_s()
     records = [benchmark(load_pretrained(m), test, m, sim_steps_per_s=sim) for m in args.models.split(",")]
-    print(_table(records))
+    ref = mechanistic_reference(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args))
+    print(_table(records + ([ref] if ref else [])))
     print(f"\nsimulator: {sim:,.0f} batch-steps/s (pendata, 100 batches, this machine)")
+    if ref:
+        print("mechanistic (mean parameters): IndPenSim's own equations replaying the logged inputs without "
+              "knowing each batch's random parameters and disturbances, the floor of open-loop prediction")
+        records.append(ref)
     _write_json(args.json, records)
     return EXIT_OK
 
 
 def _cmd_transfer(args) -> int:
-    from .data import load_trajectories
-    from .evaluate import rollout_metrics
+    from .evaluate import transfer
     from .zoo import load_pretrained
 
     model = load_pretrained(args.model)
-    records = []
-    for ds in args.datasets.split(","):
-        tr = load_trajectories(ds, "test", root=_root(args))
-        rec = {"model": args.model, "dataset": tr.source["id"], "dt_h": tr.dt_h, "train_dt_h": model.config.train_dt_h}
-        rec.update(rollout_metrics(model, tr))
-        records.append(rec)
-    base = next((r for r in records if abs(r["dt_h"] - model.config.train_dt_h) < 1e-9), records[0])
+    records = transfer(model, args.datasets.split(","), root=_root(args))
+    for r in records:
+        r["model"] = args.model
     print("| dataset | dt (min) | full nRMSE X/P/V | vs training rate X/P/V | yield err % (median) |")
     print("|---|---:|---|---|---:|")
     for r in records:
-        f, b = r["rollout_nrmse"]["full"], base["rollout_nrmse"]["full"]
-        r["ratio_to_training_rate"] = {c: f[c] / b[c] for c in f}
+        f, q = r["rollout_nrmse"]["full"], r["ratio_to_training_rate"]
         print(f"| {r['dataset']} | {r['dt_h'] * 60:g} | {f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | "
-              f"{f['X'] / b['X']:.2f}/{f['P'] / b['P']:.2f}/{f['V'] / b['V']:.2f} | "
-              f"{r['yield_error_pct_median']:.2f} |")
+              f"{q['X']:.2f}/{q['P']:.2f}/{q['V']:.2f} | {r['yield_error_pct_median']:.2f} |")
     _write_json(args.json, records)
     return EXIT_OK
 
@@ -101,6 +103,8 @@ def _write_json(path, records) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .train import TrainConfig
+
     p = _Parser(prog="operators", description="World models of the IndPenSim plant: train, benchmark, transfer.")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -110,9 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("family", choices=["fno", "mlp", "lstm"])
     t.add_argument("--dataset", required=True, help="dataset id or folder")
     t.add_argument("--root", help="dataset root for ids")
-    t.add_argument("--history-hours", type=float, default=4.0)
-    t.add_argument("--epochs", type=int, default=12)
-    t.add_argument("--rollout-steps", type=int, default=8, help="steps of the open-loop training loss (1: one-step)")
+    t.add_argument("--history-hours", type=float, default=TrainConfig.history_hours)
+    t.add_argument("--epochs", type=int, default=TrainConfig.epochs)
+    t.add_argument("--samples-per-epoch", type=int, default=TrainConfig.samples_per_epoch)
+    t.add_argument("--rollout-steps", type=int, default=TrainConfig.rollout_steps,
+                   help="steps of the open-loop training loss (1: one-step)")
     t.add_argument("--input-noise", type=float, default=0.0, help="history noise in training (channel stds)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", help="checkpoint folder (default <family>-model)")

@@ -125,6 +125,77 @@ def simulator_steps_per_s(n: int = 100) -> float:
     return n * eng.n_steps / (time.perf_counter() - t0)
 
 
+def transfer(model: WorldModel, datasets, root=None) -> list[dict]:
+    """Rollout metrics of one model on the test split of each dataset (other sampling rates), no retraining.
+
+    Each record carries ``ratio_to_training_rate``: its full-rollout nRMSE over
+    that of the dataset at the model's training interval (the first one if none is).
+    """
+    from .data import load_trajectories
+
+    records = []
+    for ds in datasets:
+        tr = load_trajectories(ds, "test", root=root)
+        rec = {"model": model.family, "dataset": tr.source["id"], "dt_h": tr.dt_h,
+               "train_dt_h": model.config.train_dt_h}
+        rec.update(rollout_metrics(model, tr))
+        records.append(rec)
+    base = next((r for r in records if abs(r["dt_h"] - model.config.train_dt_h) < 1e-9), records[0])
+    for r in records:
+        f, b = r["rollout_nrmse"]["full"], base["rollout_nrmse"]["full"]
+        r["ratio_to_training_rate"] = {c: f[c] / b[c] for c in f}
+    return records
+
+
+def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None,
+                          hidden: str = "mean") -> dict | None:
+    """The information floor of open-loop prediction: IndPenSim's own equations, not its batches.
+
+    Replays every batch's logged manipulated inputs through the exact plant model
+    (its own loops included) from the batch's true initial state, with the
+    batch's hidden random parameters (mu_p, mu_x, the kLa constant, the PAA and
+    nitrogen feed concentrations) replaced by their mean over the training
+    batches and without its disturbances: what a perfect-structure model that
+    does not know the batch predicts. ``hidden="true"`` keeps each batch's own
+    parameters and disturbances (the replay then reproduces the data). None for
+    datasets that are not plain ``pendata generate`` output (variants, foreign data).
+    """
+    import pendata
+    from pendata import store
+    from pendata.sim import Engine, Settings
+    from pendata.sim import control as ctl
+    from pendata.sim.engine import RECORD
+
+    folder = store.resolve(dataset, root)
+    config = store.read_manifest(folder).get("config", {})
+    if "batches" not in config or "transform" in config or "dt_minutes" not in config:
+        return None
+    arr = pendata.arrays(folder, split=split, channels=list(ctl.MANIPULATED), dtype=np.float64)
+    if arr.values.shape[1] != tr.t.shape[1] or not np.array_equal(arr.batches["batch"], tr.batch_ids):
+        return None
+    train_meta = pendata.arrays(folder, split="train", channels=["Fs"]).batches
+    base = np.array([np.mean(train_meta[f"ic_{c}"]) for c in ("mup", "mux", "alpha_kla", "N_conc_paa", "PAA_c")])
+    eng = Engine(float(config["dt_minutes"]))
+    eng.reset(tr.batch_ids, Settings(fault=np.asarray(arr.batches["fault"], dtype=int),
+                                    paa_control=np.zeros(tr.n_batches, dtype=bool)))
+    if hidden == "mean":
+        eng.BASE[:] = base
+        eng.DIST[:] = 0.0
+    rec = eng.run(arr.values[:, 1:])
+    first = tr.states[:, :1].astype(np.float64)
+    pred = np.concatenate([first, rec[:, :, [RECORD.index(c) for c in names]]], axis=1)
+    rng_ = channel_range(tr)
+    out = {"model": f"mechanistic ({hidden} parameters)", "family": "reference", "params": 0, "dataset": tr.source["id"],
+           "rollout_nrmse": {"full": dict(zip(names, _nrmse(pred[:, 1:].reshape(-1, len(names)),
+                                                          tr.states[:, 1:].reshape(-1, len(names)),
+                                                          rng_).tolist()))}}
+    y_pred = batch_yield(pred, tr, names)
+    y_true = batch_yield(tr.states.astype(np.float64), tr, names)
+    err = (y_pred / y_true - 1) * 100
+    out.update({"yield_error_pct": err.tolist(), "yield_error_pct_median": float(np.median(np.abs(err)))})
+    return out
+
+
 def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: float | None = None,
               timing: bool = True) -> dict:
     """The benchmark record of one model on one dataset split."""

@@ -15,7 +15,7 @@ import math
 import torch
 from torch import nn
 
-from .base import N_TIME, ModelConfig, WorldModel
+from .base import ModelConfig, WorldModel, n_inputs
 
 DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25}
 
@@ -47,7 +47,7 @@ class FNO(WorldModel):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
         hp = {**DEFAULTS, **config.hyper}
-        c_in = len(config.states) + len(config.actions) + N_TIME
+        c_in = n_inputs(config)
         w = hp["width"]
         self.pad_fraction = hp["pad_fraction"]
         self.lift = nn.Linear(c_in, w)

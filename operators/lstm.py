@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .base import N_TIME, ModelConfig, WorldModel
+from .base import ModelConfig, WorldModel, n_inputs
 
 DEFAULTS = {"hidden": 64, "layers": 2}
 
@@ -17,7 +17,7 @@ class LSTM(WorldModel):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
         hp = {**DEFAULTS, **config.hyper}
-        c_in = len(config.states) + len(config.actions) + N_TIME
+        c_in = n_inputs(config)
         self.lstm = nn.LSTM(c_in, hp["hidden"], num_layers=hp["layers"], batch_first=True)
         self.head = nn.Linear(hp["hidden"] + 1, len(config.states))
 

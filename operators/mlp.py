@@ -10,9 +10,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .base import N_TIME, ModelConfig, WorldModel
+from .base import ModelConfig, WorldModel, n_inputs
 
-DEFAULTS = {"hidden": 96, "layers": 2}
+#: hidden width chosen for a parameter count close to the FNO's at the default 8 h window
+DEFAULTS = {"hidden": 36, "layers": 2}
 
 
 def resample_window(z: torch.Tensor, n_out: int) -> torch.Tensor:
@@ -34,7 +35,7 @@ class MLP(WorldModel):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
         hp = {**DEFAULTS, **config.hyper}
-        c_in = len(config.states) + len(config.actions) + N_TIME
+        c_in = n_inputs(config)
         self.n_in = config.n_history
         layers, width = [], self.n_in * c_in + 1
         for _ in range(hp["layers"]):

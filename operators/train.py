@@ -27,13 +27,13 @@ class TrainConfig:
     """How a world model is trained (the CLI flags map onto these fields)."""
 
     family: str = "fno"
-    history_hours: float = 4.0
-    epochs: int = 12
+    history_hours: float = 8.0
+    epochs: int = 10
     batch_size: int = 256
     lr: float = 2e-3
     weight_decay: float = 1e-5
-    rollout_steps: int = 8
-    samples_per_epoch: int = 16384
+    rollout_steps: int = 32
+    samples_per_epoch: int = 8192
     val_samples: int = 4096
     patience: int = 3
     #: noise added to the history states in training (in units of each channel's std):
@@ -57,12 +57,18 @@ class TrainConfig:
 
 
 def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generator | None = None) -> torch.Tensor:
+    """Mean squared rollout error, each channel in units of its typical change in one step.
+
+    (In units of the states' spread a slow channel, X, P or V, whose change per
+    step is a thousandth of its spread, weighs a millionth of a noisy loop's, and
+    the model learns it no better than "no change".)
+    """
     states = batch["states"]
     if noise > 0:
         states = states + noise * model.state_std * torch.randn(states.shape, generator=gen)
     h = History(states, batch["actions"], batch["t"])
     pred = model.rollout(h, batch["future_actions"], batch["dts"])
-    return (((pred - batch["targets"]) / model.state_std) ** 2).mean()
+    return (((pred - batch["targets"]) / (model.rate_std * model.config.train_dt_h)) ** 2).mean()
 
 
 def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,

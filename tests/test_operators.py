@@ -9,7 +9,7 @@ import torch
 
 from operators import History, ModelConfig, ModelError, load, load_pretrained
 from operators.data import all_starts, load_trajectories, windows
-from operators.evaluate import benchmark
+from operators.evaluate import benchmark, mechanistic_reference
 from operators.registry import FAMILIES
 from operators.surrogate import SurrogateEnv
 from operators.train import TrainConfig, _loss, train
@@ -97,6 +97,17 @@ def test_a_few_steps_of_training_lower_the_loss(data, family):
         loss.backward()
         opt.step()
     assert _loss(model, batch).item() < 0.8 * before
+
+
+def test_mechanistic_reference_replays_the_plant(data):
+    te = load_trajectories(data, "test")
+    from operators.base import STATES
+    exact = mechanistic_reference(data, te, list(STATES), hidden="true")
+    assert exact["yield_error_pct_median"] < 1e-4          # float32 storage
+    assert max(exact["rollout_nrmse"]["full"][c] for c in ("X", "P", "V")) < 1e-5
+    floor = mechanistic_reference(data, te, list(STATES))
+    # not knowing each batch's random parameters costs real accuracy
+    assert floor["yield_error_pct_median"] > 0.5
 
 
 def trained_stats(tr):
