@@ -10,14 +10,17 @@ from .base import WorldModel
 
 
 def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dict,
-                     transfer: list[dict] | None = None, reference: dict | None = None) -> None:
+                     transfer: list[dict] | None = None, reference: dict | None = None,
+                     name: str | None = None) -> None:
     """Write folder/README.md (and metrics.json) for a trained model and its test-split metrics.
 
     ``transfer``: rollout metrics of the same model on other sampling rates
     (records with ``dt_h``); ``reference``: the mechanistic information floor
-    (``evaluate.mechanistic_reference``) on the same test batches.
+    (``evaluate.mechanistic_reference``) on the same test batches; ``name``: the
+    model's name (default: the folder's).
     """
     cfg = model.config
+    name = name or folder.name
     full = metrics["rollout_nrmse"]["full"]
     results = [{"name": f"full-rollout nRMSE {c}", "type": "nrmse", "value": round(full[c], 5)} for c in ("X", "P", "V")]
     results += [{"name": f"one-step nRMSE {c}", "type": "nrmse", "value": round(metrics["one_step_nrmse"][c], 6)}
@@ -34,13 +37,13 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                     "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
                     "states": list(cfg.states), "actions": list(cfg.actions), "training": cfg.training,
                     "schema_version": cfg.schema_version},
-        "model-index": [{"name": folder.name, "results": [{
+        "model-index": [{"name": name, "results": [{
             "task": {"type": "time-series-forecasting", "name": "IndPenSim one-step and open-loop prediction"},
             "dataset": {"type": cfg.dataset.get("id", ""), "name": cfg.dataset.get("id", ""), "split": "test",
                         "revision": cfg.dataset.get("fingerprint", "")},
             "metrics": results}]}],
     }
-    lines = ["---", _yaml(front), "---", "", f"# {folder.name}", "",
+    lines = ["---", _yaml(front), "---", "", f"# {name}", "",
              f"A {cfg.family.upper()} world model of the IndPenSim penicillin plant ({model.n_params():,} "
              f"parameters): from {cfg.history_hours:g} h of (state, action) history it predicts the state "
              f"after the next interval. Trained on `{cfg.dataset.get('id')}` (fingerprint "
@@ -79,7 +82,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
         lines += [f"Throughput on this machine's CPU: {metrics['steps_per_s_batch1']:,.0f} steps/s at batch 1, "
                   f"{metrics['steps_per_s_batch1024']:,.0f} batch-steps/s at batch 1024 "
                   f"({metrics['pensimpy_speedup']:,.0f}x PenSimPy's 421).", ""]
-    lines += ["## Use", "", "```python", "import operators", f"model = operators.load_pretrained(\"{folder}\")",
+    lines += ["## Use", "", "```python", "import operators", f"model = operators.load_pretrained(\"{name}\")",
               "```", "", "## Training config", "", "```json", json.dumps(cfg.training, indent=2), "```", ""]
     (folder / "README.md").write_text("\n".join(lines))
     (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics, "transfer": transfer,

@@ -83,25 +83,40 @@ def _to_uniform(s, u, t, lengths, dt):
     return S, U, np.tile(grid, (len(lengths), 1)), np.full(len(lengths), n)
 
 
-def windows(tr: Trajectories, n_hist: int, starts: np.ndarray, batches: np.ndarray, steps: int) -> dict:
-    """Training samples: history windows ending at `starts`, and `steps` targets after each."""
+def windows(tr: Trajectories, n_hist: int, starts: np.ndarray, batches: np.ndarray, steps: int,
+            stride: int = 1) -> dict:
+    """Training samples: history windows ending at `starts`, and `steps` targets after each.
+
+    With ``stride`` s the window and the targets take every s-th point, i.e. the
+    batch sampled at s times its interval (states are samples, so they are exact;
+    each coarse action is the mean of the s actions it spans, which keeps every
+    flow's volume). ``n_hist`` counts points at that stride.
+    """
     k = starts
-    off = np.arange(-n_hist + 1, 1)
+    off = stride * np.arange(-n_hist + 1, 1)
     hist_idx = k[:, None] + off[None, :]
-    fut_idx = k[:, None] + np.arange(1, steps + 1)[None, :]
+    fut_idx = k[:, None] + stride * np.arange(1, steps + 1)[None, :]
     b = batches[:, None]
+    if stride == 1:
+        acts = tr.actions
+    else:
+        cum = np.concatenate([np.zeros_like(tr.actions[:, :1]), np.cumsum(tr.actions, axis=1, dtype=np.float64)],
+                             axis=1)
+        last = tr.actions.shape[1]
+        hi = np.minimum(np.arange(last) + stride, last)
+        acts = ((cum[:, hi] - cum[:, :last]) / (hi - np.arange(last))[None, :, None]).astype(np.float32)
     return {
         "states": torch.from_numpy(tr.states[b, hist_idx]),
-        "actions": torch.from_numpy(tr.actions[b, hist_idx]),
+        "actions": torch.from_numpy(acts[b, hist_idx]),
         "t": torch.from_numpy(tr.t[b, hist_idx].astype(np.float32)),
-        "future_actions": torch.from_numpy(tr.actions[b, fut_idx - 1]),
-        "dts": torch.from_numpy((tr.t[b, fut_idx] - tr.t[b, fut_idx - 1]).astype(np.float32)),
+        "future_actions": torch.from_numpy(acts[b, fut_idx - stride]),
+        "dts": torch.from_numpy((tr.t[b, fut_idx] - tr.t[b, fut_idx - stride]).astype(np.float32)),
         "targets": torch.from_numpy(tr.states[b, fut_idx]),
     }
 
 
-def all_starts(tr: Trajectories, n_hist: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every (batch, start) with a full history and `steps` targets."""
+def all_starts(tr: Trajectories, n_hist: int, steps: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Every (batch, start) with a full history and `steps` targets (at ``stride``)."""
     n = tr.t.shape[1]
-    ks = np.arange(n_hist - 1, n - steps)
+    ks = np.arange(stride * (n_hist - 1), n - stride * steps)
     return np.repeat(np.arange(tr.n_batches), ks.size), np.tile(ks, tr.n_batches)

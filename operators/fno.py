@@ -2,11 +2,17 @@
 
 Lifting (pointwise linear), Fourier layers (spectral convolution on the
 lowest ``modes`` frequencies plus a pointwise path, residual, GELU),
-projection from the last point's features and the query interval. The FFT is
-normalised by the number of points (``norm="forward"``) and the window is a
+projection from the last point's features and the query interval. The
+Fourier transform is normalised by the number of points and the window is a
 length in hours, padded by a fraction of itself, so a mode is the same
 physical frequency whether the window is sampled every 6, 12 or 24 minutes:
 the same weights read any of them.
+
+With a handful of modes on a window of tens of points, the truncated
+transform and its inverse are small real matrix products (the DFT basis at
+those modes), which is several times cheaper on a CPU than a full FFT and its
+complex bookkeeping, and equal to ``irfft(W * rfft(x))`` on the kept modes.
+Channels stay last throughout, so every pointwise layer is one matrix product.
 """
 from __future__ import annotations
 
@@ -20,8 +26,28 @@ from .base import ModelConfig, WorldModel, n_inputs
 DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25}
 
 
+def dft_basis(n: int, modes: int, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Forward (2k, n) and inverse (n, 2k) real bases of the lowest k = min(modes, n//2 + 1) modes.
+
+    Forward rows interleave (Re X_0, Im X_0, Re X_1, ...), X_m = (1/n) sum_j x_j exp(-2 pi i m j / n).
+    Inverse: x_j = sum_m c_m Re(X_m exp(2 pi i m j / n)), c_0 = 1, c_m = 2 below Nyquist,
+    i.e. ``irfft(X, n, norm="forward")`` of a spectrum that is zero above k.
+    """
+    k = min(modes, n // 2 + 1)
+    j = torch.arange(n, dtype=torch.float64, device=device)
+    m = torch.arange(k, dtype=torch.float64, device=device)
+    ang = 2 * math.pi * m[:, None] * j[None, :] / n                         # (k, n)
+    fwd = torch.stack([torch.cos(ang), -torch.sin(ang)], dim=1).reshape(2 * k, n) / n
+    c = torch.full((k,), 2.0, dtype=torch.float64, device=device)
+    c[0] = 1.0
+    if n % 2 == 0 and k == n // 2 + 1:
+        c[-1] = 1.0
+    inv = torch.stack([c[:, None] * torch.cos(ang), -c[:, None] * torch.sin(ang)], dim=1).reshape(2 * k, n).T
+    return fwd.to(dtype), inv.contiguous().to(dtype)
+
+
 class SpectralConv1d(nn.Module):
-    """y = irfft(W * rfft(x)) on the lowest modes (complex weights, channels in x out)."""
+    """y = irfft(W * rfft(x)) on the lowest modes (complex weights, channels in x out), channels last."""
 
     def __init__(self, width: int, modes: int) -> None:
         super().__init__()
@@ -29,14 +55,21 @@ class SpectralConv1d(nn.Module):
         scale = 1.0 / (width * width)
         self.weight = nn.Parameter(scale * torch.randn(width, width, modes, 2))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:   # x: (B, C, n)
-        n = x.shape[-1]
-        xf = torch.fft.rfft(x, dim=-1, norm="forward")
-        k = min(self.modes, xf.shape[-1])
-        w = torch.view_as_complex(self.weight[:, :, :k])
-        out = torch.zeros(x.shape[0], w.shape[1], xf.shape[-1], dtype=xf.dtype, device=x.device)
-        out[:, :, :k] = torch.einsum("bik,iok->bok", xf[:, :, :k], w)
-        return torch.fft.irfft(out, n=n, dim=-1, norm="forward")
+    def spectrum(self, x: torch.Tensor, fwd: torch.Tensor) -> torch.Tensor:
+        """The mixed spectrum (B, 2k, C_out) of x (B, n, C_in), rows as ``dft_basis``'s."""
+        k = fwd.shape[0] // 2
+        b, _, c = x.shape
+        xf = (fwd @ x).reshape(b, k, 2 * c)                                 # per mode [Re | Im]
+        wr = self.weight[:, :, :k, 0].permute(2, 0, 1)                      # (k, C_in, C_out)
+        wi = self.weight[:, :, :k, 1].permute(2, 0, 1)
+        # [Re, Im] (1 x 2C) @ [[wr, wi], [-wi, wr]] = [Re wr - Im wi, Re wi + Im wr]: one product per mode
+        block = torch.cat([torch.cat([wr, wi], dim=2), torch.cat([-wi, wr], dim=2)], dim=1)
+        y = torch.bmm(xf.transpose(0, 1), block)                            # (k, B, 2C_out)
+        return y.transpose(0, 1).reshape(b, 2 * k, -1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:   # x: (B, n, C)
+        fwd, inv = dft_basis(x.shape[1], self.modes, x.dtype, x.device)
+        return inv @ self.spectrum(x, fwd)
 
 
 class FNO(WorldModel):
@@ -47,20 +80,32 @@ class FNO(WorldModel):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
         hp = {**DEFAULTS, **config.hyper}
-        c_in = n_inputs(config)
         w = hp["width"]
+        self.modes = hp["modes"]
         self.pad_fraction = hp["pad_fraction"]
-        self.lift = nn.Linear(c_in, w)
+        self.lift = nn.Linear(n_inputs(config), w)
         self.spectral = nn.ModuleList(SpectralConv1d(w, hp["modes"]) for _ in range(hp["layers"]))
-        self.pointwise = nn.ModuleList(nn.Conv1d(w, w, 1) for _ in range(hp["layers"]))
+        self.pointwise = nn.ModuleList(nn.Linear(w, w) for _ in range(hp["layers"]))
         self.head = nn.Sequential(nn.Linear(w + 1, 2 * w), nn.GELU(), nn.Linear(2 * w, len(config.states)))
+        self._bases: dict = {}
+
+    def _basis(self, n: int, x: torch.Tensor):
+        key = (n, x.dtype, x.device)
+        if key not in self._bases:
+            self._bases[key] = dft_basis(n, self.modes, x.dtype, x.device)
+        return self._bases[key]
 
     def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
         n = z.shape[1]
-        x = self.lift(z).transpose(1, 2)                       # (B, w, n)
+        x = self.lift(z)                                                    # (B, n, w)
         pad = max(1, int(math.ceil(self.pad_fraction * n)))
-        x = nn.functional.pad(x, (0, pad))                     # non-periodic window: pad the end
-        for spec, pw in zip(self.spectral, self.pointwise):
-            x = x + nn.functional.gelu(spec(x) + pw(x))
-        last = x[:, :, n - 1]                                   # features at the current time
-        return self.head(torch.cat([last, dt_next], dim=-1))
+        x = nn.functional.pad(x, (0, 0, 0, pad))                            # non-periodic window: pad the end
+        fwd, inv = self._basis(n + pad, x)
+        last = len(self.spectral) - 1
+        for i, (spec, pw) in enumerate(zip(self.spectral, self.pointwise)):
+            if i < last:
+                x = x + nn.functional.gelu(inv @ spec.spectrum(x, fwd) + pw(x))
+            else:                                                           # only the current point is read
+                xc = x[:, n - 1]
+                x = xc + nn.functional.gelu((inv[n - 1] @ spec.spectrum(x, fwd)) + pw(xc))
+        return self.head(torch.cat([x, dt_next], dim=-1))

@@ -39,6 +39,10 @@ class TrainConfig:
     #: noise added to the history states in training (in units of each channel's std):
     #: the model learns to pull its own rollout errors back instead of compounding them
     input_noise: float = 0.0
+    #: sampling strides trained on, mini-batch by mini-batch: the data at its own interval
+    #: and at every second point (24 min for 12-min data), so the interval inputs are
+    #: learned rather than constant and a model meets other sampling rates prepared
+    strides: tuple = (1, 2)
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -52,6 +56,8 @@ class TrainConfig:
                 raise ModelError(f"{name} must be a positive integer (got {v!r})")
         if not (self.history_hours > 0 and math.isfinite(self.history_hours)):
             raise ModelError(f"history_hours must be positive (got {self.history_hours})")
+        if not self.strides or any(not isinstance(k, int) or k < 1 for k in self.strides):
+            raise ModelError(f"strides must be positive integers (got {self.strides!r})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
 
@@ -68,7 +74,7 @@ def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generat
         states = states + noise * model.state_std * torch.randn(states.shape, generator=gen)
     h = History(states, batch["actions"], batch["t"])
     pred = model.rollout(h, batch["future_actions"], batch["dts"])
-    return (((pred - batch["targets"]) / (model.rate_std * model.config.train_dt_h)) ** 2).mean()
+    return (((pred - batch["targets"]) / (model.rate_std * batch["dts"][..., None])) ** 2).mean()
 
 
 def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
@@ -94,7 +100,10 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     steps_per_epoch = max(1, cfg.samples_per_epoch // cfg.batch_size)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
 
-    tb, tk = all_starts(tr, n_hist, cfg.rollout_steps)
+    hists = {k: int(round(cfg.history_hours / (k * tr.dt_h))) + 1 for k in cfg.strides}
+    starts = {k: all_starts(tr, hists[k], cfg.rollout_steps, k) for k in cfg.strides}
+    if any(b.size == 0 for b, _ in starts.values()):
+        raise ModelError(f"strides {cfg.strides}: the batches are too short for {cfg.history_hours} h windows")
     vb, vk = all_starts(va, n_hist, cfg.rollout_steps)
     vsel = rng.choice(vb.size, size=min(cfg.val_samples, vb.size), replace=False)
     val = windows(va, n_hist, vk[vsel], vb[vsel], cfg.rollout_steps)
@@ -103,11 +112,12 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     t0 = time.perf_counter()
     for epoch in range(cfg.epochs):
         model.train()
-        sel = rng.choice(tb.size, size=min(cfg.samples_per_epoch, tb.size), replace=False)
         losses = []
-        for i in range(0, sel.size, cfg.batch_size):
-            idx = sel[i:i + cfg.batch_size]
-            batch = windows(tr, n_hist, tk[idx], tb[idx], cfg.rollout_steps)
+        for i in range(steps_per_epoch):
+            k = cfg.strides[i % len(cfg.strides)]
+            tb, tk = starts[k]
+            idx = rng.choice(tb.size, size=min(cfg.batch_size, tb.size), replace=False)
+            batch = windows(tr, hists[k], tk[idx], tb[idx], cfg.rollout_steps, k)
             loss = _loss(model, batch, cfg.input_noise, gen)
             opt.zero_grad()
             loss.backward()

@@ -60,7 +60,7 @@ def main() -> int:
         stage = out / f".{name}.partial"
         shutil.rmtree(stage, ignore_errors=True)
         model.save(stage)
-        write_model_card(stage, model, record, metrics, transfer=moved, reference=ref)
+        write_model_card(stage, model, record, metrics, transfer=moved, reference=ref, name=name)
         final = out / name
         if final.exists():
             shutil.rmtree(final)

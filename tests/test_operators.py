@@ -167,6 +167,9 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     assert r.returncode == 0, r.stderr
     recs = json.loads((tmp_path / "b.json").read_text())
     assert recs[0]["simulator_steps_per_s"] > 0 and "| model |" in r.stdout
+    # the mechanistic information floor is benchmarked beside the models
+    assert recs[-1]["family"] == "reference" and recs[-1]["yield_error_pct_median"] > 0
+    assert "mechanistic (mean parameters)" in r.stdout
 
 
 def test_cli_bad_input(data, tmp_path, trained):
@@ -187,3 +190,20 @@ def test_cli_bad_input(data, tmp_path, trained):
     (ck / "model.safetensors").write_bytes(bytes(blob[: len(blob) // 2]))
     r = run("benchmark", "--dataset", str(data), "--models", str(ck))
     assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_transfer_evaluates_other_sampling_rates(data, trained, tmp_path):
+    from pendata.variants import make_variant
+
+    v24 = make_variant(data, "resample", data.parent, dt_minutes=24.0).path
+    model, _ = trained["fno"]
+    model.save(tmp_path / "fno")
+    r = run("transfer", "--model", str(tmp_path / "fno"), "--datasets", f"{data},{v24}",
+            "--json", str(tmp_path / "t.json"))
+    assert r.returncode == 0, r.stderr
+    recs = json.loads((tmp_path / "t.json").read_text())
+    assert [round(x["dt_h"], 6) for x in recs] == [0.2, 0.4]
+    assert recs[0]["ratio_to_training_rate"]["P"] == 1.0
+    assert recs[1]["ratio_to_training_rate"]["P"] == pytest.approx(
+        recs[1]["rollout_nrmse"]["full"]["P"] / recs[0]["rollout_nrmse"]["full"]["P"])
+    assert "| dataset |" in r.stdout

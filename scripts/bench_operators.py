@@ -1,0 +1,73 @@
+"""Benchmark the world models: training time of the default FNO and rollout throughput.
+
+Trains the default FNO (``operators train fno`` defaults) on the default
+100-batch dataset and reports the wall time against the 10-minute target,
+then measures, for each model (the freshly trained FNO and the zoo's), the
+batch-steps per second of one-step prediction at batch 1 and 1024 and of a
+batched open-loop rollout at batch 1024, next to our compiled simulator
+measured in the same process and PenSimPy's 421 batch-steps/s.
+
+    python scripts/bench_operators.py [--skip-train] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
+"""
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from operators import History, load_pretrained
+from operators.evaluate import PENSIMPY_STEPS_PER_S, simulator_steps_per_s, throughput
+from operators.train import TrainConfig, train
+from pendata.generate import GenerateConfig, generate
+
+
+@torch.no_grad()
+def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50) -> float:
+    """Batch-steps per second of model.rollout (window shifting included) at this batch size."""
+    n = model.config.n_history
+    g = torch.Generator().manual_seed(0)
+    h = History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
+                torch.zeros(batch, n, len(model.config.actions)) + model.action_mean,
+                torch.arange(n, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h)
+    fut = torch.zeros(batch, steps, len(model.config.actions)) + model.action_mean
+    dts = torch.full((batch, steps), model.config.train_dt_h)
+    model.rollout(h, fut[:, :2], dts[:, :2])
+    t0 = time.perf_counter()
+    model.rollout(h, fut, dts)
+    return batch * steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--skip-train", action="store_true", help="only the throughput part")
+    ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    models = {}
+    if not args.skip_train:
+        root = Path(tempfile.mkdtemp(prefix="bench-operators-"))
+        ds = generate(GenerateConfig(batches=100), root).path
+        t0 = time.perf_counter()
+        model, record = train(ds, TrainConfig(family="fno"), log=lambda s: None)
+        wall = time.perf_counter() - t0
+        print(f"default FNO on 100 batches: {wall:.0f} s wall ({record['epochs_run']} epochs, "
+              f"{record['train_seconds']:.0f} s in the loop); target 600 s: {wall / 600:.2f} of it")
+        models["fno (just trained)"] = model
+    for name in args.models.split(","):
+        models[name] = load_pretrained(name)
+    sim = simulator_steps_per_s()
+    print(f"our simulator: {sim:,.0f} batch-steps/s (100 batches); PenSimPy: {PENSIMPY_STEPS_PER_S:,.0f}")
+    print("| model | params | steps/s b=1 | batch-steps/s b=1024 | rollout b=1024 | x PenSimPy | x our simulator |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, m in models.items():
+        b1, b1024 = throughput(m, 1), throughput(m, 1024)
+        roll = rollout_steps_per_s(m)
+        print(f"| {name} | {m.n_params():,} | {b1:,.0f} | {b1024:,.0f} | {roll:,.0f} | "
+              f"{roll / PENSIMPY_STEPS_PER_S:,.0f} | {roll / sim:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
