@@ -207,3 +207,25 @@ def test_cli_transfer_evaluates_other_sampling_rates(data, trained, tmp_path):
     assert recs[1]["ratio_to_training_rate"]["P"] == pytest.approx(
         recs[1]["rollout_nrmse"]["full"]["P"] / recs[0]["rollout_nrmse"]["full"]["P"])
     assert "| dataset |" in r.stdout
+
+
+ZOO = ("fno-pensim-v1", "mlp-pensim-v1", "lstm-pensim-v1")
+DEFAULT_FINGERPRINT = "899c88759a79fe60de60f4a0159bf826ffefbe564772014809a1fc6f172a5f35"
+
+
+@pytest.mark.parametrize("name", ZOO)
+def test_the_published_zoo_loads_and_predicts(name, data):
+    from operators.evaluate import one_step
+    from operators.zoo import CARDS
+
+    folder = CARDS / name
+    assert sum(p.stat().st_size for p in folder.iterdir()) < 10e6
+    model = load_pretrained(name)
+    assert model.config.dataset["fingerprint"] == DEFAULT_FINGERPRINT
+    card = (folder / "README.md").read_text()
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert f"{metrics['metrics']['yield_error_pct_median']:.2f} %" in card
+    assert {round(r["dt_h"] * 60) for r in metrics["transfer"]} == {6, 12, 24}
+    # the frozen model still predicts this code's data one step ahead (seeds 1-10 of the default set)
+    err = one_step(model, load_trajectories(data, "test"))
+    assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
