@@ -85,11 +85,13 @@ def rollout_metrics(model: WorldModel, tr: Trajectories) -> dict:
         p = pred[:, n_hist:end].reshape(-1, pred.shape[2])
         t = tr.states[:, n_hist:end].reshape(-1, pred.shape[2])
         out[name] = dict(zip(model.config.states, _nrmse(p, t, rng_).tolist()))
-    y_pred = batch_yield(pred, tr, model.config.states)
-    y_true = batch_yield(tr.states.astype(np.float64), tr, model.config.states)
-    err = (y_pred / y_true - 1) * 100
-    return {"rollout_nrmse": out, "yield_error_pct": err.tolist(),
-            "yield_error_pct_median": float(np.median(np.abs(err)))}
+    return {"rollout_nrmse": out, **yield_errors(pred, tr, model.config.states)}
+
+
+def yield_errors(pred: np.ndarray, tr: Trajectories, names) -> dict:
+    """Final-yield errors (%) of predicted trajectories against the data's, and their median |error|."""
+    err = (batch_yield(pred, tr, names) / batch_yield(tr.states.astype(np.float64), tr, names) - 1) * 100
+    return {"yield_error_pct": err.tolist(), "yield_error_pct_median": float(np.median(np.abs(err)))}
 
 
 @torch.no_grad()
@@ -189,10 +191,7 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
            "rollout_nrmse": {"full": dict(zip(names, _nrmse(pred[:, 1:].reshape(-1, len(names)),
                                                           tr.states[:, 1:].reshape(-1, len(names)),
                                                           rng_).tolist()))}}
-    y_pred = batch_yield(pred, tr, names)
-    y_true = batch_yield(tr.states.astype(np.float64), tr, names)
-    err = (y_pred / y_true - 1) * 100
-    out.update({"yield_error_pct": err.tolist(), "yield_error_pct_median": float(np.median(np.abs(err)))})
+    out.update(yield_errors(pred, tr, names))
     return out
 
 
