@@ -18,6 +18,11 @@ from pendata.sim.engine import RECORD
 from .base import History, ModelError, WorldModel
 
 
+def step_yield_kg(v0, p0, v1, p1, discharge, dt_h: float):
+    """Penicillin gained over a step (kg): IndPenSim's bookkeeping, V [L], P [g/L], discharge [L/h] over the step."""
+    return (v1 * p1 - v0 * p0 + discharge * p1 * dt_h) / 1000.0
+
+
 class SurrogateEnv:
     """Many batches stepped by a world model."""
 
@@ -63,9 +68,8 @@ class SurrogateEnv:
         dt = torch.full((u.shape[0],), self.dt_h)
         nxt = self.model(History(h.states, actions, h.t), dt)
         iv, ip = cfg.states.index("V"), cfg.states.index("P")
-        before = h.states[:, -1, iv] * h.states[:, -1, ip]
-        removed = u[:, cfg.actions.index("discharge")] * nxt[:, ip] * self.dt_h
-        reward = (nxt[:, iv] * nxt[:, ip] - before + removed) / 1000.0
+        reward = step_yield_kg(h.states[:, -1, iv], h.states[:, -1, ip], nxt[:, iv], nxt[:, ip],
+                               u[:, cfg.actions.index("discharge")], self.dt_h)
         self.history = History(torch.cat([h.states[:, 1:], nxt[:, None]], 1),
                                torch.cat([actions[:, 1:], u[:, None]], 1),
                                torch.cat([h.t[:, 1:], h.t[:, -1:] + self.dt_h], 1))

@@ -1,13 +1,20 @@
-"""Baseline policies: the recipe, and a perfect-model MPC.
+"""Baseline policies: the recipe, a perfect-model MPC, and an MPC over a learned world model.
 
-The MPC is the paper's "gold standard" reference with a perfect model: every
-``every_h`` hours it re-optimises the sugar feed (optionally more inputs) as a
-deviation in [-1, 1] (+-10 % of the recipe) per block of ``block_h`` hours for
-the rest of the batch, by the cross-entropy method over clones of the plant
-itself (the simulator's exact current state and disturbances), maximising the
-batch's final yield. The recipe (zero deviation) and the current plan are
-always candidates, so with the perfect model the MPC is never worse than the
-recipe; what it gains costs simulated batches, counted in ``model_steps``.
+Both MPCs are receding-horizon shooting controllers with one planner: every
+``every_h`` hours the cross-entropy method re-optimises the sugar feed
+(optionally more inputs) as a deviation in [-1, 1] (+-10 % of the recipe) per
+block of ``block_h`` hours for the rest of the batch, maximising the batch's
+final yield. The recipe (zero deviation) and the current plan are always
+candidates. They differ only in the model a candidate is scored by:
+
+- ``MPCPolicy`` (the paper's "gold standard" reference) simulates clones of the
+  plant itself: the simulator's exact current state and disturbances, so it is
+  never worse than the recipe;
+- ``LearnedMPCPolicy`` reads nothing but the observations: it keeps the history
+  of the world model's state channels (true values under ``obs="oracle"``,
+  UKF estimates of the unmeasured ones under ``obs="estimated"``) and scores
+  candidates by open-loop world-model rollouts to the end of the batch. What
+  either gains costs model batch-steps, counted in ``model_steps``.
 """
 from __future__ import annotations
 
@@ -32,9 +39,28 @@ class RecipePolicy:
         return np.zeros((obs.shape[0], len(ACTIONS)), dtype=np.float32)
 
 
+class ConstantPolicy:
+    """A fixed deviation of some inputs for the whole batch (e.g. the sugar feed at +10 %): a sanity reference."""
+
+    def __init__(self, deviations: dict[str, float]) -> None:
+        unknown = [i for i in deviations if i not in ACTIONS]
+        if unknown:
+            raise ValueError(f"inputs {unknown} are not actions ({', '.join(ACTIONS)})")
+        self.a = np.zeros(len(ACTIONS), dtype=np.float32)
+        for k, v in deviations.items():
+            self.a[ACTIONS.index(k)] = v
+        self.name = ",".join(f"{k}{v * DEVIATION * 100:+.0f}%" for k, v in deviations.items())
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, env) -> np.ndarray:
+        return np.tile(self.a, (obs.shape[0], 1))
+
+
 @dataclass
 class MPCConfig:
-    """Perfect-model MPC settings."""
+    """MPC settings (shared by the perfect-model and the learned-model MPC)."""
 
     inputs: tuple[str, ...] = ("Fs",)
     block_h: float = 20.0
@@ -46,8 +72,21 @@ class MPCConfig:
     seed: int = 0
 
 
-class MPCPolicy:
-    """Receding-horizon CEM over clones of the plant (needs the environment's engine: a perfect model)."""
+def plan_inputs(recipe: np.ndarray, k0: int, dt_h: float, plans: np.ndarray, cols: list[int],
+                block_h: float) -> np.ndarray:
+    """Input tables (candidates x steps k0.. x 7) of plans (candidates x blocks x inputs), deviations of the recipe."""
+    steps = np.arange(k0, recipe.shape[0])
+    blocks = np.minimum(plans.shape[1] - 1, ((steps * dt_h) // block_h).astype(int))  # block of each step's start
+    base = recipe[k0:]
+    u = np.repeat(base[None], plans.shape[0], axis=0)
+    for j, c in enumerate(cols):
+        col = ctl.MANIPULATED.index(ACTIONS[c])
+        u[:, :, col] = base[None, :, col] * (1.0 + DEVIATION * plans[:, blocks, j])
+    return u
+
+
+class _ShootingMPC:
+    """The shared planner: vectorised CEM over the batches, each batch with its own seeded stream."""
 
     name = "mpc"
 
@@ -60,65 +99,163 @@ class MPCPolicy:
 
     def reset(self, env) -> None:
         b = env._b
-        self.n_blocks = int(np.ceil(230.0 / self.cfg.block_h))
+        self.dt_h, self.n_steps, self.recipe = b.engine.dt_h, b.engine.n_steps, b.recipe
+        self.n_blocks = int(np.ceil(self.n_steps * self.dt_h / self.cfg.block_h))
         self.plan = np.zeros((b.n, self.n_blocks, len(self.cols)))
-        self.next_plan_h = 0.0
+        self.next_plan_h = self.first_plan_h()
         self.model_steps = 0
         self.replans = 0
+
+    def first_plan_h(self) -> float:
+        return 0.0
 
     def _block(self, t_h: float) -> int:
         return min(self.n_blocks - 1, int(t_h // self.cfg.block_h))
 
     def act(self, obs: np.ndarray, env) -> np.ndarray:
-        b = env._b
-        t = b.engine.k * b.engine.dt_h
+        k = int(round(float(obs[0, env._b.obs_names.index("t_h")]) / self.dt_h))
+        self.observe(obs, env, k)
+        t = k * self.dt_h
         if t >= self.next_plan_h - 1e-9:
-            for i in range(b.n):
-                self._optimise(b, i, t)
+            self._optimise(env, k)
             self.next_plan_h = t + self.cfg.every_h
             self.replans += 1
-        a = np.zeros((b.n, len(ACTIONS)), dtype=np.float32)
+        a = np.zeros((obs.shape[0], len(ACTIONS)), dtype=np.float32)
         a[:, self.cols] = self.plan[:, self._block(t)]
         return a
 
-    def _inputs(self, b, plans: np.ndarray) -> np.ndarray:
-        """Input tables (candidates x remaining steps x 7) of candidate plans (candidates x blocks x inputs)."""
-        k0 = b.engine.k
-        steps = np.arange(k0, b.engine.n_steps)
-        t_start = steps * b.engine.dt_h               # the step from t_start to t_start + dt
-        blocks = np.minimum(self.n_blocks - 1, (t_start // self.cfg.block_h).astype(int))
-        base = b.recipe[k0:]
-        u = np.repeat(base[None], plans.shape[0], axis=0)
-        man = [ctl.MANIPULATED.index(ACTIONS[c]) for c in self.cols]
-        for j, col in enumerate(man):
-            u[:, :, col] = base[None, :, col] * (1.0 + DEVIATION * plans[:, blocks, j])
-        return u
+    def observe(self, obs: np.ndarray, env, k: int) -> None:
+        pass
 
-    def _evaluate(self, b, i: int, plans: np.ndarray) -> np.ndarray:
-        sim = b.engine.clone(plans.shape[0], batch=i)
-        rec = sim.run(self._inputs(b, plans))
-        self.model_steps += rec.shape[0] * rec.shape[1]
-        y = np.nansum(rec[:, :, RECORD.index("yield_kg")], axis=1)
-        return np.where(np.isnan(rec[:, -1, RECORD.index("V")]), -np.inf, y)
+    def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:
+        """Predicted final yields (batches x candidates) of whole-batch plans (batches x candidates x blocks x inputs)."""
+        raise NotImplementedError
 
-    def _optimise(self, b, i: int, t: float) -> None:
-        cfg = self.cfg
-        first = self._block(t)
-        rng = np.random.default_rng([cfg.seed, int(b.engine.seeds[i]), self.replans])
+    def _optimise(self, env, k: int) -> None:
+        cfg, n, m = self.cfg, self.plan.shape[0], len(self.cols)
+        first = self._block(k * self.dt_h)
         free = self.n_blocks - first
-        mu = self.plan[i, first:].copy()
+        seeds = env._b.engine.seeds
+        rngs = [np.random.default_rng([cfg.seed, int(s), self.replans]) for s in seeds]
+        mu = self.plan[:, first:].copy()
         sigma = np.full_like(mu, cfg.sigma0)
-        best_plan, best_y = None, -np.inf
-        for it in range(cfg.iterations):
-            samples = np.clip(mu + sigma * rng.standard_normal((cfg.population, free, len(self.cols))), -1, 1)
-            cand = np.concatenate([mu[None], np.zeros((1, free, len(self.cols))), samples])
-            full = np.repeat(self.plan[i][None], cand.shape[0], axis=0)
-            full[:, first:] = cand
-            y = self._evaluate(b, i, full)
-            j = int(np.argmax(y))
-            if y[j] > best_y:
-                best_y, best_plan = y[j], full[j].copy()
-            elite = cand[np.argsort(y)[-cfg.elite:]]
-            mu = elite.mean(axis=0)
-            sigma = np.maximum(elite.std(axis=0), 0.05)
-        self.plan[i] = best_plan
+        best_plan, best_y = self.plan.copy(), np.full(n, -np.inf)
+        rows = np.arange(n)
+        for _ in range(cfg.iterations):
+            noise = np.stack([r.standard_normal((cfg.population, free, m)) for r in rngs])
+            samples = np.clip(mu[:, None] + sigma[:, None] * noise, -1, 1)
+            cand = np.concatenate([mu[:, None], np.zeros((n, 1, free, m)), samples], axis=1)
+            full = np.repeat(self.plan[:, None], cand.shape[1], axis=1)
+            full[:, :, first:] = cand
+            y = self.evaluate(env, k, full)
+            j = np.argmax(y, axis=1)
+            better = y[rows, j] > best_y
+            best_y[better] = y[rows, j][better]
+            best_plan[better] = full[rows, j][better]
+            order = np.argsort(y, axis=1)[:, -cfg.elite:]
+            elite = np.take_along_axis(cand, order[:, :, None, None], axis=1)
+            mu = elite.mean(axis=1)
+            sigma = np.maximum(elite.std(axis=1), 0.05)
+        self.plan = best_plan
+
+
+class MPCPolicy(_ShootingMPC):
+    """Receding-horizon CEM over clones of the plant (needs the environment's engine: a perfect model)."""
+
+    name = "mpc"
+
+    def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:
+        b = env._b
+        y = np.empty(plans.shape[:2])
+        for i in range(plans.shape[0]):
+            sim = b.engine.clone(plans.shape[1], batch=i)
+            rec = sim.run(plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h))
+            self.model_steps += rec.shape[0] * rec.shape[1]
+            yi = np.nansum(rec[:, :, RECORD.index("yield_kg")], axis=1)
+            y[i] = np.where(np.isnan(rec[:, -1, RECORD.index("V")]), -np.inf, yi)
+        return y
+
+
+class LearnedMPCPolicy(_ShootingMPC):
+    """Receding-horizon CEM over open-loop rollouts of a world model, from the observations alone.
+
+    The world model's unmeasured state channels come from the observations:
+    the true values under ``obs="oracle"``, the UKF's estimates (``X_hat``,
+    ...) under ``obs="estimated"``. Planning starts once a full history window
+    has been observed; before that the policy follows the recipe.
+    """
+
+    def __init__(self, model, config: MPCConfig | None = None, name: str | None = None,
+                 chunk: int = 512) -> None:
+        super().__init__(config)
+        self.model = model.eval()
+        self.name = name or "mpc-learned"
+        self.chunk = chunk
+
+    def first_plan_h(self) -> float:
+        return self.n_hist * self.dt_h     # the first window that starts after the initial row
+
+    def check_observations(self, obs_names) -> None:
+        """Raise ValueError unless these observations hold every state channel and input of the world model."""
+        self._columns(list(obs_names))
+
+    def _columns(self, obs_names) -> tuple[list[int], list[int]]:
+        missing = [a for a in self.model.config.actions if a not in obs_names]
+        if missing:
+            raise ValueError(f"the world model's inputs {missing} are not observed")
+        idx = []
+        for c in self.model.config.states:
+            if c in obs_names:
+                idx.append(obs_names.index(c))
+            elif f"{c}_hat" in obs_names:
+                idx.append(obs_names.index(f"{c}_hat"))
+            else:
+                raise ValueError(f"the world model needs {c!r}, which the observations do not hold: "
+                                 "use obs 'estimated' or 'oracle'")
+        return idx, [obs_names.index(a) for a in self.model.config.actions]
+
+    def reset(self, env) -> None:
+        self.n_hist = int(round(self.model.config.history_hours / env._b.engine.dt_h)) + 1
+        super().reset(env)
+        names = list(env._b.obs_names)
+        self._state_idx, self._act_idx = self._columns(names)
+        self._u_idx = [ctl.MANIPULATED.index(a) for a in self.model.config.actions]
+        self.states, self.actions = [], []     # per observed row: states, and the inputs over the step before it
+
+    def observe(self, obs: np.ndarray, env, k: int) -> None:
+        self.states.append(obs[:, self._state_idx].astype(np.float64))
+        self.actions.append(obs[:, self._act_idx].astype(np.float64))
+
+    def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:
+        import torch
+
+        from operators.base import History
+        from operators.surrogate import step_yield_kg
+
+        cfg = self.model.config
+        n, c = plans.shape[:2]
+        h = self.n_hist
+        states = np.stack(self.states[k - h + 1:k + 1], axis=1)                 # (n, h, S) rows k-h+1..k
+        past = np.stack(self.actions[k - h + 2:k + 1], axis=1)                  # inputs over the steps between them
+        u = np.stack([plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h)
+                      for i in range(n)])[..., self._u_idx]                     # (n, c, T, A)
+        T = u.shape[2]
+        t = (np.arange(k - h + 1, k + 1) * self.dt_h)[None].repeat(n * c, 0)
+        hist_a = np.concatenate([np.repeat(past, c, axis=0), u.reshape(n * c, T, -1)[:, :1]], axis=1)
+        hs, ha = np.repeat(states, c, axis=0), hist_a
+        fut = u.reshape(n * c, T, -1)
+        iv, ip, idis = cfg.states.index("V"), cfg.states.index("P"), cfg.actions.index("discharge")
+        gain = np.empty(n * c)
+        with torch.no_grad():
+            for s in range(0, n * c, self.chunk):
+                sl = slice(s, s + self.chunk)
+                f = torch.tensor(fut[sl], dtype=torch.float32)
+                hist = History(torch.tensor(hs[sl], dtype=torch.float32), torch.tensor(ha[sl], dtype=torch.float32),
+                               torch.tensor(t[sl], dtype=torch.float32))
+                pred = self.model.rollout(hist, f, torch.full(f.shape[:2], self.dt_h))
+                prev = torch.cat([hist.states[:, -1:], pred[:, :-1]], dim=1)
+                r = step_yield_kg(prev[..., iv], prev[..., ip], pred[..., iv], pred[..., ip], f[..., idis], self.dt_h)
+                ok = torch.isfinite(pred).all(dim=2).all(dim=1)
+                gain[sl] = torch.where(ok, r.sum(dim=1), torch.tensor(-float("inf"))).numpy()
+        self.model_steps += n * c * T
+        return gain.reshape(n, c)

@@ -10,21 +10,45 @@ from pendata import __version__
 from pendata.cli import UsageError, _Parser, parse_seeds, run_cli
 
 from pendata.cli import EXIT_OK
-POLICIES = ("recipe", "mpc")
+POLICIES = ("recipe", "mpc", "mpc:MODEL", "PATH (a trained agent's checkpoint folder)")
+
+
+def _make_policy(name: str, cfg, obs: str):
+    """A policy by its name: recipe, mpc (perfect model) or mpc:MODEL (a zoo world model or checkpoint folder)."""
+    from pendata.env import OBS_SETS
+
+    from .baselines import LearnedMPCPolicy, MPCPolicy, RecipePolicy
+
+    if name == "recipe":
+        return RecipePolicy()
+    if name == "mpc":
+        return MPCPolicy(cfg)
+    if name.startswith("mpc:") and len(name) > 4:
+        from operators import load_pretrained
+        from operators.base import ModelError
+
+        try:
+            model = load_pretrained(name[4:])
+        except ModelError as exc:
+            raise UsageError(f"--policy {name!r}: {exc}") from None
+        policy = LearnedMPCPolicy(model, cfg, name=name)
+        policy.check_observations(OBS_SETS[obs])
+        return policy
+    if Path(name).is_dir():
+        from .networks import load_policy
+
+        return load_policy(name)
+    raise UsageError(f"--policy {name!r}: choose from {', '.join(POLICIES)}")
 
 
 def _cmd_evaluate(args) -> int:
     from pendata.env import OBS_SETS
 
-    from .baselines import MPCConfig, MPCPolicy, RecipePolicy
-    from .evaluate import figure, run_policy, table
+    from .baselines import MPCConfig
+    from .evaluate import figure, run_policy, table, versus
 
     seeds = parse_seeds(args.seeds)
     names = args.policy.split(",")
-    bad = [n for n in names if n not in POLICIES]
-    if bad:
-        raise UsageError(f"--policy {bad[0]!r}: choose from {', '.join(POLICIES)} (trained agents come with "
-                         "the agents issue)")
     if args.obs not in OBS_SETS:
         raise UsageError(f"--obs {args.obs!r}: choose from {', '.join(OBS_SETS)}")
     inputs = tuple(args.mpc_inputs.split(","))
@@ -39,18 +63,18 @@ def _cmd_evaluate(args) -> int:
             raise UsageError(f"--track {name!r}: trackable channels are X, P, S, V")
     if "recipe" not in names:
         names = ["recipe"] + names            # the reference every figure and table compares against
-    results = []
-    for name in names:
-        try:
-            policy = RecipePolicy() if name == "recipe" else MPCPolicy(MPCConfig(inputs=inputs))
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        results.append(run_policy(policy, seeds, obs=args.obs, targets=targets))
+    try:
+        cfg = MPCConfig(inputs=inputs)
+        policies = [_make_policy(name, cfg, args.obs) for name in names]
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    results = [run_policy(policy, seeds, obs=getattr(policy, "obs", args.obs), targets=targets)
+               for policy in policies]          # an agent reads the observation set it was trained on
     print(table(results))
-    base = results[0]["summary"]["yield_kg"]["mean"]
     for r in results[1:]:
-        y = r["summary"]["yield_kg"]["mean"]
-        print(f"{r['policy']}: mean yield {y:.1f} kg, {y - base:+.1f} kg ({(y / base - 1) * 100:+.2f} %) vs recipe, "
+        v = versus(r, results[0])
+        print(f"{r['policy']}: mean yield {r['summary']['yield_kg']['mean']:.1f} kg, {v['gain_kg']:+.1f} +- "
+              f"{v['gain_std_kg']:.1f} kg ({v['gain_pct']:+.2f} %) vs recipe, better on {v['wins']}/{v['n']} seeds, "
               f"{r['seconds_per_batch']:.1f} s and {r['model_steps_per_batch']:,.0f} model steps per batch")
     if args.json:
         from pendata.store import atomic_path
@@ -64,6 +88,32 @@ def _cmd_evaluate(args) -> int:
     return EXIT_OK
 
 
+def _cmd_train(args) -> int:
+    from dataclasses import replace
+
+    from .td3 import TD3Config
+    from .train import AgentConfig, train_agent
+
+    if args.obs not in ("online", "estimated", "oracle"):
+        raise UsageError(f"--obs {args.obs!r}: choose from online, estimated, oracle")
+    try:
+        cfg = AgentConfig(algo=args.algo, obs=args.obs, steps=args.steps, envs=args.envs,
+                          start_steps=args.start_steps, seed=args.seed, eval_seeds=tuple(parse_seeds(args.eval_seeds)),
+                          td3=replace(TD3Config(), gamma=args.gamma))
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    out = Path(args.out or f"{args.algo}-agent")
+    if out.exists() and any(out.iterdir()):
+        raise UsageError(f"--out {out}: the folder exists and is not empty")
+    log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
+    folder, rec = train_agent(cfg, out, log=log, progress=not args.quiet and sys.stderr.isatty())
+    v = rec["versus_recipe"]
+    print(f"{folder}: {args.algo}, {rec['plant_steps']:,} plant steps, {rec['updates']:,} updates in "
+          f"{rec['train_seconds']:.0f} s; seeds {args.eval_seeds}: {rec['eval_yield_kg']:.1f} kg, "
+          f"{v['gain_kg']:+.1f} kg ({v['gain_pct']:+.2f} %) vs recipe")
+    return EXIT_OK
+
+
 def build_parser():
     p = _Parser(prog="policies", description="Control policies for the IndPenSim plant, judged by one protocol.")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
@@ -72,7 +122,10 @@ def build_parser():
                        description="Run policies on the same seeds through the same environment; print a table "
                                    "(mean and std over seeds of yield, final P and tracking metrics), write JSON and "
                                    "a figure of trajectories against the recipe's.")
-    e.add_argument("--policy", required=True, help="recipe, mpc, or both comma-separated")
+    e.add_argument("--policy", required=True,
+                   help="comma-separated: recipe, mpc (perfect-model MPC), mpc:MODEL (MPC over a world model: a zoo "
+                        "name such as fno-pensim-v1 or a checkpoint folder; needs --obs estimated or oracle), PATH (a "
+                        "trained agent's checkpoint folder from `policies train`; it reads its own observation set)")
     e.add_argument("--seeds", required=True, help="seeds, e.g. 100-119")
     e.add_argument("--obs", default="online", help="observation set: online, estimated, oracle")
     e.add_argument("--mpc-inputs", default="Fs", help="inputs the MPC optimises, comma-separated (default Fs)")
@@ -81,12 +134,30 @@ def build_parser():
     e.add_argument("--json", help="write the results here (and the figure beside it)")
     e.add_argument("--figure", help="figure path (default: beside --json)")
     e.set_defaults(func=_cmd_evaluate)
+    t = sub.add_parser("train", help="train an agent on the plant",
+                       description="Train an agent on pendata's vector environment (whole batches, fresh seeds per "
+                                   "episode), evaluate it against the recipe, and write a checkpoint folder "
+                                   "(config.json, model.safetensors, README.md card) that `policies evaluate "
+                                   "--policy PATH` reads.")
+    t.add_argument("algo", choices=["td3"], help="algorithm")
+    t.add_argument("--obs", default="online", help="observation set: online, estimated, oracle")
+    t.add_argument("--steps", type=int, default=46_000, help="plant batch-steps (transitions) to train on")
+    t.add_argument("--envs", type=int, default=8, help="batches stepped together")
+    t.add_argument("--start-steps", type=int, default=9_200, help="initial transitions with random actions")
+    t.add_argument("--gamma", type=float, default=0.99, help="discount per 12-min step")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--eval-seeds", default="101-103", help="held-out seeds the card reports")
+    t.add_argument("--out", help="checkpoint folder (default: <algo>-agent)")
+    t.add_argument("--quiet", action="store_true", help="no progress output")
+    t.set_defaults(func=_cmd_train)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``policies``."""
-    return run_cli("policies", build_parser(), argv)
+    from .networks import PolicyError
+
+    return run_cli("policies", build_parser(), argv, (PolicyError,))
 
 
 if __name__ == "__main__":

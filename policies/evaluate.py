@@ -42,6 +42,16 @@ def run_policy(policy, seeds: list[int], obs: str = "online", targets: dict | No
             "model_steps_per_batch": getattr(policy, "model_steps", 0) / len(seeds), "traces": traces}
 
 
+def versus(result: dict, base: dict) -> dict:
+    """A policy's yield against a reference run on the same seeds: mean and std of the paired gain (kg), wins."""
+    if result["seeds"] != base["seeds"]:
+        raise ValueError("the two runs are on different seeds")
+    d = np.array([a["yield_kg"] - b["yield_kg"] for a, b in zip(result["per_batch"], base["per_batch"])])
+    ref = base["summary"]["yield_kg"]["mean"]
+    return {"gain_kg": float(d.mean()), "gain_std_kg": float(d.std(ddof=1)) if d.size > 1 else 0.0,
+            "gain_pct": float(d.mean() / ref * 100), "wins": int((d > 0).sum()), "n": int(d.size)}
+
+
 def table(results: list[dict]) -> str:
     """A markdown table of mean +- std per policy."""
     keys = ["yield_kg", "final_P_g_L"] + [k for k in results[0]["summary"] if k.split("_")[0] in ("X", "P")

@@ -10,7 +10,8 @@ from gymnasium.utils.env_checker import check_env
 
 from pendata import simulate
 from pendata.env import ACTIONS, OBS_SETS, PenSimEnv, PenSimVectorEnv
-from policies.baselines import MPCConfig, MPCPolicy, RecipePolicy
+from operators import load_pretrained
+from policies.baselines import LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
 from policies.evaluate import run_policy
 from policies.metrics import batch_metrics, summarize, tracking
 
@@ -110,6 +111,68 @@ def test_policies_evaluate_cli(tmp_path):
     for args, msg in ((["--policy", "td3", "--seeds", "1"], "choose from"),
                       (["--policy", "recipe", "--seeds", "1,x"], "malformed seed list"),
                       (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs"),
-                      (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target")):
+                      (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target"),
+                      (["--policy", "mpc:nope", "--seeds", "1", "--obs", "oracle"], "neither a checkpoint"),
+                      (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1"], "use obs 'estimated' or 'oracle'")):
         r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
+
+
+def _recipe_run_with_learned_mpc_history(model, seed, until):
+    env = PenSimVectorEnv(1, obs="oracle")
+    o, _ = env.reset(seed=[seed])
+    pol = LearnedMPCPolicy(model, MPCConfig())
+    pol.reset(env)
+    rewards, preds = [], {}
+    for k in range(env._b.engine.n_steps):
+        pol.observe(o, env, k)
+        if k in until:
+            preds[k] = float(pol.evaluate(env, k, np.zeros((1, 1, pol.n_blocks, 1)))[0, 0])
+        o, r, *_ = env.step(np.zeros((1, len(ACTIONS)), np.float32))
+        rewards.append(r[0])
+    return preds, np.array(rewards)
+
+
+def test_the_learned_mpc_predicts_the_recipe_batch_from_its_observed_history():
+    model = load_pretrained("fno-pensim-v1")
+    for seed in (5, 111):
+        preds, rewards = _recipe_run_with_learned_mpc_history(model, seed, (500,))
+        truth = rewards[500:].sum()               # the penicillin still to come after 100 h, about 2100-2400 kg
+        assert abs(preds[500] / truth - 1) < 0.15
+
+
+def test_the_learned_mpc_plans_from_observations_alone_and_beats_the_recipe_here():
+    """It needs no simulator: an env stand-in with only the schedule and the recipe gives the same actions."""
+    from types import SimpleNamespace
+
+    model = load_pretrained("mlp-pensim-v1")
+    cfg = MPCConfig(population=8, iterations=2, every_h=60.0, block_h=60.0)
+    seeds = [111]
+    learned = run_policy(LearnedMPCPolicy(model, cfg, name="mpc:mlp"), seeds, obs="oracle")
+    rec = run_policy(RecipePolicy(), seeds)
+    gain = learned["summary"]["yield_kg"]["mean"] - rec["summary"]["yield_kg"]["mean"]
+    assert gain > 50.0                           # +165 kg when written: the MLP model favours more sugar late on
+    assert learned["policy"] == "mpc:mlp" and learned["model_steps_per_batch"] > 0
+
+    env = PenSimVectorEnv(1, obs="oracle")
+    o, _ = env.reset(seed=seeds)
+    b = env._b
+    stand_in = SimpleNamespace(_b=SimpleNamespace(engine=SimpleNamespace(dt_h=b.engine.dt_h, n_steps=b.engine.n_steps,
+                                                                         seeds=b.engine.seeds),
+                                                  recipe=b.recipe, obs_names=b.obs_names, n=1))
+    real, blind = LearnedMPCPolicy(model, cfg), LearnedMPCPolicy(model, cfg)
+    real.reset(env)
+    blind.reset(stand_in)
+    for _ in range(350):                          # replans at 8.2 h and 68.2 h
+        a = real.act(o, env)
+        assert np.array_equal(a, blind.act(o, stand_in))
+        o, *_ = env.step(a)
+    assert real.replans == blind.replans == 2 and np.abs(real.plan).sum() > 0
+
+
+def test_the_learned_mpc_refuses_observations_without_its_states():
+    pol = LearnedMPCPolicy(load_pretrained("mlp-pensim-v1"))
+    with pytest.raises(ValueError, match="estimated"):
+        pol.check_observations(OBS_SETS["online"])
+    pol.check_observations(OBS_SETS["estimated"])
+    pol.check_observations(OBS_SETS["oracle"])

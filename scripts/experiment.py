@@ -1,0 +1,97 @@
+"""The control comparison on held-out seeds: recipe, perfect-model MPC and MPCs over the zoo's world models.
+
+Runs every policy by one protocol (``policies.evaluate.run_policy``) on the
+same seeds, and writes ``results/control-v1/``: ``results.json`` (per policy:
+per-seed metrics and their summary), ``README.md`` (the table, written here)
+and ``trajectories.png``. The learned-model MPCs see only observations: the
+true states under ``oracle``, UKF estimates of X, P, S, PAA, NH3 and viscosity
+under ``estimated``. A fixed +10 % sugar feed is the sanity reference a
+planner must beat to have learned more than "feed more".
+
+    python scripts/experiment.py [--seeds 101-110] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
+                                 [--obs oracle,estimated] [--out results/control-v1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from operators import load_pretrained
+from pendata.cli import parse_seeds
+from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
+from policies.evaluate import figure, run_policy, versus
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="101-110")
+    ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1")
+    ap.add_argument("--obs", default="oracle,estimated", help="observation sets for the learned-model MPCs")
+    ap.add_argument("--out", default=str(REPO / "results" / "control-v1"))
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    seeds = parse_seeds(args.seeds)
+    cfg = MPCConfig()
+    runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle"), (MPCPolicy(cfg), "oracle")]
+    for obs in args.obs.split(","):
+        for m in args.models.split(","):
+            runs.append((LearnedMPCPolicy(load_pretrained(m), cfg, name=f"mpc:{m}"), obs))
+    results = []
+    for policy, obs in runs:
+        t0 = time.perf_counter()
+        r = run_policy(policy, seeds, obs=obs)
+        results.append(r)
+        print(f"{r['policy']} ({obs}): {r['summary']['yield_kg']['mean']:.1f} kg ({time.perf_counter() - t0:.0f} s)",
+              file=sys.stderr, flush=True)
+    rows = ["| policy | observations | yield kg | gain vs recipe kg | better on | final P g/L | X MAE g/L | "
+            "P MAE g/L | P ITAE g·h/L | s/batch | model batch-steps/batch |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    records = []
+    for r in results:
+        s, v = r["summary"], versus(r, results[0])
+        gain = "– | –" if r is results[0] else (f"{v['gain_kg']:+.1f} ± {v['gain_std_kg']:.1f} ({v['gain_pct']:+.2f} %) "
+                                            f"| {v['wins']}/{v['n']}")
+        rows.append(f"| {r['policy']} | {r['obs'] if r['policy'].startswith('mpc:') else '-'} "
+                    f"| {s['yield_kg']['mean']:.1f} ± {s['yield_kg']['std']:.1f} "
+                    f"| {gain} "
+                    f"| {s['final_P_g_L']['mean']:.2f} | {s['X_MAE']['mean']:.2f} | {s['P_MAE']['mean']:.2f} "
+                    f"| {s['P_ITAE']['mean']:.0f} | {r['seconds_per_batch']:.1f} | {r['model_steps_per_batch']:,.0f} |")
+        records.append({**{k: v2 for k, v2 in r.items() if k not in ("traces",)}, "versus_recipe": v})
+    table = "\n".join(rows)
+    print(table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=out.parent))
+    (tmp / "results.json").write_text(json.dumps(records, indent=2))
+    figure(tmp / "trajectories.png", [r for r in results if r["policy"] in ("recipe", "mpc")
+                                      or r["policy"].startswith("mpc:fno") and r["obs"] == "oracle"])
+    (tmp / "README.md").write_text(
+        "# Control comparison (written by `scripts/experiment.py`)\n\n"
+        f"Seeds {seeds[0]}–{seeds[-1]} ({len(seeds)} held-out batches, disjoint from the default dataset's seeds 1–100), "
+        "the environment's default deviation actions (±10 % of the recipe). Mean ± std over seeds; the gain is "
+        "paired by seed. MPC settings: " + json.dumps(cfg.__dict__) + ". Targets: X 25 g/L, P 30 g/L; "
+        "MAE and ITAE as the method paper defines them (t in hours).\n\n"
+        "- `mpc`: CEM over clones of the plant itself (perfect model, the paper's gold-standard reference).\n"
+        "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
+        "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
+        "estimates of the unmeasured ones.\n"
+        "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n\n" + table + "\n\n"
+        f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs}`; "
+        f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
