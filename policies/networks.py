@@ -1,0 +1,181 @@
+"""Actor and critic networks, and the policy checkpoint folder (config.json, model.safetensors, README.md).
+
+An agent's observation normaliser (mean and std per channel, fixed at the
+start of training from recipe batches) and its observation set travel with
+the weights, so a checkpoint acts on the environment's raw observations.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from pendata import schema
+
+POLICY_FILES = ("config.json", "model.safetensors")
+
+
+class PolicyError(ValueError):
+    """A policy checkpoint that cannot be used (missing, corrupt, mismatched)."""
+
+
+def mlp(n_in: int, n_out: int, hidden: int, layers: int = 2) -> nn.Sequential:
+    """A ReLU multilayer perceptron."""
+    mods, d = [], n_in
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.ReLU()]
+        d = hidden
+    mods.append(nn.Linear(d, n_out))
+    return nn.Sequential(*mods)
+
+
+class Actor(nn.Module):
+    """Deterministic policy: normalised observation -> action in [-1, 1]."""
+
+    def __init__(self, n_obs: int, n_act: int, hidden: int) -> None:
+        super().__init__()
+        self.net = mlp(n_obs, n_act, hidden)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Q(s, a) on the normalised observation and the action."""
+
+    def __init__(self, n_obs: int, n_act: int, hidden: int) -> None:
+        super().__init__()
+        self.net = mlp(n_obs + n_act, 1, hidden)
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, act], dim=-1)).squeeze(-1)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """What a policy checkpoint was built with; round-trips through config.json."""
+
+    algo: str
+    obs: str
+    obs_names: tuple[str, ...]
+    n_act: int
+    hidden: int
+    obs_mean: tuple[float, ...]
+    obs_std: tuple[float, ...]
+    training: dict = field(default_factory=dict)
+    schema_version: int = schema.SCHEMA_VERSION
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        for k in ("obs_names", "obs_mean", "obs_std"):
+            d[k] = list(d[k])
+        return json.dumps(d, indent=2, sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> "PolicyConfig":
+        d = json.loads(text)
+        for k in ("obs_names", "obs_mean", "obs_std"):
+            d[k] = tuple(d[k])
+        return cls(**d)
+
+
+def normaliser(obs: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Per-channel mean and std of observations (rows x channels); a constant channel gets std 1."""
+    m, s = obs.mean(axis=0), obs.std(axis=0)
+    s = np.where(s > 1e-6 * np.maximum(np.abs(m), 1.0), s, 1.0)
+    return tuple(float(x) for x in m), tuple(float(x) for x in s)
+
+
+class ActorPolicy:
+    """A trained actor as a policy for ``policies.evaluate.run_policy`` (raw observations in, actions out)."""
+
+    def __init__(self, config: PolicyConfig, actor: Actor, name: str = "agent") -> None:
+        self.config, self.actor, self.name, self.obs = config, actor.eval(), name, config.obs
+        self._mean = torch.tensor(config.obs_mean, dtype=torch.float32)
+        self._std = torch.tensor(config.obs_std, dtype=torch.float32)
+
+    def normalise(self, obs) -> torch.Tensor:
+        return (torch.as_tensor(obs, dtype=torch.float32) - self._mean) / self._std
+
+    def reset(self, env) -> None:
+        if tuple(env._b.obs_names) != self.config.obs_names:
+            raise PolicyError(f"policy {self.name!r} reads observation set {self.config.obs!r}, the environment "
+                              "gives another")
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, env=None) -> np.ndarray:
+        return self.actor(self.normalise(obs)).numpy()
+
+
+def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.Module], card: str) -> Path:
+    """Write a checkpoint folder atomically: built beside the target, then renamed into place."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    if folder.exists() and any(folder.iterdir()):
+        raise PolicyError(f"{folder}: the folder exists and is not empty")
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.partial-", dir=folder.parent))
+    try:
+        tensors = {f"{name}.{k}": v.detach().contiguous().cpu() for name, m in modules.items()
+                   for k, v in m.state_dict().items()}
+        save_file(tensors, str(tmp / "model.safetensors"), metadata={"algo": config.algo})
+        (tmp / "config.json").write_text(config.to_json() + "\n")
+        (tmp / "README.md").write_text(card)
+        if folder.exists():
+            folder.rmdir()
+        tmp.rename(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return folder
+
+
+def load_checkpoint(folder: str | Path) -> tuple[PolicyConfig, dict[str, dict[str, torch.Tensor]]]:
+    """The config and the weights per module of a policy checkpoint folder; PolicyError when unusable."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise PolicyError(f"{folder}: no such policy checkpoint folder")
+    try:
+        config = PolicyConfig.from_json((folder / "config.json").read_text())
+    except FileNotFoundError:
+        raise PolicyError(f"{folder}: no config.json (not a policy checkpoint)") from None
+    except (json.JSONDecodeError, TypeError, KeyError) as exc:
+        raise PolicyError(f"{folder}/config.json: corrupt ({exc})") from None
+    if config.schema_version != schema.SCHEMA_VERSION:
+        raise PolicyError(f"{folder}: schema version {config.schema_version}, this pendata reads "
+                          f"{schema.SCHEMA_VERSION}")
+    try:
+        flat = load_file(str(folder / "model.safetensors"))
+    except FileNotFoundError:
+        raise PolicyError(f"{folder}: no model.safetensors") from None
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise PolicyError(f"{folder}/model.safetensors: corrupt ({exc})") from None
+    weights: dict[str, dict[str, torch.Tensor]] = {}
+    for k, v in flat.items():
+        mod, _, rest = k.partition(".")
+        weights.setdefault(mod, {})[rest] = v
+    return config, weights
+
+
+def load_policy(folder: str | Path) -> ActorPolicy:
+    """A trained agent's actor from a checkpoint folder, frozen, as a policy."""
+    config, weights = load_checkpoint(folder)
+    actor = Actor(len(config.obs_names), config.n_act, config.hidden)
+    try:
+        actor.load_state_dict(weights.get("actor", {}), strict=True)
+    except RuntimeError as exc:
+        raise PolicyError(f"{folder}/model.safetensors does not fit config.json "
+                          f"({str(exc).splitlines()[0]})") from None
+    for p in actor.parameters():
+        p.requires_grad_(False)
+    return ActorPolicy(config, actor, name=Path(folder).name)
