@@ -40,7 +40,11 @@ DEVIATION = 0.10
 ONLINE = ("t_h", "pH", "T", "DO2", "V", "Wt", "O2", "CO2outgas", "OUR", "CER",
           "Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa", "Fa", "Fb", "Fc", "Fh")
 HIDDEN = ("S", "X", "P", "PAA", "NH3", "viscosity", "a0", "a1", "a3", "a4", "CO2_d", "culture_age", "mu_p", "mu_x")
-ESTIMATED = tuple(f"{c}_{k}" for c in ("X", "P", "S", "PAA", "NH3", "viscosity") for k in ("hat", "std"))
+_EST_CHANNELS = ("X", "P", "S", "PAA", "NH3", "viscosity")        # pendata.estimation.OUTPUTS, in its order
+ESTIMATED = tuple(f"{c}_{k}" for c in _EST_CHANNELS for k in ("hat", "std"))
+#: column of each estimate in the filter's output: all estimates, then all standard deviations
+_EST_COL = {f"{c}_{k}": j * len(_EST_CHANNELS) + i for i, c in enumerate(_EST_CHANNELS)
+            for j, k in enumerate(("hat", "std"))}
 OBS_SETS = {"online": ONLINE, "estimated": ONLINE + ESTIMATED, "oracle": ONLINE + HIDDEN}
 
 
@@ -67,8 +71,9 @@ class _Batches:
         self._report = dict(zip(report.tolist(), sample.tolist()))
         self._rows_seen = [rows]
         if "X_hat" in self.obs_names:
-            from .estimation import Estimator
+            from .estimation import OUTPUTS, Estimator
 
+            assert OUTPUTS == _EST_CHANNELS, "the estimator's outputs changed: update pendata.env"
             self.estimators = [Estimator("ukf") for _ in range(self.n)]
             self.est = np.array([np.concatenate(e.begin(0.0, *self._est_inputs(rows[i])[1:])) for i, e
                                  in enumerate(self.estimators)])
@@ -111,7 +116,7 @@ class _Batches:
             elif name in RECORD:
                 cols.append(rows[:, RECORD.index(name)])
             else:
-                cols.append(self.est[:, ESTIMATED.index(name)])
+                cols.append(self.est[:, _EST_COL[name]])
         return np.nan_to_num(np.stack(cols, axis=1), nan=0.0).astype(np.float32)
 
     def _est_inputs(self, row, with_u=False):

@@ -10,6 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 from pendata import simulate
 from pendata.env import ACTIONS, OBS_SETS, PenSimEnv, PenSimVectorEnv
+from pendata.sim.engine import RECORD
 from operators import load_pretrained
 from policies.baselines import LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
 from policies.evaluate import run_policy
@@ -176,3 +177,17 @@ def test_the_learned_mpc_refuses_observations_without_its_states():
         pol.check_observations(OBS_SETS["online"])
     pol.check_observations(OBS_SETS["estimated"])
     pol.check_observations(OBS_SETS["oracle"])
+
+
+def test_the_estimated_observations_track_the_hidden_states():
+    env = PenSimVectorEnv(1, obs="estimated")
+    o, _ = env.reset(seed=[101])
+    names = env._b.obs_names
+    for _ in range(400):                                          # 80 h, past several assays
+        o, *_ = env.step(np.zeros((1, len(ACTIONS)), np.float32))
+    row = env._b.last_rows[0]
+    for c, rel in (("X", 0.05), ("P", 0.15), ("PAA", 0.15), ("NH3", 0.15), ("viscosity", 0.3)):
+        truth = row[RECORD.index(c)]
+        assert abs(o[0, names.index(f"{c}_hat")] - truth) < rel * truth, c
+        assert 0 < o[0, names.index(f"{c}_std")] < 0.5 * truth, c
+    assert abs(o[0, names.index("S_hat")] - row[RECORD.index("S")]) < 0.5     # g/L; S sits near zero when fed
