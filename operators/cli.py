@@ -33,8 +33,11 @@ def _cmd_train(args) -> int:
     model, record = train(args.dataset, cfg, root=_root(args), log=log)
     test = load_trajectories(args.dataset, "test", root=_root(args))
     metrics = benchmark(model, test, out.name, timing=False)
-    model.save(out)
-    write_model_card(out, model, record, metrics)
+    from pendata.store import atomic_folder
+
+    with atomic_folder(out) as tmp:               # an interrupted save leaves no half-written checkpoint
+        model.save(tmp)
+        write_model_card(tmp, model, record, metrics, name=out.name)
     print(f"{out}: {args.family}, {model.n_params()} parameters, {record['epochs_run']} epochs in "
           f"{record['train_seconds']:.0f} s; test rollout nRMSE (full) X {metrics['rollout_nrmse']['full']['X']:.3f} "
           f"P {metrics['rollout_nrmse']['full']['P']:.3f} V {metrics['rollout_nrmse']['full']['V']:.3f}, "

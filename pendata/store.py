@@ -24,6 +24,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -255,6 +256,30 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         fsync_dir(target.parent)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
+        raise
+
+
+@contextlib.contextmanager
+def atomic_folder(target: str | Path, replace: bool = False) -> Iterator[Path]:
+    """Yield a temporary folder beside ``target``; on success fsync it and rename it into place.
+
+    ``target`` must be absent or empty unless ``replace``; on any error the
+    temporary folder is removed and ``target`` is left as it was.
+    """
+    target = Path(target)
+    if target.exists() and not replace and any(target.iterdir()):
+        raise FileExistsError(f"{target}: the folder exists and is not empty")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+    try:
+        yield tmp
+        fsync_tree(tmp)
+        if target.exists():
+            shutil.rmtree(target) if replace else target.rmdir()
+        os.rename(tmp, target)
+        fsync_dir(target.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

@@ -7,8 +7,6 @@ the weights, so a checkpoint acts on the environment's raw observations.
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -117,23 +115,18 @@ def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.
     """Write a checkpoint folder atomically: built beside the target, then renamed into place."""
     from safetensors.torch import save_file
 
+    from pendata.store import atomic_folder
+
     folder = Path(folder)
-    if folder.exists() and any(folder.iterdir()):
-        raise PolicyError(f"{folder}: the folder exists and is not empty")
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.partial-", dir=folder.parent))
     try:
-        tensors = {f"{name}.{k}": v.detach().contiguous().cpu() for name, m in modules.items()
-                   for k, v in m.state_dict().items()}
-        save_file(tensors, str(tmp / "model.safetensors"), metadata={"algo": config.algo})
-        (tmp / "config.json").write_text(config.to_json() + "\n")
-        (tmp / "README.md").write_text(card)
-        if folder.exists():
-            folder.rmdir()
-        tmp.rename(folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        with atomic_folder(folder) as tmp:
+            tensors = {f"{name}.{k}": v.detach().contiguous().cpu() for name, m in modules.items()
+                       for k, v in m.state_dict().items()}
+            save_file(tensors, str(tmp / "model.safetensors"), metadata={"algo": config.algo})
+            (tmp / "config.json").write_text(config.to_json() + "\n")
+            (tmp / "README.md").write_text(card)
+    except FileExistsError as exc:
+        raise PolicyError(str(exc)) from None
     return folder
 
 

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +23,7 @@ import torch
 
 from operators import load_pretrained
 from pendata.cli import parse_seeds
+from pendata.store import atomic_folder
 from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
 from policies.evaluate import figure, run_policy, versus
 
@@ -68,27 +67,23 @@ def main() -> int:
     table = "\n".join(rows)
     print(table)
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".tmp-", dir=out.parent))
-    (tmp / "results.json").write_text(json.dumps(records, indent=2))
-    figure(tmp / "trajectories.png", [r for r in results if r["policy"] in ("recipe", "mpc")
-                                      or r["policy"].startswith("mpc:fno") and r["obs"] == "oracle"])
-    (tmp / "README.md").write_text(
-        "# Control comparison (written by `scripts/experiment.py`)\n\n"
-        f"Seeds {seeds[0]}–{seeds[-1]} ({len(seeds)} held-out batches, disjoint from the default dataset's seeds 1–100), "
-        "the environment's default deviation actions (±10 % of the recipe). Mean ± std over seeds; the gain is "
-        "paired by seed. MPC settings: " + json.dumps(cfg.__dict__) + ". Targets: X 25 g/L, P 30 g/L; "
-        "MAE and ITAE as the method paper defines them (t in hours).\n\n"
-        "- `mpc`: CEM over clones of the plant itself (perfect model, the paper's gold-standard reference).\n"
-        "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
-        "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
-        "estimates of the unmeasured ones.\n"
-        "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n\n" + table + "\n\n"
-        f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs}`; "
-        f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.rename(out)
+    with atomic_folder(out, replace=True) as tmp:
+        (tmp / "results.json").write_text(json.dumps(records, indent=2))
+        figure(tmp / "trajectories.png", [r for r in results if r["policy"] in ("recipe", "mpc")
+                                          or r["policy"].startswith("mpc:fno") and r["obs"] == "oracle"])
+        (tmp / "README.md").write_text(
+            "# Control comparison (written by `scripts/experiment.py`)\n\n"
+            f"Seeds {seeds[0]}–{seeds[-1]} ({len(seeds)} held-out batches, disjoint from the default dataset's seeds "
+            "1–100), the environment's default deviation actions (±10 % of the recipe). Mean ± std over seeds; the "
+            "gain is paired by seed. MPC settings: " + json.dumps(cfg.__dict__) + ". Targets: X 25 g/L, P 30 g/L; "
+            "MAE and ITAE as the method paper defines them (t in hours).\n\n"
+            "- `mpc`: CEM over clones of the plant itself (perfect model, the paper's gold-standard reference).\n"
+            "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
+            "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
+            "estimates of the unmeasured ones.\n"
+            "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n\n" + table + "\n\n"
+            f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs}`; "
+            f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
     print(f"wrote {out}")
     return 0
 
