@@ -9,13 +9,16 @@ under ``estimated``. A fixed +10 % sugar feed is the sanity reference a
 planner must beat to have learned more than "feed more".
 
     python scripts/experiment.py [--seeds 101-110] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
-                                 [--obs oracle,estimated] [--out results/control-v1]
+                                 [--obs oracle,estimated] [--td3-steps 46000]
+                                 [--out results/control-v1]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -26,6 +29,8 @@ from pendata.cli import parse_seeds
 from pendata.store import atomic_folder
 from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
 from policies.evaluate import figure, run_policy, versus
+from policies.networks import load_policy
+from policies.train import AgentConfig, train_agent
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -35,6 +40,8 @@ def main() -> int:
     ap.add_argument("--seeds", default="101-110")
     ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1")
     ap.add_argument("--obs", default="oracle,estimated", help="observation sets for the learned-model MPCs")
+    ap.add_argument("--td3-steps", type=int, default=AgentConfig().steps,
+                    help="train a TD3 agent on this many plant batch-steps and compare it too (0: none)")
     ap.add_argument("--out", default=str(REPO / "results" / "control-v1"))
     args = ap.parse_args()
     torch.set_num_threads(2)
@@ -44,6 +51,12 @@ def main() -> int:
     for obs in args.obs.split(","):
         for m in args.models.split(","):
             runs.append((LearnedMPCPolicy(load_pretrained(m), cfg, name=f"mpc:{m}"), obs))
+    stage = Path(tempfile.mkdtemp(prefix=".experiment-"))
+    if args.td3_steps:
+        t0 = time.perf_counter()
+        train_agent(AgentConfig(steps=args.td3_steps), stage / "td3-agent", log=lambda s: print(s, file=sys.stderr))
+        print(f"td3 trained ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
+        runs.insert(3, (load_policy(stage / "td3-agent"), "online"))
     results = []
     for policy, obs in runs:
         t0 = time.perf_counter()
@@ -58,7 +71,7 @@ def main() -> int:
         s, v = r["summary"], versus(r, results[0])
         gain = "– | –" if r is results[0] else (f"{v['gain_kg']:+.1f} ± {v['gain_std_kg']:.1f} ({v['gain_pct']:+.2f} %) "
                                             f"| {v['wins']}/{v['n']}")
-        rows.append(f"| {r['policy']} | {r['obs'] if r['policy'].startswith('mpc:') else '-'} "
+        rows.append(f"| {r['policy']} | {r['obs'] if r['policy'].startswith('mpc:') or r['policy'] == 'td3-agent' else '-'} "
                     f"| {s['yield_kg']['mean']:.1f} ± {s['yield_kg']['std']:.1f} "
                     f"| {gain} "
                     f"| {s['final_P_g_L']['mean']:.2f} | {s['X_MAE']['mean']:.2f} | {s['P_MAE']['mean']:.2f} "
@@ -68,6 +81,8 @@ def main() -> int:
     print(table)
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
+        if args.td3_steps:
+            shutil.move(str(stage / "td3-agent"), tmp / "td3-agent")
         (tmp / "results.json").write_text(json.dumps(records, indent=2))
         figure(tmp / "trajectories.png", [r for r in results if r["policy"] in ("recipe", "mpc")
                                           or r["policy"].startswith("mpc:fno") and r["obs"] == "oracle"])
@@ -81,9 +96,13 @@ def main() -> int:
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
             "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
             "estimates of the unmeasured ones.\n"
-            "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n\n" + table + "\n\n"
+            "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n"
+            + (f"- `td3-agent`: TD3 trained here on {args.td3_steps:,} plant batch-steps of fresh seeds, online "
+               "observations ([card](td3-agent/README.md)), the paper's pure-RL baseline.\n" if args.td3_steps else "")
+            + "\n" + table + "\n\n"
             f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs}`; "
             f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
+    shutil.rmtree(stage, ignore_errors=True)
     print(f"wrote {out}")
     return 0
 
