@@ -43,17 +43,17 @@ def test_td3_updates_lower_its_critic_and_actor_losses():
     batch = buf.sample(256, rng)
     a = agent.actor(batch[0])
     assert a.shape == (256, 2) and float(a.detach().abs().max()) <= 1.0
-    before = float(agent.critic_loss(*batch))
+    before = float(agent.critic_loss(*batch).detach())
     for _ in range(30):
         agent.update(batch)
-    assert float(agent.critic_loss(*batch)) < 0.5 * before
-    q_before = float(agent.actor_loss(batch[0]))
+    assert float(agent.critic_loss(*batch).detach()) < 0.5 * before
+    q_before = float(agent.actor_loss(batch[0]).detach())
     for _ in range(10):
         loss = agent.actor_loss(batch[0])
         agent.opt_actor.zero_grad()
         loss.backward()
         agent.opt_actor.step()
-    assert float(agent.actor_loss(batch[0])) < q_before
+    assert float(agent.actor_loss(batch[0]).detach()) < q_before
     assert agent.updates == 30
 
 
