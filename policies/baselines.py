@@ -185,15 +185,18 @@ class LearnedMPCPolicy(_ShootingMPC):
     has been observed; before that the policy follows the recipe.
     """
 
-    def __init__(self, model, config: MPCConfig | None = None, name: str | None = None,
+    def __init__(self, model, config: MPCConfig | None = None, name: str | None = None, stride: int = 1,
                  chunk: int = 512) -> None:
         super().__init__(config)
+        if not (isinstance(stride, int) and stride >= 1):
+            raise ValueError(f"the planning stride must be a whole number of plant intervals (got {stride!r})")
         self.model = model.eval()
         self.name = name or "mpc-learned"
+        self.stride = stride           # the model steps over this many plant intervals (an FNO reads any rate)
         self.chunk = chunk
 
     def first_plan_h(self) -> float:
-        return self.n_hist * self.dt_h     # the first window that starts after the initial row
+        return ((self.n_hist - 1) * self.stride + 1) * self.dt_h    # the first window after the initial row
 
     def check_observations(self, obs_names) -> None:
         """Raise ValueError unless these observations hold every state channel and input of the world model."""
@@ -215,7 +218,7 @@ class LearnedMPCPolicy(_ShootingMPC):
         return idx, [obs_names.index(a) for a in self.model.config.actions]
 
     def reset(self, env) -> None:
-        self.n_hist = int(round(self.model.config.history_hours / env._b.engine.dt_h)) + 1
+        self.n_hist = int(round(self.model.config.history_hours / (env._b.engine.dt_h * self.stride))) + 1
         super().reset(env)
         names = list(env._b.obs_names)
         self._state_idx, self._act_idx = self._columns(names)
@@ -226,6 +229,24 @@ class LearnedMPCPolicy(_ShootingMPC):
         self.states.append(obs[:, self._state_idx].astype(np.float64))
         self.actions.append(obs[:, self._act_idx].astype(np.float64))
 
+    def _history(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """States at every stride-th row up to k, the mean inputs between them, their times."""
+        s = self.stride
+        rows = np.arange(k - (self.n_hist - 1) * s, k + 1, s)
+        acts = np.stack(self.actions, axis=1)                                   # (n, rows seen, A)
+        past = np.stack([acts[:, r + 1:r + s + 1].mean(axis=1) for r in rows[:-1]], axis=1)
+        return np.stack([self.states[r] for r in rows], axis=1), past, rows * self.dt_h
+
+    def _coarse(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Plant-interval inputs (..., T, A) as stride means (..., ceil(T/s), A) and the intervals (h)."""
+        s, T = self.stride, u.shape[-2]
+        n = -(-T // s)
+        pad = np.full(u.shape[:-2] + (n * s - T, u.shape[-1]), np.nan)
+        fut = np.nanmean(np.concatenate([u, pad], axis=-2).reshape(u.shape[:-2] + (n, s, u.shape[-1])), axis=-2)
+        dts = np.full(n, s * self.dt_h)
+        dts[-1] = (T - (n - 1) * s) * self.dt_h
+        return fut, dts
+
     def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:
         import torch
 
@@ -234,17 +255,15 @@ class LearnedMPCPolicy(_ShootingMPC):
 
         cfg = self.model.config
         n, c = plans.shape[:2]
-        h = self.n_hist
-        states = np.stack(self.states[k - h + 1:k + 1], axis=1)                 # (n, h, S) rows k-h+1..k
-        past = np.stack(self.actions[k - h + 2:k + 1], axis=1)                  # inputs over the steps between them
+        states, past, t_hist = self._history(k)
         u = np.stack([plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h)
                       for i in range(n)])[..., self._u_idx]                     # (n, c, T, A)
-        T = u.shape[2]
-        t = (np.arange(k - h + 1, k + 1) * self.dt_h)[None].repeat(n * c, 0)
-        hist_a = np.concatenate([np.repeat(past, c, axis=0), u.reshape(n * c, T, -1)[:, :1]], axis=1)
-        hs, ha = np.repeat(states, c, axis=0), hist_a
-        fut = u.reshape(n * c, T, -1)
+        fut, dts = self._coarse(u.reshape(n * c, u.shape[2], -1))
+        hs = np.repeat(states, c, axis=0)
+        ha = np.concatenate([np.repeat(past, c, axis=0), fut[:, :1]], axis=1)    # the last slot: the first input
+        t = np.repeat(t_hist[None], n * c, axis=0)
         iv, ip, idis = cfg.states.index("V"), cfg.states.index("P"), cfg.actions.index("discharge")
+        dt = torch.tensor(dts, dtype=torch.float32)
         gain = np.empty(n * c)
         with torch.no_grad():
             for s in range(0, n * c, self.chunk):
@@ -252,10 +271,10 @@ class LearnedMPCPolicy(_ShootingMPC):
                 f = torch.tensor(fut[sl], dtype=torch.float32)
                 hist = History(torch.tensor(hs[sl], dtype=torch.float32), torch.tensor(ha[sl], dtype=torch.float32),
                                torch.tensor(t[sl], dtype=torch.float32))
-                pred = self.model.rollout(hist, f, torch.full(f.shape[:2], self.dt_h))
+                pred = self.model.rollout(hist, f, dt.expand(f.shape[0], -1))
                 prev = torch.cat([hist.states[:, -1:], pred[:, :-1]], dim=1)
-                r = step_yield_kg(prev[..., iv], prev[..., ip], pred[..., iv], pred[..., ip], f[..., idis], self.dt_h)
+                r = step_yield_kg(prev[..., iv], prev[..., ip], pred[..., iv], pred[..., ip], f[..., idis], dt)
                 ok = torch.isfinite(pred).all(dim=2).all(dim=1)
                 gain[sl] = torch.where(ok, r.sum(dim=1), torch.tensor(-float("inf"))).numpy()
-        self.model_steps += n * c * T
+        self.model_steps += n * c * fut.shape[1]
         return gain.reshape(n, c)

@@ -13,7 +13,7 @@ from pendata.cli import EXIT_OK
 POLICIES = ("recipe", "mpc", "mpc:MODEL", "PATH (a trained agent's checkpoint folder)")
 
 
-def _make_policy(name: str, cfg, obs: str):
+def _make_policy(name: str, cfg, obs: str, stride: int = 1):
     """A policy by its name: recipe, mpc (perfect model) or mpc:MODEL (a zoo world model or checkpoint folder)."""
     from pendata.env import OBS_SETS
 
@@ -31,7 +31,7 @@ def _make_policy(name: str, cfg, obs: str):
             model = load_pretrained(name[4:])
         except ModelError as exc:
             raise UsageError(f"--policy {name!r}: {exc}") from None
-        policy = LearnedMPCPolicy(model, cfg, name=name)
+        policy = LearnedMPCPolicy(model, cfg, name=name, stride=stride)
         policy.check_observations(OBS_SETS[obs])
         return policy
     if Path(name).is_dir():
@@ -65,7 +65,10 @@ def _cmd_evaluate(args) -> int:
         names = ["recipe"] + names            # the reference every figure and table compares against
     try:
         cfg = MPCConfig(inputs=inputs)
-        policies = [_make_policy(name, cfg, args.obs) for name in names]
+        stride = round(args.mpc_minutes / 12.0)
+        if args.mpc_minutes <= 0 or abs(stride * 12.0 - args.mpc_minutes) > 1e-9:
+            raise UsageError(f"--mpc-minutes {args.mpc_minutes:g}: a multiple of the plant's 12-min interval")
+        policies = [_make_policy(name, cfg, args.obs, stride) for name in names]
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     results = [run_policy(policy, seeds, obs=getattr(policy, "obs", args.obs), targets=targets)
@@ -129,6 +132,8 @@ def build_parser():
     e.add_argument("--seeds", required=True, help="seeds, e.g. 100-119")
     e.add_argument("--obs", default="online", help="observation set: online, estimated, oracle")
     e.add_argument("--mpc-inputs", default="Fs", help="inputs the MPC optimises, comma-separated (default Fs)")
+    e.add_argument("--mpc-minutes", type=float, default=12.0,
+                   help="interval the mpc:MODEL planner steps its world model by, a multiple of 12 (default 12)")
     e.add_argument("--track", default="X=25,P=30",
                    help="tracked variables and their targets for MAE/MSE/ITAE/ITSE (default X=25,P=30)")
     e.add_argument("--json", help="write the results here (and the figure beside it)")

@@ -9,7 +9,7 @@ under ``estimated``. A fixed +10 % sugar feed is the sanity reference a
 planner must beat to have learned more than "feed more".
 
     python scripts/experiment.py [--seeds 101-110] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
-                                 [--obs oracle,estimated] [--td3-steps 46000]
+                                 [--obs oracle,estimated] [--plan-minutes 12,24] [--td3-steps 46000]
                                  [--out results/control-v1]
 """
 from __future__ import annotations
@@ -40,6 +40,7 @@ def main() -> int:
     ap.add_argument("--seeds", default="101-110")
     ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1")
     ap.add_argument("--obs", default="oracle,estimated", help="observation sets for the learned-model MPCs")
+    ap.add_argument("--plan-minutes", default="12,24", help="intervals the learned-model MPCs plan at")
     ap.add_argument("--td3-steps", type=int, default=AgentConfig().steps,
                     help="train a TD3 agent on this many plant batch-steps and compare it too (0: none)")
     ap.add_argument("--out", default=str(REPO / "results" / "control-v1"))
@@ -50,7 +51,9 @@ def main() -> int:
     runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle"), (MPCPolicy(cfg), "oracle")]
     for obs in args.obs.split(","):
         for m in args.models.split(","):
-            runs.append((LearnedMPCPolicy(load_pretrained(m), cfg, name=f"mpc:{m}"), obs))
+            for minutes in args.plan_minutes.split(","):
+                stride = round(float(minutes) / 12.0)
+                runs.append((LearnedMPCPolicy(load_pretrained(m), cfg, name=f"mpc:{m}", stride=stride), obs))
     stage = Path(tempfile.mkdtemp(prefix=".experiment-"))
     if args.td3_steps:
         t0 = time.perf_counter()
@@ -62,16 +65,20 @@ def main() -> int:
         t0 = time.perf_counter()
         r = run_policy(policy, seeds, obs=obs)
         results.append(r)
-        print(f"{r['policy']} ({obs}): {r['summary']['yield_kg']['mean']:.1f} kg ({time.perf_counter() - t0:.0f} s)",
+        r["plan_minutes"] = 12.0 * getattr(policy, "stride", 1)
+        print(f"{r['policy']} ({obs}, {r['plan_minutes']:g} min): {r['summary']['yield_kg']['mean']:.1f} kg "
+              f"({time.perf_counter() - t0:.0f} s)",
               file=sys.stderr, flush=True)
-    rows = ["| policy | observations | yield kg | gain vs recipe kg | better on | final P g/L | X MAE g/L | "
-            "P MAE g/L | P ITAE g·h/L | s/batch | model batch-steps/batch |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    rows = ["| policy | observations | plans at | yield kg | gain vs recipe kg | better on | final P g/L | X MAE g/L | "
+            "P MAE g/L | P ITAE g·h/L | s/batch | model batch-steps/batch |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     records = []
     for r in results:
         s, v = r["summary"], versus(r, results[0])
         gain = "– | –" if r is results[0] else (f"{v['gain_kg']:+.1f} ± {v['gain_std_kg']:.1f} ({v['gain_pct']:+.2f} %) "
                                             f"| {v['wins']}/{v['n']}")
-        rows.append(f"| {r['policy']} | {r['obs'] if r['policy'].startswith('mpc:') or r['policy'] == 'td3-agent' else '-'} "
+        learned = r["policy"].startswith("mpc:")
+        rows.append(f"| {r['policy']} | {r['obs'] if learned or r['policy'] == 'td3-agent' else '-'} "
+                    f"| {'%g min' % r['plan_minutes'] if learned else '-'} "
                     f"| {s['yield_kg']['mean']:.1f} ± {s['yield_kg']['std']:.1f} "
                     f"| {gain} "
                     f"| {s['final_P_g_L']['mean']:.2f} | {s['X_MAE']['mean']:.2f} | {s['P_MAE']['mean']:.2f} "
@@ -95,12 +102,13 @@ def main() -> int:
             "- `mpc`: CEM over clones of the plant itself (perfect model, the paper's gold-standard reference).\n"
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
             "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
-            "estimates of the unmeasured ones.\n"
+            "estimates of the unmeasured ones. At 24 min the model steps over two plant intervals (history every "
+            "second row, inputs averaged over each pair): the zoo models were trained at 12 and 24 min.\n"
             "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n"
             + (f"- `td3-agent`: TD3 trained here on {args.td3_steps:,} plant batch-steps of fresh seeds, online "
                "observations ([card](td3-agent/README.md)), the paper's pure-RL baseline.\n" if args.td3_steps else "")
             + "\n" + table + "\n\n"
-            f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs}`; "
+            f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs} --plan-minutes {args.plan_minutes} --td3-steps {args.td3_steps}`; "
             f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
     shutil.rmtree(stage, ignore_errors=True)
     print(f"wrote {out}")

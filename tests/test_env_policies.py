@@ -114,7 +114,9 @@ def test_policies_evaluate_cli(tmp_path):
                       (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs"),
                       (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target"),
                       (["--policy", "mpc:nope", "--seeds", "1", "--obs", "oracle"], "neither a checkpoint"),
-                      (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1"], "use obs 'estimated' or 'oracle'")):
+                      (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1"], "use obs 'estimated' or 'oracle'"),
+                      (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1", "--obs", "oracle", "--mpc-minutes", "18"],
+                       "multiple of the plant's 12-min")):
         r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
 
@@ -191,3 +193,23 @@ def test_the_estimated_observations_track_the_hidden_states():
         assert abs(o[0, names.index(f"{c}_hat")] - truth) < rel * truth, c
         assert 0 < o[0, names.index(f"{c}_std")] < 0.5 * truth, c
     assert abs(o[0, names.index("S_hat")] - row[RECORD.index("S")]) < 0.5     # g/L; S sits near zero when fed
+
+
+def test_the_learned_mpc_at_a_coarser_interval_averages_inputs_and_keeps_the_window():
+    pol = LearnedMPCPolicy(load_pretrained("mlp-pensim-v1"), stride=2)
+    env = PenSimVectorEnv(1, obs="oracle")
+    o, _ = env.reset(seed=[3])
+    pol.reset(env)
+    assert pol.n_hist == 21 and pol.first_plan_h() == pytest.approx(8.2)     # 8 h at 24 min, after row 0
+    for k in range(45):
+        pol.observe(o, env, k)
+        o, *_ = env.step(np.zeros((1, len(ACTIONS)), np.float32))
+    states, past, t = pol._history(44)
+    assert states.shape == (1, 21, len(pol.model.config.states)) and past.shape == (1, 20, 7)
+    assert np.allclose(t, np.arange(4, 45, 2) * 0.2)
+    assert np.allclose(past[0, 0], (pol.actions[5][0] + pol.actions[6][0]) / 2)   # inputs over (t4, t6]
+    u = np.arange(10.0).reshape(1, 5, 2)
+    fut, dts = pol._coarse(u)
+    assert np.allclose(fut[0], [[1, 2], [5, 6], [8, 9]]) and np.allclose(dts, [0.4, 0.4, 0.2])
+    with pytest.raises(ValueError, match="whole number"):
+        LearnedMPCPolicy(pol.model, stride=0)
