@@ -195,30 +195,14 @@ class WorldModel(nn.Module):
 
 def load(folder: str | Path) -> WorldModel:
     """A world model from a checkpoint folder (config.json + model.safetensors), in eval mode."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from pendata.store import read_checkpoint
 
     from .registry import FAMILIES
 
-    folder = Path(folder)
-    try:
-        config = ModelConfig.from_json((folder / "config.json").read_text())
-    except FileNotFoundError:
-        raise ModelError(f"{folder}: no config.json (not a model checkpoint)") from None
-    except (json.JSONDecodeError, TypeError, KeyError) as exc:
-        raise ModelError(f"{folder}/config.json: corrupt ({exc})") from None
-    if config.schema_version != schema.SCHEMA_VERSION:
-        raise ModelError(f"{folder}: schema version {config.schema_version}, this pendata reads "
-                         f"{schema.SCHEMA_VERSION}")
+    config, tensors = read_checkpoint(folder, ModelConfig.from_json, ModelError, "model checkpoint")
     if config.family not in FAMILIES:
         raise ModelError(f"{folder}: unknown model family {config.family!r}")
     model = FAMILIES[config.family](config)
-    try:
-        tensors = load_file(str(folder / "model.safetensors"))
-    except FileNotFoundError:
-        raise ModelError(f"{folder}: no model.safetensors") from None
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise ModelError(f"{folder}/model.safetensors: corrupt ({exc})") from None
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

@@ -259,6 +259,34 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
         raise
 
 
+def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str = "checkpoint"):
+    """(config, tensors) of a checkpoint folder: config.json through ``parse``, its schema version checked,
+    model.safetensors read (never executes code); anything unusable raises ``error`` with a one-line message."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from .schema import SCHEMA_VERSION
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise error(f"{folder}: no such {what} folder")
+    try:
+        config = parse((folder / "config.json").read_text())
+    except FileNotFoundError:
+        raise error(f"{folder}: no config.json (not a {what})") from None
+    except (json.JSONDecodeError, TypeError, KeyError) as exc:
+        raise error(f"{folder}/config.json: corrupt ({exc})") from None
+    if config.schema_version != SCHEMA_VERSION:
+        raise error(f"{folder}: schema version {config.schema_version}, this pendata reads {SCHEMA_VERSION}")
+    try:
+        tensors = load_file(str(folder / "model.safetensors"))
+    except FileNotFoundError:
+        raise error(f"{folder}: no model.safetensors") from None
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise error(f"{folder}/model.safetensors: corrupt ({exc})") from None
+    return config, tensors
+
+
 @contextlib.contextmanager
 def atomic_folder(target: str | Path, replace: bool = False) -> Iterator[Path]:
     """Yield a temporary folder beside ``target``; on success fsync it and rename it into place.

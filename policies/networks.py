@@ -132,27 +132,9 @@ def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.
 
 def load_checkpoint(folder: str | Path) -> tuple[PolicyConfig, dict[str, dict[str, torch.Tensor]]]:
     """The config and the weights per module of a policy checkpoint folder; PolicyError when unusable."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from pendata.store import read_checkpoint
 
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise PolicyError(f"{folder}: no such policy checkpoint folder")
-    try:
-        config = PolicyConfig.from_json((folder / "config.json").read_text())
-    except FileNotFoundError:
-        raise PolicyError(f"{folder}: no config.json (not a policy checkpoint)") from None
-    except (json.JSONDecodeError, TypeError, KeyError) as exc:
-        raise PolicyError(f"{folder}/config.json: corrupt ({exc})") from None
-    if config.schema_version != schema.SCHEMA_VERSION:
-        raise PolicyError(f"{folder}: schema version {config.schema_version}, this pendata reads "
-                          f"{schema.SCHEMA_VERSION}")
-    try:
-        flat = load_file(str(folder / "model.safetensors"))
-    except FileNotFoundError:
-        raise PolicyError(f"{folder}: no model.safetensors") from None
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise PolicyError(f"{folder}/model.safetensors: corrupt ({exc})") from None
+    config, flat = read_checkpoint(folder, PolicyConfig.from_json, PolicyError, "policy checkpoint")
     weights: dict[str, dict[str, torch.Tensor]] = {}
     for k, v in flat.items():
         mod, _, rest = k.partition(".")
