@@ -27,8 +27,8 @@ def _cmd_train(args) -> int:
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
                       samples_per_epoch=args.samples_per_epoch)
     out = Path(args.out or f"{args.family}-model")
-    if out.exists() and any(out.iterdir()):
-        raise ValueError(f"--out {out}: the folder exists and is not empty")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"--out {out}: exists and is not an empty folder")
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
     model, record = train(args.dataset, cfg, root=_root(args), log=log)
     test = load_trajectories(args.dataset, "test", root=_root(args))

@@ -274,8 +274,10 @@ def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str
         config = parse((folder / "config.json").read_text())
     except FileNotFoundError:
         raise error(f"{folder}: no config.json (not a {what})") from None
-    except (json.JSONDecodeError, TypeError, KeyError) as exc:
-        raise error(f"{folder}/config.json: corrupt ({exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as exc:
+        raise error(f"{folder}/config.json: corrupt or not a {what}'s config ({exc})") from None
+    except OSError as exc:
+        raise error(f"{folder}/config.json: unreadable ({exc.strerror or exc})") from None
     if config.schema_version != SCHEMA_VERSION:
         raise error(f"{folder}: schema version {config.schema_version}, this pendata reads {SCHEMA_VERSION}")
     try:
@@ -295,17 +297,26 @@ def atomic_folder(target: str | Path, replace: bool = False) -> Iterator[Path]:
     temporary folder is removed and ``target`` is left as it was.
     """
     target = Path(target)
-    if target.exists() and not replace and any(target.iterdir()):
-        raise FileExistsError(f"{target}: the folder exists and is not empty")
+    if target.exists() and (not target.is_dir() or (not replace and any(target.iterdir()))):
+        raise FileExistsError(f"{target}: exists and is not an empty folder")
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
     try:
         yield tmp
         fsync_tree(tmp)
-        if target.exists():
-            shutil.rmtree(target) if replace else target.rmdir()
-        os.rename(tmp, target)
+        old = None
+        if target.exists():                # moved aside, not deleted, until the new folder is in place
+            old = target.with_name(f".{target.name}.{os.getpid()}.old")
+            os.rename(target, old)
+        try:
+            os.rename(tmp, target)
+        except BaseException:
+            if old is not None:
+                os.rename(old, target)
+            raise
         fsync_dir(target.parent)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

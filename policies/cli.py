@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -49,6 +50,9 @@ def _cmd_evaluate(args) -> int:
 
     seeds = parse_seeds(args.seeds)
     names = args.policy.split(",")
+    for flag, path in (("--json", args.json), ("--figure", args.figure)):
+        if path and not Path(path).resolve().parent.is_dir():
+            raise UsageError(f"{flag} {path}: its folder does not exist")
     if args.obs not in OBS_SETS:
         raise UsageError(f"--obs {args.obs!r}: choose from {', '.join(OBS_SETS)}")
     inputs = tuple(args.mpc_inputs.split(","))
@@ -65,8 +69,9 @@ def _cmd_evaluate(args) -> int:
         names = ["recipe"] + names            # the reference every figure and table compares against
     try:
         cfg = MPCConfig(inputs=inputs)
-        stride = round(args.mpc_minutes / 12.0)
-        if args.mpc_minutes <= 0 or abs(stride * 12.0 - args.mpc_minutes) > 1e-9:
+        ok = math.isfinite(args.mpc_minutes) and args.mpc_minutes > 0
+        stride = round(args.mpc_minutes / 12.0) if ok else 0
+        if not ok or abs(stride * 12.0 - args.mpc_minutes) > 1e-9:
             raise UsageError(f"--mpc-minutes {args.mpc_minutes:g}: a multiple of the plant's 12-min interval")
         policies = [_make_policy(name, cfg, args.obs, stride) for name in names]
     except ValueError as exc:
@@ -106,8 +111,8 @@ def _cmd_train(args) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     out = Path(args.out or f"{args.algo}-agent")
-    if out.exists() and any(out.iterdir()):
-        raise UsageError(f"--out {out}: the folder exists and is not empty")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise UsageError(f"--out {out}: exists and is not an empty folder")
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
     folder, rec = train_agent(cfg, out, log=log, progress=not args.quiet and sys.stderr.isatty())
     v = rec["versus_recipe"]

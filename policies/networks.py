@@ -145,6 +145,8 @@ def load_checkpoint(folder: str | Path) -> tuple[PolicyConfig, dict[str, dict[st
 def load_policy(folder: str | Path) -> ActorPolicy:
     """A trained agent's actor from a checkpoint folder, frozen, as a policy."""
     config, weights = load_checkpoint(folder)
+    if not len(config.obs_names) == len(config.obs_mean) == len(config.obs_std):
+        raise PolicyError(f"{folder}/config.json: the normaliser does not match the observation names")
     actor = Actor(len(config.obs_names), config.n_act, config.hidden)
     try:
         actor.load_state_dict(weights.get("actor", {}), strict=True)

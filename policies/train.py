@@ -10,6 +10,7 @@ held-out seeds by the evaluation protocol, and the card records it.
 """
 from __future__ import annotations
 
+import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -61,8 +62,13 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     from .evaluate import run_policy, versus
 
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise ValueError(f"--out {out}: the folder exists and is not empty")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"--out {out}: exists and is not an empty folder")
+    try:                                   # fail now, not after training, if the checkpoint cannot be written
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryDirectory(dir=out.parent).cleanup()
+    except OSError as exc:
+        raise ValueError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
@@ -92,6 +98,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         seeds = [TRAIN_SEED0 + episode * cfg.envs + i for i in range(cfg.envs)]
         o, _ = env.reset(seed=seeds)
         ep_ret = np.zeros(cfg.envs)
+        alive = np.ones(cfg.envs, dtype=bool)     # a failed batch ends early: no transitions after its end
         while not env._b.done and done_steps < cfg.steps:
             if done_steps < cfg.start_steps:
                 a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32)
@@ -101,8 +108,9 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                 a = np.clip(a + cfg.td3.exploration_noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
             o2, r, term, _, _ = env.step(a)
             n_o, n_o2 = policy.normalise(o).numpy(), policy.normalise(o2).numpy()
-            buf.add(n_o, a, r, n_o2, term.astype(np.float32))
-            ep_ret += r
+            buf.add(n_o[alive], a[alive], r[alive], n_o2[alive], term[alive].astype(np.float32))
+            ep_ret += r * alive
+            alive &= ~term
             o = o2
             done_steps += cfg.envs
             if bar is not None:

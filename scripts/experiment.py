@@ -53,6 +53,8 @@ def main() -> int:
         for m in args.models.split(","):
             for minutes in args.plan_minutes.split(","):
                 stride = round(float(minutes) / 12.0)
+                if stride < 1 or stride * 12.0 != float(minutes):
+                    ap.error(f"--plan-minutes {minutes}: a multiple of the plant's 12-min interval")
                 runs.append((LearnedMPCPolicy(load_pretrained(m), cfg, name=f"mpc:{m}", stride=stride), obs))
     stage = Path(tempfile.mkdtemp(prefix=".experiment-"))
     if args.td3_steps:

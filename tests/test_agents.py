@@ -73,7 +73,7 @@ def test_training_is_deterministic_and_the_checkpoint_round_trips(tmp_path):
     assert a.shape == (7, 6) and np.array_equal(a, load_policy(f1).act(obs.astype(np.float32)))
     card = (f1 / "README.md").read_text()
     assert card.startswith("---\nlibrary_name: pendata") and f"{r1['eval_yield_kg']:.2f}" in card
-    with pytest.raises(ValueError, match="not empty"):
+    with pytest.raises(ValueError, match="not an empty folder"):
         train_agent(AgentConfig(**TINY), tmp_path / "a")
 
 
@@ -106,7 +106,13 @@ def test_policies_train_then_evaluate_the_checkpoint_and_bad_input(tmp_path):
                       (["evaluate", "--policy", str(old), "--seeds", "1"], "schema version"),
                       (["train", "td3", "--steps", "0", "--out", str(tmp_path / "x")], "steps must be"),
                       (["train", "td3", "--obs", "x"], "--obs"),
-                      (["train", "td3", "--out", str(out)], "not empty"),
+                      (["train", "td3", "--out", str(out)], "not an empty folder"),
+                      (["train", "td3", "--out", str(out / "config.json")], "not an empty folder"),
+                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path / "no" / "e.json")],
+                       "folder does not exist"),
+                      (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1",
+                        "--mpc-minutes", "inf"], "multiple of the plant's"),
+                      (["evaluate", "--policy", str(tmp_path), "--seeds", "1"], "no config.json"),
                       (["train", "sac"], "invalid choice")):
         r = _cli(*args)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)

@@ -253,3 +253,27 @@ def test_the_ray_backend_gives_the_local_fingerprint(tmp_path):
     ray_out = generate(cfg, tmp_path / "ray", backend="ray")
     local = generate(cfg, tmp_path / "local", workers=1)
     assert ray_out.manifest["fingerprint"] == local.manifest["fingerprint"]
+
+
+def test_atomic_folder_replaces_whole_or_not_at_all(tmp_path):
+    from pendata.store import atomic_folder
+
+    target = tmp_path / "out"
+    with atomic_folder(target) as tmp:
+        (tmp / "a.txt").write_text("one")
+    assert (target / "a.txt").read_text() == "one"
+    with pytest.raises(FileExistsError):
+        with atomic_folder(target):
+            pass
+    with pytest.raises(RuntimeError):
+        with atomic_folder(target, replace=True) as tmp:
+            (tmp / "a.txt").write_text("half")
+            raise RuntimeError("interrupted")
+    assert (target / "a.txt").read_text() == "one" and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    with atomic_folder(target, replace=True) as tmp:
+        (tmp / "b.txt").write_text("two")
+    assert sorted(p.name for p in target.iterdir()) == ["b.txt"] and sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(FileExistsError):
+        with atomic_folder(tmp_path / "file", replace=True):
+            pass
