@@ -13,7 +13,9 @@ candidates. They differ only in the model a candidate is scored by:
 - ``LearnedMPCPolicy`` reads nothing but the observations: it keeps the history
   of the world model's state channels (true values under ``obs="oracle"``,
   UKF estimates of the unmeasured ones under ``obs="estimated"``) and scores
-  candidates by open-loop world-model rollouts to the end of the batch. What
+  candidates by open-loop world-model rollouts to the end of the batch (the
+  PAA feed, which the plant's loop moves off the recipe, keeps its offset from
+  the recipe over the history window). What
   either gains costs model batch-steps, counted in ``model_steps``.
 """
 from __future__ import annotations
@@ -258,6 +260,11 @@ class LearnedMPCPolicy(_ShootingMPC):
         states, past, t_hist = self._history(k)
         u = np.stack([plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h)
                       for i in range(n)])[..., self._u_idx]                     # (n, c, T, A)
+        if "Fpaa" in cfg.actions:   # the plant's PAA loop moves the feed off the recipe: carry its recent offset
+            j, col = cfg.actions.index("Fpaa"), ctl.MANIPULATED.index("Fpaa")
+            s = self.stride
+            offset = past[:, :, j].mean(axis=1) - self.recipe[k - (self.n_hist - 1) * s:k, col].mean()
+            u[..., j] = np.maximum(u[..., j] + offset[:, None, None], 0.0)
         fut, dts = self._coarse(u.reshape(n * c, u.shape[2], -1))
         hs = np.repeat(states, c, axis=0)
         ha = np.concatenate([np.repeat(past, c, axis=0), fut[:, :1]], axis=1)    # the last slot: the first input
