@@ -20,6 +20,7 @@ candidates. They differ only in the model a candidate is scored by:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,14 @@ class MPCConfig:
     elite: int = 6
     sigma0: float = 0.6
     seed: int = 0
+
+
+def plan_stride(minutes: float, plant_minutes: float = 12.0) -> int:
+    """Plant intervals per model step of a learned-model MPC planning every ``minutes``; ValueError otherwise."""
+    stride = round(minutes / plant_minutes) if math.isfinite(minutes) and minutes > 0 else 0
+    if stride < 1 or abs(stride * plant_minutes - minutes) > 1e-9:
+        raise ValueError(f"{minutes:g} min: not a multiple of the plant's {plant_minutes:g}-min interval")
+    return stride
 
 
 def plan_inputs(recipe: np.ndarray, k0: int, dt_h: float, plans: np.ndarray, cols: list[int],
@@ -233,10 +242,10 @@ class LearnedMPCPolicy(_ShootingMPC):
 
     def _history(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """States at every stride-th row up to k, the mean inputs between them, their times."""
-        s = self.stride
-        rows = np.arange(k - (self.n_hist - 1) * s, k + 1, s)
-        acts = np.stack(self.actions, axis=1)                                   # (n, rows seen, A)
-        past = np.stack([acts[:, r + 1:r + s + 1].mean(axis=1) for r in rows[:-1]], axis=1)
+        s, h = self.stride, self.n_hist
+        rows = np.arange(k - (h - 1) * s, k + 1, s)
+        acts = np.stack(self.actions[rows[0] + 1:k + 1], axis=1)                # inputs over (rows[0], t_k]
+        past = acts.reshape(acts.shape[0], h - 1, s, acts.shape[-1]).mean(axis=2)
         return np.stack([self.states[r] for r in rows], axis=1), past, rows * self.dt_h
 
     def _coarse(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -262,8 +271,8 @@ class LearnedMPCPolicy(_ShootingMPC):
                       for i in range(n)])[..., self._u_idx]                     # (n, c, T, A)
         if "Fpaa" in cfg.actions:   # the plant's PAA loop moves the feed off the recipe: carry its recent offset
             j, col = cfg.actions.index("Fpaa"), ctl.MANIPULATED.index("Fpaa")
-            s = self.stride
-            offset = past[:, :, j].mean(axis=1) - self.recipe[k - (self.n_hist - 1) * s:k, col].mean()
+            k0 = int(round(t_hist[0] / self.dt_h))
+            offset = past[:, :, j].mean(axis=1) - self.recipe[k0:k, col].mean()
             u[..., j] = np.maximum(u[..., j] + offset[:, None, None], 0.0)
         fut, dts = self._coarse(u.reshape(n * c, u.shape[2], -1))
         hs = np.repeat(states, c, axis=0)

@@ -2,15 +2,13 @@
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import UsageError, _Parser, parse_seeds, run_cli
+from pendata.cli import EXIT_OK, UsageError, _Parser, parse_seeds, run_cli
 
-from pendata.cli import EXIT_OK
 POLICIES = ("recipe", "mpc", "mpc:MODEL", "PATH (a trained agent's checkpoint folder)")
 
 
@@ -45,7 +43,7 @@ def _make_policy(name: str, cfg, obs: str, stride: int = 1):
 def _cmd_evaluate(args) -> int:
     from pendata.env import OBS_SETS
 
-    from .baselines import MPCConfig
+    from .baselines import MPCConfig, plan_stride
     from .evaluate import figure, run_policy, table, versus
 
     seeds = parse_seeds(args.seeds)
@@ -69,10 +67,10 @@ def _cmd_evaluate(args) -> int:
         names = ["recipe"] + names            # the reference every figure and table compares against
     try:
         cfg = MPCConfig(inputs=inputs)
-        ok = math.isfinite(args.mpc_minutes) and args.mpc_minutes > 0
-        stride = round(args.mpc_minutes / 12.0) if ok else 0
-        if not ok or abs(stride * 12.0 - args.mpc_minutes) > 1e-9:
-            raise UsageError(f"--mpc-minutes {args.mpc_minutes:g}: a multiple of the plant's 12-min interval")
+        try:
+            stride = plan_stride(args.mpc_minutes)
+        except ValueError as exc:
+            raise UsageError(f"--mpc-minutes {exc}") from None
         policies = [_make_policy(name, cfg, args.obs, stride) for name in names]
     except ValueError as exc:
         raise UsageError(str(exc)) from None
@@ -102,17 +100,17 @@ def _cmd_train(args) -> int:
     from .td3 import TD3Config
     from .train import AgentConfig, train_agent
 
-    if args.obs not in ("online", "estimated", "oracle"):
-        raise UsageError(f"--obs {args.obs!r}: choose from online, estimated, oracle")
+    from pendata.env import OBS_SETS
+
+    if args.obs not in OBS_SETS:
+        raise UsageError(f"--obs {args.obs!r}: choose from {', '.join(OBS_SETS)}")
     try:
         cfg = AgentConfig(algo=args.algo, obs=args.obs, steps=args.steps, envs=args.envs,
                           start_steps=args.start_steps, seed=args.seed, eval_seeds=tuple(parse_seeds(args.eval_seeds)),
                           td3=replace(TD3Config(), gamma=args.gamma))
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    out = Path(args.out or f"{args.algo}-agent")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise UsageError(f"--out {out}: exists and is not an empty folder")
+    out = Path(args.out or f"{args.algo}-agent")     # train_agent checks it before training
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
     folder, rec = train_agent(cfg, out, log=log, progress=not args.quiet and sys.stderr.isatty())
     v = rec["versus_recipe"]

@@ -22,7 +22,7 @@ import torch
 from pendata.env import ACTIONS, PenSimVectorEnv
 
 from .buffer import ReplayBuffer
-from .networks import ActorPolicy, PolicyConfig, normaliser, save_policy
+from .networks import ActorPolicy, PolicyConfig, PolicyError, normaliser, save_policy
 from .td3 import TD3, TD3Config
 
 ALGOS = ("td3",)
@@ -63,12 +63,12 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
 
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ValueError(f"--out {out}: exists and is not an empty folder")
+        raise PolicyError(f"--out {out}: exists and is not an empty folder")
     try:                                   # fail now, not after training, if the checkpoint cannot be written
         out.parent.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryDirectory(dir=out.parent).cleanup()
     except OSError as exc:
-        raise ValueError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+        raise PolicyError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)

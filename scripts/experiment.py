@@ -27,7 +27,7 @@ import torch
 from operators import load_pretrained
 from pendata.cli import parse_seeds
 from pendata.store import atomic_folder
-from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
+from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy, plan_stride
 from policies.evaluate import figure, run_policy, versus
 from policies.networks import load_policy
 from policies.train import AgentConfig, train_agent
@@ -52,9 +52,10 @@ def main() -> int:
     for obs in args.obs.split(","):
         for m in args.models.split(","):
             for minutes in args.plan_minutes.split(","):
-                stride = round(float(minutes) / 12.0)
-                if stride < 1 or stride * 12.0 != float(minutes):
-                    ap.error(f"--plan-minutes {minutes}: a multiple of the plant's 12-min interval")
+                try:
+                    stride = plan_stride(float(minutes))
+                except ValueError as exc:
+                    ap.error(f"--plan-minutes {exc}")
                 runs.append((LearnedMPCPolicy(load_pretrained(m), cfg, name=f"mpc:{m}", stride=stride), obs))
     stage = Path(tempfile.mkdtemp(prefix=".experiment-"))
     if args.td3_steps:
