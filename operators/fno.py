@@ -21,9 +21,12 @@ import math
 import torch
 from torch import nn
 
-from .base import ModelConfig, WorldModel, n_inputs
+from .base import ModelConfig, ModelError, WorldModel, n_inputs
 
-DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25}
+#: ``pad``: how the non-periodic window meets the Fourier basis: "zero" appends ``pad_fraction`` of
+#: the window in zeros; "even" appends the window mirrored (a continuous periodic extension, so
+#: the truncated spectrum has no jump to ring at the current point, at twice the points)
+DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25, "pad": "zero"}
 
 
 def dft_basis(n: int, modes: int, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,6 +86,9 @@ class FNO(WorldModel):
         w = hp["width"]
         self.modes = hp["modes"]
         self.pad_fraction = hp["pad_fraction"]
+        if hp["pad"] not in ("zero", "even"):
+            raise ModelError(f"fno pad must be 'zero' or 'even' (got {hp['pad']!r})")
+        self.pad = hp["pad"]
         self.lift = nn.Linear(n_inputs(config), w)
         self.spectral = nn.ModuleList(SpectralConv1d(w, hp["modes"]) for _ in range(hp["layers"]))
         self.pointwise = nn.ModuleList(nn.Linear(w, w) for _ in range(hp["layers"]))
@@ -98,9 +104,11 @@ class FNO(WorldModel):
     def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
         n = z.shape[1]
         x = self.lift(z)                                                    # (B, n, w)
-        pad = max(1, int(math.ceil(self.pad_fraction * n)))
-        x = nn.functional.pad(x, (0, 0, 0, pad))                            # non-periodic window: pad the end
-        fwd, inv = self._basis(n + pad, x)
+        if self.pad == "even":
+            x = torch.cat([x, x.flip(1)], dim=1)                            # mirrored: periodic and continuous
+        else:
+            x = nn.functional.pad(x, (0, 0, 0, max(1, int(math.ceil(self.pad_fraction * n)))))
+        fwd, inv = self._basis(x.shape[1], x)
         last = len(self.spectral) - 1
         for i, (spec, pw) in enumerate(zip(self.spectral, self.pointwise)):
             if i < last:

@@ -229,3 +229,47 @@ def test_the_published_zoo_loads_and_predicts(name, data):
     # the frozen model still predicts this code's data one step ahead (seeds 1-10 of the default set)
     err = one_step(model, load_trajectories(data, "test"))
     assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
+
+
+@pytest.mark.parametrize("n,modes", [(51, 5), (82, 5), (10, 6), (11, 9)])
+def test_spectral_conv_is_irfft_of_weighted_rfft(n, modes):
+    """The DFT-basis products equal the textbook FNO layer, irfft(W * rfft(x)) on the kept modes."""
+    from operators.fno import SpectralConv1d
+
+    torch.manual_seed(0)
+    conv = SpectralConv1d(6, modes).double()
+    with torch.no_grad():
+        conv.weight.normal_()
+    x = torch.randn(4, n, 6, dtype=torch.float64)
+    k = min(modes, n // 2 + 1)
+    xf = torch.fft.rfft(x, dim=1, norm="forward")[:, :k]                       # (B, k, C_in)
+    w = torch.complex(conv.weight[..., 0], conv.weight[..., 1])[:, :, :k]      # (C_in, C_out, k)
+    yf = torch.zeros(4, n // 2 + 1, 6, dtype=torch.complex128)
+    yf[:, :k] = torch.einsum("bki,iok->bko", xf, w)
+    want = torch.fft.irfft(yf, n=n, dim=1, norm="forward")
+    torch.testing.assert_close(conv(x), want, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("pad", ["zero", "even"])
+def test_fno_reads_one_window_alike_at_any_sampling_rate(pad):
+    """A smooth history sampled at 6, 12 or 24 min over the same hours gives nearly the same prediction."""
+    torch.manual_seed(0)
+    model = FAMILIES["fno"](ModelConfig(family="fno", hyper={"pad": pad}, history_hours=8.0)).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0, 0.3)
+
+    def hist(dt):
+        t = torch.arange(0, 8.0 + 1e-9, dt, dtype=torch.float32)[None].repeat(2, 1) + 20.0
+        f = torch.sin(t[..., None] * torch.linspace(0.1, 0.5, 14) + torch.arange(2.0)[:, None, None])
+        a = torch.cos(t[..., None] * torch.linspace(0.1, 0.4, 7))
+        return History(1 + 0.1 * f, a, t)
+
+    with torch.no_grad():
+        out = {dt: model(hist(dt), torch.full((2,), 0.2)) for dt in (0.1, 0.2, 0.4)}
+    ref = out[0.2] - hist(0.2).states[:, -1]
+    for dt in (0.1, 0.4):
+        diff = (out[dt] - hist(dt).states[:, -1] - ref).abs().max() / ref.abs().max()
+        assert diff < 0.15, (dt, float(diff))      # 0.02-0.05; 0.6-6 with the transform not normalised by n
+    with pytest.raises(ModelError, match="pad"):
+        FAMILIES["fno"](ModelConfig(family="fno", hyper={"pad": "reflect"}))

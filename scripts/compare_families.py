@@ -1,0 +1,252 @@
+"""Seed-replicated comparison of the world-model families (FNO, MLP, LSTM) on many held-out batches.
+
+The zoo's cards compare one training run per family on the default dataset's
+10 test batches; two runs of one family can differ by as much as two
+families do. This script trains every family under several seeds with its
+default training config (``operators train`` defaults, on the default
+100-batch dataset), evaluates every run by full-batch open-loop rollouts on
+a second, disjoint dataset (``pendata generate --seed 1``, its batches all
+held out) and on the default test split, and writes
+``results/families-v1/``: ``results.json`` (every run's metrics and
+per-batch errors) and ``README.md`` (the tables, written here):
+
+- per family, mean ± std over seeds of full-rollout nRMSE of X, P, V and of
+  the median final-yield error, next to the mechanistic information floor
+  (IndPenSim's equations with mean parameters) on the same batches;
+- a paired comparison by batch (each family's per-batch error averaged over
+  its seeds; FNO minus the other family, mean with a 95 % t-interval over
+  batches, and on how many batches the FNO is better);
+- how the error grows with the rollout horizon (pointwise nRMSE at given
+  culture times), which separates short-horizon accuracy from drift.
+
+Trained checkpoints are kept under ``--root`` (``models/<family>-s<seed>-e<epochs>``)
+and reused by a rerun with the same root.
+
+    python scripts/compare_families.py [--families fno,mlp,lstm] [--seeds 0,1,2] [--external-batches 50]
+                                       [--root DIR] [--out results/families-v1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import stats
+
+from operators.base import STATES, ModelError, load
+from operators.data import load_trajectories
+from operators.evaluate import channel_range, full_rollouts, mechanistic_reference, n_history, yield_errors
+from operators.train import TrainConfig, train
+from pendata.generate import GenerateConfig, generate
+from pendata.store import atomic_folder
+
+REPO = Path(__file__).resolve().parent.parent
+KEY = ("X", "P", "V")
+#: culture times (h) of the horizon profile
+PROFILE_H = (24, 48, 96, 144, 192, 230)
+
+
+def per_batch(pred: np.ndarray, tr, n_hist: int, names) -> dict:
+    """Per-batch full-rollout nRMSE of the key channels, pointwise nRMSE at PROFILE_H, yield errors."""
+    rng_ = channel_range(tr)
+    idx = [list(names).index(c) for c in KEY]
+    err = (pred[:, n_hist:, idx] - tr.states[:, n_hist:, idx]) / rng_[idx]
+    full = np.sqrt(np.mean(err ** 2, axis=1))                                   # (B, 3)
+    prof = {}
+    for h in PROFILE_H:
+        k = min(int(round(h / tr.dt_h)), tr.t.shape[1] - 1)
+        e = (pred[:, k, idx] - tr.states[:, k, idx]) / rng_[idx]
+        prof[str(h)] = dict(zip(KEY, np.sqrt(np.mean(e ** 2, axis=0)).tolist()))
+    ye = yield_errors(pred, tr, names)
+    pooled = np.sqrt(np.mean(err.reshape(-1, len(KEY)) ** 2, axis=0))
+    return {"full_nrmse": dict(zip(KEY, pooled.tolist())),
+            "batch_full_nrmse": {c: full[:, j].tolist() for j, c in enumerate(KEY)},
+            "profile_nrmse": prof, **ye}
+
+
+def evaluate(model, sets: dict) -> dict:
+    out = {}
+    for name, tr in sets.items():
+        with torch.no_grad():
+            pred = full_rollouts(model, tr)
+        out[name] = per_batch(pred, tr, n_history(model, tr), model.config.states)
+    return out
+
+
+def parse_spec(spec: str) -> tuple[str, tuple]:
+    """``fno`` or ``fno:pad=even:modes=8`` -> (family, hyper pairs)."""
+    family, *pairs = spec.split(":")
+    hyper = []
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        for cast in (int, float, str):
+            try:
+                hyper.append((key, cast(value)))
+                break
+            except ValueError:
+                continue
+    return family, tuple(hyper)
+
+
+def trained(spec: str, seed: int, ds: Path, models: Path, epochs: int | None = None) -> tuple[object, float]:
+    """A model of `spec` trained under `seed` (reused from `models` if a run left it there)."""
+    family, hyper = parse_spec(spec)
+    cfg = TrainConfig(family=family, seed=seed, hyper=hyper, **({"epochs": epochs} if epochs else {}))
+    folder = models / f"{spec.replace(':', '_').replace('=', '-')}-s{seed}-e{cfg.epochs}"
+    if (folder / "record.json").exists():
+        try:
+            return load(folder), json.loads((folder / "record.json").read_text())["train_seconds"]
+        except (ModelError, ValueError, KeyError):
+            pass
+    model, record = train(ds, cfg, log=lambda s: print(f"[{spec} s{seed}] {s}", file=sys.stderr, flush=True))
+    with atomic_folder(folder, replace=True) as tmp:
+        model.save(tmp)
+        (tmp / "record.json").write_text(json.dumps(record, indent=2) + "\n")
+    return model, record["train_seconds"]
+
+
+def _ms(vals) -> str:
+    v = np.asarray(vals, dtype=float)
+    return f"{v.mean():.4f} ± {v.std(ddof=1):.4f}" if v.size > 1 else f"{v.mean():.4f}"
+
+
+def _paired(a: np.ndarray, b: np.ndarray) -> dict:
+    d = a - b
+    n = d.size
+    half = stats.t.ppf(0.975, n - 1) * d.std(ddof=1) / np.sqrt(n) if n > 1 else float("nan")
+    return {"mean_diff": float(d.mean()), "ci95": [float(d.mean() - half), float(d.mean() + half)],
+            "fno_better": int(np.sum(d < 0)), "n": int(n), "p_wilcoxon": float(stats.wilcoxon(d).pvalue) if n > 5 else None}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--families", default="fno,mlp,lstm",
+                    help="family specs: fno, mlp, lstm, or a variant such as fno:pad=even:modes=8 (hyper-parameters)")
+    ap.add_argument("--seeds", default="0,1,2", help="training seeds")
+    ap.add_argument("--external-batches", type=int, default=50,
+                    help="batches of the disjoint held-out dataset (pendata generate --seed 1)")
+    ap.add_argument("--epochs", type=int, help="override the default training epochs (a quick check)")
+    ap.add_argument("--root", help="datasets and trained checkpoints (default: a temporary folder)")
+    ap.add_argument("--out", default=str(REPO / "results" / "families-v1"))
+    args = ap.parse_args()
+    families = args.families.split(",")
+    for spec in families:
+        family, hyper = parse_spec(spec)
+        try:
+            TrainConfig(family=family, hyper=hyper)
+        except ModelError as exc:
+            ap.error(f"--families {spec}: {exc}")
+    if "fno" not in families:
+        ap.error("--families must include fno (the comparison is FNO against the others)")
+    try:
+        seeds = [int(s) for s in args.seeds.split(",")]
+    except ValueError:
+        ap.error(f"--seeds must be comma-separated integers (got {args.seeds!r})")
+    if args.external_batches < 2:
+        ap.error("--external-batches must be at least 2")
+    root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="families-"))
+    t0 = time.perf_counter()
+    ds = generate(GenerateConfig(batches=100), root).path
+    ext = generate(GenerateConfig(batches=args.external_batches, seed=1), root).path
+    sets = {"external": load_trajectories(ext, None), "test": load_trajectories(ds, "test")}
+    refs = {"external": mechanistic_reference(ext, sets["external"], list(STATES), split=None),
+            "test": mechanistic_reference(ds, sets["test"], list(STATES))}
+    print(f"datasets in {time.perf_counter() - t0:.0f} s: {ds}, {ext}", file=sys.stderr, flush=True)
+
+    runs = []
+    for fam in families:
+        for seed in seeds:
+            model, secs = trained(fam, seed, ds, root / "models", args.epochs)
+            runs.append({"family": fam, "seed": seed, "params": model.n_params(), "train_seconds": secs,
+                         **evaluate(model, sets)})
+            e = runs[-1]["external"]
+            print(f"{fam} s{seed}: external full nRMSE " + " ".join(f"{c} {e['full_nrmse'][c]:.4f}" for c in KEY)
+                  + f", median yield error {e['yield_error_pct_median']:.2f} %", file=sys.stderr, flush=True)
+
+    summary, paired = {}, {}
+    for name, tr in sets.items():
+        summary[name], paired[name] = {}, {}
+        for fam in families:
+            rs = [r[name] for r in runs if r["family"] == fam]
+            summary[name][fam] = {
+                "full_nrmse": {c: [r["full_nrmse"][c] for r in rs] for c in KEY},
+                "yield_error_pct_median": [r["yield_error_pct_median"] for r in rs],
+                "batch_full_nrmse": {c: np.mean([r["batch_full_nrmse"][c] for r in rs], axis=0).tolist() for c in KEY},
+                "batch_abs_yield_error": np.mean([np.abs(r["yield_error_pct"]) for r in rs], axis=0).tolist(),
+                "profile_nrmse": {h: {c: float(np.mean([r["profile_nrmse"][h][c] for r in rs])) for c in KEY}
+                                  for h in map(str, PROFILE_H)}}
+        f = summary[name]["fno"]
+        for fam in families:
+            if fam == "fno":
+                continue
+            o = summary[name][fam]
+            paired[name][fam] = {**{c: _paired(np.array(f["batch_full_nrmse"][c]), np.array(o["batch_full_nrmse"][c]))
+                                    for c in KEY},
+                                 "abs_yield_error_pct": _paired(np.array(f["batch_abs_yield_error"]),
+                                                                np.array(o["batch_abs_yield_error"]))}
+
+    text = _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext)
+    print(text)
+    with atomic_folder(Path(args.out), replace=True) as tmp:
+        (tmp / "results.json").write_text(json.dumps(
+            {"datasets": {k: tr.source for k, tr in sets.items()}, "seeds": seeds, "runs": runs,
+             "summary": summary, "paired": paired, "reference": refs}, indent=2) + "\n")
+        (tmp / "README.md").write_text(text)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+def _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext) -> str:
+    ext_tr, test_tr = sets["external"], sets["test"]
+    secs = {fam: np.nanmean([r["train_seconds"] for r in runs if r["family"] == fam]) for fam in families}
+    params = {fam: next(r["params"] for r in runs if r["family"] == fam) for fam in families}
+    L = ["# World-model families, seed-replicated (written by `scripts/compare_families.py`)", "",
+         f"Each family trained {len(seeds)} times (seeds {', '.join(map(str, seeds))}) with its default training "
+         f"config on `{test_tr.source['id']}` (fingerprint `{test_tr.source['fingerprint'][:12]}…`). Evaluated by "
+         "open-loop rollouts over whole batches (230 h) from their first hours under the logged actions on "
+         f"**external**: all {ext_tr.n_batches} batches of `{ext_tr.source['id']}` (`pendata generate --batches "
+         f"{ext_tr.n_batches} --seed 1`, simulator seeds disjoint from the training data's), and on **test**: the "
+         f"default dataset's {test_tr.n_batches} test batches (the cards' figures). nRMSE = RMSE / range of the "
+         "channel in those batches. Mean ± std over training seeds.", ""]
+    for name, tr in (("external", ext_tr), ("test", test_tr)):
+        L += [f"## {name} ({tr.n_batches} batches)", "",
+              "| model | params | trained (s) | full nRMSE X | P | V | median yield error (%) |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+        for fam in families:
+            s = summary[name][fam]
+            L.append(f"| {fam} | {params[fam]:,} | {secs[fam]:.0f} | " + " | ".join(_ms(s["full_nrmse"][c]) for c in KEY)
+                     + f" | {np.mean(s['yield_error_pct_median']):.2f} ± {np.std(s['yield_error_pct_median'], ddof=1) if len(seeds) > 1 else 0:.2f} |")
+        ref = refs.get(name)
+        if ref:
+            f = ref["rollout_nrmse"]["full"]
+            L.append(f"| mechanistic, mean parameters (floor) | – | – | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+                     f"{ref['yield_error_pct_median']:.2f} |")
+        L += ["", "Paired by batch (each family's per-batch full-rollout nRMSE averaged over its seeds; FNO minus "
+              "the other; 95 % t-interval over batches; Wilcoxon signed-rank p):", "",
+              "| FNO vs | channel | mean difference | 95 % interval | FNO better on | p |", "|---|---|---:|---|---:|---:|"]
+        for fam, d in paired[name].items():
+            for c in (*KEY, "abs_yield_error_pct"):
+                x = d[c]
+                label = "abs. yield error (pp)" if c == "abs_yield_error_pct" else c
+                p = "–" if x["p_wilcoxon"] is None else f"{x['p_wilcoxon']:.3g}"
+                L.append(f"| {fam} | {label} | {x['mean_diff']:+.4f} | [{x['ci95'][0]:+.4f}, {x['ci95'][1]:+.4f}] | "
+                         f"{x['fno_better']}/{x['n']} | {p} |")
+        L += ["", "Error growth with the horizon (pointwise nRMSE of P at culture time t, mean over seeds):", "",
+              "| model | " + " | ".join(f"{h} h" for h in PROFILE_H) + " |", "|---|" + "---:|" * len(PROFILE_H)]
+        for fam in families:
+            pr = summary[name][fam]["profile_nrmse"]
+            L.append(f"| {fam} | " + " | ".join(f"{pr[str(h)]['P']:.4f}" for h in PROFILE_H) + " |")
+        L.append("")
+    L += [f"Command: `python scripts/compare_families.py --families {args.families} --seeds {args.seeds} "
+          f"--external-batches {args.external_batches}"
+          + (f" --epochs {args.epochs}" if args.epochs else "") + f"`; torch {torch.__version__}.", ""]
+    return "\n".join(L)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
