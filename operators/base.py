@@ -107,6 +107,13 @@ class WorldModel(nn.Module):
     """Base class: normalisation, the rate formulation, rollouts, save and load."""
 
     family = "base"
+    #: the family's hyper-parameters (config.hyper overrides them; training writes them all out)
+    defaults: dict = {}
+
+    @classmethod
+    def upgrade(cls, config: "ModelConfig") -> "ModelConfig":
+        """The config of a checkpoint written by an earlier version, in today's terms."""
+        return config
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -202,6 +209,7 @@ def load(folder: str | Path) -> WorldModel:
     config, tensors = read_checkpoint(folder, ModelConfig.from_json, ModelError, "model checkpoint")
     if config.family not in FAMILIES:
         raise ModelError(f"{folder}: unknown model family {config.family!r}")
+    config = FAMILIES[config.family].upgrade(config)
     model = FAMILIES[config.family](config)
     try:
         model.load_state_dict(tensors, strict=True)

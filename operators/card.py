@@ -34,7 +34,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                  "penicillin", "bioprocess", "time-series"],
         "datasets": [cfg.dataset.get("id", "")],
         "pendata": {"family": cfg.family, "parameters": model.n_params(), "dataset": cfg.dataset,
-                    "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
+                    "hyper": cfg.hyper, "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
                     "states": list(cfg.states), "actions": list(cfg.actions), "training": cfg.training,
                     "schema_version": cfg.schema_version},
         "model-index": [{"name": name, "results": [{

@@ -13,6 +13,7 @@ class LSTM(WorldModel):
     """LSTM world model."""
 
     family = "lstm"
+    defaults = DEFAULTS
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

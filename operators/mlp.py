@@ -31,6 +31,7 @@ class MLP(WorldModel):
     """MLP world model."""
 
     family = "mlp"
+    defaults = DEFAULTS
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

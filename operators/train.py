@@ -92,7 +92,8 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     rates = np.diff(tr.states, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
     stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(ACTIONS)),
                           rates.reshape(-1, rates.shape[2]))
-    config = ModelConfig(family=cfg.family, hyper=dict(cfg.hyper), states=STATES, actions=ACTIONS,
+    hyper = {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}      # every hyper-parameter, written out
+    config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=ACTIONS,
                          history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
                          training=json.loads(json.dumps(asdict(cfg))))
     model = FAMILIES[cfg.family](config)

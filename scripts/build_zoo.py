@@ -111,6 +111,9 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], ref: dict | Non
                   "true initial state, with the batch's random parameters (mu_p, mu_x, kLa, the PAA and nitrogen "
                   "feed concentrations) at their training-set means and without its disturbances: the error of "
                   "open-loop prediction by a model with the right structure that does not know the batch."]
+    lines += ["", "One training run per family on 10 test batches does not rank the families: "
+              "[results/families-v1](../results/families-v1/README.md) (`python scripts/compare_families.py`) "
+              "trains each under three seeds and compares them on 50 further held-out batches."]
     lines += ["", f"Our compiled simulator on the same machine: {sim:,.0f} batch-steps/s (100 batches, 2 cores).",
               "", "Load one with `operators.load_pretrained(\"fno-pensim-v1\")`.", ""]
     (out / "README.md").write_text("\n".join(lines))

@@ -19,7 +19,8 @@ per-batch errors) and ``README.md`` (the tables, written here):
 - how the error grows with the rollout horizon (pointwise nRMSE at given
   culture times), which separates short-horizon accuracy from drift.
 
-Trained checkpoints are kept under ``--root`` (``models/<family>-s<seed>-e<epochs>``)
+The datasets and the trained checkpoints are kept under ``--root`` (``datasets/``,
+``models/<spec>-s<seed>-e<epochs>``)
 and reused by a rerun with the same root.
 
     python scripts/compare_families.py [--families fno,mlp,lstm] [--seeds 0,1,2] [--external-batches 50]
@@ -28,6 +29,7 @@ and reused by a rerun with the same root.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -78,25 +80,30 @@ def evaluate(model, sets: dict) -> dict:
     return out
 
 
-def parse_spec(spec: str) -> tuple[str, tuple]:
-    """``fno`` or ``fno:pad=even:modes=8`` -> (family, hyper pairs)."""
+def parse_spec(spec: str) -> dict:
+    """``fno`` or ``fno:pad=even:input_noise=0.05`` -> TrainConfig fields (other keys go to ``hyper``)."""
     family, *pairs = spec.split(":")
-    hyper = []
+    fields, hyper = {"family": family}, []
+    names = {f.name for f in dataclasses.fields(TrainConfig)} - {"family", "hyper", "seed"}
     for pair in pairs:
-        key, _, value = pair.partition("=")
-        for cast in (int, float, str):
+        key, _, text = pair.partition("=")
+        value = text
+        for cast in (int, float):
             try:
-                hyper.append((key, cast(value)))
+                value = cast(text)
                 break
             except ValueError:
                 continue
-    return family, tuple(hyper)
+        if key in names:
+            fields[key] = value
+        else:
+            hyper.append((key, value))
+    return {**fields, "hyper": tuple(hyper)}
 
 
 def trained(spec: str, seed: int, ds: Path, models: Path, epochs: int | None = None) -> tuple[object, float]:
     """A model of `spec` trained under `seed` (reused from `models` if a run left it there)."""
-    family, hyper = parse_spec(spec)
-    cfg = TrainConfig(family=family, seed=seed, hyper=hyper, **({"epochs": epochs} if epochs else {}))
+    cfg = TrainConfig(**{**parse_spec(spec), "seed": seed, **({"epochs": epochs} if epochs else {})})
     folder = models / f"{spec.replace(':', '_').replace('=', '-')}-s{seed}-e{cfg.epochs}"
     if (folder / "record.json").exists():
         try:
@@ -126,7 +133,7 @@ def _paired(a: np.ndarray, b: np.ndarray) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default="fno,mlp,lstm",
-                    help="family specs: fno, mlp, lstm, or a variant such as fno:pad=even:modes=8 (hyper-parameters)")
+                    help="family specs: fno, mlp, lstm, or a variant such as fno:pad=even:input_noise=0.05 (training-config fields or model hyper-parameters)")
     ap.add_argument("--seeds", default="0,1,2", help="training seeds")
     ap.add_argument("--external-batches", type=int, default=50,
                     help="batches of the disjoint held-out dataset (pendata generate --seed 1)")
@@ -136,10 +143,9 @@ def main() -> int:
     args = ap.parse_args()
     families = args.families.split(",")
     for spec in families:
-        family, hyper = parse_spec(spec)
         try:
-            TrainConfig(family=family, hyper=hyper)
-        except ModelError as exc:
+            TrainConfig(**parse_spec(spec))
+        except (ModelError, TypeError) as exc:
             ap.error(f"--families {spec}: {exc}")
     if "fno" not in families:
         ap.error("--families must include fno (the comparison is FNO against the others)")
@@ -151,8 +157,8 @@ def main() -> int:
         ap.error("--external-batches must be at least 2")
     root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="families-"))
     t0 = time.perf_counter()
-    ds = generate(GenerateConfig(batches=100), root).path
-    ext = generate(GenerateConfig(batches=args.external_batches, seed=1), root).path
+    ds = generate(GenerateConfig(batches=100), root / "datasets").path
+    ext = generate(GenerateConfig(batches=args.external_batches, seed=1), root / "datasets").path
     sets = {"external": load_trajectories(ext, None), "test": load_trajectories(ds, "test")}
     refs = {"external": mechanistic_reference(ext, sets["external"], list(STATES), split=None),
             "test": mechanistic_reference(ds, sets["test"], list(STATES))}
@@ -207,7 +213,7 @@ def _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext) -
     params = {fam: next(r["params"] for r in runs if r["family"] == fam) for fam in families}
     L = ["# World-model families, seed-replicated (written by `scripts/compare_families.py`)", "",
          f"Each family trained {len(seeds)} times (seeds {', '.join(map(str, seeds))}) with its default training "
-         f"config on `{test_tr.source['id']}` (fingerprint `{test_tr.source['fingerprint'][:12]}…`). Evaluated by "
+         f"config (a variant such as `fno:pad=even` with the overrides it names) on `{test_tr.source['id']}` (fingerprint `{test_tr.source['fingerprint'][:12]}…`). Evaluated by "
          "open-loop rollouts over whole batches (230 h) from their first hours under the logged actions on "
          f"**external**: all {ext_tr.n_batches} batches of `{ext_tr.source['id']}` (`pendata generate --batches "
          f"{ext_tr.n_batches} --seed 1`, simulator seeds disjoint from the training data's), and on **test**: the "

@@ -273,3 +273,20 @@ def test_fno_reads_one_window_alike_at_any_sampling_rate(pad):
         assert diff < 0.15, (dt, float(diff))      # 0.02-0.05; 0.6-6 with the transform not normalised by n
     with pytest.raises(ModelError, match="pad"):
         FAMILIES["fno"](ModelConfig(family="fno", hyper={"pad": "reflect"}))
+
+
+def test_training_writes_every_hyper_parameter_and_old_fno_checkpoints_keep_zero_padding(trained, tmp_path):
+    """New checkpoints name the FNO's window extension; one written before it existed reads as zero-padded."""
+    from operators.fno import DEFAULTS
+
+    model, _ = trained["fno"]
+    assert model.config.hyper == DEFAULTS and model.pad == "even"
+    assert trained["mlp"][0].config.hyper == FAMILIES["mlp"].defaults
+    model.save(tmp_path / "old")
+    cfg = json.loads((tmp_path / "old" / "config.json").read_text())
+    del cfg["hyper"]["pad"]
+    (tmp_path / "old" / "config.json").write_text(json.dumps(cfg))
+    old = load(tmp_path / "old")
+    assert old.pad == "zero" and old.config.hyper["pad"] == "zero"
+    h = _history(model)
+    assert not torch.equal(old(h, torch.full((3,), 0.2)), model(h, torch.full((3,), 0.2)))
