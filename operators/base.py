@@ -110,11 +110,6 @@ class WorldModel(nn.Module):
     #: the family's hyper-parameters (config.hyper overrides them; training writes them all out)
     defaults: dict = {}
 
-    @classmethod
-    def upgrade(cls, config: "ModelConfig") -> "ModelConfig":
-        """The config of a checkpoint written by an earlier version, in today's terms."""
-        return config
-
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
@@ -209,7 +204,6 @@ def load(folder: str | Path) -> WorldModel:
     config, tensors = read_checkpoint(folder, ModelConfig.from_json, ModelError, "model checkpoint")
     if config.family not in FAMILIES:
         raise ModelError(f"{folder}: unknown model family {config.family!r}")
-    config = FAMILIES[config.family].upgrade(config)
     model = FAMILIES[config.family](config)
     try:
         model.load_state_dict(tensors, strict=True)

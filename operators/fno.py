@@ -4,13 +4,11 @@ Lifting (pointwise linear), Fourier layers (spectral convolution on the
 lowest ``modes`` frequencies plus a pointwise path, residual, GELU),
 projection from the last point's features and the query interval. The
 Fourier transform is normalised by the number of points and the window is a
-length in hours, extended by its mirror image (or, ``pad="zero"``, by zeros
-over a fraction of itself), so a mode is the same physical frequency whether
-the window is sampled every 6, 12 or 24 minutes: the same weights read any
-of them. The mirror makes the non-periodic window continuous where the
-transform wraps around, next to the current point that the prediction is
-read from; zero padding puts a jump there, which the truncated spectrum
-rings with.
+length in hours, padded by a fraction of itself in zeros (or, ``pad="even"``,
+extended by its mirror image), so a mode is the same physical frequency
+whether the window is sampled every 6, 12 or 24 minutes: the same weights
+read any of them. Zero padding puts a jump next to the current point that
+the prediction is read from; the mirror makes the window continuous there.
 
 With a handful of modes on a window of tens of points, the truncated
 transform and its inverse are small real matrix products (the DFT basis at
@@ -20,7 +18,6 @@ Channels stay last throughout, so every pointwise layer is one matrix product.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import torch
@@ -28,13 +25,12 @@ from torch import nn
 
 from .base import ModelConfig, ModelError, WorldModel, n_inputs
 
-#: ``pad``: how the non-periodic window meets the Fourier basis. "even" (the default) appends the
-#: window mirrored: a continuous periodic extension, so the truncated spectrum has no jump to ring
-#: at the current point, the one the prediction is read from. "zero" appends ``pad_fraction`` of
-#: the window in zeros, the usual FNO padding; checkpoints written before ``pad`` existed used it.
-#: Across 3 training seeds on 50 held-out batches the mirrored window lowers full-rollout nRMSE of
-#: P and its spread over seeds (results/families-v1, scripts/compare_families.py).
-DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25, "pad": "even"}
+#: ``pad``: how the non-periodic window meets the Fourier basis. "zero" (the default, the usual FNO
+#: padding) appends ``pad_fraction`` of the window in zeros. "even" appends the window mirrored, a
+#: continuous periodic extension with no jump next to the current point the prediction is read
+#: from: over 3 training seeds on 50 held-out batches its open-loop rollouts under logged actions
+#: drift less and vary less between seeds (results/families-v1), at twice the points per layer.
+DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25, "pad": "zero"}
 
 
 def dft_basis(n: int, modes: int, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,13 +84,6 @@ class FNO(WorldModel):
 
     family = "fno"
     defaults = DEFAULTS
-
-    @classmethod
-    def upgrade(cls, config: ModelConfig) -> ModelConfig:
-        """A checkpoint's config from before ``pad`` existed was zero-padded."""
-        if "pad" in config.hyper:
-            return config
-        return dataclasses.replace(config, hyper={**config.hyper, "pad": "zero"})
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

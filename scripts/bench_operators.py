@@ -5,13 +5,16 @@ Trains the default FNO (``operators train fno`` defaults) on the default
 then measures, for each model (the freshly trained FNO and the zoo's), the
 batch-steps per second of one-step prediction at batch 1 and 1024 and of a
 batched open-loop rollout at batch 1024, next to our compiled simulator
-measured in the same process and PenSimPy's 421 batch-steps/s.
+measured in the same process and PenSimPy's 421 batch-steps/s; and the
+zoo's FNO reading its window with the other extension (``pad=even`` for the
+zero-padded default), for the cost of the mirrored window.
 
     python scripts/bench_operators.py [--skip-train] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 import time
 from pathlib import Path
@@ -58,6 +61,13 @@ def main() -> None:
         models["fno (just trained)"] = model
     for name in args.models.split(","):
         models[name] = load_pretrained(name)
+    fno = next((m for m in models.values() if m.family == "fno"), None)
+    if fno is not None:
+        # the FNO's other window extension, for its cost (the same whatever the weights)
+        other = "even" if fno.pad == "zero" else "zero"
+        alt = type(fno)(dataclasses.replace(fno.config, hyper={**fno.config.hyper, "pad": other}))
+        alt.load_state_dict(fno.state_dict())
+        models[f"fno with pad={other} (cost only)"] = alt.eval()
     sim = simulator_steps_per_s()
     print(f"our simulator: {sim:,.0f} batch-steps/s (100 batches); PenSimPy: {PENSIMPY_STEPS_PER_S:,.0f}")
     print("| model | params | steps/s b=1 | batch-steps/s b=1024 | rollout b=1024 | x PenSimPy | x our simulator |")

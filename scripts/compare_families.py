@@ -43,6 +43,7 @@ from scipy import stats
 from operators.base import STATES, ModelError, load
 from operators.data import load_trajectories
 from operators.evaluate import channel_range, full_rollouts, mechanistic_reference, n_history, yield_errors
+from operators.registry import FAMILIES
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
 from pendata.store import atomic_folder
@@ -81,7 +82,7 @@ def evaluate(model, sets: dict) -> dict:
 
 
 def parse_spec(spec: str) -> dict:
-    """``fno`` or ``fno:pad=even:input_noise=0.05`` -> TrainConfig fields (other keys go to ``hyper``)."""
+    """``fno`` or ``fno:pad=zero:epochs=20`` -> TrainConfig fields (other keys go to ``hyper``)."""
     family, *pairs = spec.split(":")
     fields, hyper = {"family": family}, []
     names = {f.name for f in dataclasses.fields(TrainConfig)} - {"family", "hyper", "seed"}
@@ -107,7 +108,9 @@ def trained(spec: str, seed: int, ds: Path, models: Path, epochs: int | None = N
     folder = models / f"{spec.replace(':', '_').replace('=', '-')}-s{seed}-e{cfg.epochs}"
     if (folder / "record.json").exists():
         try:
-            return load(folder), json.loads((folder / "record.json").read_text())["train_seconds"]
+            model = load(folder)
+            if _same_run(model, cfg):
+                return model, json.loads((folder / "record.json").read_text())["train_seconds"]
         except (ModelError, ValueError, KeyError):
             pass
     model, record = train(ds, cfg, log=lambda s: print(f"[{spec} s{seed}] {s}", file=sys.stderr, flush=True))
@@ -115,6 +118,14 @@ def trained(spec: str, seed: int, ds: Path, models: Path, epochs: int | None = N
         model.save(tmp)
         (tmp / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     return model, record["train_seconds"]
+
+
+def _same_run(model, cfg: TrainConfig) -> bool:
+    """Whether a cached checkpoint was trained with cfg (hyper-parameters compared as resolved)."""
+    defaults = FAMILIES[cfg.family].defaults
+    want = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg))).items() if k != "hyper"}
+    have = {k: v for k, v in model.config.training.items() if k != "hyper"}
+    return have == want and {**defaults, **model.config.hyper} == {**defaults, **dict(cfg.hyper)}
 
 
 def _ms(vals) -> str:
@@ -133,7 +144,7 @@ def _paired(a: np.ndarray, b: np.ndarray) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default="fno,mlp,lstm",
-                    help="family specs: fno, mlp, lstm, or a variant such as fno:pad=even:input_noise=0.05 (training-config fields or model hyper-parameters)")
+                    help="family specs: fno, mlp, lstm, or a variant such as fno:pad=zero:epochs=20 (training-config fields or model hyper-parameters)")
     ap.add_argument("--seeds", default="0,1,2", help="training seeds")
     ap.add_argument("--external-batches", type=int, default=50,
                     help="batches of the disjoint held-out dataset (pendata generate --seed 1)")
@@ -213,7 +224,7 @@ def _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext) -
     params = {fam: next(r["params"] for r in runs if r["family"] == fam) for fam in families}
     L = ["# World-model families, seed-replicated (written by `scripts/compare_families.py`)", "",
          f"Each family trained {len(seeds)} times (seeds {', '.join(map(str, seeds))}) with its default training "
-         f"config (a variant such as `fno:pad=even` with the overrides it names) on `{test_tr.source['id']}` (fingerprint `{test_tr.source['fingerprint'][:12]}…`). Evaluated by "
+         f"config (a variant such as `fno:pad=zero` with the overrides it names) on `{test_tr.source['id']}` (fingerprint `{test_tr.source['fingerprint'][:12]}…`). Evaluated by "
          "open-loop rollouts over whole batches (230 h) from their first hours under the logged actions on "
          f"**external**: all {ext_tr.n_batches} batches of `{ext_tr.source['id']}` (`pendata generate --batches "
          f"{ext_tr.n_batches} --seed 1`, simulator seeds disjoint from the training data's), and on **test**: the "

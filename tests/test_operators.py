@@ -1,4 +1,5 @@
 """World models: one contract for every family, the CLI, the zoo loader, the surrogate env."""
+import dataclasses
 import json
 import subprocess
 import sys
@@ -275,18 +276,19 @@ def test_fno_reads_one_window_alike_at_any_sampling_rate(pad):
         FAMILIES["fno"](ModelConfig(family="fno", hyper={"pad": "reflect"}))
 
 
-def test_training_writes_every_hyper_parameter_and_old_fno_checkpoints_keep_zero_padding(trained, tmp_path):
-    """New checkpoints name the FNO's window extension; one written before it existed reads as zero-padded."""
+def test_training_writes_every_hyper_parameter_and_the_mirrored_fno_round_trips(data, trained, tmp_path):
+    """Checkpoints name every hyper-parameter (a later default change cannot alter them); pad=even trains and loads."""
     from operators.fno import DEFAULTS
 
     model, _ = trained["fno"]
-    assert model.config.hyper == DEFAULTS and model.pad == "even"
+    assert model.config.hyper == DEFAULTS and model.pad == "zero"
     assert trained["mlp"][0].config.hyper == FAMILIES["mlp"].defaults
-    model.save(tmp_path / "old")
-    cfg = json.loads((tmp_path / "old" / "config.json").read_text())
-    del cfg["hyper"]["pad"]
-    (tmp_path / "old" / "config.json").write_text(json.dumps(cfg))
-    old = load(tmp_path / "old")
-    assert old.pad == "zero" and old.config.hyper["pad"] == "zero"
+    even, _ = train(data, _small("fno", hyper=(("pad", "even"),)), log=lambda s: None)
+    assert even.pad == "even" and even.config.hyper == {**DEFAULTS, "pad": "even"}
+    even.save(tmp_path / "even")
+    again = load(tmp_path / "even")
     h = _history(model)
-    assert not torch.equal(old(h, torch.full((3,), 0.2)), model(h, torch.full((3,), 0.2)))
+    assert again.pad == "even" and torch.equal(again(h, torch.full((3,), 0.2)), even(h, torch.full((3,), 0.2)))
+    zero = FAMILIES["fno"](dataclasses.replace(even.config, hyper={**even.config.hyper, "pad": "zero"}))
+    zero.load_state_dict(even.state_dict())             # the same weights read the window another way
+    assert not torch.equal(zero.eval()(h, torch.full((3,), 0.2)), again(h, torch.full((3,), 0.2)))
