@@ -17,6 +17,19 @@ def _root(args) -> Path | None:
     return Path(args.root) if args.root else None
 
 
+def _hyper(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` (a number where it reads as one) for ``--hyper``."""
+    key, eq, value = text.partition("=")
+    if not eq or not key:
+        raise ValueError(f"--hyper {text!r}: give KEY=VALUE, e.g. pad=even")
+    for cast in (int, float):
+        try:
+            return key, cast(value)
+        except ValueError:
+            pass
+    return key, value
+
+
 def _cmd_train(args) -> int:
     from .card import write_model_card
     from .train import TrainConfig, train
@@ -25,7 +38,7 @@ def _cmd_train(args) -> int:
 
     cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
-                      samples_per_epoch=args.samples_per_epoch)
+                      samples_per_epoch=args.samples_per_epoch, hyper=tuple(_hyper(h) for h in args.hyper))
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -124,6 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps of the open-loop training loss (1: one-step)")
     t.add_argument("--input-noise", type=float, default=0.0, help="history noise in training (channel stds)")
     t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--hyper", action="append", default=[], metavar="KEY=VALUE",
+                   help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even)")
     t.add_argument("--out", help="checkpoint folder (default <family>-model)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_train)

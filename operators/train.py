@@ -58,6 +58,11 @@ class TrainConfig:
             raise ModelError(f"history_hours must be positive (got {self.history_hours})")
         if not self.strides or any(not isinstance(k, int) or k < 1 for k in self.strides):
             raise ModelError(f"strides must be positive integers (got {self.strides!r})")
+        known = FAMILIES[self.family].defaults
+        unknown = [k for k, _ in self.hyper if k not in known]
+        if unknown:
+            raise ModelError(f"unknown {self.family} hyper-parameter(s) {', '.join(unknown)} "
+                             f"(choose {', '.join(known)})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
 

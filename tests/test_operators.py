@@ -159,8 +159,9 @@ def run(*args):
 def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     out = tmp_path / "mlp"
     r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--rollout-steps", "1", "--out", str(out),
-            "--quiet")
+            "--quiet", "--hyper", "hidden=8")
     assert r.returncode == 0, r.stderr
+    assert json.loads((out / "config.json").read_text())["hyper"] == {"hidden": 8, "layers": 2}
     assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
     card = (out / "README.md").read_text()
     assert "model-index" in card and "full-rollout nRMSE X" in card
@@ -178,6 +179,11 @@ def test_cli_bad_input(data, tmp_path, trained):
     assert r.returncode == 2 and "invalid choice" in r.stderr
     r = run("train", "fno", "--dataset", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
+    for hyper, msg in (("pad", "KEY=VALUE"), ("widht=8", "unknown fno hyper-parameter(s) widht"),
+                       ("pad=reflect", "pad must be 'zero' or 'even'")):
+        r = run("train", "fno", "--dataset", str(data), "--epochs", "1", "--hyper", hyper, "--out", str(tmp_path / "h"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (hyper, r.stderr)
+        assert not (tmp_path / "h").exists()
     model, _ = trained["fno"]
     ck = tmp_path / "ck"
     model.save(ck)
