@@ -207,3 +207,59 @@ def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: f
         rec["simulator_steps_per_s"] = sim_steps_per_s
         rec["pensimpy_speedup"] = rec["steps_per_s_batch1024"] / PENSIMPY_STEPS_PER_S
     return rec
+
+
+def _engine_trajectories(rows0: np.ndarray, rec: np.ndarray, dt_h: float, seeds, states, actions) -> Trajectories:
+    """Simulator records (initial rows + the run's rows) as world-model trajectories."""
+    from pendata.sim.engine import RECORD
+
+    rows = np.concatenate([rows0[:, None], rec], axis=1)
+    s = rows[:, :, [RECORD.index(c) for c in states]].copy()
+    first = np.isnan(s[:, 0]) & np.isfinite(s[:, 1])          # the loops' flows have not acted at t = 0
+    s[:, 0][first] = s[:, 1][first]
+    u = rows[:, :, [RECORD.index(c) for c in actions]]
+    act = np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
+    n = rows.shape[1]
+    t = np.tile(np.arange(n) * dt_h, (rows.shape[0], 1))
+    discharge = rows[:, :, RECORD.index("discharge")]
+    return Trajectories(s.astype(np.float32), act.astype(np.float32), t, discharge, np.asarray(seeds), dt_h,
+                        {"id": "simulated", "fingerprint": ""})
+
+
+def action_response(model: WorldModel, seeds, channel: str = "Fs", factor: float = 1.1) -> dict:
+    """How well a model predicts the yield change of an input change, against the plant's.
+
+    Each seed's batch runs twice on the simulator: under the recipe, and with
+    ``channel`` scaled by ``factor`` (within its bounds) after the model's
+    history window, the plant's loops reacting as they do. The model rolls out
+    both open loop from the shared window under each run's applied inputs; the
+    record holds the true and the predicted yield change (kg) per seed.
+    """
+    from pendata.sim import Engine
+    from pendata.sim import control as ctl
+    from pendata.sim.recipes import BOUNDS, Recipe
+
+    if channel not in ctl.MANIPULATED:
+        raise ValueError(f"unknown input {channel!r} (choose {', '.join(ctl.MANIPULATED)})")
+    dt_min = round(model.config.train_dt_h * 60, 6)
+    seeds = list(seeds)
+    base = Recipe().table(model.config.train_dt_h, Engine(dt_min).n_steps)
+    j = ctl.MANIPULATED.index(channel)
+    after = int(round(model.config.history_hours / model.config.train_dt_h))
+    moved = base.copy()
+    moved[after:, j] = np.clip(moved[after:, j] * factor, *BOUNDS[channel])
+    out = {}
+    for name, tab in (("base", base), ("moved", moved)):
+        eng = Engine(dt_min)
+        rows0 = eng.reset(seeds)
+        rec = eng.run(np.broadcast_to(tab, (len(seeds),) + tab.shape))
+        tr = _engine_trajectories(rows0, rec, eng.dt_h, seeds, model.config.states, model.config.actions)
+        names = model.config.states
+        out[name] = (batch_yield(tr.states.astype(np.float64), tr, names),
+                     batch_yield(full_rollouts(model, tr), tr, names))
+    true = out["moved"][0] - out["base"][0]
+    pred = out["moved"][1] - out["base"][1]
+    return {"model": model.family, "channel": channel, "factor": factor, "seeds": seeds,
+            "true_delta_kg": true.tolist(), "pred_delta_kg": pred.tolist(),
+            "true_mean_kg": float(true.mean()), "pred_mean_kg": float(pred.mean()),
+            "sign_agreement": float(np.mean(np.sign(true) == np.sign(pred)))}

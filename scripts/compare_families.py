@@ -17,7 +17,10 @@ per-batch errors) and ``README.md`` (the tables, written here):
   its seeds; FNO minus the other family, mean with a 95 % t-interval over
   batches, and on how many batches the FNO is better);
 - how the error grows with the rollout horizon (pointwise nRMSE at given
-  culture times), which separates short-horizon accuracy from drift.
+  culture times), which separates short-horizon accuracy from drift;
+- each run's predicted yield change for a sugar feed 10 % above the recipe
+  against the plant's (``operators.evaluate.action_response``): what an MPC
+  or a model-based actor loss relies on.
 
 The datasets and the trained checkpoints are kept under ``--root`` (``datasets/``,
 ``models/<spec>-s<seed>-e<epochs>``)
@@ -42,7 +45,8 @@ from scipy import stats
 
 from operators.base import STATES, ModelError, load
 from operators.data import load_trajectories
-from operators.evaluate import channel_range, full_rollouts, mechanistic_reference, n_history, yield_errors
+from operators.evaluate import (action_response, channel_range, full_rollouts, mechanistic_reference, n_history,
+                                yield_errors)
 from operators.registry import FAMILIES
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
@@ -52,6 +56,8 @@ REPO = Path(__file__).resolve().parent.parent
 KEY = ("X", "P", "V")
 #: culture times (h) of the horizon profile
 PROFILE_H = (24, 48, 96, 144, 192, 230)
+#: recipe batches for the action-response check (the control comparison's held-out seeds)
+RESPONSE_SEEDS = tuple(range(101, 111))
 
 
 def per_batch(pred: np.ndarray, tr, n_hist: int, names) -> dict:
@@ -180,7 +186,7 @@ def main() -> int:
         for seed in seeds:
             model, secs = trained(fam, seed, ds, root / "models", args.epochs)
             runs.append({"family": fam, "seed": seed, "params": model.n_params(), "train_seconds": secs,
-                         **evaluate(model, sets)})
+                         **evaluate(model, sets), "action_response": action_response(model, RESPONSE_SEEDS)})
             e = runs[-1]["external"]
             print(f"{fam} s{seed}: external full nRMSE " + " ".join(f"{c} {e['full_nrmse'][c]:.4f}" for c in KEY)
                   + f", median yield error {e['yield_error_pct_median']:.2f} %", file=sys.stderr, flush=True)
@@ -259,6 +265,22 @@ def _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext) -
             pr = summary[name][fam]["profile_nrmse"]
             L.append(f"| {fam} | " + " | ".join(f"{pr[str(h)]['P']:.4f}" for h in PROFILE_H) + " |")
         L.append("")
+    ar = [r["action_response"] for r in runs]
+    L += ["## Response to an input change", "",
+          f"Recipe batches of seeds {RESPONSE_SEEDS[0]}–{RESPONSE_SEEDS[-1]}, run twice on the simulator: as they are, "
+          f"and with {ar[0]['channel']} ×{ar[0]['factor']:g} after the model's history window (the plant's loops "
+          "reacting). Each model rolls both out open loop from the shared window under each run's inputs "
+          "(`operators.evaluate.action_response`). What a planner relies on, and what open-loop error under "
+          "logged actions does not measure.", "",
+          "| model | true yield change kg (mean over batches) | predicted, per training seed | mean ± std over seeds | "
+          "sign right on |", "|---|---:|---|---:|---:|"]
+    for fam in families:
+        rs = [r["action_response"] for r in runs if r["family"] == fam]
+        preds = np.array([r["pred_mean_kg"] for r in rs])
+        sd = f" ± {preds.std(ddof=1):.1f}" if preds.size > 1 else ""
+        L.append(f"| {fam} | {rs[0]['true_mean_kg']:+.1f} | {', '.join(f'{p:+.1f}' for p in preds)} | "
+                 f"{preds.mean():+.1f}{sd} | {np.mean([r['sign_agreement'] for r in rs]) * 100:.0f} % |")
+    L.append("")
     L += [f"Command: `python scripts/compare_families.py --families {args.families} --seeds {args.seeds} "
           f"--external-batches {args.external_batches}"
           + (f" --epochs {args.epochs}" if args.epochs else "") + f"`; torch {torch.__version__}.", ""]

@@ -298,3 +298,29 @@ def test_training_writes_every_hyper_parameter_and_the_mirrored_fno_round_trips(
     zero = FAMILIES["fno"](dataclasses.replace(even.config, hyper={**even.config.hyper, "pad": "zero"}))
     zero.load_state_dict(even.state_dict())             # the same weights read the window another way
     assert not torch.equal(zero.eval()(h, torch.full((3,), 0.2)), again(h, torch.full((3,), 0.2)))
+
+
+def test_action_response_compares_predicted_and_true_yield_changes(trained):
+    """No change gives exactly zero on both sides; the true change is the plant's own yield bookkeeping."""
+    from operators.evaluate import action_response
+    from pendata.sim import Engine
+    from pendata.sim.engine import RECORD
+    from pendata.sim.recipes import Recipe
+
+    model, _ = trained["fno"]
+    same = action_response(model, [1, 2], "Fs", 1.0)
+    assert same["true_delta_kg"] == [0.0, 0.0] and same["pred_delta_kg"] == [0.0, 0.0]
+    r = action_response(model, [1, 2], "Fs", 1.1)
+    eng = Engine()
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
+    after = int(round(model.config.history_hours / eng.dt_h))
+    yields = []
+    for f in (1.0, 1.1):
+        t = tab.copy()
+        t[after:, 0] *= f
+        eng.reset([1, 2])
+        yields.append(eng.run(np.broadcast_to(t, (2,) + t.shape))[:, :, RECORD.index("yield_kg")].sum(axis=1))
+    np.testing.assert_allclose(r["true_delta_kg"], yields[1] - yields[0], rtol=1e-6, atol=1e-3)
+    assert abs(r["true_mean_kg"]) > 1.0 and np.all(np.isfinite(r["pred_delta_kg"]))
+    with pytest.raises(ValueError, match="unknown input"):
+        action_response(model, [1], "Fq")
