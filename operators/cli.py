@@ -17,11 +17,11 @@ def _root(args) -> Path | None:
     return Path(args.root) if args.root else None
 
 
-def _hyper(text: str) -> tuple[str, object]:
-    """``KEY=VALUE`` (a number where it reads as one) for ``--hyper``."""
+def parse_hyper(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` (a number where it reads as one), as ``--hyper`` takes it."""
     key, eq, value = text.partition("=")
     if not eq or not key:
-        raise ValueError(f"--hyper {text!r}: give KEY=VALUE, e.g. pad=even")
+        raise ValueError(f"{text!r}: give KEY=VALUE, e.g. pad=even")
     for cast in (int, float):
         try:
             return key, cast(value)
@@ -36,9 +36,13 @@ def _cmd_train(args) -> int:
     from .data import load_trajectories
     from .evaluate import benchmark
 
+    try:
+        hyper = tuple(parse_hyper(h) for h in args.hyper)
+    except ValueError as exc:
+        raise ValueError(f"--hyper {exc}") from None
     cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
-                      samples_per_epoch=args.samples_per_epoch, hyper=tuple(_hyper(h) for h in args.hyper))
+                      samples_per_epoch=args.samples_per_epoch, hyper=hyper)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")

@@ -46,11 +46,8 @@ def load_trajectories(dataset: str | Path, split: str | None, states=STATES, act
         arr = pendata.arrays(folder, split=split, channels=[*states, *actions], dtype=np.float64)
     except store.StoreError as exc:
         raise ModelError(str(exc)) from None
-    s = arr.values[:, :, :len(states)].copy()
+    s = _first_flows(arr.values[:, :, :len(states)].copy())
     u = arr.values[:, :, len(states):]
-    # flows in the state (the loops' acid and base) have not acted at t = 0: take the first step's
-    first = np.isnan(s[:, 0]) & np.isfinite(s[:, 1])
-    s[:, 0][first] = s[:, 1][first]
     t = arr.t_h
     lengths = arr.lengths
     dts = np.concatenate([np.diff(t[i, :lengths[i]]) for i in range(len(lengths))])
@@ -59,13 +56,35 @@ def load_trajectories(dataset: str | Path, split: str | None, states=STATES, act
         s, u, t, lengths = _to_uniform(s, u, t, lengths, float(np.median(dts)))
     dt = float(t[0, 1] - t[0, 0])
     n = t.shape[1]
-    # the action after state k is the input of row k + 1; the last state has none (hold it)
-    act = np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
+    act = _actions_after(u)
     discharge = u[:, :, list(actions).index("discharge")] if "discharge" in actions else np.zeros_like(t)
     if np.isnan(s).any() or np.isnan(act[:, :n - 1]).any():
         raise ModelError(f"{folder}: NaN in the state or action channels (failed batches?)")
     return Trajectories(s.astype(np.float32), act.astype(np.float32), t, discharge, arr.batches["batch"], dt,
                         {"id": manifest["id"], "fingerprint": manifest["fingerprint"]})
+
+
+def _first_flows(s: np.ndarray) -> np.ndarray:
+    """Flows in the state (the loops' acid and base) have not acted at t = 0: take the first step's (in place)."""
+    first = np.isnan(s[:, 0]) & np.isfinite(s[:, 1])
+    s[:, 0][first] = s[:, 1][first]
+    return s
+
+
+def _actions_after(u: np.ndarray) -> np.ndarray:
+    """The action after state k is the input of row k + 1; the last state has none (hold it)."""
+    return np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
+
+
+def simulated_trajectories(rows: np.ndarray, dt_h: float, seeds, states=STATES, actions=ACTIONS) -> Trajectories:
+    """Simulator record rows (batches x steps + 1 x RECORD, the t = 0 rows first) as trajectories."""
+    from pendata.sim.engine import RECORD
+
+    s = _first_flows(rows[:, :, [RECORD.index(c) for c in states]].copy())
+    act = _actions_after(rows[:, :, [RECORD.index(c) for c in actions]])
+    t = np.tile(np.arange(rows.shape[1]) * dt_h, (rows.shape[0], 1))
+    return Trajectories(s.astype(np.float32), act.astype(np.float32), t, rows[:, :, RECORD.index("discharge")],
+                        np.asarray(seeds), dt_h, {"id": "simulated", "fingerprint": ""})
 
 
 def _to_uniform(s, u, t, lengths, dt):

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from .base import History, WorldModel
-from .data import Trajectories, all_starts, windows
+from .data import Trajectories, all_starts, simulated_trajectories, windows
 
 PENSIMPY_STEPS_PER_S = 1150 / 2.73      # PenSimPy's C++ path: 1150 steps in 2.73 s per batch
 HORIZONS_H = {"1h": 1.0, "10h": 10.0, "full": None}
@@ -209,23 +209,6 @@ def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: f
     return rec
 
 
-def _engine_trajectories(rows0: np.ndarray, rec: np.ndarray, dt_h: float, seeds, states, actions) -> Trajectories:
-    """Simulator records (initial rows + the run's rows) as world-model trajectories."""
-    from pendata.sim.engine import RECORD
-
-    rows = np.concatenate([rows0[:, None], rec], axis=1)
-    s = rows[:, :, [RECORD.index(c) for c in states]].copy()
-    first = np.isnan(s[:, 0]) & np.isfinite(s[:, 1])          # the loops' flows have not acted at t = 0
-    s[:, 0][first] = s[:, 1][first]
-    u = rows[:, :, [RECORD.index(c) for c in actions]]
-    act = np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
-    n = rows.shape[1]
-    t = np.tile(np.arange(n) * dt_h, (rows.shape[0], 1))
-    discharge = rows[:, :, RECORD.index("discharge")]
-    return Trajectories(s.astype(np.float32), act.astype(np.float32), t, discharge, np.asarray(seeds), dt_h,
-                        {"id": "simulated", "fingerprint": ""})
-
-
 def action_response(model: WorldModel, seeds, channel: str = "Fs", factor: float = 1.1) -> dict:
     """How well a model predicts the yield change of an input change, against the plant's.
 
@@ -241,20 +224,20 @@ def action_response(model: WorldModel, seeds, channel: str = "Fs", factor: float
 
     if channel not in ctl.MANIPULATED:
         raise ValueError(f"unknown input {channel!r} (choose {', '.join(ctl.MANIPULATED)})")
-    dt_min = round(model.config.train_dt_h * 60, 6)
     seeds = list(seeds)
-    base = Recipe().table(model.config.train_dt_h, Engine(dt_min).n_steps)
+    names = model.config.states
+    eng = Engine(round(model.config.train_dt_h * 60, 6))
+    base = Recipe().table(eng.dt_h, eng.n_steps)
     j = ctl.MANIPULATED.index(channel)
-    after = int(round(model.config.history_hours / model.config.train_dt_h))
+    after = int(round(model.config.history_hours / eng.dt_h))
     moved = base.copy()
     moved[after:, j] = np.clip(moved[after:, j] * factor, *BOUNDS[channel])
     out = {}
     for name, tab in (("base", base), ("moved", moved)):
-        eng = Engine(dt_min)
         rows0 = eng.reset(seeds)
         rec = eng.run(np.broadcast_to(tab, (len(seeds),) + tab.shape))
-        tr = _engine_trajectories(rows0, rec, eng.dt_h, seeds, model.config.states, model.config.actions)
-        names = model.config.states
+        tr = simulated_trajectories(np.concatenate([rows0[:, None], rec], axis=1), eng.dt_h, seeds, names,
+                                    model.config.actions)
         out[name] = (batch_yield(tr.states.astype(np.float64), tr, names),
                      batch_yield(full_rollouts(model, tr), tr, names))
     true = out["moved"][0] - out["base"][0]

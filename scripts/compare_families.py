@@ -44,6 +44,7 @@ import torch
 from scipy import stats
 
 from operators.base import STATES, ModelError, load
+from operators.cli import parse_hyper
 from operators.data import load_trajectories
 from operators.evaluate import (action_response, channel_range, full_rollouts, mechanistic_reference, n_history,
                                 yield_errors)
@@ -93,14 +94,7 @@ def parse_spec(spec: str) -> dict:
     fields, hyper = {"family": family}, []
     names = {f.name for f in dataclasses.fields(TrainConfig)} - {"family", "hyper", "seed"}
     for pair in pairs:
-        key, _, text = pair.partition("=")
-        value = text
-        for cast in (int, float):
-            try:
-                value = cast(text)
-                break
-            except ValueError:
-                continue
+        key, value = parse_hyper(pair)
         if key in names:
             fields[key] = value
         else:
@@ -162,7 +156,7 @@ def main() -> int:
     for spec in families:
         try:
             TrainConfig(**parse_spec(spec))
-        except (ModelError, TypeError) as exc:
+        except (ValueError, TypeError) as exc:
             ap.error(f"--families {spec}: {exc}")
     if "fno" not in families:
         ap.error("--families must include fno (the comparison is FNO against the others)")
