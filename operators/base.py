@@ -42,6 +42,17 @@ NONNEGATIVE = frozenset({"S", "DO2", "X", "P", "V", "PAA", "NH3", "viscosity", "
                          "Fc", "Fh"})
 #: per-point time features: culture time (h / 230) and the sampling interval (h / 0.2)
 N_TIME = 2
+#: the fed-batch material balances a model can be given (hyper ``balances=1``): the broth volume
+#: changes by the metered flows in minus the discharge, and every dissolved or suspended
+#: concentration is diluted by the inflow, whatever the biology does; the network learns the rest
+#: (reaction, evaporation, the discharge's density correction). Oil adds no volume in IndPenSim.
+#: Flows named here may be actions (held over the interval) or states (the loops' acid and base,
+#: whose value at a point is their flow over the interval before it: the predicted next one is used).
+BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflows": ("discharge",),
+            "diluted": ("S", "X", "P", "PAA", "NH3")}
+#: hyper-parameters every family takes: a checkpoint that does not name one was trained with this
+#: value (written before the option existed), so a family changes its default in its own defaults
+COMMON = {"balances": 0}
 
 
 def n_inputs(config: "ModelConfig") -> int:
@@ -127,6 +138,35 @@ class WorldModel(nn.Module):
         self.skip = nn.Linear(n_inputs(config), s)
         nn.init.zeros_(self.skip.weight)
         nn.init.zeros_(self.skip.bias)
+        self.balances = config.hyper.get("balances", COMMON["balances"])
+        if self.balances not in (0, 1):
+            raise ModelError(f"balances must be 0 or 1 (got {self.balances!r})")
+        if self.balances:
+            self._balance_index(config)
+
+    def _balance_index(self, config: ModelConfig) -> None:
+        states, actions = list(config.states), list(config.actions)
+        missing = [c for c in (BALANCES["volume"], *BALANCES["diluted"]) if c not in states]
+        missing += [c for c in (*BALANCES["inflows"], *BALANCES["outflows"]) if c not in states + actions]
+        if missing:
+            raise ModelError(f"balances=1 needs the channels {', '.join(missing)}")
+        self._v = states.index(BALANCES["volume"])
+        self._in_a = [actions.index(c) for c in BALANCES["inflows"] if c in actions]
+        self._in_s = [states.index(c) for c in BALANCES["inflows"] if c not in actions]
+        self._out_a = [actions.index(c) for c in BALANCES["outflows"] if c in actions]
+        self._out_s = [states.index(c) for c in BALANCES["outflows"] if c not in actions]
+        self._dil = [states.index(c) for c in BALANCES["diluted"]]
+
+    def _balanced(self, h: "History", rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+        """The network's rate (B, S) plus the material balances: volume by the flows, dilution."""
+        last, a = h.states[:, -1], h.actions[:, -1]
+        flows = (last + dt * rate).clamp_min(0.0)                            # state flows over the interval
+        inflow = a[:, self._in_a].sum(-1) + flows[:, self._in_s].sum(-1)
+        outflow = a[:, self._out_a].sum(-1) + flows[:, self._out_s].sum(-1)
+        add = torch.zeros_like(rate)
+        add[:, self._v] = inflow - outflow
+        add[:, self._dil] = -last[:, self._dil] * (inflow / last[:, self._v].clamp_min(1.0))[:, None]
+        return rate + add
 
     # -- to override
     def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
@@ -159,6 +199,8 @@ class WorldModel(nn.Module):
         dt = dt_next.reshape(-1, 1).to(h.states.dtype)
         z = self.encode(h)
         rate = (self.core(z, dt / 0.2) + self.skip(z[:, -1])) * self.rate_std
+        if self.balances:
+            rate = self._balanced(h, rate, dt)
         return torch.maximum(h.states[:, -1] + dt * rate, self.lower)
 
     def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:

@@ -23,14 +23,19 @@ import math
 import torch
 from torch import nn
 
-from .base import ModelConfig, ModelError, WorldModel, n_inputs
+from .base import COMMON, ModelConfig, ModelError, WorldModel, n_inputs
 
 #: ``pad``: how the non-periodic window meets the Fourier basis. "zero" (the default, the usual FNO
 #: padding) appends ``pad_fraction`` of the window in zeros. "even" appends the window mirrored, a
 #: continuous periodic extension with no jump next to the current point the prediction is read
 #: from: over 3 training seeds on 50 held-out batches its open-loop rollouts under logged actions
 #: drift less and vary less between seeds (results/families-v1), at twice the points per layer.
-DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25, "pad": "zero"}
+#: ``balances=1`` (operators.base.BALANCES): the volume and dilution terms of the fed-batch balances
+#: are given, the network learns the rest. Over 3 seeds on 50 held-out batches it lowers the FNO's
+#: full-rollout X, P and V error and its seed spread, and turns the predicted yield change of more
+#: sugar from the wrong sign to the right one on 2 of 3 seeds (results/families-v1); for the MLP and
+#: LSTM it did not lower the P error, so their default stays off.
+DEFAULTS = {"width": 32, "modes": 5, "layers": 4, "pad_fraction": 0.25, "pad": "zero", "balances": 1}
 
 
 def dft_basis(n: int, modes: int, dtype=torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -83,7 +88,7 @@ class FNO(WorldModel):
     """FNO world model."""
 
     family = "fno"
-    defaults = DEFAULTS
+    defaults = {**COMMON, **DEFAULTS}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .base import ModelConfig, WorldModel, n_inputs
+from .base import COMMON, ModelConfig, WorldModel, n_inputs
 
 DEFAULTS = {"hidden": 64, "layers": 2}
 
@@ -13,7 +13,7 @@ class LSTM(WorldModel):
     """LSTM world model."""
 
     family = "lstm"
-    defaults = DEFAULTS
+    defaults = {**COMMON, **DEFAULTS}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

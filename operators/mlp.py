@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .base import ModelConfig, WorldModel, n_inputs
+from .base import COMMON, ModelConfig, WorldModel, n_inputs
 
 #: hidden width chosen for a parameter count close to the FNO's at the default 8 h window
 DEFAULTS = {"hidden": 36, "layers": 2}
@@ -31,7 +31,7 @@ class MLP(WorldModel):
     """MLP world model."""
 
     family = "mlp"
-    defaults = DEFAULTS
+    defaults = {**COMMON, **DEFAULTS}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from scipy import stats
 
-from operators.base import STATES, ModelError, load
+from operators.base import COMMON, STATES, ModelError, load
 from operators.cli import parse_hyper
 from operators.data import load_trajectories
 from operators.evaluate import (action_response, channel_range, full_rollouts, mechanistic_reference, n_history,
@@ -125,7 +125,7 @@ def _same_run(model, cfg: TrainConfig) -> bool:
     defaults = FAMILIES[cfg.family].defaults
     want = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg))).items() if k != "hyper"}
     have = {k: v for k, v in model.config.training.items() if k != "hyper"}
-    return have == want and {**defaults, **model.config.hyper} == {**defaults, **dict(cfg.hyper)}
+    return have == want and {**defaults, **COMMON, **model.config.hyper} == {**defaults, **dict(cfg.hyper)}
 
 
 def _ms(vals) -> str:
@@ -229,7 +229,9 @@ def _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext) -
          f"**external**: all {ext_tr.n_batches} batches of `{ext_tr.source['id']}` (`pendata generate --batches "
          f"{ext_tr.n_batches} --seed 1`, simulator seeds disjoint from the training data's), and on **test**: the "
          f"default dataset's {test_tr.n_batches} test batches (the cards' figures). nRMSE = RMSE / range of the "
-         "channel in those batches. Mean ± std over training seeds.", ""]
+         "channel in those batches. Mean ± std over training seeds. The families' default hyper-parameters: "
+         + "; ".join(f"{f}: " + ", ".join(f"{k}={v}" for k, v in FAMILIES[f].defaults.items())
+                     for f in sorted({parse_spec(s)["family"] for s in families})) + ".", ""]
     for name, tr in (("external", ext_tr), ("test", test_tr)):
         L += [f"## {name} ({tr.n_batches} batches)", "",
               "| model | params | trained (s) | full nRMSE X | P | V | median yield error (%) |",

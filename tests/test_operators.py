@@ -284,7 +284,7 @@ def test_fno_reads_one_window_alike_at_any_sampling_rate(pad):
 
 def test_training_writes_every_hyper_parameter_and_the_mirrored_fno_round_trips(data, trained, tmp_path):
     """Checkpoints name every hyper-parameter (a later default change cannot alter them); pad=even trains and loads."""
-    from operators.fno import DEFAULTS
+    DEFAULTS = FAMILIES["fno"].defaults
 
     model, _ = trained["fno"]
     assert model.config.hyper == DEFAULTS and model.pad == "zero"
@@ -324,3 +324,50 @@ def test_action_response_compares_predicted_and_true_yield_changes(trained):
     assert abs(r["true_mean_kg"]) > 1.0 and np.all(np.isfinite(r["pred_delta_kg"]))
     with pytest.raises(ValueError, match="unknown input"):
         action_response(model, [1], "Fq")
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_balances_add_the_volume_and_dilution_terms_to_the_network_rate(data, trained, family):
+    """balances=1: the same weights predict V changed by the flows in minus the discharge, and X, P, ... diluted."""
+    from operators.base import BALANCES
+
+    model = trained[family][0]
+    assert model.balances == (family == "fno")                                  # the FNO's default
+
+    def variant(on):
+        m = FAMILIES[family](dataclasses.replace(model.config, hyper={**model.config.hyper, "balances": on}))
+        m.load_state_dict(model.state_dict())
+        return m.eval()
+
+    free, bal = variant(0), variant(1)
+    tr = load_trajectories(data, "test")
+    n = free.config.n_history
+    w = windows(tr, n, np.array([n + 10, 300, 900]), np.array([0, 1, 0]), 1)
+    h = History(w["states"].double(), w["actions"].double(), w["t"].double())
+    free, bal = free.double(), bal.double()
+    dt = torch.full((3,), 0.2, dtype=torch.float64)
+    with torch.no_grad():
+        base, got = free(h, dt), bal(h, dt)
+    names, acts = list(free.config.states), list(free.config.actions)
+    a, last = h.actions[:, -1], h.states[:, -1]
+    inflow = sum(a[:, acts.index(c)] for c in ("Fs", "Fw", "Fpaa")) + base[:, names.index("Fa")] + base[:, names.index("Fb")]
+    want = base.clone()
+    want[:, names.index("V")] += 0.2 * (inflow - a[:, acts.index("discharge")])
+    for c in BALANCES["diluted"]:
+        want[:, names.index(c)] -= 0.2 * last[:, names.index(c)] * inflow / last[:, names.index("V")]
+    want = torch.maximum(want, bal.lower.double())
+    assert torch.allclose(got, want, rtol=1e-9, atol=1e-9)
+    assert (got[:, names.index("V")] - base[:, names.index("V")]).abs().min() > 1.0       # litres: not a no-op
+    # the sugar feed enters the volume one for one (beside the loops' predicted acid and base flows)
+    def grad(m, channels):
+        fs = h.actions.clone().requires_grad_(True)
+        out = m(History(h.states, fs, h.t), dt)[:, [names.index(c) for c in channels]].sum()
+        return torch.autograd.grad(out, fs)[0][:, -1, acts.index("Fs")]
+
+    loops = grad(free, ["Fa", "Fb"])
+    assert torch.allclose(grad(bal, ["V"]) - grad(free, ["V"]), 0.2 * (1.0 + loops), atol=1e-9)
+    with pytest.raises(ModelError, match="balances must be 0 or 1"):
+        variant(2)
+    with pytest.raises(ModelError, match="needs the channels V"):
+        FAMILIES[family](ModelConfig(family=family, hyper={"balances": 1},
+                                     states=tuple(c for c in model.config.states if c != "V")))
