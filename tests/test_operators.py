@@ -161,7 +161,7 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--rollout-steps", "1", "--out", str(out),
             "--quiet", "--hyper", "hidden=8")
     assert r.returncode == 0, r.stderr
-    assert json.loads((out / "config.json").read_text())["hyper"] == {"hidden": 8, "layers": 2}
+    assert json.loads((out / "config.json").read_text())["hyper"] == {"balances": 0, "hidden": 8, "layers": 2}
     assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
     card = (out / "README.md").read_text()
     assert "model-index" in card and "full-rollout nRMSE X" in card
