@@ -133,8 +133,8 @@ class WorldModel(nn.Module):
         lower = [0.0 if c in NONNEGATIVE else -float("inf") for c in config.states]
         self.register_buffer("lower", torch.tensor(lower, dtype=torch.float32), persistent=False)
         #: a linear path from the current point (its state, rate and action) to the predicted
-        #: rate, zero at first: rate persistence and the linear mass balances (V is an integral
-        #: of the flows) need no network precision
+        #: rate, zero at first: rate persistence and linear relations need no network precision
+        #: (the balances, when given, are added exactly; see BALANCES)
         self.skip = nn.Linear(n_inputs(config), s)
         nn.init.zeros_(self.skip.weight)
         nn.init.zeros_(self.skip.bias)

@@ -28,7 +28,7 @@ from .base import COMMON, ModelConfig, ModelError, WorldModel, n_inputs
 #: ``pad``: how the non-periodic window meets the Fourier basis. "zero" (the default, the usual FNO
 #: padding) appends ``pad_fraction`` of the window in zeros. "even" appends the window mirrored, a
 #: continuous periodic extension with no jump next to the current point the prediction is read
-#: from: over 3 training seeds on 50 held-out batches its open-loop rollouts under logged actions
+#: from: without the balances, over 3 training seeds on 50 held-out batches its open-loop rollouts
 #: drift less and vary less between seeds (results/families-v1), at twice the points per layer.
 #: ``balances=1`` (operators.base.BALANCES): the volume and dilution terms of the fed-batch balances
 #: are given, the network learns the rest. Over 3 seeds on 50 held-out batches it lowers the FNO's
