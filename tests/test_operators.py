@@ -180,7 +180,7 @@ def test_cli_bad_input(data, tmp_path, trained):
     r = run("train", "fno", "--dataset", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
     for hyper, msg in (("pad", "KEY=VALUE"), ("widht=8", "unknown fno hyper-parameter(s) widht"),
-                       ("pad=reflect", "pad must be 'zero' or 'even'")):
+                       ("pad=reflect", "pad must be 'zero' or 'even'"), ("balances=2", "balances must be 0 or 1")):
         r = run("train", "fno", "--dataset", str(data), "--epochs", "1", "--hyper", hyper, "--out", str(tmp_path / "h"))
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (hyper, r.stderr)
         assert not (tmp_path / "h").exists()
