@@ -138,11 +138,18 @@ class WorldModel(nn.Module):
         self.skip = nn.Linear(n_inputs(config), s)
         nn.init.zeros_(self.skip.weight)
         nn.init.zeros_(self.skip.bias)
-        self.balances = config.hyper.get("balances", COMMON["balances"])
+        #: every hyper-parameter as this model reads it
+        self.hyper = self.resolved_hyper(config)
+        self.balances = self.hyper["balances"]
         if self.balances not in (0, 1):
             raise ModelError(f"balances must be 0 or 1 (got {self.balances!r})")
         if self.balances:
             self._balance_index(config)
+
+    @classmethod
+    def resolved_hyper(cls, config: ModelConfig) -> dict:
+        """config.hyper over the family's defaults; a common key it does not name reads as COMMON's."""
+        return {**cls.defaults, **COMMON, **config.hyper}
 
     def _balance_index(self, config: ModelConfig) -> None:
         states, actions = list(config.states), list(config.actions)
@@ -155,14 +162,17 @@ class WorldModel(nn.Module):
         self._in_s = [states.index(c) for c in BALANCES["inflows"] if c not in actions]
         self._out_a = [actions.index(c) for c in BALANCES["outflows"] if c in actions]
         self._out_s = [states.index(c) for c in BALANCES["outflows"] if c not in actions]
+        self._flow_s = self._in_s + self._out_s
         self._dil = [states.index(c) for c in BALANCES["diluted"]]
 
     def _balanced(self, h: "History", rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         """The network's rate (B, S) plus the material balances: volume by the flows, dilution."""
         last, a = h.states[:, -1], h.actions[:, -1]
-        flows = (last + dt * rate).clamp_min(0.0)                            # state flows over the interval
-        inflow = a[:, self._in_a].sum(-1) + flows[:, self._in_s].sum(-1)
-        outflow = a[:, self._out_a].sum(-1) + flows[:, self._out_s].sum(-1)
+        fs = self._flow_s                                                    # state flows over the interval
+        flows = (last[:, fs] + dt * rate[:, fs]).clamp_min(0.0)
+        n_in = len(self._in_s)
+        inflow = a[:, self._in_a].sum(-1) + flows[:, :n_in].sum(-1)
+        outflow = a[:, self._out_a].sum(-1) + flows[:, n_in:].sum(-1)
         add = torch.zeros_like(rate)
         add[:, self._v] = inflow - outflow
         add[:, self._dil] = -last[:, self._dil] * (inflow / last[:, self._v].clamp_min(1.0))[:, None]

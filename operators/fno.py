@@ -92,7 +92,7 @@ class FNO(WorldModel):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
-        hp = {**DEFAULTS, **config.hyper}
+        hp = self.hyper
         w = hp["width"]
         self.modes = hp["modes"]
         self.pad_fraction = hp["pad_fraction"]

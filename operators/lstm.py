@@ -17,7 +17,7 @@ class LSTM(WorldModel):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
-        hp = {**DEFAULTS, **config.hyper}
+        hp = self.hyper
         c_in = n_inputs(config)
         self.lstm = nn.LSTM(c_in, hp["hidden"], num_layers=hp["layers"], batch_first=True)
         self.head = nn.Linear(hp["hidden"] + 1, len(config.states))

@@ -35,7 +35,7 @@ class MLP(WorldModel):
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)
-        hp = {**DEFAULTS, **config.hyper}
+        hp = self.hyper
         c_in = n_inputs(config)
         self.n_in = config.n_history
         layers, width = [], self.n_in * c_in + 1

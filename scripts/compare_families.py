@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from scipy import stats
 
-from operators.base import COMMON, STATES, ModelError, load
+from operators.base import STATES, ModelError, load
 from operators.cli import parse_hyper
 from operators.data import load_trajectories
 from operators.evaluate import (action_response, channel_range, full_rollouts, mechanistic_reference, n_history,
@@ -122,10 +122,9 @@ def trained(spec: str, seed: int, ds: Path, models: Path, epochs: int | None = N
 
 def _same_run(model, cfg: TrainConfig) -> bool:
     """Whether a cached checkpoint was trained with cfg (hyper-parameters compared as resolved)."""
-    defaults = FAMILIES[cfg.family].defaults
     want = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg))).items() if k != "hyper"}
     have = {k: v for k, v in model.config.training.items() if k != "hyper"}
-    return have == want and {**defaults, **COMMON, **model.config.hyper} == {**defaults, **dict(cfg.hyper)}
+    return have == want and model.hyper == {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}
 
 
 def _ms(vals) -> str:
