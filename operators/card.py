@@ -10,13 +10,13 @@ from .base import WorldModel
 
 
 def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dict,
-                     transfer: list[dict] | None = None, reference: dict | None = None,
+                     transfer: list[dict] | None = None, references: list[dict] | None = None,
                      name: str | None = None) -> None:
     """Write folder/README.md (and metrics.json) for a trained model and its test-split metrics.
 
     ``transfer``: rollout metrics of the same model on other sampling rates
-    (records with ``dt_h``); ``reference``: the mechanistic information floor
-    (``evaluate.mechanistic_reference``) on the same test batches; ``name``: the
+    (records with ``dt_h``); ``references``: the mechanistic replays
+    (``evaluate.references``) on the same test batches; ``name``: the
     model's name (default: the folder's).
     """
     cfg = model.config
@@ -59,13 +59,23 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     lines += ["", f"Final-yield error of full rollouts: median |error| {metrics['yield_error_pct_median']:.2f} % "
               f"over {len(metrics['yield_error_pct'])} test batches "
               f"({', '.join(f'{e:+.1f}' for e in metrics['yield_error_pct'])} %).", ""]
-    if reference:
-        rf = reference["rollout_nrmse"]["full"]
-        lines += ["For scale: IndPenSim's own equations replaying the same logged inputs, without each batch's "
-                  "random parameters (mu_p, mu_x, kLa, feed concentrations) and disturbances, reach full-rollout "
-                  f"nRMSE X {rf['X']:.4f}, P {rf['P']:.4f}, V {rf['V']:.4f} and a median final-yield error of "
-                  f"{reference['yield_error_pct_median']:.2f} % on these batches: no open-loop predictor that "
-                  "does not know the batch can be expected to do much better.", ""]
+    refs = {r["reference"]: r for r in references or []}
+    if refs:
+        lines += ["For scale, IndPenSim's own equations replaying the same logged inputs from each batch's true "
+                  "initial state:", ""]
+        if "mean" in refs:
+            rf = refs["mean"]["rollout_nrmse"]["full"]
+            lines.append(f"- without the batch's random parameters (mu_p, mu_x, kLa, feed concentrations) and "
+                         f"disturbances: full-rollout nRMSE X {rf['X']:.4f}, P {rf['P']:.4f}, V {rf['V']:.4f}, "
+                         f"median final-yield error {refs['mean']['yield_error_pct_median']:.2f} %;")
+        if "floor" in refs:
+            r = refs["floor"]
+            rf = r["rollout_nrmse"]["full"]
+            lines.append(f"- with the batch's true parameters and its disturbances up to {r['known_h']:g} h, "
+                         f"averaged over {r['draws']} futures of the disturbance process: X {rf['X']:.4f}, "
+                         f"P {rf['P']:.4f}, V {rf['V']:.4f}, {r['yield_error_pct_median']:.2f} %. No open-loop "
+                         "predictor that reads the first hours and the logged inputs knows more: this is the floor.")
+        lines.append("")
     if transfer:
         base = next((r for r in transfer if abs(r["dt_h"] - cfg.train_dt_h) < 1e-9), None)
         lines += ["## Other sampling rates (no retraining)", "",
@@ -86,4 +96,4 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
               "```", "", "## Training config", "", "```json", json.dumps(cfg.training, indent=2), "```", ""]
     (folder / "README.md").write_text("\n".join(lines))
     (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics, "transfer": transfer,
-                                                     "reference": reference}, indent=2))
+                                                     "references": references}, indent=2))

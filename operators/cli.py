@@ -79,20 +79,20 @@ def _table(records: list[dict]) -> str:
 
 def _cmd_benchmark(args) -> int:
     from .data import load_trajectories
-    from .evaluate import benchmark, mechanistic_reference, simulator_steps_per_s
+    from .evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s
     from .zoo import load_pretrained
 
     test = load_trajectories(args.dataset, "test", root=_root(args))
     sim = simulator_steps_per_s()
-    records = [benchmark(load_pretrained(m), test, m, sim_steps_per_s=sim) for m in args.models.split(",")]
-    ref = mechanistic_reference(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args))
-    print(_table(records + ([ref] if ref else [])))
+    models = [load_pretrained(m) for m in args.models.split(",")]
+    records = [benchmark(model, test, m, sim_steps_per_s=sim) for model, m in zip(models, args.models.split(","))]
+    refs = references(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args),
+                      known_h=models[0].config.history_hours)
+    print(_table(records + refs))
     print(f"\nsimulator: {sim:,.0f} batch-steps/s (pendata, 100 batches, this machine)")
-    if ref:
-        print("mechanistic (mean parameters): IndPenSim's own equations replaying the logged inputs without "
-              "knowing each batch's random parameters and disturbances, the floor of open-loop prediction")
-        records.append(ref)
-    _write_json(args.json, records)
+    if refs:
+        print(REFERENCE_NOTE)
+    _write_json(args.json, records + refs)
     return EXIT_OK
 
 

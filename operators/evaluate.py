@@ -13,7 +13,7 @@ import time
 import numpy as np
 import torch
 
-from .base import History, WorldModel
+from .base import History, ModelError, WorldModel
 from .data import Trajectories, all_starts, simulated_trajectories, windows
 
 PENSIMPY_STEPS_PER_S = 1150 / 2.73      # PenSimPy's C++ path: 1150 steps in 2.73 s per batch
@@ -149,25 +149,41 @@ def transfer(model: WorldModel, datasets, root=None) -> list[dict]:
     return records
 
 
-def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None,
-                          hidden: str = "mean") -> dict | None:
-    """The information floor of open-loop prediction: IndPenSim's own equations, not its batches.
+REFERENCES = ("mean", "floor", "true")
+#: futures of the disturbance process the floor averages
+FLOOR_DRAWS = 16
 
-    Replays every batch's logged manipulated inputs through the exact plant model
-    (its own loops included) from the batch's true initial state, with the
-    batch's hidden random parameters (mu_p, mu_x, the kLa constant, the PAA and
-    nitrogen feed concentrations) replaced by their mean over the training
-    batches and without its disturbances: what a perfect-structure model that
-    does not know the batch predicts. ``hidden="true"`` keeps each batch's own
-    parameters and disturbances (the replay then reproduces the data). None for
-    datasets that are not plain ``pendata generate`` output (variants, foreign data).
+
+def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None,
+                          hidden: str = "mean", known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> dict | None:
+    """IndPenSim's own equations replaying each batch's logged manipulated inputs (its loops included).
+
+    Every batch starts from its true initial state. What the replay knows of
+    the batch's hidden random parameters (mu_p, mu_x, the kLa constant, the
+    PAA and nitrogen feed concentrations) and of its disturbances sets the row:
+
+    - ``"mean"``: parameters at their mean over the training batches, no
+      disturbances: a model of the right structure that does not know the batch.
+    - ``"floor"``: the batch's true parameters and its true disturbances up to
+      ``known_h`` hours (a model's history window), then ``draws`` fresh
+      futures of the same disturbance process; the prediction is their mean.
+      No model that reads the first ``known_h`` hours and the logged inputs
+      can know more, so its error estimates the floor of open-loop prediction
+      (the logged inputs of feedback-controlled batches, IndPenSim's PAA loop,
+      still carry some information about the future disturbances).
+    - ``"true"``: true parameters and disturbances: the replay reproduces the data.
+
+    None for datasets that are not plain ``pendata generate`` output (variants, foreign data).
     """
     import pendata
     from pendata import store
     from pendata.sim import Engine, Settings
     from pendata.sim import control as ctl
+    from pendata.sim.disturbances import DIST_STEP_H, redraw_disturbances
     from pendata.sim.engine import RECORD
 
+    if hidden not in REFERENCES:
+        raise ModelError(f"unknown reference {hidden!r} (choose {', '.join(REFERENCES)})")
     folder = store.resolve(dataset, root)
     config = store.read_manifest(folder).get("config", {})
     if "batches" not in config or "transform" in config or "dt_minutes" not in config:
@@ -175,24 +191,50 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
     arr = pendata.arrays(folder, split=split, channels=list(ctl.MANIPULATED), dtype=np.float64)
     if arr.values.shape[1] != tr.t.shape[1] or not np.array_equal(arr.batches["batch"], tr.batch_ids):
         return None
-    train_meta = pendata.arrays(folder, split="train", channels=["Fs"]).batches
-    base = np.array([np.mean(train_meta[f"ic_{c}"]) for c in ("mup", "mux", "alpha_kla", "N_conc_paa", "PAA_c")])
+    k = draws if hidden == "floor" else 1
     eng = Engine(float(config["dt_minutes"]))
-    eng.reset(tr.batch_ids, Settings(fault=np.asarray(arr.batches["fault"], dtype=int),
-                                    paa_control=np.zeros(tr.n_batches, dtype=bool)))
+    eng.reset(np.repeat(tr.batch_ids, k), Settings(fault=np.repeat(np.asarray(arr.batches["fault"], dtype=int), k),
+                                                   paa_control=np.zeros(tr.n_batches * k, dtype=bool)))
     if hidden == "mean":
-        eng.BASE[:] = base
+        train_meta = pendata.arrays(folder, split="train", channels=["Fs"]).batches
+        eng.BASE[:] = [np.mean(train_meta[f"ic_{c}"]) for c in ("mup", "mux", "alpha_kla", "N_conc_paa", "PAA_c")]
+        eng.C[:, ctl.C_MUX] = eng.BASE[:, 1]       # the loop's copy of mu_x,max, set at reset
         eng.DIST[:] = 0.0
-    rec = eng.run(arr.values[:, 1:])
-    first = tr.states[:, :1].astype(np.float64)
-    pred = np.concatenate([first, rec[:, :, [RECORD.index(c) for c in names]]], axis=1)
+    elif hidden == "floor":
+        # row j acts over IndPenSim's loop step j, (j, j + 1] x 12 min: keep those that act inside the window
+        eng.DIST[:] = redraw_disturbances(eng.DIST, int(np.ceil(known_h / DIST_STEP_H - 1e-9)) - 1,
+                                          np.random.default_rng(seed))
+    rec = eng.run(np.repeat(arr.values[:, 1:], k, axis=0))
+    rec = rec[:, :, [RECORD.index(c) for c in names]].reshape(tr.n_batches, k, rec.shape[1], len(names)).mean(axis=1)
+    pred = np.concatenate([tr.states[:, :1].astype(np.float64), rec], axis=1)
     rng_ = channel_range(tr)
-    out = {"model": f"mechanistic ({hidden} parameters)", "family": "reference", "params": 0, "dataset": tr.source["id"],
-           "rollout_nrmse": {"full": dict(zip(names, _nrmse(pred[:, 1:].reshape(-1, len(names)),
-                                                          tr.states[:, 1:].reshape(-1, len(names)),
-                                                          rng_).tolist()))}}
+    label = {"mean": "mean parameters", "floor": f"true parameters, disturbances known to {known_h:g} h",
+             "true": "true parameters"}[hidden]
+    out = {"model": f"mechanistic ({label})", "family": "reference", "params": 0, "dataset": tr.source["id"],
+           "reference": hidden, "rollout_nrmse": {"full": dict(zip(names, _nrmse(pred[:, 1:].reshape(-1, len(names)),
+                                                                               tr.states[:, 1:].reshape(-1, len(names)),
+                                                                               rng_).tolist()))}}
+    if hidden == "floor":
+        out.update(known_h=known_h, draws=draws)
     out.update(yield_errors(pred, tr, names))
     return out
+
+
+def references(dataset, tr: Trajectories, names, split: str = "test", root=None, known_h: float = 8.0) -> list[dict]:
+    """The mean-parameter replay and the floor of ``mechanistic_reference``; [] where they do not apply."""
+    rows = [mechanistic_reference(dataset, tr, names, split=split, root=root, hidden=h, known_h=known_h)
+            for h in ("mean", "floor")]
+    return [r for r in rows if r]
+
+
+#: what the reference rows are, for tables that print them
+REFERENCE_NOTE = ("The mechanistic rows are IndPenSim's own equations replaying the logged inputs from each batch's "
+                  "true initial state. *Mean parameters*: the batch's random parameters (mu_p, mu_x, kLa, the PAA and "
+                  "nitrogen feed concentrations) at their training-set means and no disturbances, a model of the "
+                  "right structure that does not know the batch. *True parameters, disturbances known to h*: the "
+                  f"batch's own parameters and disturbances over the history window, then the mean over {FLOOR_DRAWS} fresh "
+                  "futures of IndPenSim's disturbance process; no model reading that window and the logged inputs "
+                  "knows more, so this row estimates the floor of open-loop prediction.")
 
 
 def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: float | None = None,

@@ -23,7 +23,7 @@ from pathlib import Path
 from operators.base import STATES
 from operators.card import write_model_card
 from operators.data import load_trajectories
-from operators.evaluate import benchmark, mechanistic_reference, simulator_steps_per_s, transfer
+from operators.evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s, transfer
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
 from pendata.variants import make_variant
@@ -49,7 +49,7 @@ def main() -> int:
     print(f"datasets in {time.perf_counter() - t0:.0f} s: {ds}, {v6}, {v24}", flush=True)
     test = load_trajectories(ds, "test")
     sim = simulator_steps_per_s()
-    ref = mechanistic_reference(ds, test, list(STATES))
+    refs = references(ds, test, list(STATES))
 
     summary = []
     for fam in args.families.split(","):
@@ -60,7 +60,7 @@ def main() -> int:
         stage = out / f".{name}.partial"
         shutil.rmtree(stage, ignore_errors=True)
         model.save(stage)
-        write_model_card(stage, model, record, metrics, transfer=moved, reference=ref, name=name)
+        write_model_card(stage, model, record, metrics, transfer=moved, references=refs, name=name)
         final = out / name
         if final.exists():
             shutil.rmtree(final)
@@ -82,12 +82,12 @@ def main() -> int:
               f"{record['train_seconds']:.0f} s", flush=True)
     dataset = {"id": test.source["id"], "fingerprint": test.source["fingerprint"]}
     (out / "zoo.json").write_text(json.dumps({"dataset": dataset, "simulator_steps_per_s": sim,
-                                              "reference": ref, "models": summary}, indent=2) + "\n")
-    _write_readme(out, dataset, summary, ref, sim)
+                                              "references": refs, "models": summary}, indent=2) + "\n")
+    _write_readme(out, dataset, summary, refs, sim)
     return 0
 
 
-def _write_readme(out: Path, dataset: dict, summary: list[dict], ref: dict | None, sim: float) -> None:
+def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict], sim: float) -> None:
     lines = ["# Model zoo", "", "Written by `python scripts/build_zoo.py`; every figure below comes from that run.",
              "", f"Training data: `{dataset['id']}` (the default `pendata generate --batches 100`), fingerprint "
              f"`{dataset['fingerprint']}`. Metrics on its 10 held-out test batches; nRMSE = RMSE / range of the "
@@ -103,14 +103,12 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], ref: dict | Non
                      f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {r['yield_error_pct_median']:.2f} | "
                      f"{ratios.get(6, float('nan')):.2f} / {ratios.get(24, float('nan')):.2f} | "
                      f"{r['steps_per_s_batch1024']:,.0f} | {r['pensimpy_speedup']:,.0f} |")
-    if ref:
+    for ref in refs:
         f = ref["rollout_nrmse"]["full"]
-        lines.append(f"| mechanistic, mean parameters (reference) | – | – | {f['X']:.4f} | {f['P']:.4f} | "
+        lines.append(f"| {ref['model']} | – | – | {f['X']:.4f} | {f['P']:.4f} | "
                      f"{f['V']:.4f} | {ref['yield_error_pct_median']:.2f} | – | – | – |")
-        lines += ["", "The reference row is IndPenSim's own equations replaying the logged inputs from each batch's "
-                  "true initial state, with the batch's random parameters (mu_p, mu_x, kLa, the PAA and nitrogen "
-                  "feed concentrations) at their training-set means and without its disturbances: the error of "
-                  "open-loop prediction by a model with the right structure that does not know the batch."]
+    if refs:
+        lines += ["", REFERENCE_NOTE]
     lines += ["", "One training run per family on 10 test batches does not rank the families: "
               "[results/families-v1](../results/families-v1/README.md) (`python scripts/compare_families.py`) "
               "trains each under three seeds and compares them on 50 further held-out batches."]

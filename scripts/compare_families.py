@@ -11,8 +11,10 @@ held out) and on the default test split, and writes
 per-batch errors) and ``README.md`` (the tables, written here):
 
 - per family, mean ± std over seeds of full-rollout nRMSE of X, P, V and of
-  the median final-yield error, next to the mechanistic information floor
-  (IndPenSim's equations with mean parameters) on the same batches;
+  the median final-yield error, next to IndPenSim's own equations replaying
+  the same batches (``operators.evaluate.references``: with mean parameters,
+  and the floor, with each batch's true parameters and its disturbances
+  over the history window);
 - a paired comparison by batch (each family's per-batch error averaged over
   its seeds; FNO minus the other family, mean with a 95 % t-interval over
   batches, and on how many batches the FNO is better);
@@ -46,8 +48,8 @@ from scipy import stats
 from operators.base import STATES, ModelError, load
 from operators.cli import parse_hyper
 from operators.data import load_trajectories
-from operators.evaluate import (action_response, channel_range, full_rollouts, mechanistic_reference, n_history,
-                                yield_errors)
+from operators.evaluate import (REFERENCE_NOTE, action_response, channel_range, full_rollouts, n_history,
+                                references, yield_errors)
 from operators.registry import FAMILIES
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
@@ -170,8 +172,8 @@ def main() -> int:
     ds = generate(GenerateConfig(batches=100), root / "datasets").path
     ext = generate(GenerateConfig(batches=args.external_batches, seed=1), root / "datasets").path
     sets = {"external": load_trajectories(ext, None), "test": load_trajectories(ds, "test")}
-    refs = {"external": mechanistic_reference(ext, sets["external"], list(STATES), split=None),
-            "test": mechanistic_reference(ds, sets["test"], list(STATES))}
+    refs = {"external": references(ext, sets["external"], list(STATES), split=None),
+            "test": references(ds, sets["test"], list(STATES))}
     print(f"datasets in {time.perf_counter() - t0:.0f} s: {ds}, {ext}", file=sys.stderr, flush=True)
 
     runs = []
@@ -211,7 +213,7 @@ def main() -> int:
     with atomic_folder(Path(args.out), replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(
             {"datasets": {k: tr.source for k, tr in sets.items()}, "seeds": seeds, "runs": runs,
-             "summary": summary, "paired": paired, "reference": refs}, indent=2) + "\n")
+             "summary": summary, "paired": paired, "references": refs}, indent=2) + "\n")
         (tmp / "README.md").write_text(text)
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
@@ -239,11 +241,12 @@ def _readme(args, families, seeds, sets, runs, summary, paired, refs, ds, ext) -
             s = summary[name][fam]
             L.append(f"| {fam} | {params[fam]:,} | {secs[fam]:.0f} | " + " | ".join(_ms(s["full_nrmse"][c]) for c in KEY)
                      + f" | {np.mean(s['yield_error_pct_median']):.2f} ± {np.std(s['yield_error_pct_median'], ddof=1) if len(seeds) > 1 else 0:.2f} |")
-        ref = refs.get(name)
-        if ref:
+        for ref in refs.get(name, []):
             f = ref["rollout_nrmse"]["full"]
-            L.append(f"| mechanistic, mean parameters (floor) | – | – | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+            L.append(f"| {ref['model']} | – | – | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                      f"{ref['yield_error_pct_median']:.2f} |")
+        if refs.get(name):
+            L += ["", REFERENCE_NOTE]
         L += ["", "Paired by batch (each family's per-batch full-rollout nRMSE averaged over its seeds; FNO minus "
               "the other; 95 % t-interval over batches; Wilcoxon signed-rank p):", "",
               "| FNO vs | channel | mean difference | 95 % interval | FNO better on | p |", "|---|---|---:|---|---:|---:|"]

@@ -106,9 +106,19 @@ def test_mechanistic_reference_replays_the_plant(data):
     exact = mechanistic_reference(data, te, list(STATES), hidden="true")
     assert exact["yield_error_pct_median"] < 1e-4          # float32 storage
     assert max(exact["rollout_nrmse"]["full"][c] for c in ("X", "P", "V")) < 1e-5
-    floor = mechanistic_reference(data, te, list(STATES))
+    mean = mechanistic_reference(data, te, list(STATES))
     # not knowing each batch's random parameters costs real accuracy
-    assert floor["yield_error_pct_median"] > 0.5
+    assert mean["yield_error_pct_median"] > 0.5
+    # the floor knows the parameters and the disturbances of the window; knowing them all replays the data
+    whole = mechanistic_reference(data, te, list(STATES), hidden="floor", known_h=230.0, draws=2)
+    assert whole["yield_error_pct_median"] < 1e-4
+    floor = mechanistic_reference(data, te, list(STATES), hidden="floor", draws=4)
+    assert floor["yield_error_pct_median"] > 0.1 and floor["known_h"] == 8.0 and floor["draws"] == 4
+    assert floor == mechanistic_reference(data, te, list(STATES), hidden="floor", draws=4)   # seeded
+    other = mechanistic_reference(data, te, list(STATES), hidden="floor", draws=4, seed=1)
+    assert other["yield_error_pct"] != floor["yield_error_pct"]
+    with pytest.raises(ModelError, match="unknown reference"):
+        mechanistic_reference(data, te, list(STATES), hidden="oracle")
 
 
 def trained_stats(tr):
@@ -169,9 +179,11 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     assert r.returncode == 0, r.stderr
     recs = json.loads((tmp_path / "b.json").read_text())
     assert recs[0]["simulator_steps_per_s"] > 0 and "| model |" in r.stdout
-    # the mechanistic information floor is benchmarked beside the models
-    assert recs[-1]["family"] == "reference" and recs[-1]["yield_error_pct_median"] > 0
+    # the mechanistic replays are benchmarked beside the models: mean parameters, and the floor
+    assert [x["reference"] for x in recs if x["family"] == "reference"] == ["mean", "floor"]
+    assert all(x["yield_error_pct_median"] > 0 for x in recs[-2:])
     assert "mechanistic (mean parameters)" in r.stdout
+    assert "mechanistic (true parameters, disturbances known to 8 h)" in r.stdout
 
 
 def test_cli_bad_input(data, tmp_path, trained):

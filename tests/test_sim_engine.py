@@ -180,3 +180,23 @@ def test_disturbances_can_be_switched_off():
     # without disturbances two seeds still differ (initial conditions), and differ from the disturbed run
     assert not np.array_equal(rec[0], rec[1])
     assert not np.array_equal(rec[0], simulate([1], include_initial=False).table.column("P").to_numpy())
+
+
+def test_redrawn_disturbances_keep_the_past_and_the_process():
+    from pendata.sim.disturbances import DIST_GAIN, DIST_POLE, DIST_SCALES, N_DIST, redraw_disturbances, seeded
+
+    d = np.stack([seeded(s).dist for s in (3, 4)])
+    assert np.allclose(redraw_disturbances(d, N_DIST - 1, np.random.default_rng(0)), d, rtol=1e-12, atol=0)
+    r = redraw_disturbances(np.repeat(d[:1], 400, axis=0), 40, np.random.default_rng(0))
+    assert np.allclose(r[:, :41], d[0, :41], rtol=1e-12, atol=0) and not np.allclose(r[:, 41:], d[0, 41:])
+    # every channel is one filtered sequence times its scale, as seeded
+    assert np.allclose(r / DIST_SCALES, (r / DIST_SCALES)[:, :, :1])
+    z = r[:, :, 0] / DIST_SCALES[0]
+    # the future is the same AR(1): regression on the previous row recovers the pole, the innovation
+    # variance is the filter gain squared, and the mean future starts from the known row
+    x, y = z[:, 41:-1].ravel(), z[:, 42:].ravel()
+    assert abs(np.dot(x, y) / np.dot(x, x) - DIST_POLE) < 2e-3
+    assert abs(np.std(y - DIST_POLE * x) / DIST_GAIN - 1) < 0.02
+    assert abs(z[:, 60].mean() - DIST_POLE ** 20 * z[0, 40]) < 4 * DIST_GAIN * np.sqrt(20 / 400)
+    with pytest.raises(ValueError, match="expected"):
+        redraw_disturbances(d[:, :10], 5, np.random.default_rng(0))

@@ -22,6 +22,8 @@ DIST_STEP_H = 0.2
 N_DIST = 1151
 DIST_NAMES = ("mu_p", "mu_x", "c_s", "c_oil", "abc", "PAA_c", "Tcin", "O2_in")
 DIST_SCALES = np.array([0.03, 0.25, 1500.0, 300.0, 0.2, 300000.0, 100.0, 0.02])
+#: the low-pass filter of the shared white noise: y[n] = DIST_POLE y[n-1] + DIST_GAIN x[n]
+DIST_POLE, DIST_GAIN = 0.995, 0.005
 
 #: seeded parameters, in the order of the engine's base-parameter array
 BASE_NAMES = ("mu_p", "mu_x", "alpha_kla", "N_conc_paa", "PAA_c")
@@ -84,5 +86,24 @@ def seeded(seed: int) -> Seeded:
     n_conc_paa = 150000 + 2000 * _draw(rs, b + 16)
     rs.seed(seed)
     white = rs.randn(N_DIST)  # PenSimPy draws randn(1151, 1): the same stream
-    dist = lfilter([0.005], [1.0, -0.995], white[:, None] * DIST_SCALES[None, :], axis=0)
+    dist = lfilter([DIST_GAIN], [1.0, -DIST_POLE], white[:, None] * DIST_SCALES[None, :], axis=0)
     return Seeded(seed, y0, np.array([mup, mux, alpha_kla, n_conc_paa, paa_c]), np.ascontiguousarray(dist))
+
+
+def redraw_disturbances(dist: np.ndarray, known: int, rng: np.random.Generator) -> np.ndarray:
+    """The same disturbance process with rows 0..known kept and a fresh future drawn.
+
+    ``dist`` (..., N_DIST, 8) are seeded sequences; every row after ``known``
+    continues the filter from row ``known`` with new white noise from ``rng``,
+    as a plant whose past disturbances are known but whose future is not.
+    """
+    dist = np.asarray(dist, dtype=np.float64)
+    if dist.shape[-2:] != (N_DIST, len(DIST_NAMES)):
+        raise ValueError(f"disturbances have shape {dist.shape}, expected (..., {N_DIST}, {len(DIST_NAMES)})")
+    known = int(np.clip(known, 0, N_DIST - 1))
+    z = dist[..., 0] / DIST_SCALES[0]          # the one filtered sequence every channel scales
+    out = z.copy()
+    white = rng.standard_normal(z.shape[:-1] + (N_DIST - 1 - known,))
+    for i, n in enumerate(range(known + 1, N_DIST)):
+        out[..., n] = DIST_POLE * out[..., n - 1] + DIST_GAIN * white[..., i]
+    return np.ascontiguousarray(out[..., None] * DIST_SCALES)
