@@ -111,6 +111,25 @@ class FNO(WorldModel):
             self._bases[key] = dft_basis(n, self.modes, x.dtype, x.device)
         return self._bases[key]
 
+    @staticmethod
+    def _inner_inplace(x, layers, fwd, inv):
+        """The inner layers' x + gelu(inv @ spectrum(x) + pw(x)) without autograd, in two reused buffers.
+
+        The same sums in the same order as the autograd path (bit-identical outputs),
+        but a fresh (batch x points x width) buffer per operation costs its page
+        faults, which dominate a CPU rollout at large batches.
+        """
+        y, a = torch.empty_like(x), torch.empty_like(x)
+        flat = (-1, x.shape[-1])
+        for spec, pw in layers:
+            torch.addmm(pw.bias, x.view(flat), pw.weight.t(), out=y.view(flat))     # pw(x)
+            torch.matmul(inv, spec.spectrum(x, fwd), out=a)
+            y.add_(a)
+            torch.ops.aten.gelu_(y)
+            y.add_(x)
+            x, y = y, x
+        return x
+
     def core(self, z: torch.Tensor, dt_next: torch.Tensor) -> torch.Tensor:
         n = z.shape[1]
         x = self.lift(z)                                                    # (B, n, w)
@@ -119,11 +138,13 @@ class FNO(WorldModel):
         else:
             x = nn.functional.pad(x, (0, 0, 0, max(1, int(math.ceil(self.pad_fraction * n)))))
         fwd, inv = self._basis(x.shape[1], x)
-        last = len(self.spectral) - 1
-        for i, (spec, pw) in enumerate(zip(self.spectral, self.pointwise)):
-            if i < last:
-                x = x + nn.functional.gelu(inv @ spec.spectrum(x, fwd) + pw(x))
-            else:                                                           # only the current point is read
-                xc = x[:, n - 1]
-                x = xc + nn.functional.gelu((inv[n - 1] @ spec.spectrum(x, fwd)) + pw(xc))
+        *inner, (spec, pw) = zip(self.spectral, self.pointwise)
+        if torch.is_grad_enabled():
+            for sp, p in inner:
+                x = x + nn.functional.gelu(inv @ sp.spectrum(x, fwd) + p(x))
+        else:
+            x = self._inner_inplace(x, inner, fwd, inv)
+        # the last layer: only the current point is read
+        xc = x[:, n - 1]
+        x = xc + nn.functional.gelu((inv[n - 1] @ spec.spectrum(x, fwd)) + pw(xc))
         return self.head(torch.cat([x, dt_next], dim=-1))

@@ -7,14 +7,18 @@ batch-steps per second of one-step prediction at batch 1 and 1024 and of a
 batched open-loop rollout at batch 1024, next to our compiled simulator
 measured in the same process and PenSimPy's 421 batch-steps/s; and the
 zoo's FNO reading its window with the other extension (``pad=even`` for the
-zero-padded default), for the cost of the mirrored window.
+zero-padded default), for the cost of the mirrored window; and the zoo's FNO
+rolled out through its autograd code path (gradients on, none needed), the
+baseline of the buffer-reusing path it takes without autograd.
 
     python scripts/bench_operators.py [--skip-train] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
 """
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -27,9 +31,12 @@ from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
 
 
-@torch.no_grad()
-def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50) -> float:
-    """Batch-steps per second of model.rollout (window shifting included) at this batch size."""
+def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50, repeats: int = 3, grad: bool = False) -> float:
+    """Batch-steps per second of model.rollout (window shifting included) at this batch size, median of repeats.
+
+    ``grad=True`` runs the rollout with autograd on but nothing requiring a
+    gradient: the FNO's autograd code path, the baseline of its in-place one.
+    """
     n = model.config.n_history
     g = torch.Generator().manual_seed(0)
     h = History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
@@ -37,10 +44,14 @@ def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50) -> float:
                 torch.arange(n, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h)
     fut = torch.zeros(batch, steps, len(model.config.actions)) + model.action_mean
     dts = torch.full((batch, steps), model.config.train_dt_h)
-    model.rollout(h, fut[:, :2], dts[:, :2])
-    t0 = time.perf_counter()
-    model.rollout(h, fut, dts)
-    return batch * steps / (time.perf_counter() - t0)
+    with torch.set_grad_enabled(grad):
+        model.rollout(h, fut[:, :2], dts[:, :2])
+        rates = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            model.rollout(h, fut, dts)
+            rates.append(batch * steps / (time.perf_counter() - t0))
+    return statistics.median(rates)
 
 
 def main() -> None:
@@ -68,15 +79,23 @@ def main() -> None:
         alt = type(fno)(dataclasses.replace(fno.config, hyper={**fno.config.hyper, "pad": other}))
         alt.load_state_dict(fno.state_dict())
         models[f"fno with pad={other} (cost only)"] = alt.eval()
+        base = copy.deepcopy(fno).requires_grad_(False)
+        base.autograd_path = True
+        models["the first fno, autograd code path (rollout baseline)"] = base
     sim = simulator_steps_per_s()
     print(f"our simulator: {sim:,.0f} batch-steps/s (100 batches); PenSimPy: {PENSIMPY_STEPS_PER_S:,.0f}")
     print("| model | params | steps/s b=1 | batch-steps/s b=1024 | rollout b=1024 | x PenSimPy | x our simulator |")
     print("|---|---:|---:|---:|---:|---:|---:|")
+    rolls = {}
     for name, m in models.items():
-        b1, b1024 = throughput(m, 1), throughput(m, 1024)
-        roll = rollout_steps_per_s(m)
-        print(f"| {name} | {m.n_params():,} | {b1:,.0f} | {b1024:,.0f} | {roll:,.0f} | "
+        grad = getattr(m, "autograd_path", False)
+        b1, b1024 = ("–", "–") if grad else (f"{throughput(m, 1):,.0f}", f"{throughput(m, 1024):,.0f}")
+        rolls[name] = roll = rollout_steps_per_s(m, grad=grad)
+        print(f"| {name} | {m.n_params():,} | {b1} | {b1024} | {roll:,.0f} | "
               f"{roll / PENSIMPY_STEPS_PER_S:,.0f} | {roll / sim:.2f} |")
+    if fno is not None:
+        first = next(k for k, m in models.items() if m is fno)
+        print(f"{first}: rollout without autograd {rolls[first] / rolls[list(rolls)[-1]]:.2f}x its autograd code path")
 
 
 if __name__ == "__main__":

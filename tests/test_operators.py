@@ -129,6 +129,23 @@ def trained_stats(tr):
                          tr.actions[:, :-1].reshape(-1, tr.actions.shape[2]), rates.reshape(-1, rates.shape[2]))
 
 
+@pytest.mark.parametrize("pad", ["zero", "even"])
+def test_fno_inference_path_equals_its_autograd_path(trained, pad):
+    # without autograd the FNO sums its inner layers in reused buffers: the same numbers, bit for bit
+    fno, _ = trained["fno"]
+    model = FAMILIES["fno"](dataclasses.replace(fno.config, hyper={**fno.config.hyper, "pad": pad}))
+    model.load_state_dict(fno.state_dict())
+    model.eval().requires_grad_(False)
+    h = _history(model, batch=5)
+    acts = torch.randn(5, 7, len(model.config.actions)) * model.action_std + model.action_mean
+    dts = torch.full((5, 7), 0.2)
+    with torch.no_grad():
+        fast = model.rollout(h, acts, dts)
+    with torch.enable_grad():
+        slow = model.rollout(h, acts, dts)
+    assert torch.equal(fast, slow) and torch.isfinite(fast).all()
+
+
 @pytest.mark.parametrize("family", FAMS)
 def test_rollouts_are_differentiable_in_the_actions(trained, family):
     model, _ = trained[family]
