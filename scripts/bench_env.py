@@ -2,8 +2,9 @@
 
 Prints the time per batch-step of a 64-batch vector environment against 64
 single environments stepped in a Python loop (the baseline, in the same
-process), their ratio, and the perfect-model MPC's compute per batch next to
-the recipe's, with the yield it gains.
+process), their ratio, the compiled engine's own time per batch-step (the
+physics every env pays, so the ceiling of that ratio), and the perfect-model
+MPC's compute per batch next to the recipe's, with the yield it gains.
 
     python scripts/bench_env.py [--batches 64] [--steps 200] [--mpc-seeds 3]
 """
@@ -15,6 +16,7 @@ import time
 import numpy as np
 
 from pendata.env import ACTIONS, PenSimEnv, PenSimVectorEnv
+from pendata import Engine, Recipe
 
 
 def main() -> None:
@@ -49,6 +51,19 @@ def main() -> None:
     t_single = (time.perf_counter() - t0) / (n * steps)
     print(f"{n} batches x {steps} steps: vector env {t_vec * 1e6:.1f} us per batch-step, "
           f"{n} single envs in a loop {t_single * 1e6:.1f} us per batch-step: {t_single / t_vec:.1f}x")
+
+    # the physics alone: the compiled engine stepping the same batches, no environment around it
+    eng = Engine()                                    # the environments' default 12-min interval
+    eng.reset(list(range(1, n + 1)))
+    recipe = Recipe().table(eng.dt_h, eng.n_steps)
+    u = [np.tile(recipe[k], (n, 1)) for k in range(steps)]
+    t0 = time.perf_counter()
+    for k in range(steps):
+        eng.step(u[k])
+    t_eng = (time.perf_counter() - t0) / (n * steps)
+    print(f"the engine alone: {t_eng * 1e6:.1f} us per batch-step ({eng.INTEG[:, 1].mean() / steps:.0f} "
+          f"right-hand-side evaluations each), so no vector env can beat {n} single envs by more than "
+          f"{t_single / t_eng:.1f}x; the vector env's own overhead is {(t_vec - t_eng) * 1e6:.1f} us per batch-step")
 
     from policies.baselines import MPCPolicy, RecipePolicy
     from policies.evaluate import run_policy
