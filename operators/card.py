@@ -74,7 +74,8 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
             lines.append(f"- with the batch's true parameters and its disturbances up to {r['known_h']:g} h, "
                          f"averaged over {r['draws']} futures of the disturbance process: X {rf['X']:.4f}, "
                          f"P {rf['P']:.4f}, V {rf['V']:.4f}, {r['yield_error_pct_median']:.2f} %. No open-loop "
-                         "predictor that reads the first hours and the logged inputs knows more: this is the floor.")
+                         "predictor that reads the first hours and the logged inputs knows more: this row estimates the "
+                         "floor.")
         lines.append("")
     if transfer:
         base = next((r for r in transfer if abs(r["dt_h"] - cfg.train_dt_h) < 1e-9), None)

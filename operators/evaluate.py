@@ -154,8 +154,8 @@ REFERENCES = ("mean", "floor", "true")
 FLOOR_DRAWS = 16
 
 
-def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None,
-                          hidden: str = "mean", known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> dict | None:
+def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None, hidden: str = "mean",
+                          known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> dict | None:
     """IndPenSim's own equations replaying each batch's logged manipulated inputs (its loops included).
 
     Every batch starts from its true initial state. What the replay knows of
@@ -232,9 +232,9 @@ REFERENCE_NOTE = ("The mechanistic rows are IndPenSim's own equations replaying 
                   "true initial state. *Mean parameters*: the batch's random parameters (mu_p, mu_x, kLa, the PAA and "
                   "nitrogen feed concentrations) at their training-set means and no disturbances, a model of the "
                   "right structure that does not know the batch. *True parameters, disturbances known to h*: the "
-                  f"batch's own parameters and disturbances over the history window, then the mean over {FLOOR_DRAWS} fresh "
-                  "futures of IndPenSim's disturbance process; no model reading that window and the logged inputs "
-                  "knows more, so this row estimates the floor of open-loop prediction.")
+                  "batch's own parameters and disturbances over the history window, then the mean over "
+                  f"{FLOOR_DRAWS} fresh futures of IndPenSim's disturbance process; no model reading that window and "
+                  "the logged inputs knows more, so this row estimates the floor of open-loop prediction.")
 
 
 def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: float | None = None,
