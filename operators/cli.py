@@ -42,7 +42,7 @@ def _cmd_train(args) -> int:
         raise ValueError(f"--hyper {exc}") from None
     cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
-                      samples_per_epoch=args.samples_per_epoch, hyper=hyper)
+                      samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -140,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--rollout-steps", type=int, default=TrainConfig.rollout_steps,
                    help="steps of the open-loop training loss (1: one-step)")
     t.add_argument("--input-noise", type=float, default=0.0, help="history noise in training (channel stds)")
+    t.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay, help="AdamW's decoupled weight decay")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--hyper", action="append", default=[], metavar="KEY=VALUE",
                    help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even)")

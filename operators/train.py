@@ -65,6 +65,8 @@ class TrainConfig:
                              f"(choose {', '.join(known)})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
+            raise ModelError(f"weight_decay must be a finite number >= 0 (got {self.weight_decay})")
 
 
 def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generator | None = None) -> torch.Tensor:

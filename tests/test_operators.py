@@ -186,9 +186,11 @@ def run(*args):
 def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     out = tmp_path / "mlp"
     r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--rollout-steps", "1", "--out", str(out),
-            "--quiet", "--hyper", "hidden=8")
+            "--quiet", "--hyper", "hidden=8", "--weight-decay", "0.05")
     assert r.returncode == 0, r.stderr
-    assert json.loads((out / "config.json").read_text())["hyper"] == {"balances": 0, "hidden": 8, "layers": 2}
+    written = json.loads((out / "config.json").read_text())
+    assert written["hyper"] == {"balances": 0, "hidden": 8, "layers": 2}
+    assert written["training"]["weight_decay"] == 0.05
     assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
     card = (out / "README.md").read_text()
     assert "model-index" in card and "full-rollout nRMSE X" in card
@@ -212,6 +214,11 @@ def test_cli_bad_input(data, tmp_path, trained):
                        ("pad=reflect", "pad must be 'zero' or 'even'"), ("balances=2", "balances must be 0 or 1")):
         r = run("train", "fno", "--dataset", str(data), "--epochs", "1", "--hyper", hyper, "--out", str(tmp_path / "h"))
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (hyper, r.stderr)
+        assert not (tmp_path / "h").exists()
+    for wd in ("-0.1", "nan"):
+        r = run("train", "fno", "--dataset", str(data), "--epochs", "1", "--weight-decay", wd,
+                "--out", str(tmp_path / "h"))
+        assert r.returncode == 2 and "weight_decay must be" in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert not (tmp_path / "h").exists()
     model, _ = trained["fno"]
     ck = tmp_path / "ck"
