@@ -7,9 +7,9 @@ batch-steps per second of one-step prediction at batch 1 and 1024 and of a
 batched open-loop rollout at batch 1024, next to our compiled simulator
 measured in the same process and PenSimPy's 421 batch-steps/s; and the
 zoo's FNO reading its window with the other extension (``pad=even`` for the
-zero-padded default), for the cost of the mirrored window; and the zoo's FNO
-rolled out through its autograd code path (gradients on, none needed), the
-baseline of the buffer-reusing path it takes without autograd.
+zero-padded default), for the cost of the mirrored window; and the first FNO
+above rolled out through its autograd code path (gradients on, none needed),
+the baseline of the buffer-reusing path it takes without autograd.
 
     python scripts/bench_operators.py [--skip-train] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
 """
