@@ -9,6 +9,7 @@ the first hours taken from the data, against the same on the truth.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -158,7 +159,9 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
                           known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> dict | None:
     """IndPenSim's own equations replaying each batch's logged manipulated inputs (its loops included).
 
-    Every batch starts from its true initial state. What the replay knows of
+    Every batch starts from its true initial state; the errors are scored on the
+    points after a ``known_h`` window, as a model's rollout from that window is
+    (``rollout_metrics``). What the replay knows of
     the batch's hidden random parameters (mu_p, mu_x, the kLa constant, the
     PAA and nitrogen feed concentrations) and of its disturbances sets the row:
 
@@ -168,9 +171,11 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
       ``known_h`` hours (a model's history window), then ``draws`` fresh
       futures of the same disturbance process; the prediction is their mean.
       No model that reads the first ``known_h`` hours and the logged inputs
-      can know more, so its error estimates the floor of open-loop prediction
-      (the logged inputs of feedback-controlled batches, IndPenSim's PAA loop,
-      still carry some information about the future disturbances).
+      knows more of the batch, so its error estimates the floor of open-loop
+      prediction. An estimate: the draws are finite, a model without that
+      knowledge can land below it on one channel by chance, and the logged
+      inputs of feedback-controlled batches (IndPenSim's PAA loop) carry some
+      information about the future disturbances.
     - ``"true"``: true parameters and disturbances: the replay reproduces the data.
 
     None for datasets that are not plain ``pendata generate`` output (variants, foreign data).
@@ -200,20 +205,25 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
         eng.BASE[:] = [np.mean(train_meta[f"ic_{c}"]) for c in ("mup", "mux", "alpha_kla", "N_conc_paa", "PAA_c")]
         eng.C[:, ctl.C_MUX] = eng.BASE[:, 1]       # the loop's copy of mu_x,max, set at reset
         eng.DIST[:] = 0.0
-    elif hidden == "floor":
+    n_hist = int(round(known_h / tr.dt_h)) + 1          # a model's window at this interval, as n_history
+    if hidden == "floor":
         # row j acts over IndPenSim's loop step j, (j, j + 1] x 12 min: keep those that act inside the window
-        eng.DIST[:] = redraw_disturbances(eng.DIST, int(np.ceil(known_h / DIST_STEP_H - 1e-9)) - 1,
+        end_h = (n_hist - 1) * tr.dt_h
+        eng.DIST[:] = redraw_disturbances(eng.DIST, int(np.ceil(end_h / DIST_STEP_H - 1e-9)) - 1,
                                           np.random.default_rng(seed))
     rec = eng.run(np.repeat(arr.values[:, 1:], k, axis=0))
-    rec = rec[:, :, [RECORD.index(c) for c in names]].reshape(tr.n_batches, k, rec.shape[1], len(names)).mean(axis=1)
+    rec = rec[:, :, [RECORD.index(c) for c in names]].reshape(tr.n_batches, k, rec.shape[1], len(names))
+    with warnings.catch_warnings():                     # a batch whose every draw failed stays NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        rec = np.nanmean(rec, axis=1)
     pred = np.concatenate([tr.states[:, :1].astype(np.float64), rec], axis=1)
     rng_ = channel_range(tr)
     label = {"mean": "mean parameters", "floor": f"true parameters, disturbances known to {known_h:g} h",
              "true": "true parameters"}[hidden]
     out = {"model": f"mechanistic ({label})", "family": "reference", "params": 0, "dataset": tr.source["id"],
-           "reference": hidden, "rollout_nrmse": {"full": dict(zip(names, _nrmse(pred[:, 1:].reshape(-1, len(names)),
-                                                                               tr.states[:, 1:].reshape(-1, len(names)),
-                                                                               rng_).tolist()))}}
+           "reference": hidden, "rollout_nrmse": {"full": dict(zip(names, _nrmse(
+               pred[:, n_hist:].reshape(-1, len(names)), tr.states[:, n_hist:].reshape(-1, len(names)),
+               rng_).tolist()))}}
     if hidden == "floor":
         out.update(known_h=known_h, draws=draws)
     out.update(yield_errors(pred, tr, names))
@@ -234,7 +244,9 @@ REFERENCE_NOTE = ("The mechanistic rows are IndPenSim's own equations replaying 
                   "right structure that does not know the batch. *True parameters, disturbances known to h*: the "
                   "batch's own parameters and disturbances over the history window, then the mean over "
                   f"{FLOOR_DRAWS} fresh futures of IndPenSim's disturbance process; no model reading that window and "
-                  "the logged inputs knows more, so this row estimates the floor of open-loop prediction.")
+                  "the logged inputs knows more of the batch, so this row estimates the floor of open-loop prediction "
+                  "(an estimate: finite draws, and a model can land below it on one channel by chance). Both rows "
+                  "are scored, as the models are, on the points after the window.")
 
 
 def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: float | None = None,

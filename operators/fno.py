@@ -113,11 +113,12 @@ class FNO(WorldModel):
 
     @staticmethod
     def _inner_inplace(x, layers, fwd, inv):
-        """The inner layers' x + gelu(inv @ spectrum(x) + pw(x)) without autograd, in two reused buffers.
+        """The inner layers' x + gelu(inv @ spectrum(x) + pw(x)) without autograd, in reused buffers.
 
         The same sums in the same order as the autograd path (bit-identical outputs),
         but a fresh (batch x points x width) buffer per operation costs its page
-        faults, which dominate a CPU rollout at large batches.
+        faults, which dominate a CPU rollout at large batches. Overwrites ``x``
+        from the second layer on: ``core`` passes its own padded copy.
         """
         y, a = torch.empty_like(x), torch.empty_like(x)
         flat = (-1, x.shape[-1])

@@ -110,10 +110,15 @@ def test_mechanistic_reference_replays_the_plant(data):
     # not knowing each batch's random parameters costs real accuracy
     assert mean["yield_error_pct_median"] > 0.5
     # the floor knows the parameters and the disturbances of the window; knowing them all replays the data
-    whole = mechanistic_reference(data, te, list(STATES), hidden="floor", known_h=230.0, draws=2)
-    assert whole["yield_error_pct_median"] < 1e-4
+    whole = mechanistic_reference(data, te, list(STATES), hidden="floor", known_h=229.8, draws=2)
+    assert whole["yield_error_pct_median"] < 0.01
+    assert max(whole["rollout_nrmse"]["full"][c] for c in ("X", "P", "V")) < 1e-4
+    late = mechanistic_reference(data, te, list(STATES), hidden="floor", known_h=200.0, draws=2)
     floor = mechanistic_reference(data, te, list(STATES), hidden="floor", draws=4)
-    assert floor["yield_error_pct_median"] > 0.1 and floor["known_h"] == 8.0 and floor["draws"] == 4
+    assert floor["known_h"] == 8.0 and floor["draws"] == 4
+    # the less of the batch's disturbances it knows, the worse even the right model predicts
+    assert whole["yield_error_pct_median"] < late["yield_error_pct_median"] < floor["yield_error_pct_median"]
+    assert floor["yield_error_pct_median"] > 0.5
     assert floor == mechanistic_reference(data, te, list(STATES), hidden="floor", draws=4)   # seeded
     other = mechanistic_reference(data, te, list(STATES), hidden="floor", draws=4, seed=1)
     assert other["yield_error_pct"] != floor["yield_error_pct"]

@@ -188,7 +188,8 @@ def test_redrawn_disturbances_keep_the_past_and_the_process():
     d = np.stack([seeded(s).dist for s in (3, 4)])
     assert np.allclose(redraw_disturbances(d, N_DIST - 1, np.random.default_rng(0)), d, rtol=1e-12, atol=0)
     r = redraw_disturbances(np.repeat(d[:1], 400, axis=0), 40, np.random.default_rng(0))
-    assert np.allclose(r[:, :41], d[0, :41], rtol=1e-12, atol=0) and not np.allclose(r[:, 41:], d[0, 41:])
+    assert np.array_equal(r[:, :41], np.broadcast_to(d[0, :41], r[:, :41].shape))   # the past exactly
+    assert not np.allclose(r[:, 41:], d[0, 41:])
     # every channel is one filtered sequence times its scale, as seeded
     assert np.allclose(r / DIST_SCALES, (r / DIST_SCALES)[:, :, :1])
     z = r[:, :, 0] / DIST_SCALES[0]

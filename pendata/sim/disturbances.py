@@ -106,4 +106,6 @@ def redraw_disturbances(dist: np.ndarray, known: int, rng: np.random.Generator) 
     white = rng.standard_normal(z.shape[:-1] + (N_DIST - 1 - known,))
     for i, n in enumerate(range(known + 1, N_DIST)):
         out[..., n] = DIST_POLE * out[..., n - 1] + DIST_GAIN * white[..., i]
-    return np.ascontiguousarray(out[..., None] * DIST_SCALES)
+    full = out[..., None] * DIST_SCALES
+    full[..., :known + 1, :] = dist[..., :known + 1, :]   # the past exactly as given
+    return np.ascontiguousarray(full)
