@@ -84,8 +84,9 @@ def _cmd_benchmark(args) -> int:
 
     test = load_trajectories(args.dataset, "test", root=_root(args))
     sim = simulator_steps_per_s()
-    models = [load_pretrained(m) for m in args.models.split(",")]
-    records = [benchmark(model, test, m, sim_steps_per_s=sim) for model, m in zip(models, args.models.split(","))]
+    names = args.models.split(",")
+    models = [load_pretrained(m) for m in names]
+    records = [benchmark(model, test, m, sim_steps_per_s=sim) for model, m in zip(models, names)]
     refs = references(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args),
                       known_h=models[0].config.history_hours)
     print(_table(records + refs))

@@ -31,9 +31,14 @@ def channel_range(tr: Trajectories) -> np.ndarray:
     return np.where(r > 0, r, 1.0)
 
 
+def window_points(hours: float, dt_h: float) -> int:
+    """Points of a history window of this length at this sampling interval."""
+    return int(round(hours / dt_h)) + 1
+
+
 def n_history(model: WorldModel, tr: Trajectories) -> int:
     """History points of the model's window at the data's interval."""
-    return int(round(model.config.history_hours / tr.dt_h)) + 1
+    return window_points(model.config.history_hours, tr.dt_h)
 
 
 @torch.no_grad()
@@ -205,7 +210,7 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
         eng.BASE[:] = [np.mean(train_meta[f"ic_{c}"]) for c in ("mup", "mux", "alpha_kla", "N_conc_paa", "PAA_c")]
         eng.C[:, ctl.C_MUX] = eng.BASE[:, 1]       # the loop's copy of mu_x,max, set at reset
         eng.DIST[:] = 0.0
-    n_hist = int(round(known_h / tr.dt_h)) + 1          # a model's window at this interval, as n_history
+    n_hist = window_points(known_h, tr.dt_h)
     if hidden == "floor":
         # row j acts over IndPenSim's loop step j, (j, j + 1] x 12 min: keep those that act inside the window
         end_h = (n_hist - 1) * tr.dt_h
