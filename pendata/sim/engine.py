@@ -120,18 +120,20 @@ def _rk4(t0, t1, y, p, work):
     h = (t1 - t0) / n_sub
     k1, k2, k3, k4, yt, dg = work[0], work[1], work[2], work[3], work[4], work[9]
     n = y.shape[0]
+    kc = np.empty(m.N_CONSTS)
+    m.segment_constants(p, kc)
     t = t0
     for _ in range(n_sub):
-        m.rhs(t, y, p, k1, dg, False)
+        m.rhs_k(t, y, p, kc, k1, dg, False)
         for i in range(n):
             yt[i] = y[i] + 0.5 * h * k1[i]
-        m.rhs(t + 0.5 * h, yt, p, k2, dg, False)
+        m.rhs_k(t + 0.5 * h, yt, p, kc, k2, dg, False)
         for i in range(n):
             yt[i] = y[i] + 0.5 * h * k2[i]
-        m.rhs(t + 0.5 * h, yt, p, k3, dg, False)
+        m.rhs_k(t + 0.5 * h, yt, p, kc, k3, dg, False)
         for i in range(n):
             yt[i] = y[i] + h * k3[i]
-        m.rhs(t + h, yt, p, k4, dg, False)
+        m.rhs_k(t + h, yt, p, kc, k4, dg, False)
         for i in range(n):
             y[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         t += h
@@ -204,8 +206,10 @@ def _etdrk4(t0, t1, y, p, work, integ, rtol):
     h = integ[0]
     if not (h > 0.0):
         h = 0.01
+    kc = np.empty(m.N_CONSTS)
+    m.segment_constants(p, kc)
     t = t0
-    m.rhs(t, y, p, f0, dg, True)
+    m.rhs_k(t, y, p, kc, f0, dg, True)
     nfe = 1
     n_try = 0
     while t < t1 - 1e-12:
@@ -225,19 +229,19 @@ def _etdrk4(t0, t1, y, p, work, integ, rtol):
             i = stiff[j]
             nn[j] = f0[i] - dg[j] * y[i]
             ya[i] = e2[j] * y[i] + q[j] * nn[j]
-        m.rhs(t + 0.5 * h_use, ya, p, fa, dg1, False)
+        m.rhs_k(t + 0.5 * h_use, ya, p, kc, fa, dg1, False)
         for i in range(n):
             yb[i] = y[i] + 0.5 * h_use * fa[i]
         for j in range(ns):
             i = stiff[j]
             yb[i] = e2[j] * y[i] + q[j] * (fa[i] - dg[j] * ya[i])
-        m.rhs(t + 0.5 * h_use, yb, p, fb, dg1, False)
+        m.rhs_k(t + 0.5 * h_use, yb, p, kc, fb, dg1, False)
         for i in range(n):
             yc[i] = y[i] + h_use * fb[i]
         for j in range(ns):
             i = stiff[j]
             yc[i] = e2[j] * ya[i] + q[j] * (2.0 * (fb[i] - dg[j] * yb[i]) - nn[j])
-        m.rhs(t + h_use, yc, p, fc, dg1, False)
+        m.rhs_k(t + h_use, yc, p, kc, fc, dg1, False)
         for i in range(n):
             y1[i] = y[i] + h_use / 6.0 * (f0[i] + 2.0 * fa[i] + 2.0 * fb[i] + fc[i])
         for j in range(ns):
@@ -248,7 +252,7 @@ def _etdrk4(t0, t1, y, p, work, integ, rtol):
         bad = False
         err = 0.0
         if not bad:
-            m.rhs(t + h_use, y1, p, f1, dg1, True)
+            m.rhs_k(t + h_use, y1, p, kc, f1, dg1, True)
             nfe += 1
             for i in range(n):
                 a = abs(h_use / 6.0 * (fc[i] - f1[i])) * inv_tol[i]

@@ -182,9 +182,42 @@ STIFF = np.array([S, DO2, O2, CO2OUT, CO2D])
 N_STIFF = 5
 
 
+#: what depends on the parameters alone, so an integrator computes it once per
+#: segment (:func:`segment_constants`): powers of the held flows
+N_CONSTS = 6
+K_FG_056, K_VS_038, K_FC_B1, K_FCM3_B, K_FH_B1, K_FHM3_B = range(N_CONSTS)
+
+
+@nb.njit(cache=True, nogil=True)
+def segment_constants(p: np.ndarray, k: np.ndarray) -> None:
+    """Fill k (N_CONSTS) with the right-hand side's terms that depend on p alone.
+
+    The same expressions as the right-hand side evaluated them inline, so the
+    results are bit for bit those of before: the powers are half its cost.
+    """
+    fg = p[P_FG] / 60.0
+    k[K_FG_056] = fg ** 0.56
+    k[K_VS_038] = (fg / (_PI * _R_VESSEL ** 2)) ** _KLA_A
+    fc = p[P_FC]
+    fh = p[P_FH]
+    k[K_FC_B1] = fc ** (_BETA_T + 1.0)
+    k[K_FCM3_B] = (fc / 1000.0) ** _BETA_T
+    k[K_FH_B1] = fh ** (_BETA_T + 1.0)
+    k[K_FHM3_B] = (fh / 1000.0) ** _BETA_T
+
+
 @nb.njit(cache=True, nogil=True)
 def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray, want_diag: bool) -> None:
-    """Write dy/dt of the 33 IndPenSim states at time t (h) into dy.
+    """Write dy/dt of the 33 IndPenSim states at time t (h) into dy (see :func:`rhs_k`)."""
+    k = np.empty(N_CONSTS)
+    segment_constants(p, k)
+    rhs_k(t, y, p, k, dy, diag, want_diag)
+
+
+@nb.njit(cache=True, nogil=True)
+def rhs_k(t: float, y: np.ndarray, p: np.ndarray, kc: np.ndarray, dy: np.ndarray, diag: np.ndarray,
+          want_diag: bool) -> None:
+    """Write dy/dt of the 33 IndPenSim states at time t (h) into dy; kc = segment_constants(p).
 
     With want_diag, also write into diag the diagonal Jacobian entries
     d(dy_i)/d(y_i) of the STIFF states (their dominant terms), for the
@@ -321,7 +354,7 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     n_rps = RPM / 60.0
     d_imp = 2.0 * _R_IMP
     unaerated = _N_IMP * _PO * rho_b * n_rps ** 3 * d_imp ** 5
-    p_g = 0.706 * ((unaerated ** 2 * n_rps * d_imp ** 3) / fg ** 0.56) ** 0.45
+    p_g = 0.706 * ((unaerated ** 2 * n_rps * d_imp ** 3) / kc[K_FG_056]) ** 0.45
     variable_power = p_g / 1000.0
 
     dy[S] = (-r_se1 - r_sb0 - r_m0 - r_m1 - _Y_SP * mu_p * _RHO_A0 * v_a1 * prod_inhib
@@ -333,7 +366,7 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     p_air = (v_s * _R_GAS * temp * v_m / (22.4 * h_b)) * math.log(1.0 + rho_b * 9.81 * h_b / (p_top * 1e5))
     p_total = variable_power + p_air
     oil_f = foil / vol
-    kla = (p[P_ALPHA_KLA] * (v_s ** _KLA_A * (p_total / v_m) ** _KLA_B * (viscosity / 100.0) ** _KLA_C)
+    kla = (p[P_ALPHA_KLA] * (kc[K_VS_038] * (p_total / v_m) ** _KLA_B * (viscosity / 100.0) ** _KLA_C)
            * (1.0 - oil_f ** _KLA_D))
     our = -dx * _Y_O2_X - _M_O2_X * total_x - dp * _Y_O2_P
     otr = kla * (do_star - y[DO2])
@@ -364,10 +397,10 @@ def rhs(t: float, y: np.ndarray, p: np.ndarray, dy: np.ndarray, diag: np.ndarray
     # heat balance
     fc_m3 = fc / 1000.0
     fh_m3 = fh / 1000.0
-    q_cool = (_ALPHA_1 / 1000.0) * fc ** (_BETA_T + 1.0) * (
-        (temp - p[P_TCIN]) / (fc_m3 + (_ALPHA_1 * fc_m3 ** _BETA_T) / 2.0 * rho_b * _C_PS))
-    q_heat = (_ALPHA_1 / 1000.0) * fh ** (_BETA_T + 1.0) * (
-        (temp - _TH) / (fh_m3 + (_ALPHA_1 * fh_m3 ** _BETA_T) / 2.0 * rho_b * _C_PS))
+    q_cool = (_ALPHA_1 / 1000.0) * kc[K_FC_B1] * (
+        (temp - p[P_TCIN]) / (fc_m3 + (_ALPHA_1 * kc[K_FCM3_B]) / 2.0 * rho_b * _C_PS))
+    q_heat = (_ALPHA_1 / 1000.0) * kc[K_FH_B1] * (
+        (temp - _TH) / (fh_m3 + (_ALPHA_1 * kc[K_FHM3_B]) / 2.0 * rho_b * _C_PS))
     dq = (fs * rho_feed * _C_PS * (_TF - temp) / 1000.0 + fw * _RHO_W * _C_PW * (_TW - temp) / 1000.0
           - f_evp * rho_b * _C_PW / 1000.0 - _DH_EVAP * f_evp * _RHO_W / 1000.0 + q_rxn + p_total
           - q_cool - q_heat - _U_JACKET * _A_C * (temp - _TAIR))
