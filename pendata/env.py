@@ -31,7 +31,8 @@ from .sim.engine import RECORD, Engine
 from .sim.recipes import Recipe
 
 ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
-_ACT_IDX = [ctl.MANIPULATED.index(a) for a in ACTIONS]
+_ACT_IDX = slice(0, len(ACTIONS))     # the actions are the first six manipulated inputs, in order
+assert ctl.MANIPULATED[_ACT_IDX] == ACTIONS
 #: SMPL PenSimEnv's absolute bounds, in our order
 ABS_LOW = np.array([7.0, 21.0, 29.0, 0.5, 0.0, 0.0])
 ABS_HIGH = np.array([151.0, 36.0, 76.0, 1.2, 4100.0, 510.0])
@@ -46,6 +47,7 @@ ESTIMATED = tuple(f"{c}_{k}" for c in _EST_CHANNELS for k in ("hat", "std"))
 _EST_COL = {f"{c}_{k}": j * len(_EST_CHANNELS) + i for i, c in enumerate(_EST_CHANNELS)
             for j, k in enumerate(("hat", "std"))}
 OBS_SETS = {"online": ONLINE, "estimated": ONLINE + ESTIMATED, "oracle": ONLINE + HIDDEN}
+_YIELD, _FAILED = RECORD.index("yield_kg"), RECORD.index("failed")
 
 
 class _Batches:
@@ -60,6 +62,18 @@ class _Batches:
         self.engine = Engine(dt_minutes)
         self.recipe = Recipe().table(self.engine.dt_h, self.engine.n_steps)
         self.estimators = None
+        if action_mode == "deviation":
+            self._lo, self._hi = np.full(len(ACTIONS), -1.0), np.full(len(ACTIONS), 1.0)
+        else:
+            self._lo, self._hi = ABS_LOW, ABS_HIGH
+        # where each observation comes from: the time, a recorded channel or the estimator's output
+        names = self.obs_names
+        self._obs_t = [i for i, c in enumerate(names) if c == "t_h"]
+        self._obs_rec = [i for i, c in enumerate(names) if c in RECORD]
+        self._rec_cols = [RECORD.index(names[i]) for i in self._obs_rec]
+        self._obs_est = [i for i, c in enumerate(names) if c in _EST_COL]
+        self._est_cols = [_EST_COL[names[i]] for i in self._obs_est]
+        assert len(self._obs_t) + len(self._obs_rec) + len(self._obs_est) == len(names)
 
     def reset(self, seeds) -> np.ndarray:
         from .sim.assays import assay_rows
@@ -84,12 +98,11 @@ class _Batches:
         a = np.array(action, dtype=np.float64).reshape(self.n, len(ACTIONS))
         bad = ~np.isfinite(a)
         a[bad] = 0.0
-        lo, hi = (-1.0, 1.0) if self.action_mode == "deviation" else (ABS_LOW, ABS_HIGH)
-        clipped = np.clip(a, lo, hi)
+        clipped = np.minimum(np.maximum(a, self._lo), self._hi)
         self.violations += (bad | (clipped != a)).any(axis=1)
-        u = np.tile(self.recipe[self.engine.k], (self.n, 1))
+        u = np.repeat(self.recipe[self.engine.k][None], self.n, axis=0)
         if self.action_mode == "deviation":
-            u[:, _ACT_IDX] = u[:, _ACT_IDX] * (1.0 + DEVIATION * clipped)
+            u[:, _ACT_IDX] *= 1.0 + DEVIATION * clipped
         else:
             u[:, _ACT_IDX] = clipped
         return u
@@ -103,21 +116,20 @@ class _Batches:
                 if np.isfinite(rows[i, RECORD.index("V")]):
                     t, online, measured, u = self._est_inputs(rows[i], with_u=True)
                     self.est[i] = np.concatenate(e.add_row(t, u, online, measured, self._assays(i)))
-        reward = np.nan_to_num(rows[:, RECORD.index("yield_kg")])
+        reward = rows[:, _YIELD].copy()
+        reward[np.isnan(reward)] = 0.0            # a failed batch gains nothing
         return self._obs(rows), reward
 
     # -- observations
     def _obs(self, rows: np.ndarray) -> np.ndarray:
-        t = self.engine.k * self.engine.dt_h
-        cols = []
-        for name in self.obs_names:
-            if name == "t_h":
-                cols.append(np.full(self.n, t))
-            elif name in RECORD:
-                cols.append(rows[:, RECORD.index(name)])
-            else:
-                cols.append(self.est[:, _EST_COL[name]])
-        return np.nan_to_num(np.stack(cols, axis=1), nan=0.0).astype(np.float32)
+        """Observations (n x len(obs_names)), float32; NaN (a failed batch, no input yet) reads 0."""
+        obs = np.empty((self.n, len(self.obs_names)), dtype=np.float32)
+        obs[:, self._obs_t] = self.engine.k * self.engine.dt_h
+        obs[:, self._obs_rec] = rows[:, self._rec_cols]
+        if self._obs_est:
+            obs[:, self._obs_est] = self.est[:, self._est_cols]
+        obs[np.isnan(obs)] = 0.0
+        return obs
 
     def _est_inputs(self, row, with_u=False):
         t = self.engine.k * self.engine.dt_h
@@ -171,7 +183,7 @@ class PenSimEnv(gym.Env):
     def step(self, action):
         obs, reward = self._b.step(np.asarray(action)[None])
         terminated = self._b.done
-        failed = bool(self._b.last_rows[0, RECORD.index("failed")] > 0.5)
+        failed = bool(self._b.last_rows[0, _FAILED] > 0.5)
         info = {"constraint_violations": int(self._b.violations[0]), "t_h": self._b.engine.k * self._b.engine.dt_h,
                 "failed": failed, "plant_steps": self._b.engine.k}
         return obs[0], float(reward[0]), bool(terminated or failed), False, info
@@ -209,7 +221,7 @@ class PenSimVectorEnv(VectorEnv):
             zeros = np.zeros(self.num_envs, dtype=bool)
             return obs, np.zeros(self.num_envs), zeros, zeros, info
         obs, reward = self._b.step(actions)
-        failed = self._b.last_rows[:, RECORD.index("failed")] > 0.5
+        failed = self._b.last_rows[:, _FAILED] > 0.5
         terminated = np.full(self.num_envs, self._b.done) | failed
         self._needs_reset = bool(self._b.done)
         info = {"constraint_violations": self._b.violations.copy(), "failed": failed}

@@ -13,10 +13,13 @@ from __future__ import annotations
 import argparse
 import time
 
+import numba
 import numpy as np
 
 from pendata.env import ACTIONS, PenSimEnv, PenSimVectorEnv
 from pendata import Engine, Recipe
+
+PENSIMPY_S_PER_STEP = 2.73 / 1150     # PenSimPy's C++ path: 1150 steps in 2.73 s (../shared/reference/pensimpy)
 
 
 def main() -> None:
@@ -64,6 +67,20 @@ def main() -> None:
     print(f"the engine alone: {t_eng * 1e6:.1f} us per batch-step ({eng.INTEG[:, 1].mean() / steps:.0f} "
           f"right-hand-side evaluations each), so no vector env can beat {n} single envs by more than "
           f"{t_single / t_eng:.1f}x; the vector env's own overhead is {(t_vec - t_eng) * 1e6:.1f} us per batch-step")
+
+    # what one single env pays: the physics of one batch (one thread) and the Python around it
+    one = Engine()
+    one.reset([1])
+    t0 = time.perf_counter()
+    for k in range(steps):
+        one.step(u[k][:1])
+    t_one = (time.perf_counter() - t0) / steps
+    print(f"one single env step: {t_one * 1e6:.1f} us of physics (one batch, one thread), "
+          f"{(t_single - t_one) * 1e6:.1f} us of Python; the ratio is at most "
+          f"(physics + Python) / (physics of {n} batches on {numba.get_num_threads()} threads + vector env) "
+          f"and tends to {(t_single - t_one) / max(t_vec - t_eng, 1e-9):.0f}x only as the physics tends to zero")
+    print(f"against PenSimPy ({PENSIMPY_S_PER_STEP * 1e6:.0f} us per batch-step, C++ path): vector env "
+          f"{PENSIMPY_S_PER_STEP / t_vec:.0f}x, one single env {PENSIMPY_S_PER_STEP / t_single:.0f}x")
 
     from policies.baselines import MPCPolicy, RecipePolicy
     from policies.evaluate import run_policy

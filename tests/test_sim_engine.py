@@ -63,6 +63,24 @@ def test_stepping_can_hand_over_to_a_whole_batch_run():
     assert np.array_equal(np.concatenate([first, rest], axis=1), full)
 
 
+def test_a_clone_of_more_copies_steps_like_its_batch():
+    """clone() makes a perfect model of one batch; its copies step exactly as that batch does.
+
+    Past 10 h, where the PAA loop reads its measurement (NaN: the truth) for every copy.
+    """
+    eng = Engine()
+    eng.reset([2, 9])
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
+    for k in range(60):
+        eng.step(np.tile(tab[k], (2, 1)))
+    c = eng.clone(5, batch=1)
+    rows = np.stack([c.step(np.tile(tab[k], (5, 1))) for k in range(60, 90)], axis=1)
+    want = np.stack([eng.step(np.tile(tab[k], (2, 1)))[1] for k in range(60, 90)])
+    assert rows.shape[0] == 5 and all(np.array_equal(r, want) for r in rows)
+    with pytest.raises(SimulationError, match="paa_measurement has shape"):
+        c.step(np.tile(tab[90], (5, 1)), paa_measurement=np.full(2, 500.0))
+
+
 def test_a_failed_batch_is_reported_and_flagged_and_the_others_finish():
     eng = Engine()
     tab = Recipe().table(eng.dt_h, eng.n_steps)

@@ -426,6 +426,10 @@ def _run_kernel(k0, dt_s, EXTRA, method, rtol, Y, C, MU, INTEG, BASE, DIST, ST, 
 
 
 # ---------------------------------------------------------------- Python side
+#: the bounds of the manipulated inputs, in the order of control.MANIPULATED
+_U_LO = np.array([BOUNDS[name][0] for name in ctl.MANIPULATED])
+_U_HI = np.array([BOUNDS[name][1] for name in ctl.MANIPULATED])
+
 @dataclass
 class Settings:
     """Per-batch plant settings (loops and faults); scalars apply to every batch."""
@@ -507,6 +511,7 @@ class Engine:
         self.C[:, ctl.C_MUX] = self.BASE[:, 1]
         self.MU = np.zeros((n, ctl.GROWTH_CAP_WINDOW))
         self.INTEG = np.zeros((n, 2))  # last adaptive step size (h), RHS evaluations
+        self._no_meas = np.full(n, np.nan)  # step() without a PAA measurement: the loop sees the truth
         self.k = 0
         return self.initial_rows()
 
@@ -541,10 +546,11 @@ class Engine:
         """An engine of `copies` identical copies of one batch's current plant (a perfect model of it)."""
         c = Engine.__new__(Engine)
         c.__dict__.update({k: v for k, v in self.__dict__.items()
-                           if k not in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings", "seeds")})
+                           if k not in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings", "seeds", "_no_meas")})
         for name in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings"):
             setattr(c, name, np.repeat(getattr(self, name)[batch:batch + 1], copies, axis=0).copy())
         c.seeds = np.repeat(self.seeds[batch:batch + 1], copies)
+        c._no_meas = np.full(copies, np.nan)
         return c
 
     # ---- advancing
@@ -557,13 +563,11 @@ class Engine:
                 u = np.broadcast_to(u, shape)
             except ValueError:
                 raise SimulationError(f"inputs have shape {u.shape}, expected {shape}") from None
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise SimulationError("manipulated inputs contain NaN or infinite values")
-        lo = np.array([BOUNDS[name][0] for name in ctl.MANIPULATED])
-        hi = np.array([BOUNDS[name][1] for name in ctl.MANIPULATED])
-        if np.any(u < lo) or np.any(u > hi):
+        if (u < _U_LO).any() or (u > _U_HI).any():
             bad = [name for j, name in enumerate(ctl.MANIPULATED)
-                   if np.any(u[..., j] < lo[j]) or np.any(u[..., j] > hi[j])]
+                   if np.any(u[..., j] < _U_LO[j]) or np.any(u[..., j] > _U_HI[j])]
             raise SimulationError(f"manipulated inputs out of bounds: {', '.join(bad)}")
         return np.ascontiguousarray(u)
 
@@ -577,7 +581,12 @@ class Engine:
             raise SimulationError("the batch is over: reset() first")
         u = self._check_u(u)
         n = self.Y.shape[0]
-        meas = np.full(n, np.nan) if paa_measurement is None else np.asarray(paa_measurement, dtype=float)
+        if paa_measurement is None:
+            meas = self._no_meas
+        else:
+            meas = np.ascontiguousarray(paa_measurement, dtype=np.float64)
+            if meas.shape != (n,):
+                raise SimulationError(f"paa_measurement has shape {meas.shape}, expected ({n},)")
         rows = np.zeros((n, N_RECORD))
         self.k += 1
         _step_kernel(self.k, self.dt_s, self.extra, self.method, self.rtol, self.Y, self.C,
