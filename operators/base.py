@@ -53,6 +53,8 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 #: hyper-parameters every family takes: a checkpoint that does not name one was trained with this
 #: value (written before the option existed), so a family changes its default in its own defaults
 COMMON = {"balances": 0}
+#: a history or interval longer than one batch (230 h) cannot be read from the data
+MAX_HOURS = 230.0
 
 
 def n_inputs(config: "ModelConfig") -> int:
@@ -78,6 +80,16 @@ class ModelConfig:
     dataset: dict = field(default_factory=dict)     # id and fingerprint of the training data
     training: dict = field(default_factory=dict)    # the training config
     schema_version: int = schema.SCHEMA_VERSION
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.hyper, dict):
+            raise ModelError(f"config hyper must be a mapping (got {self.hyper!r})")
+        for name in ("history_hours", "train_dt_h"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= MAX_HOURS:
+                raise ModelError(f"config {name} must be a number of hours in (0, {MAX_HOURS:g}] (got {v!r})")
+        if any(not isinstance(c, str) for c in (*self.states, *self.actions)):
+            raise ModelError("config states and actions must be channel names")
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -120,6 +132,8 @@ class WorldModel(nn.Module):
     family = "base"
     #: the family's hyper-parameters (config.hyper overrides them; training writes them all out)
     defaults: dict = {}
+    #: the range of each numeric hyper-parameter: (type, lowest, highest); a value outside is refused
+    limits: dict = {}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -140,11 +154,24 @@ class WorldModel(nn.Module):
         nn.init.zeros_(self.skip.bias)
         #: every hyper-parameter as this model reads it
         self.hyper = self.resolved_hyper(config)
+        self.check_hyper(self.hyper)
         self.balances = self.hyper["balances"]
         if self.balances not in (0, 1):
             raise ModelError(f"balances must be 0 or 1 (got {self.balances!r})")
         if self.balances:
             self._balance_index(config)
+
+    @classmethod
+    def check_hyper(cls, hyper: dict) -> None:
+        """Refuse a numeric hyper-parameter outside the family's limits (ModelError)."""
+        for key, (kind, lo, hi) in cls.limits.items():
+            if key not in hyper:
+                continue
+            v = hyper[key]
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and (kind is float or isinstance(v, int))
+            if not (ok and lo <= v <= hi):
+                raise ModelError(f"{cls.family} {key} must be {'an integer' if kind is int else 'a number'} "
+                                 f"in {lo:g} .. {hi:g} (got {v!r})")
 
     @classmethod
     def resolved_hyper(cls, config: ModelConfig) -> dict:

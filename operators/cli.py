@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import _Parser, run_cli
+from pendata.cli import _Parser, check_output, run_cli
 
 from pendata.cli import EXIT_OK
 
@@ -46,6 +46,7 @@ def _cmd_train(args) -> int:
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
+    check_output(out, "--out", folder=True)
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
     model, record = train(args.dataset, cfg, root=_root(args), log=log)
     test = load_trajectories(args.dataset, "test", root=_root(args))
@@ -82,6 +83,8 @@ def _cmd_benchmark(args) -> int:
     from .evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s
     from .zoo import load_pretrained
 
+    if args.json:
+        check_output(args.json, "--json")
     test = load_trajectories(args.dataset, "test", root=_root(args))
     sim = simulator_steps_per_s()
     names = args.models.split(",")
@@ -101,6 +104,8 @@ def _cmd_transfer(args) -> int:
     from .evaluate import transfer
     from .zoo import load_pretrained
 
+    if args.json:
+        check_output(args.json, "--json")
     model = load_pretrained(args.model)
     records = transfer(model, args.datasets.split(","), root=_root(args))
     for r in records:

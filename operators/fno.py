@@ -89,6 +89,8 @@ class FNO(WorldModel):
 
     family = "fno"
     defaults = {**COMMON, **DEFAULTS}
+    limits = {"width": (int, 1, 1024), "modes": (int, 1, 256), "layers": (int, 1, 32),
+              "pad_fraction": (float, 0.0, 4.0)}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

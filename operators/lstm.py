@@ -14,6 +14,7 @@ class LSTM(WorldModel):
 
     family = "lstm"
     defaults = {**COMMON, **DEFAULTS}
+    limits = {"hidden": (int, 1, 8192), "layers": (int, 1, 16)}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

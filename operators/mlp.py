@@ -32,6 +32,7 @@ class MLP(WorldModel):
 
     family = "mlp"
     defaults = {**COMMON, **DEFAULTS}
+    limits = {"hidden": (int, 1, 8192), "layers": (int, 1, 32)}
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__(config)

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .base import ACTIONS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
+from .base import ACTIONS, MAX_HOURS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
 from .data import all_starts, load_trajectories, windows
 from .registry import FAMILIES
 
@@ -63,6 +63,11 @@ class TrainConfig:
         if unknown:
             raise ModelError(f"unknown {self.family} hyper-parameter(s) {', '.join(unknown)} "
                              f"(choose {', '.join(known)})")
+        FAMILIES[self.family].check_hyper(dict(self.hyper))
+        if not (self.input_noise >= 0 and math.isfinite(self.input_noise)):
+            raise ModelError(f"input_noise must be a finite number >= 0 (got {self.input_noise})")
+        if self.history_hours > MAX_HOURS:
+            raise ModelError(f"history_hours must be at most {MAX_HOURS:g} (got {self.history_hours})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
         if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):

@@ -48,6 +48,16 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def check_output(path, flag: str, folder: bool = False) -> None:
+    """Refuse an output path that cannot be written, before any work (shared by every CLI)."""
+    from .store import StoreError, check_writable
+
+    try:
+        check_writable(path, folder=folder)
+    except StoreError as exc:
+        raise UsageError(f"{flag} {exc}") from None
+
+
 def _positive_minutes(text: str) -> float:
     try:
         v = float(text)
@@ -65,8 +75,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     fmt = out.suffix.lower()
     if fmt not in (".parquet", ".csv"):
         raise UsageError(f"--out {out}: the file must end in .parquet or .csv")
-    if not out.parent.is_dir():
-        raise UsageError(f"--out {out}: folder {out.parent} does not exist")
+    raman_out = out.with_suffix(".raman.h5") if args.raman else None
+    for path in (out, raman_out):
+        if path is not None:
+            check_output(path, "--out")
     try:
         check_dt_minutes(args.dt_minutes)
         recipe = Recipe.load(args.recipe) if args.recipe else None
@@ -75,16 +87,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         result = _simulate_chunked(simulate, seeds, recipe, args)
     except (SimulationError, RecipeError) as exc:
         raise UsageError(str(exc)) from None
-    _write_rows(result.table, out, fmt, rows_per_batch=result.table.num_rows // len(seeds))
-    if result.raman is not None:
-        _write_raman(out.with_suffix(".raman.h5"), result.seeds, result.raman)
+    _write_outputs(result, out, fmt, raman_out, rows_per_batch=result.table.num_rows // len(seeds))
     for seed, y, f in zip(result.seeds, result.yields, result.failed_at_h):
         if np.isfinite(f):
             print(f"seed {seed}: FAILED at t = {f:g} h (integration diverged; rows flagged failed)")
         else:
             print(f"seed {seed}: yield {y:.2f} kg")
-    if result.raman is not None:
-        print(f"raman spectra: {out.with_suffix('.raman.h5')}")
+    if raman_out is not None:
+        print(f"raman spectra: {raman_out}")
     return EXIT_FAIL if len(result.failed) else EXIT_OK
 
 
@@ -109,35 +119,34 @@ def _simulate_chunked(simulate, seeds, recipe, args):
                      None if parts[0].raman is None else np.concatenate([p.raman for p in parts]))
 
 
-def _write_rows(table, out: Path, fmt: str, rows_per_batch: int) -> None:
+def _write_outputs(result, out: Path, fmt: str, raman_out: Path | None, rows_per_batch: int) -> None:
+    """The rows (and the Raman spectra): both files are written, or neither is."""
+    import contextlib
+
+    import h5py
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
-
-    from .store import atomic_path
-
-    try:
-        with atomic_path(out) as tmp:
-            if fmt == ".parquet":
-                pq.write_table(table, tmp, row_group_size=rows_per_batch, compression="zstd")
-            else:
-                pacsv.write_csv(table, tmp)
-    except OSError as exc:
-        raise UsageError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
-
-
-def _write_raman(path: Path, seeds: np.ndarray, spectra: np.ndarray) -> None:
-    import h5py
 
     from .sim.raman import WAVENUMBERS
     from .store import atomic_path
 
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as h5:
-            h5.create_dataset("wavenumber", data=WAVENUMBERS)
-            h5.create_dataset("batch", data=seeds)
-            h5.create_dataset("intensity", data=spectra, chunks=(1, spectra.shape[1], spectra.shape[2]),
-                              compression="gzip", compression_opts=4, shuffle=True)
-            h5.attrs["layout"] = "intensity[batch, row, wavenumber]; rows as in the step table"
+    try:
+        with contextlib.ExitStack() as stack:
+            tmp = stack.enter_context(atomic_path(out))
+            if fmt == ".parquet":
+                pq.write_table(result.table, tmp, row_group_size=rows_per_batch, compression="zstd")
+            else:
+                pacsv.write_csv(result.table, tmp)
+            if raman_out is not None:
+                spectra = result.raman
+                with h5py.File(stack.enter_context(atomic_path(raman_out)), "w") as h5:
+                    h5.create_dataset("wavenumber", data=WAVENUMBERS)
+                    h5.create_dataset("batch", data=result.seeds)
+                    h5.create_dataset("intensity", data=spectra, chunks=(1, spectra.shape[1], spectra.shape[2]),
+                                      compression="gzip", compression_opts=4, shuffle=True)
+                    h5.attrs["layout"] = "intensity[batch, row, wavenumber]; rows as in the step table"
+    except OSError as exc:
+        raise UsageError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
 
 
 def _root(args: argparse.Namespace) -> Path:
@@ -159,6 +168,7 @@ def _parse_split(text: str) -> tuple[float, float, float]:
 
 def _build(command: str, quiet: bool, total: int | None, run):
     """Run a dataset build with a progress bar; user errors become UsageError, a lost lock exit 1."""
+    import pyarrow as pa
     from tqdm import tqdm
 
     from . import store
@@ -172,6 +182,8 @@ def _build(command: str, quiet: bool, total: int | None, run):
         return EXIT_FAIL
     except (ConfigError, store.StoreError) as exc:
         raise UsageError(str(exc)) from None
+    except pa.ArrowException as exc:   # a damaged input file (e.g. a parent dataset's table)
+        raise UsageError(f"cannot read a table: {exc} (pendata verify names a damaged dataset file)") from None
     except KeyboardInterrupt:
         print(f"pendata {command}: interrupted; the partial build is kept: rerun with --resume to finish it",
               file=sys.stderr)
@@ -251,6 +263,8 @@ def _cmd_variant(args: argparse.Namespace) -> int:
         raise UsageError("give exactly one transform: --resample RATE, --irregular or --kalman ukf|ekf"
                          if not chosen else f"give one transform at a time (got {', '.join(chosen)})")
     transform = chosen[0]
+    if args.workers is not None and args.workers < 1:
+        raise UsageError(f"--workers {args.workers}: must be at least 1")
     options: dict = {}
     try:
         if transform == "resample":
@@ -316,7 +330,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
     for e in found:
         size = store.folder_size(e.path) / 1e6
         if not e.complete:
-            print(f"{e.id:<36} {'-':>8} {size:>9.1f}  (interrupted: finish with generate --resume)")
+            print(f"{e.id:<36} {'-':>8} {size:>9.1f}  (interrupted: rerun its generate or variant command with --resume)")
             continue
         try:
             m = store.read_manifest(e.path)
@@ -340,8 +354,13 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"path: {folder.resolve()}")
     print(f"created: {m['created_utc']}  by {c['generator']}")
     print(f"fingerprint: {m['fingerprint']}")
-    print(f"config: batches {c['batches']}, strategy {c['strategy']}, seed {c['seed']}, "
-          f"dt {c['dt_minutes']:g} min, raman {c['raman']}, split {','.join(f'{v:g}' for v in c['split'])}")
+    if m.get("parent"):            # a variant: its parent and the transform's own settings
+        print(f"parent: {m['parent']['id']} ({m['parent']['transform']})")
+        skip = ("generator", "parent_fingerprint", "parent_id", "transform")
+        print("config: " + ", ".join(f"{k} {v}" for k, v in c.items() if k not in skip and not isinstance(v, dict)))
+    else:
+        print(f"config: batches {c['batches']}, strategy {c['strategy']}, seed {c['seed']}, "
+              f"dt {c['dt_minutes']:g} min, raman {c['raman']}, split {','.join(f'{v:g}' for v in c['split'])}")
     print(f"batches: {s['batches']} ({', '.join(f'{k} {v}' for k, v in s['batches_per_split'].items())}), "
           f"rows per batch: {s['rows_per_batch']}, size {store.folder_size(folder) / 1e6:.1f} MB")
     _print_yields(s)
@@ -382,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--dt-minutes", type=_positive_minutes, default=12.0,
                    help="control interval in minutes; must divide 230 h (default 12)")
     s.add_argument("--fault", type=int, default=0, help="fault mode 0-8 (PenSimPy numbering; default 0 none)")
-    s.add_argument("--raman", action="store_true", help="also write simulated Raman spectra to <out>.raman.h5")
+    s.add_argument("--raman", action="store_true", help="also write simulated Raman spectra beside --out (rows.parquet: rows.raman.h5)")
     s.add_argument("--no-paa-control", action="store_true",
                    help="take Fpaa from the recipe instead of IndPenSim's PAA loop (on by default, as in PenSimPy)")
     s.add_argument("--pensimpy-timing", action="store_true",
@@ -463,6 +482,9 @@ def run_cli(prog: str, parser: argparse.ArgumentParser, argv: Sequence[str] | No
     except BrokenPipeError:  # e.g. piped into `head`
         sys.stderr.close()
         return EXIT_OK
+    except OSError as exc:   # the file system refused (full disk, a path that changed under the run)
+        print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_FAIL
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -237,6 +237,31 @@ def folder_size(folder: Path) -> int:
 
 
 # ---------------------------------------------------------------- atomic writes and locks
+def check_writable(target: str | Path, folder: bool = False) -> None:
+    """Refuse (StoreError), before any work, an output that cannot be written.
+
+    A file needs its folder to exist; a folder output (``folder``) may create
+    the missing folders above it. Write access is probed by creating a file,
+    so read-only mounts and immutable folders are caught too.
+    """
+    target = Path(target)
+    if target.is_dir() and not folder:
+        raise StoreError(f"{target} is a folder")
+    if target.exists() and folder and not target.is_dir():
+        raise StoreError(f"{target} is a file")
+    probe = target.parent
+    if folder:
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+    if not probe.is_dir():
+        raise StoreError(f"{target}: folder {probe} does not exist" if not probe.exists() else
+                         f"{target}: {probe} is not a folder")
+    try:
+        tempfile.TemporaryFile(dir=probe).close()
+    except OSError as exc:
+        raise StoreError(f"{target}: cannot write in {probe} ({exc.strerror or exc})") from None
+
+
 @contextlib.contextmanager
 def atomic_path(target: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``target``; on success fsync it and rename it into place.
@@ -276,6 +301,8 @@ def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str
         raise error(f"{folder}: no config.json (not a {what})") from None
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as exc:
         raise error(f"{folder}/config.json: corrupt or not a {what}'s config ({exc})") from None
+    except error as exc:             # the config's own checks: a value no model can be built with
+        raise error(f"{folder}/config.json: {exc}") from None
     except OSError as exc:
         raise error(f"{folder}/config.json: unreadable ({exc.strerror or exc})") from None
     if config.schema_version != SCHEMA_VERSION:

@@ -91,6 +91,8 @@ class VariantConfig:
                 raise ConfigError(f"--jitter {self.jitter}: must be in [0, 0.5) of the sampling interval")
             if not (0 <= self.dropout < 0.5):
                 raise ConfigError(f"--dropout {self.dropout}: must be in [0, 0.5)")
+            if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
+                raise ConfigError(f"--seed {self.seed}: must be an integer in 0 .. 2^63 - 1")
         if self.transform == "kalman" and self.method not in ("ukf", "ekf"):
             raise ConfigError(f"--kalman {self.method!r}: choose ukf or ekf")
 

@@ -201,6 +201,10 @@ class LearnedMPCPolicy(_ShootingMPC):
         super().__init__(config)
         if not (isinstance(stride, int) and stride >= 1):
             raise ValueError(f"the planning stride must be a whole number of plant intervals (got {stride!r})")
+        step_h = stride * 12.0 / 60.0      # at the environment's 12-min interval
+        if step_h > model.config.history_hours:
+            raise ValueError(f"a model step of {step_h * 60:g} min is longer than the world model's "
+                             f"{model.config.history_hours:g}-h history window")
         self.model = model.eval()
         self.name = name or "mpc-learned"
         self.stride = stride           # the model steps over this many plant intervals (an FNO reads any rate)

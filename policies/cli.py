@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import EXIT_OK, UsageError, _Parser, parse_seeds, run_cli
+from pendata.cli import EXIT_OK, UsageError, _Parser, check_output, parse_seeds, run_cli
 
 POLICIES = ("recipe", "mpc", "mpc:MODEL", "PATH (a trained agent's checkpoint folder)")
 
@@ -48,9 +48,10 @@ def _cmd_evaluate(args) -> int:
 
     seeds = parse_seeds(args.seeds)
     names = args.policy.split(",")
-    for flag, path in (("--json", args.json), ("--figure", args.figure)):
-        if path and not Path(path).resolve().parent.is_dir():
-            raise UsageError(f"{flag} {path}: its folder does not exist")
+    fig = Path(args.figure) if args.figure else (Path(args.json).with_suffix(".png") if args.json else None)
+    for flag, path in (("--json", args.json), ("--figure", fig)):
+        if path:
+            check_output(path, flag)
     if args.obs not in OBS_SETS:
         raise UsageError(f"--obs {args.obs!r}: choose from {', '.join(OBS_SETS)}")
     inputs = tuple(args.mpc_inputs.split(","))
@@ -82,15 +83,14 @@ def _cmd_evaluate(args) -> int:
         print(f"{r['policy']}: mean yield {r['summary']['yield_kg']['mean']:.1f} kg, {v['gain_kg']:+.1f} +- "
               f"{v['gain_std_kg']:.1f} kg ({v['gain_pct']:+.2f} %) vs recipe, better on {v['wins']}/{v['n']} seeds, "
               f"{r['seconds_per_batch']:.1f} s and {r['model_steps_per_batch']:,.0f} model steps per batch")
+    if fig:      # the figure first: the JSON, the record of the run, appears only beside its figure
+        figure(fig, results)
+        print(f"figure: {fig}")
     if args.json:
         from pendata.store import atomic_path
 
         with atomic_path(args.json) as tmp:
             tmp.write_text(json.dumps([{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2))
-    fig = Path(args.figure) if args.figure else (Path(args.json).with_suffix(".png") if args.json else None)
-    if fig:
-        figure(fig, results)
-        print(f"figure: {fig}")
     return EXIT_OK
 
 

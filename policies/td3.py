@@ -6,6 +6,7 @@ blend it with a model-based term, ``λ·L_TD3 + (1−λ)·L_model``.
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -29,6 +30,24 @@ class TD3Config:
     policy_delay: int = 2
     exploration_noise: float = 0.1
     reward_scale: float = 0.1          # rewards are kg per 12-min step (about 0-6); Q stays near 10-30
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1) (got {self.gamma})")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1] (got {self.tau})")
+        for name in ("lr_actor", "lr_critic", "reward_scale"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a positive number (got {v})")
+        for name in ("policy_noise", "noise_clip", "exploration_noise"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
+        for name in ("hidden", "batch_size", "policy_delay"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer (got {v!r})")
 
 
 class TD3:

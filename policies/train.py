@@ -10,7 +10,6 @@ held-out seeds by the evaluation protocol, and the card records it.
 """
 from __future__ import annotations
 
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from pendata import store
 from pendata.env import ACTIONS, PenSimVectorEnv
 
 from .buffer import ReplayBuffer
@@ -27,6 +27,8 @@ from .td3 import TD3, TD3Config
 
 ALGOS = ("td3",)
 TRAIN_SEED0 = 1_000_000
+#: batches stepped together at most (each is a plant in memory, and its share of the replay traffic)
+MAX_ENVS = 1024
 
 
 @dataclass(frozen=True)
@@ -53,6 +55,10 @@ class AgentConfig:
                 raise ValueError(f"{name} must be at least 1 (got {getattr(self, name)})")
         if self.start_steps < 0 or self.updates_per_step < 0:
             raise ValueError("start_steps and updates_per_step must not be negative")
+        if self.envs > MAX_ENVS:
+            raise ValueError(f"envs must be at most {MAX_ENVS} (got {self.envs})")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"seed must be in 0 .. 2^32 - 1 (got {self.seed})")
 
 
 def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = print,
@@ -65,10 +71,9 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise PolicyError(f"--out {out}: exists and is not an empty folder")
     try:                                   # fail now, not after training, if the checkpoint cannot be written
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryDirectory(dir=out.parent).cleanup()
-    except OSError as exc:
-        raise PolicyError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+        store.check_writable(out, folder=True)
+    except store.StoreError as exc:
+        raise PolicyError(f"--out {exc}") from None
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)

@@ -109,12 +109,23 @@ def test_policies_train_then_evaluate_the_checkpoint_and_bad_input(tmp_path):
                       (["train", "td3", "--out", str(out)], "not an empty folder"),
                       (["train", "td3", "--out", str(out / "config.json")], "not an empty folder"),
                       (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path / "no" / "e.json")],
-                       "folder does not exist"),
+                       "does not exist"),
                       (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1",
                         "--mpc-minutes", "inf"], "multiple of the plant's"),
+                      (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1",
+                        "--mpc-minutes", "14400"], "longer than the world model's"),
+                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path)], "is a folder"),
+                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path / "f.json"),
+                        "--figure", str(tmp_path)], "is a folder"),
+                      (["train", "td3", "--gamma", "nan", "--out", str(tmp_path / "x")], "gamma must be"),
+                      (["train", "td3", "--gamma", "1.5", "--out", str(tmp_path / "x")], "gamma must be"),
+                      (["train", "td3", "--seed", "-1", "--out", str(tmp_path / "x")], "seed must be"),
+                      (["train", "td3", "--envs", "100000", "--out", str(tmp_path / "x")], "envs must be at most"),
+                      (["train", "td3", "--out", str(out / "config.json" / "x")], "is not a folder"),
                       (["evaluate", "--policy", str(tmp_path), "--seeds", "1"], "no config.json"),
                       (["train", "sac"], "invalid choice")):
         r = _cli(*args)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "f.json").exists()
     with pytest.raises(PolicyError, match="no such"):
         load_policy(tmp_path / "missing")

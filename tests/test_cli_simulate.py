@@ -81,6 +81,8 @@ def test_a_failing_batch_is_named_and_the_exit_code_says_so(tmp_path):
     (["--seeds", "1", "--recipe", "RECIPE:{\"Fq\": [{\"time\": 3, \"value\": 8}]}"], "unknown recipe channel"),
     (["--seeds", "1", "--recipe", "RECIPE:{\"Fs\": [{\"time\": 3"], "not valid JSON"),
     (["--seeds", "1", "--recipe", "missing.json"], "cannot read recipe"),
+    (["--seeds", "1", "--recipe", "BYTES:\xff\xfe{"], "not UTF-8 text"),
+    (["--seeds", "1", "--dt-minutes", "1e308"], "longer than the 230 h batch"),
 ])
 def test_bad_input_gets_one_line_and_exit_2(tmp_path, args, message):
     out = tmp_path / "runs.parquet"
@@ -88,6 +90,9 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, args, message):
     for i, a in enumerate(args):
         if a.startswith("RECIPE:"):
             (tmp_path / "r.json").write_text(a[len("RECIPE:"):])
+            args[i] = str(tmp_path / "r.json")
+        elif a.startswith("BYTES:"):
+            (tmp_path / "r.json").write_bytes(a[len("BYTES:"):].encode("latin-1"))
             args[i] = str(tmp_path / "r.json")
         elif a == "missing.json":
             args[i] = str(tmp_path / a)
@@ -103,6 +108,11 @@ def test_bad_output_paths(tmp_path):
     assert r.returncode == 2 and ".parquet or .csv" in r.stderr
     r = pendata("simulate", "--seeds", "1", "--out", str(tmp_path / "nowhere" / "x.parquet"))
     assert r.returncode == 2 and "does not exist" in r.stderr
+    # the spectra's file is checked before anything is simulated: no rows without their spectra
+    (tmp_path / "r.raman.h5").mkdir()
+    r = pendata("simulate", "--seeds", "1", "--out", str(tmp_path / "r.parquet"), "--raman")
+    assert r.returncode == 2 and "r.raman.h5 is a folder" in r.stderr and "Traceback" not in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.raman.h5"]
 
 
 def test_help_works_for_every_command():

@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -182,6 +183,9 @@ def test_a_killed_build_leaves_a_resumable_partial_and_resume_finishes_it(tmp_pa
     assert "interrupted" in run("list", "--root", str(root)).stdout
     r = run(*args)
     assert r.returncode == 2 and "--resume" in r.stderr
+    # a finished unit damaged afterwards (a truncated file) is redone, not assembled
+    part = marker.with_name("unit-000000.steps.parquet")
+    part.write_bytes(part.read_bytes()[:1000])
     r = run(*args, "--resume")
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in root.iterdir()) == [".indpensim.lock", "indpensim-v1"]
@@ -277,3 +281,16 @@ def test_atomic_folder_replaces_whole_or_not_at_all(tmp_path):
     with pytest.raises(FileExistsError):
         with atomic_folder(tmp_path / "file", replace=True):
             pass
+
+
+def test_check_writable_refuses_what_a_save_could_not_write(tmp_path):
+    (tmp_path / "f").write_text("")
+    store.check_writable(tmp_path / "new.json")
+    store.check_writable(tmp_path / "a" / "b" / "model", folder=True)    # folders a save would create
+    for target, folder, msg in ((tmp_path, False, "is a folder"), (tmp_path / "f", True, "is a file"),
+                                (tmp_path / "no" / "x.json", False, "does not exist"),
+                                (tmp_path / "f" / "x", True, "is not a folder"),
+                                (Path("/proc/x.json"), False, "cannot write")):
+        with pytest.raises(store.StoreError, match=msg):
+            store.check_writable(target, folder=folder)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]         # the probes leave nothing behind

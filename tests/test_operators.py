@@ -215,16 +215,34 @@ def test_cli_bad_input(data, tmp_path, trained):
     assert r.returncode == 2 and "invalid choice" in r.stderr
     r = run("train", "fno", "--dataset", str(tmp_path / "nothing"))
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
-    for hyper, msg in (("pad", "KEY=VALUE"), ("widht=8", "unknown fno hyper-parameter(s) widht"),
-                       ("pad=reflect", "pad must be 'zero' or 'even'"), ("balances=2", "balances must be 0 or 1")):
-        r = run("train", "fno", "--dataset", str(data), "--epochs", "1", "--hyper", hyper, "--out", str(tmp_path / "h"))
+    for family, hyper, msg in (("fno", "pad", "KEY=VALUE"), ("fno", "widht=8", "unknown fno hyper-parameter(s) widht"),
+                               ("fno", "pad=reflect", "pad must be 'zero' or 'even'"),
+                               ("fno", "balances=2", "balances must be 0 or 1"),
+                               ("fno", "width=0", "fno width must be an integer in 1 .. 1024"),
+                               ("fno", "modes=10000", "fno modes must be"), ("fno", "layers=nan", "fno layers must be"),
+                               ("fno", "width=1.5", "fno width must be"), ("mlp", "hidden=abc", "mlp hidden must be"),
+                               ("mlp", "hidden=-4", "mlp hidden must be"), ("mlp", "layers=0", "mlp layers must be"),
+                               ("lstm", "hidden=99999999", "lstm hidden must be")):
+        r = run("train", family, "--dataset", str(data), "--epochs", "1", "--hyper", hyper,
+                "--out", str(tmp_path / "h"))
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (hyper, r.stderr)
         assert not (tmp_path / "h").exists()
-    for wd in ("-0.1", "nan"):
-        r = run("train", "fno", "--dataset", str(data), "--epochs", "1", "--weight-decay", wd,
-                "--out", str(tmp_path / "h"))
-        assert r.returncode == 2 and "weight_decay must be" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    for flag, value, msg in (("--weight-decay", "-0.1", "weight_decay must be"),
+                             ("--weight-decay", "nan", "weight_decay must be"),
+                             ("--input-noise", "inf", "input_noise must be"), ("--input-noise", "-1", "input_noise"),
+                             ("--history-hours", "1e9", "history_hours must be at most 230")):
+        r = run("train", "fno", "--dataset", str(data), "--epochs", "1", flag, value, "--out", str(tmp_path / "h"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
         assert not (tmp_path / "h").exists()
+    # an output that cannot be written is refused before any work
+    (tmp_path / "afile").write_text("")
+    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(tmp_path / "afile" / "m"))
+    assert r.returncode == 2 and "is not a folder" in r.stderr, r.stderr
+    for cmd in (["benchmark", "--dataset", str(data), "--models", "mlp-pensim-v1"],
+                ["transfer", "--model", "mlp-pensim-v1", "--datasets", str(data)]):
+        for out, msg in ((tmp_path / "no" / "b.json", "does not exist"), (tmp_path, "is a folder")):
+            r = run(*cmd, "--json", str(out))
+            assert r.returncode == 2 and msg in r.stderr and "|" not in r.stdout, r.stderr
     model, _ = trained["fno"]
     ck = tmp_path / "ck"
     model.save(ck)
@@ -233,6 +251,11 @@ def test_cli_bad_input(data, tmp_path, trained):
     (ck / "config.json").write_text(json.dumps(cfg))
     r = run("benchmark", "--dataset", str(data), "--models", str(ck))
     assert r.returncode == 2 and "schema version" in r.stderr
+    for key, value, msg in (("history_hours", -3, "history_hours must be"), ("history_hours", 1e9, "history_hours"),
+                            ("hyper", "x", "hyper must be a mapping"), ("hyper", {"width": -1}, "fno width must")):
+        (ck / "config.json").write_text(json.dumps({**cfg, "schema_version": model.config.schema_version, key: value}))
+        r = run("benchmark", "--dataset", str(data), "--models", str(ck))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
     model.save(ck)
     blob = bytearray((ck / "model.safetensors").read_bytes())
     (ck / "model.safetensors").write_bytes(bytes(blob[: len(blob) // 2]))

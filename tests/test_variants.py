@@ -67,6 +67,11 @@ def test_coarser_variant_decimates_the_very_same_batches(root):
     assert np.asarray(coarse["Fs"])[cb][3] == pytest.approx(np.mean(fs[11:16]))
     # every regular assay survives, on the next coarse row, with its sample time
     assert np.isfinite(np.asarray(coarse["X_offline"])[cb]).sum() == np.isfinite(np.asarray(fine["X_offline"])[fb]).sum()
+    # `pendata info` names a variant's parent and transform
+    r = run("info", out.id, "--root", str(root))
+    assert r.returncode == 0, r.stderr
+    assert "parent: pensim/indpensim-v1 (pendata variant --resample 60min)" in r.stdout
+    assert "config: dt_minutes 60.0" in r.stdout and "rows per batch: 231" in r.stdout
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +154,8 @@ def test_ekf_runs_and_beats_the_held_assay(root):
     (["--resample", "fast"], "expected a rate"),
     (["--kalman", "pf"], "invalid choice"),
     (["--irregular", "--dropout", "0.9"], "--dropout"),
+    (["--irregular", "--seed", "-1"], "--seed -1: must be an integer"),
+    (["--resample", "6min", "--workers", "0"], "--workers 0: must be at least 1"),
 ])
 def test_bad_variant_input_is_one_line_exit_2_and_writes_nothing(root, args, message):
     before = sorted(p.name for p in root.iterdir())

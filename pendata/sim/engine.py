@@ -64,6 +64,8 @@ def check_dt_minutes(dt_minutes: float) -> int:
         raise SimulationError(f"control interval {dt_minutes!r} is not a number")
     if dt_minutes <= 0:
         raise SimulationError(f"control interval {dt_minutes} min must be positive")
+    if dt_minutes > BATCH_SECONDS / 60:
+        raise SimulationError(f"control interval {dt_minutes:g} min is longer than the 230 h batch")
     dt_s = round(dt_minutes * 60)
     if abs(dt_minutes * 60 - dt_s) > 1e-6 or dt_s == 0 or BATCH_SECONDS % dt_s:
         raise SimulationError(f"control interval {dt_minutes} min does not divide the 230 h batch")

@@ -93,9 +93,11 @@ class Recipe:
         """Read a JSON recipe file."""
         p = Path(path)
         try:
-            text = p.read_text()
+            text = p.read_text(encoding="utf-8")
         except OSError as exc:
             raise RecipeError(f"{path}: cannot read recipe ({exc.strerror})") from None
+        except UnicodeDecodeError:
+            raise RecipeError(f"{path}: not a JSON recipe (not UTF-8 text)") from None
         return cls.from_json(text, str(path))
 
     def to_json(self) -> str:
