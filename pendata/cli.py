@@ -209,6 +209,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         raise UsageError(str(exc)) from None
     if args.workers is not None and args.workers < 1:
         raise UsageError(f"--workers {args.workers}: must be at least 1")
+    if args.address is not None and args.backend != "ray":
+        raise UsageError(f"--address {args.address}: a Ray cluster address needs --backend ray")
     t0 = time.perf_counter()
     out = _build("generate", args.quiet, config.batches,
                  lambda bar: generate(config, root, name=args.name, workers=args.workers, resume=args.resume,

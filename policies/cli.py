@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -62,6 +63,8 @@ def _cmd_evaluate(args) -> int:
             targets[name.strip()] = float(value)
         except ValueError:
             raise UsageError(f"--track {args.track!r}: expected channel=target pairs like X=25,P=30") from None
+        if not math.isfinite(targets[name.strip()]):
+            raise UsageError(f"--track {item!r}: the target must be a finite number")
         if name.strip() not in ("X", "P", "S", "V"):
             raise UsageError(f"--track {name!r}: trackable channels are X, P, S, V")
     if "recipe" not in names:

@@ -128,8 +128,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                     debt -= 1.0
         returns.append(float(ep_ret.mean()))
         log(f"episode {episode}: mean batch yield {ep_ret.mean():.1f} kg over {cfg.envs} batches, "
-            f"{done_steps:,} steps, {agent.updates:,} updates, critic loss "
-            f"{np.mean(losses[-200:]) if losses else float('nan'):.4g}")
+            f"{done_steps:,} steps, {agent.updates:,} updates"
+            + (f", critic loss {np.mean(losses[-200:]):.4g}" if losses else " (random actions, no update yet)"))
         episode += 1
     if bar is not None:
         bar.close()

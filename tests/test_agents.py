@@ -117,6 +117,7 @@ def test_policies_train_then_evaluate_the_checkpoint_and_bad_input(tmp_path):
                       (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path)], "is a folder"),
                       (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path / "f.json"),
                         "--figure", str(tmp_path)], "is a folder"),
+                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--track", "X=nan"], "finite number"),
                       (["train", "td3", "--gamma", "nan", "--out", str(tmp_path / "x")], "gamma must be"),
                       (["train", "td3", "--gamma", "1.5", "--out", str(tmp_path / "x")], "gamma must be"),
                       (["train", "td3", "--seed", "-1", "--out", str(tmp_path / "x")], "seed must be"),

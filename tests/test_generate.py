@@ -140,6 +140,8 @@ def test_versions_reuse_a_built_config_and_bump_for_a_new_one(tmp_path):
     (["--dt-minutes", "7"], "does not divide"),
     (["--name", "Bad Name"], "dataset name"),
     (["--workers", "0"], "at least 1"),
+    (["--dt-minutes", "1e308"], "longer than the 230 h batch"),
+    (["--address", "foo"], "needs --backend ray"),
 ])
 def test_bad_input_gets_one_line_exit_2_and_writes_nothing(tmp_path, args, message):
     root = tmp_path / "root"
