@@ -102,16 +102,16 @@ def write_unit(parts: Path, u: int, steps: pa.Table, batches: pa.Table, spectra)
         tmp.write_text(json.dumps({"batches": batches.num_rows}))
 
 
-def _unit_intact(parts: Path, u: int) -> bool:
-    """Whether a unit marked done still has readable files (a resumed build redoes one that was damaged)."""
+def _unit_intact(parts: Path, u: int, raman: bool) -> bool:
+    """Whether a unit marked done still reads whole (a resumed build redoes one that was damaged)."""
     if not _part(parts, u, "done").exists():
         return False
     try:
         for kind in ("steps.parquet", "batches.parquet"):
-            pq.read_metadata(_part(parts, u, kind))
-        if _part(parts, 0, "raman.npy").exists():
-            np.load(_part(parts, u, "raman.npy"), allow_pickle=False, mmap_mode="r")
-    except (OSError, ValueError, pa.ArrowException):
+            pq.read_table(_part(parts, u, kind))
+        if raman:
+            np.load(_part(parts, u, "raman.npy"), allow_pickle=False)
+    except (OSError, ValueError, EOFError, pa.ArrowException):
         _part(parts, u, "done").unlink(missing_ok=True)
         return False
     return True
@@ -185,7 +185,8 @@ def build(spec: Spec, root: Path, name: str, workers: int | None = None, resume:
         (work / "config.json").write_text(json.dumps(config, sort_keys=True))
         units = spec.units()
         spec.prepare()
-        todo = [u for u in range(len(units)) if not _unit_intact(parts, u)]
+        raman = any(parts.glob("unit-*.raman.npy"))       # spectra were being written: every unit has them
+        todo = [u for u in range(len(units)) if not _unit_intact(parts, u, raman)]
         done_batches = sum(len(units[u]) for u in range(len(units)) if u not in todo)
         if done_batches and progress:
             progress(done_batches)

@@ -48,6 +48,11 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line (pyarrow's span several)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def check_output(path, flag: str, folder: bool = False) -> None:
     """Refuse an output path that cannot be written, before any work (shared by every CLI)."""
     from .store import StoreError, check_writable
@@ -182,8 +187,9 @@ def _build(command: str, quiet: bool, total: int | None, run):
         return EXIT_FAIL
     except (ConfigError, store.StoreError) as exc:
         raise UsageError(str(exc)) from None
-    except pa.ArrowException as exc:   # a damaged input file (e.g. a parent dataset's table)
-        raise UsageError(f"cannot read a table: {exc} (pendata verify names a damaged dataset file)") from None
+    except (pa.ArrowException, OSError) as exc:   # a damaged input (a parent's table) or a failed write
+        raise UsageError(f"{one_line(exc)} (pendata verify names a damaged dataset file; the partial build "
+                         "is kept for --resume)") from None
     except KeyboardInterrupt:
         print(f"pendata {command}: interrupted; the partial build is kept: rerun with --resume to finish it",
               file=sys.stderr)
@@ -476,7 +482,7 @@ def run_cli(prog: str, parser: argparse.ArgumentParser, argv: Sequence[str] | No
     try:
         return args.func(args)
     except (UsageError, *user_errors) as exc:
-        print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{prog} {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"{prog} {args.command}: interrupted", file=sys.stderr)
@@ -485,7 +491,7 @@ def run_cli(prog: str, parser: argparse.ArgumentParser, argv: Sequence[str] | No
         sys.stderr.close()
         return EXIT_OK
     except OSError as exc:   # the file system refused (full disk, a path that changed under the run)
-        print(f"{prog} {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{prog} {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_FAIL
 
 

@@ -86,14 +86,18 @@ def _cmd_evaluate(args) -> int:
         print(f"{r['policy']}: mean yield {r['summary']['yield_kg']['mean']:.1f} kg, {v['gain_kg']:+.1f} +- "
               f"{v['gain_std_kg']:.1f} kg ({v['gain_pct']:+.2f} %) vs recipe, better on {v['wins']}/{v['n']} seeds, "
               f"{r['seconds_per_batch']:.1f} s and {r['model_steps_per_batch']:,.0f} model steps per batch")
-    if fig:      # the figure first: the JSON, the record of the run, appears only beside its figure
-        figure(fig, results)
-        print(f"figure: {fig}")
-    if args.json:
-        from pendata.store import atomic_path
+    import contextlib
 
-        with atomic_path(args.json) as tmp:
+    from pendata.store import atomic_path
+
+    with contextlib.ExitStack() as stack:       # the JSON and its figure appear together, or neither does
+        if args.json:
+            tmp = stack.enter_context(atomic_path(args.json))
             tmp.write_text(json.dumps([{k: v for k, v in r.items() if k != "traces"} for r in results], indent=2))
+        if fig:
+            figure(stack.enter_context(atomic_path(fig)), results)
+    if fig:
+        print(f"figure: {fig}")
     return EXIT_OK
 
 

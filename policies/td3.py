@@ -32,8 +32,8 @@ class TD3Config:
     reward_scale: float = 0.1          # rewards are kg per 12-min step (about 0-6); Q stays near 10-30
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.gamma < 1.0:
-            raise ValueError(f"gamma must be in (0, 1) (got {self.gamma})")
+        if not 0.0 < self.gamma <= 1.0:       # 1 is fine: a batch ends after 1150 steps
+            raise ValueError(f"gamma must be in (0, 1] (got {self.gamma})")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1] (got {self.tau})")
         for name in ("lr_actor", "lr_critic", "reward_scale"):

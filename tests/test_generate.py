@@ -296,3 +296,30 @@ def test_check_writable_refuses_what_a_save_could_not_write(tmp_path):
         with pytest.raises(store.StoreError, match=msg):
             store.check_writable(target, folder=folder)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f"]         # the probes leave nothing behind
+
+
+def test_a_resumed_build_redoes_a_unit_whose_files_no_longer_read(tmp_path):
+    import pyarrow as pa
+
+    from pendata.build import _part, _unit_intact, write_unit
+
+    t = pa.table({"batch": [1, 1], "x": [0.5, 0.7]})
+    spectra = np.zeros((1, 2, 3))
+    for damage in ("none", "steps middle", "batches end", "empty spectra", "spectra missing"):
+        parts = tmp_path / damage.replace(" ", "-")
+        parts.mkdir()
+        write_unit(parts, 0, t, t.slice(0, 1), spectra)
+        write_unit(parts, 1, t, t.slice(0, 1), spectra)
+        if damage == "steps middle":
+            blob = bytearray(_part(parts, 1, "steps.parquet").read_bytes())
+            blob[4:len(blob) // 2] = bytes(len(blob) // 2 - 4)
+            _part(parts, 1, "steps.parquet").write_bytes(bytes(blob))
+        elif damage == "batches end":
+            _part(parts, 1, "batches.parquet").write_bytes(_part(parts, 1, "batches.parquet").read_bytes()[:20])
+        elif damage == "empty spectra":
+            _part(parts, 1, "raman.npy").write_bytes(b"")
+        elif damage == "spectra missing":
+            _part(parts, 1, "raman.npy").unlink()
+        assert _unit_intact(parts, 0, raman=True)
+        assert _unit_intact(parts, 1, raman=True) == (damage == "none"), damage
+        assert _part(parts, 1, "done").exists() == (damage == "none")      # a damaged unit is computed again

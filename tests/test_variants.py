@@ -196,15 +196,20 @@ def test_decimation_carries_the_spectra_of_the_kept_rows(tmp_path):
         assert np.array_equal(b["intensity"][1], a["intensity"][1][::5])
 
 
-def test_a_damaged_parent_table_is_one_line_and_leaves_no_partial(root, tmp_path):
+def test_a_damaged_parent_table_is_one_line(root, tmp_path):
     import shutil
 
-    parent = tmp_path / "damaged-v1"
-    shutil.copytree(root / "indpensim-v1", parent)
-    steps = parent / "data" / "steps-train.parquet"
-    steps.write_bytes(steps.read_bytes()[:2000])
-    out = tmp_path / "out"
-    r = run("variant", str(parent), "--out", str(out), "--resample", "24min")
-    assert r.returncode == 2 and "cannot read a table" in r.stderr and "Traceback" not in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
-    assert not out.exists() or not [p for p in out.iterdir() if p.name.endswith(".partial")]
+    for damage in ("end cut off", "middle overwritten"):
+        parent = tmp_path / damage.replace(" ", "-") / "damaged-v1"
+        shutil.copytree(root / "indpensim-v1", parent)
+        steps = parent / "data" / "steps-train.parquet"
+        blob = bytearray(steps.read_bytes())
+        if damage == "end cut off":            # pyarrow: ArrowInvalid
+            blob = blob[:2000]
+        else:                                  # pyarrow: OSError with a two-line message
+            blob[8:400] = bytes(392)
+        steps.write_bytes(bytes(blob))
+        r = run("variant", str(parent), "--out", str(tmp_path / damage.replace(" ", "-") / "out"),
+                "--resample", "24min")
+        assert r.returncode == 2 and "pendata verify names a damaged" in r.stderr, (damage, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
