@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import re
 import sys
 from pathlib import Path
@@ -61,6 +62,11 @@ def check_output(path, flag: str, folder: bool = False) -> None:
         check_writable(path, folder=folder)
     except StoreError as exc:
         raise UsageError(f"{flag} {exc}") from None
+
+
+def _check_workers(workers: int | None) -> None:
+    if workers is not None and workers < 1:
+        raise UsageError(f"--workers {workers}: must be at least 1")
 
 
 def _positive_minutes(text: str) -> float:
@@ -126,8 +132,6 @@ def _simulate_chunked(simulate, seeds, recipe, args):
 
 def _write_outputs(result, out: Path, fmt: str, raman_out: Path | None, rows_per_batch: int) -> None:
     """The rows (and the Raman spectra): both files are written, or neither is."""
-    import contextlib
-
     import h5py
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
@@ -213,8 +217,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         _check_creatable(root)
     except (ConfigError, store.StoreError) as exc:
         raise UsageError(str(exc)) from None
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers {args.workers}: must be at least 1")
+    _check_workers(args.workers)
     if args.address is not None and args.backend != "ray":
         raise UsageError(f"--address {args.address}: a Ray cluster address needs --backend ray")
     t0 = time.perf_counter()
@@ -271,8 +274,7 @@ def _cmd_variant(args: argparse.Namespace) -> int:
         raise UsageError("give exactly one transform: --resample RATE, --irregular or --kalman ukf|ekf"
                          if not chosen else f"give one transform at a time (got {', '.join(chosen)})")
     transform = chosen[0]
-    if args.workers is not None and args.workers < 1:
-        raise UsageError(f"--workers {args.workers}: must be at least 1")
+    _check_workers(args.workers)
     options: dict = {}
     try:
         if transform == "resample":

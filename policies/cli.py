@@ -1,6 +1,7 @@
 """The ``policies`` command line: evaluate control policies by one protocol."""
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sys
@@ -86,8 +87,6 @@ def _cmd_evaluate(args) -> int:
         print(f"{r['policy']}: mean yield {r['summary']['yield_kg']['mean']:.1f} kg, {v['gain_kg']:+.1f} +- "
               f"{v['gain_std_kg']:.1f} kg ({v['gain_pct']:+.2f} %) vs recipe, better on {v['wins']}/{v['n']} seeds, "
               f"{r['seconds_per_batch']:.1f} s and {r['model_steps_per_batch']:,.0f} model steps per batch")
-    import contextlib
-
     from pendata.store import atomic_path
 
     with contextlib.ExitStack() as stack:       # the JSON and its figure appear together, or neither does

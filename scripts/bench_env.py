@@ -77,7 +77,8 @@ def main() -> None:
             for e in envs:
                 e.step(a[0])
 
-    recipe = Recipe().table(Engine().dt_h, Engine().n_steps)   # the environments' default 12-min interval
+    plant = Engine()                                             # the environments' default 12-min interval
+    recipe = Recipe().table(plant.dt_h, plant.n_steps)
     u = [np.tile(recipe[k], (n, 1)) for k in range(steps)]
 
     def engine_setup(batches=n):

@@ -513,7 +513,6 @@ class Engine:
         self.C[:, ctl.C_MUX] = self.BASE[:, 1]
         self.MU = np.zeros((n, ctl.GROWTH_CAP_WINDOW))
         self.INTEG = np.zeros((n, 2))  # last adaptive step size (h), RHS evaluations
-        self._no_meas = np.full(n, np.nan)  # step() without a PAA measurement: the loop sees the truth
         self.k = 0
         return self.initial_rows()
 
@@ -548,11 +547,10 @@ class Engine:
         """An engine of `copies` identical copies of one batch's current plant (a perfect model of it)."""
         c = Engine.__new__(Engine)
         c.__dict__.update({k: v for k, v in self.__dict__.items()
-                           if k not in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings", "seeds", "_no_meas")})
+                           if k not in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings", "seeds")})
         for name in ("Y", "C", "MU", "INTEG", "BASE", "DIST", "settings"):
             setattr(c, name, np.repeat(getattr(self, name)[batch:batch + 1], copies, axis=0).copy())
         c.seeds = np.repeat(self.seeds[batch:batch + 1], copies)
-        c._no_meas = np.full(copies, np.nan)
         return c
 
     # ---- advancing
@@ -584,7 +582,7 @@ class Engine:
         u = self._check_u(u)
         n = self.Y.shape[0]
         if paa_measurement is None:
-            meas = self._no_meas
+            meas = np.full(n, np.nan)              # the loop sees the truth
         else:
             meas = np.ascontiguousarray(paa_measurement, dtype=np.float64)
             if meas.shape != (n,):
