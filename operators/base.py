@@ -28,13 +28,16 @@ import torch
 from torch import nn
 
 from pendata import schema
+from pendata.schema import BATCH_HOURS, window_points
 
 #: the default world-model state: what the reward (V, P) and the plant's
 #: dynamics need, all of it measured or assayed in a real plant; the acid and
 #: base flows are the pH loop's (the plant's), and V integrates them
 STATES = ("S", "DO2", "X", "P", "V", "pH", "T", "PAA", "NH3", "viscosity", "CO2outgas", "O2", "Fa", "Fb")
-#: the agent's actions: IndPenSim's manipulated inputs (the plant's own loops are part of the plant)
-ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa")
+#: a world model's inputs: IndPenSim's seven manipulated inputs in physical units, the agent's six
+#: actions (``pendata.env.ENV_ACTIONS``, deviations from the recipe) plus the PAA feed, which the
+#: plant's PAA loop sets; ``pendata.env.deviation_inputs`` maps actions onto them (numpy or torch)
+MODEL_INPUTS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa")
 #: channels that cannot be negative (concentrations, volume, flows): predictions are
 #: clamped at zero, as the plant floors its states (a learned sugar otherwise drifts
 #: below zero and drags the production it controls with it)
@@ -53,11 +56,9 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 #: hyper-parameters every family takes: a checkpoint that does not name one was trained with this
 #: value (written before the option existed), so a family changes its default in its own defaults
 COMMON = {"balances": 0}
-#: a history or interval longer than one batch (230 h) cannot be read from the data
-MAX_HOURS = 230.0
 
 
-def n_inputs(config: "ModelConfig") -> int:
+def n_inputs(config: ModelConfig) -> int:
     """Channels per history point: states, their rates of change, actions, time features."""
     return 2 * len(config.states) + len(config.actions) + N_TIME
 
@@ -73,7 +74,7 @@ class ModelConfig:
     family: str
     hyper: dict
     states: tuple[str, ...] = STATES
-    actions: tuple[str, ...] = ACTIONS
+    actions: tuple[str, ...] = MODEL_INPUTS
     history_hours: float = 4.0
     train_dt_h: float = 0.2
     stats: dict = field(default_factory=dict)       # state/action mean+std, rate std
@@ -86,8 +87,8 @@ class ModelConfig:
             raise ModelError(f"config hyper must be a mapping (got {self.hyper!r})")
         for name in ("history_hours", "train_dt_h"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= MAX_HOURS:
-                raise ModelError(f"config {name} must be a number of hours in (0, {MAX_HOURS:g}] (got {v!r})")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= BATCH_HOURS:
+                raise ModelError(f"config {name} must be a number of hours in (0, {BATCH_HOURS:g}] (got {v!r})")
         if any(not isinstance(c, str) for c in (*self.states, *self.actions)):
             raise ModelError("config states and actions must be channel names")
 
@@ -98,7 +99,7 @@ class ModelConfig:
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> "ModelConfig":
+    def from_json(cls, text: str) -> ModelConfig:
         d = json.loads(text)
         d["states"] = tuple(d["states"])
         d["actions"] = tuple(d["actions"])
@@ -107,7 +108,7 @@ class ModelConfig:
     @property
     def n_history(self) -> int:
         """History points at the training interval."""
-        return int(round(self.history_hours / self.train_dt_h)) + 1
+        return window_points(self.history_hours, self.train_dt_h)
 
 
 @dataclass
@@ -192,7 +193,7 @@ class WorldModel(nn.Module):
         self._flow_s = self._in_s + self._out_s
         self._dil = [states.index(c) for c in BALANCES["diluted"]]
 
-    def _balanced(self, h: "History", rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    def _balanced(self, h: History, rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         """The network's rate (B, S) plus the material balances: volume by the flows, dilution."""
         last, a = h.states[:, -1], h.actions[:, -1]
         fs = self._flow_s                                                    # state flows over the interval
@@ -228,7 +229,7 @@ class WorldModel(nn.Module):
         dt = torch.diff(h.t, dim=1, prepend=h.t[:, :1] - self.config.train_dt_h)
         rate = torch.diff(h.states, dim=1) / dt[:, 1:, None].clamp_min(1e-6) / self.rate_std
         zr = torch.cat([rate[:, :1], rate], dim=1) if rate.shape[1] else torch.zeros_like(zs)
-        time = torch.stack([h.t / 230.0, dt / 0.2], dim=-1)
+        time = torch.stack([h.t / BATCH_HOURS, dt / 0.2], dim=-1)
         return torch.cat([zs, zr, za, time], dim=-1)
 
     def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pendata.card import _yaml
+from pendata.card import to_yaml
 
 from .base import WorldModel
 
@@ -33,7 +33,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
         "tags": ["world-model", "neural-operator" if cfg.family == "fno" else cfg.family, "indpensim",
                  "penicillin", "bioprocess", "time-series"],
         "datasets": [cfg.dataset.get("id", "")],
-        "pendata": {"family": cfg.family, "parameters": model.n_params(), "dataset": cfg.dataset,
+        "pendata": {"kind": "world-model", "family": cfg.family, "parameters": model.n_params(), "dataset": cfg.dataset,
                     "hyper": cfg.hyper, "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
                     "states": list(cfg.states), "actions": list(cfg.actions), "training": cfg.training,
                     "schema_version": cfg.schema_version},
@@ -43,7 +43,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                         "revision": cfg.dataset.get("fingerprint", "")},
             "metrics": results}]}],
     }
-    lines = ["---", _yaml(front), "---", "", f"# {name}", "",
+    lines = ["---", to_yaml(front), "---", "", f"# {name}", "",
              f"A {cfg.family.upper()} world model of the IndPenSim penicillin plant ({model.n_params():,} "
              f"parameters): from {cfg.history_hours:g} h of (state, action) history it predicts the state "
              f"after the next interval. Trained on `{cfg.dataset.get('id')}` (fingerprint "

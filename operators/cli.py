@@ -4,13 +4,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import _Parser, check_output, run_cli
+from pendata.cli import EXIT_OK, Parser, check_output, run_cli
 
-from pendata.cli import EXIT_OK
+#: the dataset `pendata generate --batches 100` writes; an id without a version is its newest
+DEFAULT_DATASET = "pensim/indpensim"
+ROOT_HELP = "dataset root for ids (default $PENDATA_HOME, else ./datasets)"
 
 
 def _root(args) -> Path | None:
@@ -32,9 +34,9 @@ def parse_hyper(text: str) -> tuple[str, object]:
 
 def _cmd_train(args) -> int:
     from .card import write_model_card
-    from .train import TrainConfig, train
     from .data import load_trajectories
     from .evaluate import benchmark
+    from .train import TrainConfig, train
 
     try:
         hyper = tuple(parse_hyper(h) for h in args.hyper)
@@ -56,6 +58,7 @@ def _cmd_train(args) -> int:
     with atomic_folder(out) as tmp:               # an interrupted save leaves no half-written checkpoint
         model.save(tmp)
         write_model_card(tmp, model, record, metrics, name=out.name)
+    print(f"checkpoint: {out.resolve()}")
     print(f"{out}: {args.family}, {model.n_params()} parameters, {record['epochs_run']} epochs in "
           f"{record['train_seconds']:.0f} s; test rollout nRMSE (full) X {metrics['rollout_nrmse']['full']['X']:.3f} "
           f"P {metrics['rollout_nrmse']['full']['P']:.3f} V {metrics['rollout_nrmse']['full']['V']:.3f}, "
@@ -129,41 +132,53 @@ def _write_json(path, records) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .registry import FAMILIES
     from .train import TrainConfig
 
-    p = _Parser(prog="operators", description="World models of the IndPenSim plant: train, benchmark, transfer.")
+    p = Parser(prog="operators", description="World models of the IndPenSim plant: train, benchmark, transfer.")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     t = sub.add_parser("train", help="train a world model on a dataset", description="Train a world model "
                        "(fno, mlp or lstm) on a dataset's train split, early-stopped on its validation split; "
                        "write a checkpoint folder with weights, config and a card whose test metrics the code writes.")
-    t.add_argument("family", choices=["fno", "mlp", "lstm"])
-    t.add_argument("--dataset", required=True, help="dataset id or folder")
-    t.add_argument("--root", help="dataset root for ids")
-    t.add_argument("--history-hours", type=float, default=TrainConfig.history_hours)
-    t.add_argument("--epochs", type=int, default=TrainConfig.epochs)
-    t.add_argument("--samples-per-epoch", type=int, default=TrainConfig.samples_per_epoch)
+    t.add_argument("family", choices=list(FAMILIES), help="world-model family")
+    t.add_argument("--dataset", default=DEFAULT_DATASET,
+                   help="dataset id or folder; an id without -v<N> is its newest version (default: the newest "
+                        f"{DEFAULT_DATASET}, what `pendata generate --batches 100` writes)")
+    t.add_argument("--root", help=ROOT_HELP)
+    t.add_argument("--history-hours", type=float, default=TrainConfig.history_hours,
+                   help="length of the (state, action) history window the model reads (h)")
+    t.add_argument("--epochs", type=int, default=TrainConfig.epochs, help="training epochs (early-stopped on validation)")
+    t.add_argument("--samples-per-epoch", type=int, default=TrainConfig.samples_per_epoch,
+                   help="training windows drawn per epoch")
     t.add_argument("--rollout-steps", type=int, default=TrainConfig.rollout_steps,
                    help="steps of the open-loop training loss (1: one-step)")
-    t.add_argument("--input-noise", type=float, default=0.0, help="history noise in training (channel stds)")
+    t.add_argument("--input-noise", type=float, default=TrainConfig.input_noise,
+                   help="history noise in training (channel stds)")
     t.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay, help="AdamW's decoupled weight decay")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=TrainConfig.seed, help="seed of the initial weights and the sample order")
     t.add_argument("--hyper", action="append", default=[], metavar="KEY=VALUE",
-                   help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even)")
+                   help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even); "
+                        "default: the family's own")
     t.add_argument("--out", help="checkpoint folder (default <family>-model)")
-    t.add_argument("--quiet", action="store_true")
+    t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.set_defaults(func=_cmd_train)
-    b = sub.add_parser("benchmark", help="benchmark models on a dataset's test split")
-    b.add_argument("--dataset", required=True)
-    b.add_argument("--root")
+    b = sub.add_parser("benchmark", help="benchmark models on a dataset's test split",
+                       description="One-step and open-loop rollout errors, final-yield errors and throughput of "
+                                   "world models on a dataset's test split, beside IndPenSim's own equations.")
+    b.add_argument("--dataset", default=DEFAULT_DATASET, help="dataset id or folder (default: the newest "
+                   f"{DEFAULT_DATASET})")
+    b.add_argument("--root", help=ROOT_HELP)
     b.add_argument("--models", required=True, help="checkpoint folders or zoo names, comma-separated")
     b.add_argument("--json", help="write the records here")
     b.set_defaults(func=_cmd_benchmark)
-    tr = sub.add_parser("transfer", help="one model's rollout error on datasets at other sampling rates")
-    tr.add_argument("--model", required=True)
+    tr = sub.add_parser("transfer", help="one model's rollout error on datasets at other sampling rates",
+                        description="Evaluate one model, without retraining, on datasets at other sampling rates "
+                                    "(e.g. the 6- and 24-min variants of its training data).")
+    tr.add_argument("--model", required=True, help="a zoo name (e.g. fno-pensim-v1) or a checkpoint folder")
     tr.add_argument("--datasets", required=True, help="dataset ids or folders, comma-separated")
-    tr.add_argument("--root")
-    tr.add_argument("--json")
+    tr.add_argument("--root", help=ROOT_HELP)
+    tr.add_argument("--json", help="write the records here")
     tr.set_defaults(func=_cmd_transfer)
     return p
 

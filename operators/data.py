@@ -16,8 +16,9 @@ import torch
 
 import pendata
 from pendata import store
+from pendata.schema import BATCH_HOURS, window_points
 
-from .base import ACTIONS, STATES, ModelError
+from .base import MODEL_INPUTS, STATES, ModelError
 
 
 @dataclass
@@ -37,7 +38,7 @@ class Trajectories:
         return self.states.shape[0]
 
 
-def load_trajectories(dataset: str | Path, split: str | None, states=STATES, actions=ACTIONS,
+def load_trajectories(dataset: str | Path, split: str | None, states=STATES, actions=MODEL_INPUTS,
                       root: Path | None = None) -> Trajectories:
     """The batches of a dataset split as uniform-grid trajectories."""
     try:
@@ -76,7 +77,7 @@ def _actions_after(u: np.ndarray) -> np.ndarray:
     return np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
 
 
-def simulated_trajectories(rows: np.ndarray, dt_h: float, seeds, states=STATES, actions=ACTIONS) -> Trajectories:
+def simulated_trajectories(rows: np.ndarray, dt_h: float, seeds, states=STATES, actions=MODEL_INPUTS) -> Trajectories:
     """Simulator record rows (batches x steps + 1 x RECORD, the t = 0 rows first) as trajectories."""
     from pendata.sim.engine import RECORD
 
@@ -88,7 +89,7 @@ def simulated_trajectories(rows: np.ndarray, dt_h: float, seeds, states=STATES, 
 
 
 def _to_uniform(s, u, t, lengths, dt):
-    n = int(round(230.0 / dt)) + 1
+    n = window_points(BATCH_HOURS, dt)
     grid = np.arange(n) * dt
     S = np.empty((len(lengths), n, s.shape[2]))
     U = np.empty((len(lengths), n, u.shape[2]))

@@ -14,6 +14,8 @@ import warnings
 import numpy as np
 import torch
 
+from pendata.schema import window_points
+
 from .base import History, ModelError, WorldModel
 from .data import Trajectories, all_starts, simulated_trajectories, windows
 
@@ -29,11 +31,6 @@ def channel_range(tr: Trajectories) -> np.ndarray:
     flat = tr.states.reshape(-1, tr.states.shape[2])
     r = np.nanmax(flat, axis=0) - np.nanmin(flat, axis=0)
     return np.where(r > 0, r, 1.0)
-
-
-def window_points(hours: float, dt_h: float) -> int:
-    """Points of a history window of this length at this sampling interval."""
-    return int(round(hours / dt_h)) + 1
 
 
 def n_history(model: WorldModel, tr: Trajectories) -> int:
@@ -288,7 +285,7 @@ def action_response(model: WorldModel, seeds, channel: str = "Fs", factor: float
     eng = Engine(round(model.config.train_dt_h * 60, 6))
     base = Recipe().table(eng.dt_h, eng.n_steps)
     j = ctl.MANIPULATED.index(channel)
-    after = int(round(model.config.history_hours / eng.dt_h))
+    after = window_points(model.config.history_hours, eng.dt_h) - 1     # the window's last point
     moved = base.copy()
     moved[after:, j] = np.clip(moved[after:, j] * factor, *BOUNDS[channel])
     out = {}

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from pendata import Engine, Recipe
+from pendata.schema import batch_steps, window_points
 from pendata.sim.engine import RECORD
 
 from .base import History, ModelError, WorldModel
@@ -29,8 +30,8 @@ class SurrogateEnv:
     def __init__(self, model: WorldModel, dt_minutes: float | None = None) -> None:
         self.model = model.eval()
         self.dt_h = (dt_minutes / 60.0) if dt_minutes else model.config.train_dt_h
-        self.n_hist = int(round(model.config.history_hours / self.dt_h)) + 1
-        self.n_steps = int(round(230.0 / self.dt_h))
+        self.n_hist = window_points(model.config.history_hours, self.dt_h)
+        self.n_steps = batch_steps(self.dt_h)
         self.k = 0
 
     def reset(self, seeds) -> np.ndarray:

@@ -10,14 +10,16 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
-from .base import ACTIONS, MAX_HOURS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
+from pendata.schema import window_points
+
+from .base import BATCH_HOURS, MODEL_INPUTS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
 from .data import all_starts, load_trajectories, windows
 from .registry import FAMILIES
 
@@ -66,8 +68,8 @@ class TrainConfig:
         FAMILIES[self.family].check_hyper(dict(self.hyper))
         if not (self.input_noise >= 0 and math.isfinite(self.input_noise)):
             raise ModelError(f"input_noise must be a finite number >= 0 (got {self.input_noise})")
-        if self.history_hours > MAX_HOURS:
-            raise ModelError(f"history_hours must be at most {MAX_HOURS:g} (got {self.history_hours})")
+        if self.history_hours > BATCH_HOURS:
+            raise ModelError(f"history_hours must be at most {BATCH_HOURS:g} (got {self.history_hours})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
         if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
@@ -98,14 +100,14 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     rng = np.random.default_rng(cfg.seed)
     tr = load_trajectories(dataset, "train", root=root)
     va = load_trajectories(dataset, "validation", root=root)
-    n_hist = int(round(cfg.history_hours / tr.dt_h)) + 1
+    n_hist = window_points(cfg.history_hours, tr.dt_h)
     if n_hist >= tr.t.shape[1] - cfg.rollout_steps:
         raise ModelError(f"history of {cfg.history_hours} h is longer than the batches")
     rates = np.diff(tr.states, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
-    stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(ACTIONS)),
+    stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(MODEL_INPUTS)),
                           rates.reshape(-1, rates.shape[2]))
     hyper = {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}      # every hyper-parameter, written out
-    config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=ACTIONS,
+    config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=MODEL_INPUTS,
                          history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
                          training=json.loads(json.dumps(asdict(cfg))))
     model = FAMILIES[cfg.family](config)
@@ -113,7 +115,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     steps_per_epoch = max(1, cfg.samples_per_epoch // cfg.batch_size)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
 
-    hists = {k: int(round(cfg.history_hours / (k * tr.dt_h))) + 1 for k in cfg.strides}
+    hists = {k: window_points(cfg.history_hours, k * tr.dt_h) for k in cfg.strides}
     starts = {k: all_starts(tr, hists[k], cfg.rollout_steps, k) for k in cfg.strides}
     if any(b.size == 0 for b, _ in starts.values()):
         raise ModelError(f"strides {cfg.strides}: the batches are too short for {cfg.history_hours} h windows")

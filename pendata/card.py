@@ -44,7 +44,7 @@ def write_figure(path: Path, rows: dict[int, pa.Table], batches: pa.Table) -> No
     fig, axes = plt.subplots(2, 4, figsize=(14, 6), constrained_layout=True)
     for b in sorted(rows, key=lambda b: STRATEGIES.index(strat[b])):
         t = rows[b].column("t_h").to_numpy()
-        for ax, (c, label) in zip(axes.ravel(), _FIG_CHANNELS):
+        for ax, (c, _label) in zip(axes.ravel(), _FIG_CHANNELS):
             ax.plot(t, rows[b].column(c).to_numpy(), lw=1, label=f"{strat[b]} (batch {b})")
     for ax, (c, label) in zip(axes.ravel(), _FIG_CHANNELS):
         ax.set_title(f"{label} [{schema.unit(c)}]", fontsize=10)
@@ -114,7 +114,7 @@ def write_card(path: Path, did: str, spec, summary: dict, fingerprint: str, file
     }
     rows = summary["rows_per_batch"]
     rows_text = f"{rows} rows each" if isinstance(rows, int) else f"{rows[0]}-{rows[1]} rows each"
-    lines = ["---", _yaml(front), "---", "", f"# {did}", ""]
+    lines = ["---", to_yaml(front), "---", "", f"# {did}", ""]
     lines += [
         f"{summary['batches']} simulated batches of the IndPenSim industrial penicillin fermentation "
         f"(100 m3 fed-batch *Penicillium chrysogenum*, 230 h), {rows_text}. {spec.describe()}",
@@ -181,7 +181,7 @@ def write_card(path: Path, did: str, spec, summary: dict, fingerprint: str, file
         tmp.write_text("\n".join(lines))
 
 
-def _yaml(obj, indent: int = 0) -> str:
+def to_yaml(obj, indent: int = 0) -> str:
     """Minimal YAML for the card's front matter (dicts, lists, scalars)."""
     pad = "  " * indent
     out = []
@@ -189,13 +189,13 @@ def _yaml(obj, indent: int = 0) -> str:
         for k, v in obj.items():
             if isinstance(v, (dict, list)) and v:
                 out.append(f"{pad}{k}:")
-                out.append(_yaml(v, indent + 1))
+                out.append(to_yaml(v, indent + 1))
             else:
                 out.append(f"{pad}{k}: {_scalar(v)}")
     elif isinstance(obj, list):
         for v in obj:
             if isinstance(v, dict) and v:
-                first, *rest = _yaml(v, indent + 1).splitlines()
+                first, *rest = to_yaml(v, indent + 1).splitlines()
                 out.append(f"{pad}- {first.strip()}")
                 out.extend(rest)
             else:

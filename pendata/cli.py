@@ -5,8 +5,8 @@ import argparse
 import contextlib
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -17,7 +17,25 @@ class UsageError(Exception):
     """A user mistake: printed as one line, exit code 2."""
 
 
-class _Parser(argparse.ArgumentParser):
+class HelpFormatter(argparse.HelpFormatter):
+    """Every option's help ends with its default (unless the help says it, or there is none to say)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text.lower() or default is None or default is False or default == []
+                or default is argparse.SUPPRESS or not action.option_strings):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    """The three CLIs' parser: a usage error is one line and exit 2; help shows every default."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> None:  # one line, exit 2 (argparse prints usage too)
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
 
@@ -47,6 +65,44 @@ def parse_seeds(text: str) -> list[int]:
     if max(seeds) > 2**32 - 1 - 64:
         raise UsageError(f"seed {max(seeds)} is out of range (0 .. 4294967231)")
     return seeds
+
+
+def _seeds_type(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(parse_seeds(text))
+    except UsageError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[str, ...] = ()) -> list[str]:
+    """One ``--flag`` per field of a config dataclass that has help metadata: its default, type and help.
+
+    A field whose metadata has ``seeds`` takes a seed list (``101-103``). Returns the fields added;
+    ``config_values`` reads them back. The dataclass stays the one place of every default.
+    """
+    import dataclasses
+
+    added = []
+    for f in dataclasses.fields(cls):
+        if f.name in exclude or "help" not in f.metadata:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        flag = "--" + f.name.replace("_", "-")
+        if f.metadata.get("seeds"):
+            parser.add_argument(flag, dest=f.name, type=_seeds_type, default=tuple(default),
+                                help=f"{f.metadata['help']} (default {','.join(map(str, default))})")
+        elif isinstance(default, bool):
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default,
+                                help=f.metadata["help"])
+        else:
+            parser.add_argument(flag, dest=f.name, type=type(default), default=default, help=f.metadata["help"])
+        added.append(f.name)
+    return added
+
+
+def config_values(args: argparse.Namespace, names: list[str]) -> dict:
+    """The parsed values of the fields ``add_config_arguments`` added."""
+    return {n: getattr(args, n) for n in names}
 
 
 def one_line(exc: BaseException) -> str:
@@ -399,9 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``pendata`` command."""
     from . import __version__
 
-    p = _Parser(prog="pendata", description="IndPenSim penicillin plant: simulate batches, build datasets.")
+    p = Parser(prog="pendata", description="IndPenSim penicillin plant: simulate batches, build datasets.")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     s = sub.add_parser("simulate", help="simulate batches and write one row per control step",
                        description="Simulate IndPenSim batches (one per seed) and write one row per control "
                                    "step and batch to a Parquet or CSV file; print each batch's yield.")

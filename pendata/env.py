@@ -14,6 +14,15 @@ viscosity from those measurements and the plant's delayed assays;
 ``oracle`` adds the simulator's state. Reward: penicillin gained in the step
 (kg). One episode is one batch; reset by seed is reproducible. A NaN or
 out-of-bounds action is clipped and counted in ``info["constraint_violations"]``.
+
+What agents and planners may read (both environments, ``PlantView``):
+``obs_names``, ``num_batches``, ``dt_h``, ``n_steps``, ``k`` (steps taken),
+``t_h``, ``recipe`` (the recipe's inputs per step, ``INPUTS`` order),
+``rows`` (the plant's last recorded rows, ``ROW_NAMES`` order), ``seeds``,
+``violations``, ``done`` and ``clone_plant`` (an engine holding copies of one
+batch's current plant: a perfect model, for the reference MPC). The mapping of
+actions onto the plant's inputs is ``deviation_inputs`` (numpy or torch, one
+definition).
 """
 from __future__ import annotations
 
@@ -30,9 +39,13 @@ from .sim import control as ctl
 from .sim.engine import RECORD, Engine
 from .sim.recipes import Recipe
 
-ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
-_ACT_IDX = slice(0, len(ACTIONS))     # the actions are the first six manipulated inputs, in order
-assert ctl.MANIPULATED[_ACT_IDX] == ACTIONS
+#: the agent's actions: the first six of the plant's manipulated inputs, in order
+ENV_ACTIONS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
+#: the plant's manipulated inputs (physical units), what ``deviation_inputs`` returns and ``recipe`` holds
+INPUTS = ctl.MANIPULATED
+assert INPUTS[:len(ENV_ACTIONS)] == ENV_ACTIONS
+#: the plant's recorded row (``rows``), channel by channel
+ROW_NAMES = RECORD
 #: SMPL PenSimEnv's absolute bounds, in our order
 ABS_LOW = np.array([7.0, 21.0, 29.0, 0.5, 0.0, 0.0])
 ABS_HIGH = np.array([151.0, 36.0, 76.0, 1.2, 4100.0, 510.0])
@@ -50,6 +63,25 @@ OBS_SETS = {"online": ONLINE, "estimated": ONLINE + ESTIMATED, "oracle": ONLINE 
 _YIELD, _FAILED = RECORD.index("yield_kg"), RECORD.index("failed")
 
 
+def deviation_inputs(base, action):
+    """The plant's inputs (..., 7) under deviation actions (..., 6) from the recipe's inputs ``base`` (..., 7).
+
+    Each action in [-1, 1] moves its input by up to ``DEVIATION`` (10 %) of the
+    recipe's value; the PAA feed keeps the recipe's. The one definition of the
+    encoding: numpy arrays or torch tensors (differentiable in the action);
+    clipping to [-1, 1] is the caller's.
+    """
+    n = len(ENV_ACTIONS)
+    scaled = base[..., :n] * (1.0 + DEVIATION * action)
+    rest = base[..., n:]
+    if isinstance(scaled, np.ndarray):
+        return np.concatenate([scaled, np.broadcast_to(rest, scaled.shape[:-1] + rest.shape[-1:])], axis=-1)
+    import torch
+
+    rest = torch.as_tensor(rest, dtype=scaled.dtype)
+    return torch.cat([scaled, rest.expand(scaled.shape[:-1] + rest.shape[-1:])], dim=-1)
+
+
 class _Batches:
     """The shared mechanism: many batches, actions mapped to inputs, observations assembled."""
 
@@ -63,7 +95,7 @@ class _Batches:
         self.recipe = Recipe().table(self.engine.dt_h, self.engine.n_steps)
         self.estimators = None
         if action_mode == "deviation":
-            self._lo, self._hi = np.full(len(ACTIONS), -1.0), np.full(len(ACTIONS), 1.0)
+            self._lo, self._hi = np.full(len(ENV_ACTIONS), -1.0), np.full(len(ENV_ACTIONS), 1.0)
         else:
             self._lo, self._hi = ABS_LOW, ABS_HIGH
         # where each observation comes from: the time, a recorded channel or the estimator's output
@@ -95,16 +127,16 @@ class _Batches:
 
     def inputs(self, action: np.ndarray) -> np.ndarray:
         """Manipulated inputs (n x 7) of actions (n x 6); clipping counts as a violation."""
-        a = np.array(action, dtype=np.float64).reshape(self.n, len(ACTIONS))
+        a = np.array(action, dtype=np.float64).reshape(self.n, len(ENV_ACTIONS))
         bad = ~np.isfinite(a)
         a[bad] = 0.0
         clipped = np.minimum(np.maximum(a, self._lo), self._hi)
         self.violations += (bad | (clipped != a)).any(axis=1)
-        u = np.repeat(self.recipe[self.engine.k][None], self.n, axis=0)
+        base = self.recipe[self.engine.k]
         if self.action_mode == "deviation":
-            u[:, _ACT_IDX] *= 1.0 + DEVIATION * clipped
-        else:
-            u[:, _ACT_IDX] = clipped
+            return deviation_inputs(base, clipped)
+        u = np.repeat(base[None], self.n, axis=0)
+        u[:, :len(ENV_ACTIONS)] = clipped
         return u
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -154,17 +186,80 @@ class _Batches:
         return self.engine.k >= self.engine.n_steps
 
 
+class PlantView:
+    """What agents and planners read of an environment (both envs); nothing else of its state is public."""
+
+    _b: _Batches
+
+    @property
+    def obs_names(self) -> tuple[str, ...]:
+        """The observation's channels, in order."""
+        return self._b.obs_names
+
+    @property
+    def num_batches(self) -> int:
+        return self._b.n
+
+    @property
+    def dt_h(self) -> float:
+        """The control interval (h)."""
+        return self._b.engine.dt_h
+
+    @property
+    def n_steps(self) -> int:
+        """Steps in a batch."""
+        return self._b.engine.n_steps
+
+    @property
+    def k(self) -> int:
+        """Steps taken in the current batch."""
+        return self._b.engine.k
+
+    @property
+    def t_h(self) -> float:
+        return self._b.engine.k * self._b.engine.dt_h
+
+    @property
+    def recipe(self) -> np.ndarray:
+        """The recipe's inputs (n_steps x 7, ``INPUTS`` order); row k is held over (t_k, t_k+1]."""
+        return self._b.recipe
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The plant's last recorded rows (batches x ``ROW_NAMES``): the truth, for evaluation and planners."""
+        return self._b.last_rows
+
+    @property
+    def seeds(self) -> np.ndarray:
+        """The current batches' seeds."""
+        return self._b.engine.seeds
+
+    @property
+    def violations(self) -> np.ndarray:
+        """Steps with a clipped (NaN or out-of-range) action, per batch, this batch."""
+        return self._b.violations
+
+    @property
+    def done(self) -> bool:
+        """The batch has run its last step."""
+        return self._b.done
+
+    def clone_plant(self, copies: int, batch: int = 0) -> Engine:
+        """An engine of ``copies`` copies of one batch's current plant (exact state and disturbances)."""
+        return self._b.engine.clone(copies, batch=batch)
+
+
 def _spaces(obs: str, action_mode: str):
     n_obs = len(OBS_SETS[obs])
     obs_space = spaces.Box(-1e7, 1e7, shape=(n_obs,), dtype=np.float32)
     if action_mode == "deviation":
-        act_space = spaces.Box(-1.0, 1.0, shape=(len(ACTIONS),), dtype=np.float32)
+        act_space = spaces.Box(-1.0, 1.0, shape=(len(ENV_ACTIONS),), dtype=np.float32)
     else:
         act_space = spaces.Box(ABS_LOW.astype(np.float32), ABS_HIGH.astype(np.float32), dtype=np.float32)
     return obs_space, act_space
 
 
-class PenSimEnv(gym.Env):
+class PenSimEnv(PlantView, gym.Env):
     """One IndPenSim batch per episode."""
 
     metadata = {"render_modes": []}
@@ -172,7 +267,6 @@ class PenSimEnv(gym.Env):
     def __init__(self, obs: str = "online", action_mode: str = "deviation", dt_minutes: float = 12.0) -> None:
         self._b = _Batches(1, obs, action_mode, dt_minutes)
         self.observation_space, self.action_space = _spaces(obs, action_mode)
-        self.obs_names = self._b.obs_names
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -189,7 +283,7 @@ class PenSimEnv(gym.Env):
         return obs[0], float(reward[0]), bool(terminated or failed), False, info
 
 
-class PenSimVectorEnv(VectorEnv):
+class PenSimVectorEnv(PlantView, VectorEnv):
     """Many batches stepped together by the batched engine (one kernel call per step)."""
 
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}

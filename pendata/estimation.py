@@ -30,8 +30,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
-from filterpy.kalman import unscented_transform
+from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter, unscented_transform
 
 from .sim import control as ctl
 from .sim import model as m
@@ -499,7 +498,7 @@ class Estimator:
 def naive_estimates(t: np.ndarray, assays: list[tuple[float, float, dict]], channel: str) -> np.ndarray:
     """The last assay of `channel` available at each row (NaN before the first)."""
     out = np.full(len(t), np.nan)
-    for ts, tr, zs in sorted(assays, key=lambda a: a[1]):
+    for _ts, tr, zs in sorted(assays, key=lambda a: a[1]):
         if channel in zs and np.isfinite(zs[channel]):
             out[t >= tr - 1e-9] = zs[channel]
     return out

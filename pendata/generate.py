@@ -6,9 +6,9 @@ shared build machinery of :mod:`pendata.build`.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pyarrow as pa
@@ -63,7 +63,7 @@ class GenerateConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "GenerateConfig":
+    def from_dict(cls, d: dict) -> GenerateConfig:
         """Inverse of :meth:`to_dict`."""
         return cls(**{**d, "split": tuple(d["split"])})
 

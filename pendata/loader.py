@@ -1,9 +1,9 @@
 """Loading datasets: Hugging Face ``datasets`` objects and dense arrays for training code."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa

@@ -18,6 +18,21 @@ from dataclasses import dataclass
 
 SCHEMA_VERSION = 1
 
+# ------------------------------------------------------------------ time base
+#: the length of an IndPenSim batch (h); one place for it
+BATCH_HOURS = 230.0
+BATCH_SECONDS = 828_000
+
+
+def window_points(hours: float, dt_h: float) -> int:
+    """Points of a history window spanning ``hours`` at the sampling interval ``dt_h`` (both ends included)."""
+    return int(round(hours / dt_h)) + 1
+
+
+def batch_steps(dt_h: float) -> int:
+    """Steps of a whole batch at the sampling interval ``dt_h``."""
+    return int(round(BATCH_HOURS / dt_h))
+
 
 @dataclass(frozen=True)
 class Channel:

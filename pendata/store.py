@@ -26,9 +26,9 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -143,7 +143,8 @@ def resolve(id_or_path: str | Path, root: Path | None = None) -> Path:
     if m["version"]:
         found = [e for e in found if e.version == int(m["version"])]
     if not found:
-        raise StoreError(f"no dataset {text} under {root}")
+        hint = "" if any(e.complete for e in entries(root)) else " (build one with `pendata generate --batches 100`)"
+        raise StoreError(f"no dataset {text} under {root}{hint}")
     return found[-1].path
 
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .schema import BATCH_HOURS
 from .sim import control as ctl
 from .sim.recipes import BOUNDS, DEFAULT_PROFILES, Recipe
 
@@ -121,7 +122,7 @@ def plan_batches(seeds: list[int], strategies: list[str], dataset_seed: int) -> 
                                        for t, v in DEFAULT_PROFILES[name])
             prbs = []
             t = PRBS_FIRST_H
-            while t < 230.0 - 1e-9:
+            while t < BATCH_HOURS - 1e-9:
                 steps = rng.integers(0, 3, size=2)   # 0: none, 1: up, 2: down
                 sign = np.where(steps == 0, 0.0, np.where(steps == 1, 1.0, -1.0))
                 prbs.append((t, float(sign[0] * PRBS_STEP["Fs"]), float(sign[1] * PRBS_STEP["Fpaa"])))

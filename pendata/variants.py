@@ -32,6 +32,7 @@ import pyarrow.parquet as pq
 
 from . import __version__, schema, store
 from .build import ConfigError, Outcome, Spec, build
+from .schema import BATCH_HOURS
 from .strategies import Plan
 
 TRANSFORMS = ("resample", "irregular", "kalman")
@@ -398,10 +399,10 @@ def _observe(rows: pa.Table, dt_min: float, jitter: float, dropout: float, rng) 
     t_fine = cols["t_h"]
     n_fine = len(t_fine)
     step = FINE_MINUTES / 60.0
-    nominal = np.arange(dt_min, 230 * 60 + 1e-9, dt_min) / 60.0
+    nominal = np.arange(dt_min, BATCH_HOURS * 60 + 1e-9, dt_min) / 60.0
     jit = rng.uniform(-jitter, jitter, nominal.size) * dt_min / 60.0
-    times = np.clip(np.round((nominal + jit) / step) * step, step, 230.0)
-    times[-1] = 230.0
+    times = np.clip(np.round((nominal + jit) / step) * step, step, BATCH_HOURS)
+    times[-1] = BATCH_HOURS
     keep_mask = rng.uniform(size=times.size) >= dropout
     keep_mask[-1] = True
     times = np.unique(times[keep_mask])
@@ -431,7 +432,7 @@ def _observe(rows: pa.Table, dt_min: float, jitter: float, dropout: float, rng) 
     # the lab: uneven sampling, late results, assay noise
     n_assays = 0
     ts = rng.uniform(*ASSAY_FIRST_H)
-    while ts < 230.0 - ASSAY_DELAY_H[0]:
+    while ts < BATCH_HOURS - ASSAY_DELAY_H[0]:
         tr = ts + rng.uniform(*ASSAY_DELAY_H)
         k = int(np.searchsorted(t, tr - 1e-9))
         j = int(round(ts / step))

@@ -25,37 +25,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pendata.env import ACTIONS, DEVIATION
-from pendata.sim import control as ctl
+from pendata.env import DEVIATION, ENV_ACTIONS, INPUTS, deviation_inputs
+from pendata.schema import window_points
 from pendata.sim.engine import RECORD
 
+from .base import BasePolicy
 
-class RecipePolicy:
+
+class RecipePolicy(BasePolicy):
     """Zero deviation from the recipe."""
 
     name = "recipe"
 
-    def reset(self, env) -> None:
-        pass
-
     def act(self, obs: np.ndarray, env) -> np.ndarray:
-        return np.zeros((obs.shape[0], len(ACTIONS)), dtype=np.float32)
+        return np.zeros((obs.shape[0], len(ENV_ACTIONS)), dtype=np.float32)
 
 
-class ConstantPolicy:
+class ConstantPolicy(BasePolicy):
     """A fixed deviation of some inputs for the whole batch (e.g. the sugar feed at +10 %): a sanity reference."""
 
     def __init__(self, deviations: dict[str, float]) -> None:
-        unknown = [i for i in deviations if i not in ACTIONS]
+        unknown = [i for i in deviations if i not in ENV_ACTIONS]
         if unknown:
-            raise ValueError(f"inputs {unknown} are not actions ({', '.join(ACTIONS)})")
-        self.a = np.zeros(len(ACTIONS), dtype=np.float32)
+            raise ValueError(f"inputs {unknown} are not actions ({', '.join(ENV_ACTIONS)})")
+        self.a = np.zeros(len(ENV_ACTIONS), dtype=np.float32)
         for k, v in deviations.items():
-            self.a[ACTIONS.index(k)] = v
+            self.a[ENV_ACTIONS.index(k)] = v
         self.name = ",".join(f"{k}{v * DEVIATION * 100:+.0f}%" for k, v in deviations.items())
-
-    def reset(self, env) -> None:
-        pass
 
     def act(self, obs: np.ndarray, env) -> np.ndarray:
         return np.tile(self.a, (obs.shape[0], 1))
@@ -88,31 +84,27 @@ def plan_inputs(recipe: np.ndarray, k0: int, dt_h: float, plans: np.ndarray, col
     """Input tables (candidates x steps k0.. x 7) of plans (candidates x blocks x inputs), deviations of the recipe."""
     steps = np.arange(k0, recipe.shape[0])
     blocks = np.minimum(plans.shape[1] - 1, ((steps * dt_h) // block_h).astype(int))  # block of each step's start
-    base = recipe[k0:]
-    u = np.repeat(base[None], plans.shape[0], axis=0)
-    for j, c in enumerate(cols):
-        col = ctl.MANIPULATED.index(ACTIONS[c])
-        u[:, :, col] = base[None, :, col] * (1.0 + DEVIATION * plans[:, blocks, j])
-    return u
+    a = np.zeros((plans.shape[0], steps.size, len(ENV_ACTIONS)))
+    a[:, :, cols] = plans[:, blocks]
+    return deviation_inputs(recipe[k0:][None], a)
 
 
-class _ShootingMPC:
+class _ShootingMPC(BasePolicy):
     """The shared planner: vectorised CEM over the batches, each batch with its own seeded stream."""
 
     name = "mpc"
 
     def __init__(self, config: MPCConfig | None = None) -> None:
         self.cfg = config or MPCConfig()
-        unknown = [i for i in self.cfg.inputs if i not in ACTIONS]
+        unknown = [i for i in self.cfg.inputs if i not in ENV_ACTIONS]
         if unknown:
-            raise ValueError(f"MPC inputs {unknown} are not actions ({', '.join(ACTIONS)})")
-        self.cols = [ACTIONS.index(i) for i in self.cfg.inputs]
+            raise ValueError(f"MPC inputs {unknown} are not actions ({', '.join(ENV_ACTIONS)})")
+        self.cols = [ENV_ACTIONS.index(i) for i in self.cfg.inputs]
 
     def reset(self, env) -> None:
-        b = env._b
-        self.dt_h, self.n_steps, self.recipe = b.engine.dt_h, b.engine.n_steps, b.recipe
+        self.dt_h, self.n_steps, self.recipe = env.dt_h, env.n_steps, env.recipe
         self.n_blocks = int(np.ceil(self.n_steps * self.dt_h / self.cfg.block_h))
-        self.plan = np.zeros((b.n, self.n_blocks, len(self.cols)))
+        self.plan = np.zeros((env.num_batches, self.n_blocks, len(self.cols)))
         self.next_plan_h = self.first_plan_h()
         self.model_steps = 0
         self.replans = 0
@@ -124,14 +116,14 @@ class _ShootingMPC:
         return min(self.n_blocks - 1, int(t_h // self.cfg.block_h))
 
     def act(self, obs: np.ndarray, env) -> np.ndarray:
-        k = int(round(float(obs[0, env._b.obs_names.index("t_h")]) / self.dt_h))
+        k = int(round(float(obs[0, env.obs_names.index("t_h")]) / self.dt_h))
         self.observe(obs, env, k)
         t = k * self.dt_h
         if t >= self.next_plan_h - 1e-9:
             self._optimise(env, k)
             self.next_plan_h = t + self.cfg.every_h
             self.replans += 1
-        a = np.zeros((obs.shape[0], len(ACTIONS)), dtype=np.float32)
+        a = np.zeros((obs.shape[0], len(ENV_ACTIONS)), dtype=np.float32)
         a[:, self.cols] = self.plan[:, self._block(t)]
         return a
 
@@ -146,7 +138,7 @@ class _ShootingMPC:
         cfg, n, m = self.cfg, self.plan.shape[0], len(self.cols)
         first = self._block(k * self.dt_h)
         free = self.n_blocks - first
-        seeds = env._b.engine.seeds
+        seeds = env.seeds
         rngs = [np.random.default_rng([cfg.seed, int(s), self.replans]) for s in seeds]
         mu = self.plan[:, first:].copy()
         sigma = np.full_like(mu, cfg.sigma0)
@@ -176,10 +168,9 @@ class MPCPolicy(_ShootingMPC):
     name = "mpc"
 
     def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:
-        b = env._b
         y = np.empty(plans.shape[:2])
         for i in range(plans.shape[0]):
-            sim = b.engine.clone(plans.shape[1], batch=i)
+            sim = env.clone_plant(plans.shape[1], batch=i)
             rec = sim.run(plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h))
             self.model_steps += rec.shape[0] * rec.shape[1]
             yi = np.nansum(rec[:, :, RECORD.index("yield_kg")], axis=1)
@@ -233,11 +224,11 @@ class LearnedMPCPolicy(_ShootingMPC):
         return idx, [obs_names.index(a) for a in self.model.config.actions]
 
     def reset(self, env) -> None:
-        self.n_hist = int(round(self.model.config.history_hours / (env._b.engine.dt_h * self.stride))) + 1
+        self.n_hist = window_points(self.model.config.history_hours, env.dt_h * self.stride)
         super().reset(env)
-        names = list(env._b.obs_names)
+        names = list(env.obs_names)
         self._state_idx, self._act_idx = self._columns(names)
-        self._u_idx = [ctl.MANIPULATED.index(a) for a in self.model.config.actions]
+        self._u_idx = [INPUTS.index(a) for a in self.model.config.actions]
         self.states, self.actions = [], []     # per observed row: states, and the inputs over the step before it
 
     def observe(self, obs: np.ndarray, env, k: int) -> None:
@@ -274,7 +265,7 @@ class LearnedMPCPolicy(_ShootingMPC):
         u = np.stack([plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h)
                       for i in range(n)])[..., self._u_idx]                     # (n, c, T, A)
         if "Fpaa" in cfg.actions:   # the plant's PAA loop moves the feed off the recipe: carry its recent offset
-            j, col = cfg.actions.index("Fpaa"), ctl.MANIPULATED.index("Fpaa")
+            j, col = cfg.actions.index("Fpaa"), INPUTS.index("Fpaa")
             k0 = int(round(t_hist[0] / self.dt_h))
             offset = past[:, :, j].mean(axis=1) - self.recipe[k0:k, col].mean()
             u[..., j] = np.maximum(u[..., j] + offset[:, None, None], 0.0)

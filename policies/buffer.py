@@ -24,6 +24,22 @@ class ReplayBuffer:
             self.pos = (i + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
 
+    def state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """The filled part of the buffer as tensors, and its position and size."""
+        n = self.size
+        tensors = {f"buffer.{k}": torch.from_numpy(getattr(self, k)[:n].copy())
+                   for k in ("obs", "act", "rew", "nxt", "done")}
+        return tensors, {"pos": self.pos, "size": self.size, "capacity": self.capacity}
+
+    def load_state(self, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+        """Restore what ``state`` returned (into a buffer of the same capacity and widths)."""
+        if meta["capacity"] != self.capacity:
+            raise ValueError(f"the saved buffer holds {meta['capacity']} transitions, this one {self.capacity}")
+        n = int(meta["size"])
+        for k in ("obs", "act", "rew", "nxt", "done"):
+            getattr(self, k)[:n] = tensors[f"buffer.{k}"].numpy()
+        self.size, self.pos = n, int(meta["pos"])
+
     def sample(self, n: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
         """n transitions drawn uniformly with replacement, as tensors."""
         if self.size == 0:

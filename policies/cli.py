@@ -5,13 +5,22 @@ import contextlib
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from pendata import __version__
-from pendata.cli import EXIT_OK, UsageError, _Parser, check_output, parse_seeds, run_cli
+from pendata.cli import (
+    EXIT_OK,
+    Parser,
+    UsageError,
+    add_config_arguments,
+    check_output,
+    config_values,
+    parse_seeds,
+    run_cli,
+)
 
-POLICIES = ("recipe", "mpc", "mpc:MODEL", "PATH (a trained agent's checkpoint folder)")
+POLICIES = ("recipe", "mpc", "mpc:MODEL", "NAME (a zoo policy)", "PATH (a trained agent's checkpoint folder)")
 
 
 def _make_policy(name: str, cfg, obs: str, stride: int = 1):
@@ -35,11 +44,16 @@ def _make_policy(name: str, cfg, obs: str, stride: int = 1):
         policy = LearnedMPCPolicy(model, cfg, name=name, stride=stride)
         policy.check_observations(OBS_SETS[obs])
         return policy
-    if Path(name).is_dir():
-        from .networks import load_policy
+    from operators.zoo import POLICY, WORLD_MODEL, published
 
-        return load_policy(name)
-    raise UsageError(f"--policy {name!r}: choose from {', '.join(POLICIES)}")
+    if name in published(WORLD_MODEL):
+        raise UsageError(f"--policy {name!r} is a world-model, not a policy (plan over it with mpc:{name})")
+    if Path(name).is_dir() or name in published(POLICY):
+        from . import load_pretrained
+
+        return load_pretrained(name)
+    raise UsageError(f"--policy {name!r}: choose from {', '.join(POLICIES)}"
+                     + (f"; zoo policies: {', '.join(published(POLICY))}" if published(POLICY) else ""))
 
 
 def _cmd_evaluate(args) -> int:
@@ -79,7 +93,7 @@ def _cmd_evaluate(args) -> int:
         policies = [_make_policy(name, cfg, args.obs, stride) for name in names]
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    results = [run_policy(policy, seeds, obs=getattr(policy, "obs", args.obs), targets=targets)
+    results = [run_policy(policy, seeds, obs=policy.obs or args.obs, targets=targets)
                for policy in policies]          # an agent reads the observation set it was trained on
     print(table(results))
     for r in results[1:]:
@@ -100,43 +114,63 @@ def _cmd_evaluate(args) -> int:
     return EXIT_OK
 
 
+def _train_config(args):
+    """The AgentConfig of the command line; with --resume, the saved run's, the step budget from the line."""
+    from dataclasses import asdict, replace
+
+    from .registry import AGENTS
+    from .train import RESUMABLE, AgentConfig, resumed_config
+
+    spec = AGENTS[args.algo]
+    try:
+        cfg = AgentConfig(algo=args.algo, **config_values(args, args.agent_fields),
+                          **{spec.config_field: spec.config(**config_values(args, args.algo_fields))})
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    if not args.resume:
+        return cfg
+    saved = resumed_config(args.out or f"{args.algo}-agent")
+    if saved.algo != args.algo:
+        raise UsageError(f"--resume: the run being resumed trains {saved.algo}, not {args.algo}")
+    default, given, old = (asdict(c) for c in (AgentConfig(algo=args.algo), cfg, saved))
+    for key in (*args.agent_fields, *args.algo_fields):
+        section = spec.config_field if key in args.algo_fields else None
+        d, g, o = ((x[section] if section else x)[key] for x in (default, given, old))
+        if key not in RESUMABLE and g != d and g != o:
+            raise UsageError(f"--{key.replace('_', '-')} {g}: the run being resumed has {o} (only "
+                             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may change)")
+    return replace(saved, steps=cfg.steps, eval_seeds=cfg.eval_seeds, threads=cfg.threads)
+
+
 def _cmd_train(args) -> int:
-    from dataclasses import replace
-
-    from .td3 import TD3Config
-    from .train import AgentConfig, train_agent
-
     from pendata.env import OBS_SETS
+
+    from .train import train_agent
 
     if args.obs not in OBS_SETS:
         raise UsageError(f"--obs {args.obs!r}: choose from {', '.join(OBS_SETS)}")
-    try:
-        cfg = AgentConfig(algo=args.algo, obs=args.obs, steps=args.steps, envs=args.envs,
-                          start_steps=args.start_steps, seed=args.seed, eval_seeds=tuple(parse_seeds(args.eval_seeds)),
-                          td3=replace(TD3Config(), gamma=args.gamma))
-    except ValueError as exc:
-        raise UsageError(str(exc)) from None
+    cfg = _train_config(args)
     out = Path(args.out or f"{args.algo}-agent")     # train_agent checks it before training
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
-    folder, rec = train_agent(cfg, out, log=log, progress=not args.quiet and sys.stderr.isatty())
+    folder, rec = train_agent(cfg, out, log=log, progress=not args.quiet and sys.stderr.isatty(), resume=args.resume)
     v = rec["versus_recipe"]
     print(f"{folder}: {args.algo}, {rec['plant_steps']:,} plant steps, {rec['updates']:,} updates in "
-          f"{rec['train_seconds']:.0f} s; seeds {args.eval_seeds}: {rec['eval_yield_kg']:.1f} kg, "
+          f"{rec['train_seconds']:.0f} s; seeds {','.join(map(str, cfg.eval_seeds))}: {rec['eval_yield_kg']:.1f} kg, "
           f"{v['gain_kg']:+.1f} kg ({v['gain_pct']:+.2f} %) vs recipe")
     return EXIT_OK
 
 
 def build_parser():
-    p = _Parser(prog="policies", description="Control policies for the IndPenSim plant, judged by one protocol.")
+    p = Parser(prog="policies", description="Control policies for the IndPenSim plant, judged by one protocol.")
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     e = sub.add_parser("evaluate", help="evaluate policies on held-out seeds",
                        description="Run policies on the same seeds through the same environment; print a table "
                                    "(mean and std over seeds of yield, final P and tracking metrics), write JSON and "
                                    "a figure of trajectories against the recipe's.")
     e.add_argument("--policy", required=True,
                    help="comma-separated: recipe, mpc (perfect-model MPC), mpc:MODEL (MPC over a world model: a zoo "
-                        "name such as fno-pensim-v1 or a checkpoint folder; needs --obs estimated or oracle), PATH (a "
+                        "name such as fno-pensim-v1 or a checkpoint folder; needs --obs estimated or oracle), NAME (a zoo policy) or PATH (a "
                         "trained agent's checkpoint folder from `policies train`; it reads its own observation set)")
     e.add_argument("--seeds", required=True, help="seeds, e.g. 100-119")
     e.add_argument("--obs", default="online", help="observation set: online, estimated, oracle")
@@ -148,22 +182,26 @@ def build_parser():
     e.add_argument("--json", help="write the results here (and the figure beside it)")
     e.add_argument("--figure", help="figure path (default: beside --json)")
     e.set_defaults(func=_cmd_evaluate)
-    t = sub.add_parser("train", help="train an agent on the plant",
+    from .registry import AGENTS
+    from .train import AgentConfig
+
+    t = sub.add_parser("train", help="train an agent",
                        description="Train an agent on pendata's vector environment (whole batches, fresh seeds per "
                                    "episode), evaluate it against the recipe, and write a checkpoint folder "
-                                   "(config.json, model.safetensors, README.md card) that `policies evaluate "
-                                   "--policy PATH` reads.")
-    t.add_argument("algo", choices=["td3"], help="algorithm")
-    t.add_argument("--obs", default="online", help="observation set: online, estimated, oracle")
-    t.add_argument("--steps", type=int, default=46_000, help="plant batch-steps (transitions) to train on")
-    t.add_argument("--envs", type=int, default=8, help="batches stepped together")
-    t.add_argument("--start-steps", type=int, default=9_200, help="initial transitions with random actions")
-    t.add_argument("--gamma", type=float, default=0.99, help="discount per 12-min step")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--eval-seeds", default="101-103", help="held-out seeds the card reports")
-    t.add_argument("--out", help="checkpoint folder (default: <algo>-agent)")
-    t.add_argument("--quiet", action="store_true", help="no progress output")
-    t.set_defaults(func=_cmd_train)
+                                   "(config.json, model.safetensors, README.md card, the training state) that "
+                                   "`policies evaluate --policy PATH` reads and `--resume` continues.")
+    algos = t.add_subparsers(dest="algo", required=True, parser_class=Parser, metavar="ALGO",
+                             help=", ".join(AGENTS))
+    for name, spec in AGENTS.items():
+        a = algos.add_parser(name, help=spec.summary, description=f"Train {spec.summary}.")
+        agent_fields = add_config_arguments(a, AgentConfig, exclude=("algo",))
+        algo_fields = add_config_arguments(a, spec.config)
+        a.add_argument("--out", help=f"checkpoint folder (default: {name}-agent)")
+        a.add_argument("--resume", action="store_true",
+                       help="continue the run in --out (or the interrupted one beside it) to --steps, exactly as "
+                            "one uninterrupted run would")
+        a.add_argument("--quiet", action="store_true", help="no progress output")
+        a.set_defaults(func=_cmd_train, agent_fields=agent_fields, algo_fields=algo_fields)
     return p
 
 

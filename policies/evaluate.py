@@ -18,16 +18,16 @@ def run_policy(policy, seeds: list[int], obs: str = "online", targets: dict | No
     env = PenSimVectorEnv(len(seeds), obs=obs)
     o, _ = env.reset(seed=list(seeds))
     policy.reset(env)
-    rows = [env._b.last_rows]
+    rows = [env.rows]
     t0 = time.perf_counter()
     done = np.zeros(len(seeds), dtype=bool)
     while not done.all():
         o, _, term, _, info = env.step(policy.act(o, env))
-        rows.append(env._b.last_rows)
+        rows.append(env.rows)
         done |= term
     seconds = time.perf_counter() - t0
     rec = np.stack(rows, axis=1)                             # (B, steps + 1, RECORD)
-    t_h = np.arange(rec.shape[1]) * env._b.engine.dt_h
+    t_h = np.arange(rec.shape[1]) * env.dt_h
     per_batch, traces = [], []
     for i, s in enumerate(seeds):
         cols = {c: rec[i, :, RECORD.index(c)] for c in _TRACE if c != "t_h"}
@@ -39,7 +39,7 @@ def run_policy(policy, seeds: list[int], obs: str = "online", targets: dict | No
     summary = summarize([{k: v for k, v in m.items() if k != "seed"} for m in per_batch])
     return {"policy": policy.name, "seeds": [int(s) for s in seeds], "obs": obs, "per_batch": per_batch,
             "summary": summary, "seconds_per_batch": seconds / len(seeds),
-            "model_steps_per_batch": getattr(policy, "model_steps", 0) / len(seeds), "traces": traces}
+            "model_steps_per_batch": policy.model_steps / len(seeds), "traces": traces}
 
 
 def versus(result: dict, base: dict) -> dict:

@@ -16,6 +16,8 @@ from torch import nn
 
 from pendata import schema
 
+from .base import BasePolicy
+
 POLICY_FILES = ("config.json", "model.safetensors")
 
 
@@ -76,7 +78,7 @@ class PolicyConfig:
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str) -> "PolicyConfig":
+    def from_json(cls, text: str) -> PolicyConfig:
         d = json.loads(text)
         for k in ("obs_names", "obs_mean", "obs_std"):
             d[k] = tuple(d[k])
@@ -90,11 +92,12 @@ def normaliser(obs: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
     return tuple(float(x) for x in m), tuple(float(x) for x in s)
 
 
-class ActorPolicy:
+class ActorPolicy(BasePolicy):
     """A trained actor as a policy for ``policies.evaluate.run_policy`` (raw observations in, actions out)."""
 
     def __init__(self, config: PolicyConfig, actor: Actor, name: str = "agent") -> None:
         self.config, self.actor, self.name, self.obs = config, actor.eval(), name, config.obs
+        self.model_steps = 0
         self._mean = torch.tensor(config.obs_mean, dtype=torch.float32)
         self._std = torch.tensor(config.obs_std, dtype=torch.float32)
 
@@ -102,7 +105,8 @@ class ActorPolicy:
         return (torch.as_tensor(obs, dtype=torch.float32) - self._mean) / self._std
 
     def reset(self, env) -> None:
-        if tuple(env._b.obs_names) != self.config.obs_names:
+        super().reset(env)
+        if tuple(env.obs_names) != self.config.obs_names:
             raise PolicyError(f"policy {self.name!r} reads observation set {self.config.obs!r}, the environment "
                               "gives another")
 
@@ -111,15 +115,21 @@ class ActorPolicy:
         return self.actor(self.normalise(obs)).numpy()
 
 
-def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.Module], card: str) -> Path:
-    """Write a checkpoint folder atomically: built beside the target, then renamed into place."""
+def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.Module], card: str,
+                extra=None, replace: bool = False) -> Path:
+    """Write a checkpoint folder atomically: built beside the target, then renamed into place.
+
+    ``extra(tmp)`` writes more files into it (e.g. the training state); ``replace`` replaces a folder.
+    """
     from safetensors.torch import save_file
 
     from pendata.store import atomic_folder
 
     folder = Path(folder)
     try:
-        with atomic_folder(folder) as tmp:
+        with atomic_folder(folder, replace=replace) as tmp:
+            if extra is not None:
+                extra(tmp)
             tensors = {f"{name}.{k}": v.detach().contiguous().cpu() for name, m in modules.items()
                        for k, v in m.state_dict().items()}
             save_file(tensors, str(tmp / "model.safetensors"), metadata={"algo": config.algo})
@@ -142,11 +152,22 @@ def load_checkpoint(folder: str | Path) -> tuple[PolicyConfig, dict[str, dict[st
     return config, weights
 
 
-def load_policy(folder: str | Path) -> ActorPolicy:
-    """A trained agent's actor from a checkpoint folder, frozen, as a policy."""
+def load_policy(folder: str | Path):
+    """A trained agent from a checkpoint folder, frozen, as a policy: its config's ``algo`` picks the class."""
+    from .registry import agent_spec
+
     config, weights = load_checkpoint(folder)
     if not len(config.obs_names) == len(config.obs_mean) == len(config.obs_std):
         raise PolicyError(f"{folder}/config.json: the normaliser does not match the observation names")
+    try:
+        spec = agent_spec(config.algo)
+    except ValueError as exc:
+        raise PolicyError(f"{folder}/config.json: {exc}") from None
+    return spec.policy(config, weights, Path(folder))
+
+
+def actor_policy(config: PolicyConfig, weights: dict[str, dict[str, torch.Tensor]], folder: Path) -> ActorPolicy:
+    """The frozen actor of a checkpoint (every TD3-family agent acts through its actor)."""
     actor = Actor(len(config.obs_names), config.n_act, config.hidden)
     try:
         actor.load_state_dict(weights.get("actor", {}), strict=True)
@@ -155,4 +176,4 @@ def load_policy(folder: str | Path) -> ActorPolicy:
                           f"({str(exc).splitlines()[0]})") from None
     for p in actor.parameters():
         p.requires_grad_(False)
-    return ActorPolicy(config, actor, name=Path(folder).name)
+    return ActorPolicy(config, actor, name=folder.name)

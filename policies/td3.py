@@ -7,11 +7,12 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
 
+from .checkpoint import load_module, load_optimizer_state, module_tensors, optimizer_state
 from .networks import Actor, Critic
 
 
@@ -19,17 +20,18 @@ from .networks import Actor, Critic
 class TD3Config:
     """TD3 hyperparameters (the paper's defaults, a 256-wide two-layer MLP)."""
 
-    hidden: int = 256
-    gamma: float = 0.99
-    tau: float = 0.005
-    lr_actor: float = 3e-4
-    lr_critic: float = 3e-4
-    batch_size: int = 256
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    exploration_noise: float = 0.1
-    reward_scale: float = 0.1          # rewards are kg per 12-min step (about 0-6); Q stays near 10-30
+    hidden: int = field(default=256, metadata={"help": "width of the actor's and critics' two hidden layers"})
+    gamma: float = field(default=0.99, metadata={"help": "discount per control step (0.99: about 100 steps, 20 h)"})
+    tau: float = field(default=0.005, metadata={"help": "soft target update rate"})
+    lr_actor: float = field(default=3e-4, metadata={"help": "actor learning rate (Adam)"})
+    lr_critic: float = field(default=3e-4, metadata={"help": "critics' learning rate (Adam)"})
+    batch_size: int = field(default=256, metadata={"help": "transitions per gradient update"})
+    policy_noise: float = field(default=0.2, metadata={"help": "target policy smoothing noise (std)"})
+    noise_clip: float = field(default=0.5, metadata={"help": "clip of the target smoothing noise"})
+    policy_delay: int = field(default=2, metadata={"help": "critic updates per actor update"})
+    exploration_noise: float = field(default=0.1, metadata={"help": "Gaussian exploration noise on actions (std)"})
+    #: rewards are kg per 12-min step (about 0-6); Q stays near 10-30
+    reward_scale: float = field(default=0.1, metadata={"help": "factor on the reward (kg per step) in the TD target"})
 
     def __post_init__(self) -> None:
         if not 0.0 < self.gamma <= 1.0:       # 1 is fine: a batch ends after 1150 steps
@@ -72,6 +74,32 @@ class TD3:
     def modules(self) -> dict:
         """The modules a checkpoint stores."""
         return {"actor": self.actor, "critic1": self.critic1, "critic2": self.critic2}
+
+    def _all_modules(self) -> dict:
+        return {**self.modules(), "actor_t": self.actor_t, "critic1_t": self.critic1_t, "critic2_t": self.critic2_t}
+
+    def _optimizers(self) -> dict:
+        return {"opt_actor": self.opt_actor, "opt_critic": self.opt_critic}
+
+    def training_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """Everything the next update depends on: networks, targets, optimisers, the noise generator, the count."""
+        tensors: dict[str, torch.Tensor] = {"gen": self.gen.get_state()}
+        meta: dict = {"updates": self.updates}
+        for name, m in self._all_modules().items():
+            tensors.update(module_tensors(name, m))
+        for name, opt in self._optimizers().items():
+            t, meta[name] = optimizer_state(opt, name)
+            tensors.update(t)
+        return tensors, meta
+
+    def load_training_state(self, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+        """Restore what ``training_state`` returned."""
+        for name, m in self._all_modules().items():
+            load_module(m, name, tensors)
+        for name, opt in self._optimizers().items():
+            load_optimizer_state(opt, name, tensors, meta[name])
+        self.gen.set_state(tensors["gen"])
+        self.updates = int(meta["updates"])
 
     def critic_loss(self, obs, act, rew, nxt, done) -> torch.Tensor:
         """Twin-critic TD error against the clipped double-Q target with target policy smoothing."""

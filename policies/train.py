@@ -7,49 +7,64 @@ use uniform random deviations; then the actor acts with Gaussian exploration
 noise. The observation normaliser is fixed before learning, from recipe
 batches. After training the agent is evaluated against the recipe on
 held-out seeds by the evaluation protocol, and the card records it.
+
+Resuming: the checkpoint folder keeps the training state (networks, targets,
+optimisers, generators, replay buffer, the current episode's actions) beside
+the policy, and an interrupted run leaves the state of its last finished
+episode in ``.<out>.resume/``; ``resume=True`` continues either to a new step
+budget exactly as one uninterrupted run would have (the plant is replayed to
+the current step from the episode's seeds and actions: it is deterministic).
 """
 from __future__ import annotations
 
+import shutil
 import time
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 
 from pendata import store
-from pendata.env import ACTIONS, PenSimVectorEnv
+from pendata.card import to_yaml
+from pendata.env import ENV_ACTIONS, PenSimVectorEnv
 
 from .buffer import ReplayBuffer
+from .checkpoint import has_state, read_state, rng_state, set_rng_state, write_state
 from .networks import ActorPolicy, PolicyConfig, PolicyError, normaliser, save_policy
-from .td3 import TD3, TD3Config
+from .registry import AGENTS, agent_spec
+from .td3 import TD3Config
 
-ALGOS = ("td3",)
 TRAIN_SEED0 = 1_000_000
 #: batches stepped together at most (each is a plant in memory, and its share of the replay traffic)
 MAX_ENVS = 1024
+#: config fields a resumed run may change: the step budget and the seeds the card reports
+RESUMABLE = ("steps", "eval_seeds", "threads")
 
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """An agent training run; CLI flags map onto these fields."""
+    """An agent training run; the fields with help text are ``policies train ALGO`` flags."""
 
     algo: str = "td3"
-    obs: str = "online"
-    steps: int = 46_000                 # plant batch-steps (transitions): 5 episodes of 8 batches
-    envs: int = 8
-    start_steps: int = 9_200            # the first episode acts at random
-    updates_per_step: float = 1.0
-    buffer: int = 200_000
-    seed: int = 0
-    eval_seeds: tuple[int, ...] = (101, 102, 103)
-    threads: int = 1                    # small networks: a second thread costs more than it gives
+    obs: str = field(default="online", metadata={"help": "observation set: online, estimated, oracle"})
+    steps: int = field(default=46_000, metadata={"help": "plant batch-steps (transitions) to train on; 46,000 is "
+                                                         "5 episodes of 8 batches"})
+    envs: int = field(default=8, metadata={"help": "batches stepped together (one episode)"})
+    start_steps: int = field(default=9_200, metadata={"help": "initial transitions with uniform random actions"})
+    updates_per_step: float = field(default=1.0, metadata={"help": "gradient updates per transition"})
+    buffer: int = field(default=200_000, metadata={"help": "replay buffer capacity (transitions)"})
+    seed: int = field(default=0, metadata={"help": "seed of the networks, the exploration and the sampling"})
+    eval_seeds: tuple[int, ...] = field(default=(101, 102, 103),
+                                        metadata={"help": "held-out seeds the card reports", "seeds": True})
+    #: small networks: a second thread costs more than it gives
+    threads: int = field(default=1, metadata={"help": "torch threads"})
     td3: TD3Config = field(default_factory=TD3Config)
 
     def __post_init__(self) -> None:
-        if self.algo not in ALGOS:
-            raise ValueError(f"unknown algorithm {self.algo!r} (choose {', '.join(ALGOS)})")
+        if self.algo not in AGENTS:
+            raise ValueError(f"unknown algorithm {self.algo!r} (choose {', '.join(AGENTS)})")
         for name in ("steps", "envs", "buffer", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1 (got {getattr(self, name)})")
@@ -60,16 +75,92 @@ class AgentConfig:
         if not 0 <= self.seed < 2**32:
             raise ValueError(f"seed must be in 0 .. 2^32 - 1 (got {self.seed})")
 
+    @classmethod
+    def from_dict(cls, d: dict) -> AgentConfig:
+        """The config ``asdict`` wrote (a checkpoint's ``training``), nested configs rebuilt."""
+        d = {k: v for k, v in d.items() if k in {f.name for f in fields(cls)}}
+        d["eval_seeds"] = tuple(d.get("eval_seeds", ()))
+        d["td3"] = TD3Config(**d.get("td3", {}))
+        return cls(**d)
+
+
+def resume_folder(out: Path) -> Path:
+    """Where an unfinished run keeps the state of its last finished episode."""
+    return out.parent / f".{out.name}.resume"
+
+
+@dataclass
+class _Progress:
+    """The training loop's own state (the learner's and the buffer's are theirs)."""
+
+    done_steps: int = 0
+    episode: int = 0                       # episodes started
+    debt: float = 0.0                      # gradient updates owed
+    returns: list = field(default_factory=list)      # mean batch yield of each finished episode
+    losses: list = field(default_factory=list)       # the last critic losses (for the log)
+    ep_actions: list = field(default_factory=list)   # the open episode's actions, to replay the plant
+    seconds: float = 0.0
+
+
+def _save_state(folder: Path, cfg: AgentConfig, pcfg: PolicyConfig, agent, buf: ReplayBuffer,
+                rng: np.random.Generator, prog: _Progress) -> None:
+    tensors, meta = agent.training_state()
+    bt, bm = buf.state()
+    tensors.update(bt)
+    if prog.ep_actions:
+        tensors["episode_actions"] = torch.from_numpy(np.stack(prog.ep_actions))
+    meta = {"agent": meta, "buffer": bm, "rng": rng_state(rng), "config": asdict(cfg),
+            "policy_config": pcfg.to_json(),
+            "progress": {"done_steps": prog.done_steps, "episode": prog.episode, "debt": prog.debt,
+                         "returns": prog.returns, "losses": prog.losses[-200:], "seconds": prog.seconds,
+                         "episode_steps": len(prog.ep_actions)}}
+    write_state(folder, tensors, meta)
+
+
+def _check_resumable(saved: AgentConfig, cfg: AgentConfig, done_steps: int) -> None:
+    a, b = asdict(saved), asdict(cfg)
+    differ = [k for k in a if k not in RESUMABLE and a[k] != b[k]]
+    if differ:
+        raise PolicyError(f"--resume: the run was trained with other settings ({', '.join(differ)})")
+    if cfg.steps <= done_steps:
+        raise PolicyError(f"--resume: the run has already taken {done_steps:,} steps (asked for {cfg.steps:,}; "
+                          "give a larger --steps)")
+
+
+def resumed_config(out: str | Path) -> AgentConfig:
+    """The training config of the run a ``resume`` would continue (PolicyError when there is none)."""
+    _, meta = read_state(_resume_source(Path(out)), PolicyError)
+    return AgentConfig.from_dict(meta["config"])
+
+
+def _resume_source(out: Path) -> Path:
+    partial = resume_folder(out)
+    if has_state(partial):
+        return partial                     # an interrupted run: newer than any finished folder
+    if has_state(out):
+        return out
+    raise PolicyError(f"--resume: {out} holds no training state (nor {partial.name} beside it)")
+
 
 def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = print,
-                progress: bool = False) -> tuple[Path, dict]:
+                progress: bool = False, resume: bool = False) -> tuple[Path, dict]:
     """Train, evaluate against the recipe on ``eval_seeds``, write the checkpoint; return (folder, record)."""
     from .baselines import RecipePolicy
     from .evaluate import run_policy, versus
 
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise PolicyError(f"--out {out}: exists and is not an empty folder")
+    partial = resume_folder(out)
+    saved = None
+    if resume:
+        src = _resume_source(out)
+        saved = read_state(src, PolicyError)
+        _check_resumable(AgentConfig.from_dict(saved[1]["config"]), cfg, saved[1]["progress"]["done_steps"])
+    else:
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise PolicyError(f"--out {out}: exists and is not an empty folder")
+        if partial.exists():
+            raise PolicyError(f"--out {out}: an interrupted run left {partial}; continue it with --resume "
+                              "or delete it")
     try:                                   # fail now, not after training, if the checkpoint cannot be written
         store.check_writable(out, folder=True)
     except store.StoreError as exc:
@@ -77,73 +168,109 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
-    n_act = len(ACTIONS)
+    n_act = len(ENV_ACTIONS)
+    spec = agent_spec(cfg.algo)
 
-    # the normaliser, fixed from one round of recipe batches
-    o, _ = env.reset(seed=[TRAIN_SEED0 - 1 - i for i in range(cfg.envs)])
-    seen = [o]
-    while not env._b.done:
-        o, *_ = env.step(np.zeros((cfg.envs, n_act), np.float32))
-        seen.append(o)
-    mean, std = normaliser(np.concatenate(seen))
-    pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env._b.obs_names), n_act=n_act,
-                        hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg))
-    agent = TD3(len(mean), n_act, cfg.td3, seed=cfg.seed)
+    if saved is None:                      # the normaliser, fixed from one round of recipe batches
+        o, _ = env.reset(seed=[TRAIN_SEED0 - 1 - i for i in range(cfg.envs)])
+        seen = [o]
+        while not env.done:
+            o, *_ = env.step(np.zeros((cfg.envs, n_act), np.float32))
+            seen.append(o)
+        mean, std = normaliser(np.concatenate(seen))
+        pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
+                            hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg))
+    else:
+        pcfg = replace(PolicyConfig.from_json(saved[1]["policy_config"]), training=asdict(cfg))
+    n_obs = len(pcfg.obs_mean)
+    agent = spec.make(n_obs, n_act, getattr(cfg, spec.config_field), cfg.seed)
     policy = ActorPolicy(pcfg, agent.actor)
-    buf = ReplayBuffer(len(mean), n_act, cfg.buffer)
+    buf = ReplayBuffer(n_obs, n_act, cfg.buffer)
+    prog = _Progress()
+    if saved is not None:
+        tensors, meta = saved
+        agent.load_training_state(tensors, meta["agent"])
+        buf.load_state(tensors, meta["buffer"])
+        set_rng_state(rng, meta["rng"])
+        p = meta["progress"]
+        prog = _Progress(p["done_steps"], p["episode"], p["debt"], list(p["returns"]), list(p["losses"]),
+                         list(tensors["episode_actions"].numpy()) if p["episode_steps"] else [], p["seconds"])
+        log(f"resuming at {prog.done_steps:,} steps ({len(prog.returns)} episodes done, "
+            f"{agent.updates:,} updates)")
 
-    t0, done_steps, episode, debt = time.perf_counter(), 0, 0, 0.0
-    returns, losses = [], []
+    t0 = time.perf_counter() - prog.seconds
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, unit="step", desc=cfg.algo)
-    while done_steps < cfg.steps:
-        seeds = [TRAIN_SEED0 + episode * cfg.envs + i for i in range(cfg.envs)]
+        bar = tqdm(total=cfg.steps, initial=prog.done_steps, unit="step", desc=cfg.algo)
+    open_return = None
+    while prog.done_steps < cfg.steps:
+        seeds = [TRAIN_SEED0 + (prog.episode if not prog.ep_actions else prog.episode - 1) * cfg.envs + i
+                 for i in range(cfg.envs)]
         o, _ = env.reset(seed=seeds)
         ep_ret = np.zeros(cfg.envs)
         alive = np.ones(cfg.envs, dtype=bool)     # a failed batch ends early: no transitions after its end
-        while not env._b.done and done_steps < cfg.steps:
-            if done_steps < cfg.start_steps:
+        if prog.ep_actions:                       # a resumed episode: replay the plant to where it stopped
+            for a in prog.ep_actions:
+                o, r, term, _, _ = env.step(a)
+                ep_ret += r * alive
+                alive &= ~term
+        else:
+            prog.episode += 1
+        while not env.done and prog.done_steps < cfg.steps:
+            if prog.done_steps < cfg.start_steps:
                 a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32)
             else:
                 with torch.no_grad():
                     a = agent.actor(policy.normalise(o)).numpy()
                 a = np.clip(a + cfg.td3.exploration_noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+            prog.ep_actions.append(a)
             o2, r, term, _, _ = env.step(a)
             n_o, n_o2 = policy.normalise(o).numpy(), policy.normalise(o2).numpy()
             buf.add(n_o[alive], a[alive], r[alive], n_o2[alive], term[alive].astype(np.float32))
             ep_ret += r * alive
             alive &= ~term
             o = o2
-            done_steps += cfg.envs
+            prog.done_steps += cfg.envs
             if bar is not None:
                 bar.update(cfg.envs)
-            if done_steps >= cfg.start_steps and buf.size >= cfg.td3.batch_size:
-                debt += cfg.envs * cfg.updates_per_step
-                while debt >= 1.0:
+            if prog.done_steps >= cfg.start_steps and buf.size >= cfg.td3.batch_size:
+                prog.debt += cfg.envs * cfg.updates_per_step
+                while prog.debt >= 1.0:
                     info = agent.update(buf.sample(cfg.td3.batch_size, rng))
-                    losses.append(info["critic_loss"])
-                    debt -= 1.0
-        returns.append(float(ep_ret.mean()))
-        log(f"episode {episode}: mean batch yield {ep_ret.mean():.1f} kg over {cfg.envs} batches, "
-            f"{done_steps:,} steps, {agent.updates:,} updates"
-            + (f", critic loss {np.mean(losses[-200:]):.4g}" if losses else " (random actions, no update yet)"))
-        episode += 1
+                    prog.losses.append(info["critic_loss"])
+                    prog.debt -= 1.0
+                del prog.losses[:-200]
+        ended = env.done
+        if ended:
+            prog.returns.append(float(ep_ret.mean()))
+            prog.ep_actions = []
+        else:
+            open_return = float(ep_ret.mean())
+        log(f"episode {prog.episode - 1}{'' if ended else ' (to the step budget)'}: mean batch yield "
+            f"{ep_ret.mean():.1f} kg over {cfg.envs} batches, {prog.done_steps:,} steps, {agent.updates:,} updates"
+            + (f", critic loss {np.mean(prog.losses):.4g}" if prog.losses else " (random actions, no update yet)"))
+        if ended and prog.done_steps < cfg.steps:          # a resumable point: the state of a finished episode
+            prog.seconds = time.perf_counter() - t0
+            with store.atomic_folder(partial, replace=True) as tmp:
+                _save_state(tmp, cfg, pcfg, agent, buf, rng, prog)
     if bar is not None:
         bar.close()
-    train_s = time.perf_counter() - t0
+    prog.seconds = train_s = time.perf_counter() - t0
     seeds = list(cfg.eval_seeds)
     ev = run_policy(policy, seeds, obs=cfg.obs)
     rec = run_policy(RecipePolicy(), seeds, obs=cfg.obs)
-    record = {"train_seconds": train_s, "plant_steps": done_steps, "episodes": episode, "updates": agent.updates,
-              "episode_mean_yield_kg": returns, "eval_seeds": seeds,
+    returns = prog.returns + ([open_return] if open_return is not None else [])
+    record = {"train_seconds": train_s, "plant_steps": prog.done_steps, "episodes": prog.episode,
+              "updates": agent.updates, "episode_mean_yield_kg": returns, "eval_seeds": seeds,
               "eval_yield_kg": ev["summary"]["yield_kg"]["mean"],
               "recipe_yield_kg": rec["summary"]["yield_kg"]["mean"], "versus_recipe": versus(ev, rec),
               "eval_summary": ev["summary"], "constraint_violations": ev["summary"]["constraint_violations"]["mean"]}
     pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
-    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record))
+    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record),
+                         extra=lambda tmp: _save_state(tmp, cfg, pcfg, agent, buf, rng, prog), replace=resume)
+    shutil.rmtree(partial, ignore_errors=True)
     return folder, record
 
 
@@ -151,17 +278,21 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
     """A policy's card: YAML front matter (model-index) and the figures of its training run, all from ``record``."""
     v = record["versus_recipe"]
     t = config.training
-    yaml = "\n".join([
-        "---", "library_name: pendata", "tags: [reinforcement-learning, process-control, indpensim, "
-        f"{config.algo}]", "model-index:", f"- name: {name}", "  results:", "  - task: {type: batch-control, "
-        "name: IndPenSim fed-batch penicillin yield}", "    dataset: {type: pendata/PenSim-v0, name: held-out seeds "
-        + ",".join(map(str, record["eval_seeds"])) + "}", "    metrics:",
-        f"    - {{type: yield_kg, value: {record['eval_yield_kg']:.2f}}}",
-        f"    - {{type: gain_vs_recipe_kg, value: {v['gain_kg']:.2f}}}", "---", ""])
+    front = {
+        "library_name": "pendata",
+        "license": "mit",
+        "tags": ["reinforcement-learning", "process-control", "indpensim", config.algo],
+        "pendata": {"kind": "policy", "algo": config.algo, "obs": config.obs},
+        "model-index": [{"name": name, "results": [{
+            "task": {"type": "batch-control", "name": "IndPenSim fed-batch penicillin yield"},
+            "dataset": {"type": "pendata/PenSim-v0", "name": "held-out seeds " + ",".join(map(str, record["eval_seeds"]))},
+            "metrics": [{"type": "yield_kg", "value": round(record["eval_yield_kg"], 2)},
+                        {"type": "gain_vs_recipe_kg", "value": round(v["gain_kg"], 2)}]}]}],
+    }
     lines = [f"# {name}", "",
              f"A {config.algo.upper()} agent for IndPenSim (`policies train {config.algo}`), observations "
              f"`{config.obs}` ({len(config.obs_names)} channels), actions: deviations in [-1, 1] of "
-             + ", ".join(ACTIONS) + " (±10 % of the recipe).", "",
+             + ", ".join(ENV_ACTIONS) + " (±10 % of the recipe).", "",
              "## Training", "",
              f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
              f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}.",
@@ -173,4 +304,4 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
              f"({v['gain_pct']:+.2f} %), better on {v['wins']}/{v['n']} seeds; "
              f"{record['constraint_violations']:.0f} constraint violations per batch.", "",
              "Every figure here is written by the training run.", ""]
-    return yaml + "\n".join(lines)
+    return "---\n" + to_yaml(front) + "\n---\n\n" + "\n".join(lines)

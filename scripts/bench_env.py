@@ -16,8 +16,8 @@ import time
 import numba
 import numpy as np
 
-from pendata.env import ACTIONS, PenSimEnv, PenSimVectorEnv
 from pendata import Engine, Recipe
+from pendata.env import ENV_ACTIONS, PenSimEnv, PenSimVectorEnv
 
 PENSIMPY_S_PER_STEP = 2.73 / 1150     # PenSimPy's C++ path: 1150 steps in 2.73 s (../shared/reference/pensimpy)
 
@@ -37,7 +37,7 @@ def main() -> None:
     ap.add_argument("--target", type=float, default=50.0, help="the speed-up asked of the vector env (default 50)")
     args = ap.parse_args()
     n, steps = args.batches, args.steps
-    a = np.zeros((n, len(ACTIONS)), dtype=np.float32)
+    a = np.zeros((n, len(ENV_ACTIONS)), dtype=np.float32)
     warm = PenSimVectorEnv(2)
     warm.reset(seed=[1, 2])
     warm.step(a[:2])

@@ -71,8 +71,8 @@ def main() -> None:
     for n in (1, 10, 100):
         seeds = list(range(1, n + 1))
         repeat = 5 if n < 100 else 3
-        t_etd, _, eng = _best_of(lambda: _engine_run(seeds, "etdrk4"), repeat)
-        t_rk4, _, _ = _best_of(lambda: _engine_run(seeds, "rk4"), max(1, repeat - 2))
+        t_etd, _, eng = _best_of(lambda s=seeds: _engine_run(s, "etdrk4"), repeat)
+        t_rk4, _, _ = _best_of(lambda s=seeds: _engine_run(s, "rk4"), max(1, repeat - 2))
         print(f"{n:>8} {t_etd / n:>15.4f} {n / t_etd:>10.1f} {t_rk4 / n:>12.4f} {t_rk4 / t_etd:>10.2f}x "
               f"{PENSIMPY_CPP_S * n / t_etd:>15.0f}x {PENSIMPY_PY_S * n / t_etd:>14.0f}x")
     nfe = eng.INTEG[:, 1].mean() / eng.n_steps

@@ -48,8 +48,15 @@ from scipy import stats
 from operators.base import STATES, ModelError, load
 from operators.cli import parse_hyper
 from operators.data import load_trajectories
-from operators.evaluate import (REFERENCE_NOTE, action_response, channel_range, full_rollouts, n_history,
-                                references, yield_errors)
+from operators.evaluate import (
+    REFERENCE_NOTE,
+    action_response,
+    channel_range,
+    full_rollouts,
+    n_history,
+    references,
+    yield_errors,
+)
 from operators.registry import FAMILIES
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
@@ -187,7 +194,7 @@ def main() -> int:
                   + f", median yield error {e['yield_error_pct_median']:.2f} %", file=sys.stderr, flush=True)
 
     summary, paired = {}, {}
-    for name, tr in sets.items():
+    for name in sets:
         summary[name], paired[name] = {}, {}
         for fam in families:
             rs = [r[name] for r in runs if r["family"] == fam]

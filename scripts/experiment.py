@@ -81,7 +81,7 @@ def main() -> int:
                                             f"| {v['wins']}/{v['n']}")
         learned = r["policy"].startswith("mpc:")
         rows.append(f"| {r['policy']} | {r['obs'] if learned or r['policy'] == 'td3-agent' else '-'} "
-                    f"| {'%g min' % r['plan_minutes'] if learned else '-'} "
+                    f"| {format(r['plan_minutes'], 'g') + ' min' if learned else '-'} "
                     f"| {s['yield_kg']['mean']:.1f} ± {s['yield_kg']['std']:.1f} "
                     f"| {gain} "
                     f"| {s['final_P_g_L']['mean']:.2f} | {s['X_MAE']['mean']:.2f} | {s['P_MAE']['mean']:.2f} "

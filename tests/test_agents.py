@@ -81,11 +81,67 @@ def _cli(*args):
     return subprocess.run([sys.executable, "-m", "policies.cli", *args], capture_output=True, text=True)
 
 
-def test_policies_train_then_evaluate_the_checkpoint_and_bad_input(tmp_path):
-    out = tmp_path / "td3-agent"
+@pytest.fixture(scope="module")
+def cli_agent(tmp_path_factory):
+    out = tmp_path_factory.mktemp("agent") / "td3-agent"
     r = _cli("train", "td3", "--steps", "480", "--envs", "2", "--start-steps", "240", "--eval-seeds", "101",
              "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
+    return out
+
+
+BAD_CLI = [
+    (["evaluate", "--policy", "{bad}", "--seeds", "1"], "corrupt"),
+    (["evaluate", "--policy", "{old}", "--seeds", "1"], "schema version"),
+    (["evaluate", "--policy", "{alien}", "--seeds", "1"], "unknown algorithm 'sac'"),
+    (["train", "td3", "--steps", "0", "--out", "{tmp}/x"], "steps must be"),
+    (["train", "td3", "--obs", "x"], "--obs"),
+    (["train", "td3", "--out", "{out}"], "not an empty folder"),
+    (["train", "td3", "--out", "{out}/config.json"], "not an empty folder"),
+    (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", "{tmp}/no/e.json"], "does not exist"),
+    (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1", "--mpc-minutes", "inf"],
+     "multiple of the plant's"),
+    (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1", "--mpc-minutes", "14400"],
+     "longer than the world model's"),
+    (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", "{tmp}"], "is a folder"),
+    (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", "{tmp}/f.json", "--figure", "{tmp}"], "is a folder"),
+    (["evaluate", "--policy", "recipe", "--seeds", "1", "--track", "X=nan"], "finite number"),
+    (["evaluate", "--policy", "fno-pensim-v1", "--seeds", "1"], "is a world-model, not a policy"),
+    (["evaluate", "--policy", "mpc:{out}", "--obs", "oracle", "--seeds", "1"], "is a policy, not a world-model"),
+    (["train", "td3", "--gamma", "nan", "--out", "{tmp}/x"], "gamma must be"),
+    (["train", "td3", "--gamma", "1.5", "--out", "{tmp}/x"], "gamma must be"),
+    (["train", "td3", "--seed", "-1", "--out", "{tmp}/x"], "seed must be"),
+    (["train", "td3", "--envs", "100000", "--out", "{tmp}/x"], "envs must be at most"),
+    (["train", "td3", "--eval-seeds", "3-1", "--out", "{tmp}/x"], "runs backwards"),
+    (["train", "td3", "--out", "{out}/config.json/x"], "is not a folder"),
+    (["train", "td3", "--resume", "--out", "{tmp}/x"], "holds no training state"),
+    (["train", "td3", "--resume", "--steps", "240", "--out", "{out}"], "already taken 480 steps"),
+    (["train", "td3", "--resume", "--steps", "960", "--gamma", "0.5", "--out", "{out}"],
+     "--gamma 0.5: the run being resumed has 0.99"),
+    (["evaluate", "--policy", "{tmp}", "--seeds", "1"], "no config.json"),
+    (["train", "sac"], "invalid choice"),
+]
+
+
+@pytest.mark.parametrize("args,msg", BAD_CLI)
+def test_policies_cli_refuses_bad_input(cli_agent, tmp_path, args, msg):
+    out = cli_agent
+    cfg = json.loads((out / "config.json").read_text())
+    for name, config, weights in (("bad", cfg, b"not a safetensors file"),
+                                  ("old", {**cfg, "schema_version": 0}, None),
+                                  ("alien", {**cfg, "algo": "sac"}, None)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(config))
+        (tmp_path / name / "model.safetensors").write_bytes(weights or (out / "model.safetensors").read_bytes())
+    names = {"bad": tmp_path / "bad", "old": tmp_path / "old", "alien": tmp_path / "alien", "tmp": tmp_path,
+             "out": out}
+    r = _cli(*[a.format(**names) for a in args])
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "f.json").exists()
+
+
+def test_policies_train_then_evaluate_the_checkpoint(cli_agent, tmp_path):
+    out = cli_agent
     record = json.loads((out / "config.json").read_text())["training"]["record"]
     r = _cli("evaluate", "--policy", f"recipe,{out}", "--seeds", "101", "--json", str(tmp_path / "e.json"))
     assert r.returncode == 0, r.stderr
@@ -93,40 +149,5 @@ def test_policies_train_then_evaluate_the_checkpoint_and_bad_input(tmp_path):
     res = json.loads((tmp_path / "e.json").read_text())
     assert res[1]["per_batch"][0]["yield_kg"] == record["eval_yield_kg"]     # the card's figure, reproduced
 
-    bad = tmp_path / "bad"
-    bad.mkdir()
-    (bad / "config.json").write_text((out / "config.json").read_text())
-    (bad / "model.safetensors").write_bytes(b"not a safetensors file")
-    cfg = json.loads((out / "config.json").read_text())
-    old = tmp_path / "old"
-    old.mkdir()
-    (old / "model.safetensors").write_bytes((out / "model.safetensors").read_bytes())
-    (old / "config.json").write_text(json.dumps({**cfg, "schema_version": 0}))
-    for args, msg in ((["evaluate", "--policy", str(bad), "--seeds", "1"], "corrupt"),
-                      (["evaluate", "--policy", str(old), "--seeds", "1"], "schema version"),
-                      (["train", "td3", "--steps", "0", "--out", str(tmp_path / "x")], "steps must be"),
-                      (["train", "td3", "--obs", "x"], "--obs"),
-                      (["train", "td3", "--out", str(out)], "not an empty folder"),
-                      (["train", "td3", "--out", str(out / "config.json")], "not an empty folder"),
-                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path / "no" / "e.json")],
-                       "does not exist"),
-                      (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1",
-                        "--mpc-minutes", "inf"], "multiple of the plant's"),
-                      (["evaluate", "--policy", "mpc:mlp-pensim-v1", "--obs", "oracle", "--seeds", "1",
-                        "--mpc-minutes", "14400"], "longer than the world model's"),
-                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path)], "is a folder"),
-                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--json", str(tmp_path / "f.json"),
-                        "--figure", str(tmp_path)], "is a folder"),
-                      (["evaluate", "--policy", "recipe", "--seeds", "1", "--track", "X=nan"], "finite number"),
-                      (["train", "td3", "--gamma", "nan", "--out", str(tmp_path / "x")], "gamma must be"),
-                      (["train", "td3", "--gamma", "1.5", "--out", str(tmp_path / "x")], "gamma must be"),
-                      (["train", "td3", "--seed", "-1", "--out", str(tmp_path / "x")], "seed must be"),
-                      (["train", "td3", "--envs", "100000", "--out", str(tmp_path / "x")], "envs must be at most"),
-                      (["train", "td3", "--out", str(out / "config.json" / "x")], "is not a folder"),
-                      (["evaluate", "--policy", str(tmp_path), "--seeds", "1"], "no config.json"),
-                      (["train", "sac"], "invalid choice")):
-        r = _cli(*args)
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
-    assert not (tmp_path / "x").exists() and not (tmp_path / "f.json").exists()
     with pytest.raises(PolicyError, match="no such"):
         load_policy(tmp_path / "missing")

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from pendata import simulate
-from pendata.env import ACTIONS, OBS_SETS, PenSimEnv, PenSimVectorEnv
-from pendata.sim.engine import RECORD
 from operators import load_pretrained
+from pendata import simulate
+from pendata.env import ENV_ACTIONS, OBS_SETS, PenSimEnv, PenSimVectorEnv
+from pendata.sim.engine import RECORD
 from policies.baselines import LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
 from policies.evaluate import run_policy
 from policies.metrics import batch_metrics, summarize, tracking
@@ -29,7 +29,7 @@ def test_the_recipe_through_the_env_reproduces_simulate_exactly():
     env.reset(seed=7)
     rewards = []
     while True:
-        _, r, term, _, info = env.step(np.zeros(len(ACTIONS)))
+        _, r, term, _, info = env.step(np.zeros(len(ENV_ACTIONS)))
         rewards.append(r)
         if term:
             break
@@ -109,16 +109,20 @@ def test_policies_evaluate_cli(tmp_path):
                         "--track", "P=25", "--json", str(out)], capture_output=True, text=True)
     assert r.returncode == 0 and "P_MAE" in json.loads(out.read_text())[0]["per_batch"][0]
     assert "X_MAE" not in json.loads(out.read_text())[0]["per_batch"][0]
-    for args, msg in ((["--policy", "td3", "--seeds", "1"], "choose from"),
-                      (["--policy", "recipe", "--seeds", "1,x"], "malformed seed list"),
-                      (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs"),
-                      (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target"),
-                      (["--policy", "mpc:nope", "--seeds", "1", "--obs", "oracle"], "neither a checkpoint"),
-                      (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1"], "use obs 'estimated' or 'oracle'"),
-                      (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1", "--obs", "oracle", "--mpc-minutes", "18"],
-                       "multiple of the plant's 12-min")):
-        r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["--policy", "td3", "--seeds", "1"], "choose from"),
+    (["--policy", "recipe", "--seeds", "1,x"], "malformed seed list"),
+    (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs"),
+    (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target"),
+    (["--policy", "mpc:nope", "--seeds", "1", "--obs", "oracle"], "neither a checkpoint"),
+    (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1"], "use obs 'estimated' or 'oracle'"),
+    (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1", "--obs", "oracle", "--mpc-minutes", "18"],
+     "multiple of the plant's 12-min")])
+def test_policies_evaluate_refuses_bad_input(args, msg):
+    r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
 def _recipe_run_with_learned_mpc_history(model, seed, until):
@@ -127,11 +131,11 @@ def _recipe_run_with_learned_mpc_history(model, seed, until):
     pol = LearnedMPCPolicy(model, MPCConfig())
     pol.reset(env)
     rewards, preds = [], {}
-    for k in range(env._b.engine.n_steps):
+    for k in range(env.n_steps):
         pol.observe(o, env, k)
         if k in until:
             preds[k] = float(pol.evaluate(env, k, np.zeros((1, 1, pol.n_blocks, 1)))[0, 0])
-        o, r, *_ = env.step(np.zeros((1, len(ACTIONS)), np.float32))
+        o, r, *_ = env.step(np.zeros((1, len(ENV_ACTIONS)), np.float32))
         rewards.append(r[0])
     return preds, np.array(rewards)
 
@@ -159,10 +163,8 @@ def test_the_learned_mpc_plans_from_observations_alone_and_beats_the_recipe_here
 
     env = PenSimVectorEnv(1, obs="oracle")
     o, _ = env.reset(seed=seeds)
-    b = env._b
-    stand_in = SimpleNamespace(_b=SimpleNamespace(engine=SimpleNamespace(dt_h=b.engine.dt_h, n_steps=b.engine.n_steps,
-                                                                         seeds=b.engine.seeds),
-                                                  recipe=b.recipe, obs_names=b.obs_names, n=1))
+    stand_in = SimpleNamespace(dt_h=env.dt_h, n_steps=env.n_steps, seeds=env.seeds, recipe=env.recipe,
+                               obs_names=env.obs_names, num_batches=1)
     real, blind = LearnedMPCPolicy(model, cfg), LearnedMPCPolicy(model, cfg)
     real.reset(env)
     blind.reset(stand_in)
@@ -184,10 +186,10 @@ def test_the_learned_mpc_refuses_observations_without_its_states():
 def test_the_estimated_observations_track_the_hidden_states():
     env = PenSimVectorEnv(1, obs="estimated")
     o, _ = env.reset(seed=[101])
-    names = env._b.obs_names
+    names = env.obs_names
     for _ in range(400):                                          # 80 h, past several assays
-        o, *_ = env.step(np.zeros((1, len(ACTIONS)), np.float32))
-    row = env._b.last_rows[0]
+        o, *_ = env.step(np.zeros((1, len(ENV_ACTIONS)), np.float32))
+    row = env.rows[0]
     for c, rel in (("X", 0.05), ("P", 0.15), ("PAA", 0.15), ("NH3", 0.15), ("viscosity", 0.3)):
         truth = row[RECORD.index(c)]
         assert abs(o[0, names.index(f"{c}_hat")] - truth) < rel * truth, c
@@ -203,7 +205,7 @@ def test_the_learned_mpc_at_a_coarser_interval_averages_inputs_and_keeps_the_win
     assert pol.n_hist == 21 and pol.first_plan_h() == pytest.approx(8.2)     # 8 h at 24 min, after row 0
     for k in range(45):
         pol.observe(o, env, k)
-        o, *_ = env.step(np.zeros((1, len(ACTIONS)), np.float32))
+        o, *_ = env.step(np.zeros((1, len(ENV_ACTIONS)), np.float32))
     states, past, t = pol._history(44)
     assert states.shape == (1, 21, len(pol.model.config.states)) and past.shape == (1, 20, 7)
     assert np.allclose(t, np.arange(4, 45, 2) * 0.2)

@@ -210,56 +210,65 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     assert "mechanistic (true parameters, disturbances known to 8 h)" in r.stdout
 
 
-def test_cli_bad_input(data, tmp_path, trained):
-    r = run("train", "gru", "--dataset", str(data))
-    assert r.returncode == 2 and "invalid choice" in r.stderr
-    r = run("train", "fno", "--dataset", str(tmp_path / "nothing"))
-    assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
-    for family, hyper, msg in (("fno", "pad", "KEY=VALUE"), ("fno", "widht=8", "unknown fno hyper-parameter(s) widht"),
-                               ("fno", "pad=reflect", "pad must be 'zero' or 'even'"),
-                               ("fno", "balances=2", "balances must be 0 or 1"),
-                               ("fno", "width=0", "fno width must be an integer in 1 .. 1024"),
-                               ("fno", "modes=10000", "fno modes must be"), ("fno", "layers=nan", "fno layers must be"),
-                               ("fno", "width=1.5", "fno width must be"), ("mlp", "hidden=abc", "mlp hidden must be"),
-                               ("mlp", "hidden=-4", "mlp hidden must be"), ("mlp", "layers=0", "mlp layers must be"),
-                               ("lstm", "hidden=99999999", "lstm hidden must be")):
-        r = run("train", family, "--dataset", str(data), "--epochs", "1", "--hyper", hyper,
-                "--out", str(tmp_path / "h"))
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (hyper, r.stderr)
-        assert not (tmp_path / "h").exists()
-    for flag, value, msg in (("--weight-decay", "-0.1", "weight_decay must be"),
-                             ("--weight-decay", "nan", "weight_decay must be"),
-                             ("--input-noise", "inf", "input_noise must be"), ("--input-noise", "-1", "input_noise"),
-                             ("--history-hours", "1e9", "history_hours must be at most 230")):
-        r = run("train", "fno", "--dataset", str(data), "--epochs", "1", flag, value, "--out", str(tmp_path / "h"))
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
-        assert not (tmp_path / "h").exists()
-    # an output that cannot be written is refused before any work
+BAD_TRAIN = [(["gru"], "invalid choice"), (["fno", "--dataset", "{tmp}/nothing"], "neither a dataset folder")]
+BAD_TRAIN += [([family, "--hyper", hyper], msg) for family, hyper, msg in (
+    ("fno", "pad", "KEY=VALUE"), ("fno", "widht=8", "unknown fno hyper-parameter(s) widht"),
+    ("fno", "pad=reflect", "pad must be 'zero' or 'even'"), ("fno", "balances=2", "balances must be 0 or 1"),
+    ("fno", "width=0", "fno width must be an integer in 1 .. 1024"), ("fno", "modes=10000", "fno modes must be"),
+    ("fno", "layers=nan", "fno layers must be"), ("fno", "width=1.5", "fno width must be"),
+    ("mlp", "hidden=abc", "mlp hidden must be"), ("mlp", "hidden=-4", "mlp hidden must be"),
+    ("mlp", "layers=0", "mlp layers must be"), ("lstm", "hidden=99999999", "lstm hidden must be"))]
+BAD_TRAIN += [(["fno", flag, value], msg) for flag, value, msg in (
+    ("--weight-decay", "-0.1", "weight_decay must be"), ("--weight-decay", "nan", "weight_decay must be"),
+    ("--input-noise", "inf", "input_noise must be"), ("--input-noise", "-1", "input_noise"),
+    ("--history-hours", "1e9", "history_hours must be at most 230"))]
+BAD_TRAIN += [(["mlp", "--out", "{tmp}/afile/m"], "is not a folder")]    # refused before any work
+
+
+@pytest.mark.parametrize("args,msg", BAD_TRAIN)
+def test_cli_train_refuses_bad_input(data, tmp_path, args, msg):
     (tmp_path / "afile").write_text("")
-    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(tmp_path / "afile" / "m"))
-    assert r.returncode == 2 and "is not a folder" in r.stderr, r.stderr
-    for cmd in (["benchmark", "--dataset", str(data), "--models", "mlp-pensim-v1"],
-                ["transfer", "--model", "mlp-pensim-v1", "--datasets", str(data)]):
-        for out, msg in ((tmp_path / "no" / "b.json", "does not exist"), (tmp_path, "is a folder")):
-            r = run(*cmd, "--json", str(out))
-            assert r.returncode == 2 and msg in r.stderr and "|" not in r.stdout, r.stderr
+    args = [a.format(tmp=tmp_path) for a in args]
+    extra = [] if "--dataset" in args else ["--dataset", str(data)]
+    extra += [] if "--out" in args else ["--out", str(tmp_path / "h")]
+    r = run("train", *args, "--epochs", "1", *extra)
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "h").exists()
+
+
+@pytest.mark.parametrize("cmd", ["benchmark", "transfer"])
+@pytest.mark.parametrize("where,msg", [("no/b.json", "does not exist"), ("", "is a folder")])
+def test_cli_json_outputs_that_cannot_be_written_are_refused(data, tmp_path, cmd, where, msg):
+    args = (["benchmark", "--dataset", str(data), "--models", "mlp-pensim-v1"] if cmd == "benchmark" else
+            ["transfer", "--model", "mlp-pensim-v1", "--datasets", str(data)])
+    r = run(*args, "--json", str(tmp_path / where))
+    assert r.returncode == 2 and msg in r.stderr and "|" not in r.stdout, r.stderr
+
+
+@pytest.fixture()
+def checkpoint(trained, tmp_path):
     model, _ = trained["fno"]
     ck = tmp_path / "ck"
     model.save(ck)
-    cfg = json.loads((ck / "config.json").read_text())
-    cfg["schema_version"] = 99
-    (ck / "config.json").write_text(json.dumps(cfg))
-    r = run("benchmark", "--dataset", str(data), "--models", str(ck))
-    assert r.returncode == 2 and "schema version" in r.stderr
-    for key, value, msg in (("history_hours", -3, "history_hours must be"), ("history_hours", 1e9, "history_hours"),
-                            ("hyper", "x", "hyper must be a mapping"), ("hyper", {"width": -1}, "fno width must")):
-        (ck / "config.json").write_text(json.dumps({**cfg, "schema_version": model.config.schema_version, key: value}))
-        r = run("benchmark", "--dataset", str(data), "--models", str(ck))
-        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
-    model.save(ck)
-    blob = bytearray((ck / "model.safetensors").read_bytes())
-    (ck / "model.safetensors").write_bytes(bytes(blob[: len(blob) // 2]))
-    r = run("benchmark", "--dataset", str(data), "--models", str(ck))
+    return ck
+
+
+@pytest.mark.parametrize("key,value,msg", [("schema_version", 99, "schema version"),
+                                           ("history_hours", -3, "history_hours must be"),
+                                           ("history_hours", 1e9, "history_hours"),
+                                           ("hyper", "x", "hyper must be a mapping"),
+                                           ("hyper", {"width": -1}, "fno width must")])
+def test_cli_refuses_a_checkpoint_with_a_bad_config(data, checkpoint, key, value, msg):
+    cfg = json.loads((checkpoint / "config.json").read_text())
+    (checkpoint / "config.json").write_text(json.dumps({**cfg, key: value}))
+    r = run("benchmark", "--dataset", str(data), "--models", str(checkpoint))
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_cli_refuses_truncated_weights(data, checkpoint):
+    blob = (checkpoint / "model.safetensors").read_bytes()
+    (checkpoint / "model.safetensors").write_bytes(blob[: len(blob) // 2])
+    r = run("benchmark", "--dataset", str(data), "--models", str(checkpoint))
     assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -287,9 +296,9 @@ DEFAULT_FINGERPRINT = "899c88759a79fe60de60f4a0159bf826ffefbe564772014809a1fc6f1
 @pytest.mark.parametrize("name", ZOO)
 def test_the_published_zoo_loads_and_predicts(name, data):
     from operators.evaluate import one_step
-    from operators.zoo import CARDS
+    from operators.zoo import zoo_root
 
-    folder = CARDS / name
+    folder = zoo_root() / name
     assert sum(p.stat().st_size for p in folder.iterdir()) < 10e6
     model = load_pretrained(name)
     assert model.config.dataset["fingerprint"] == DEFAULT_FINGERPRINT

@@ -18,13 +18,11 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from ..schema import BATCH_HOURS, BATCH_SECONDS  # noqa: F401  (re-exported for the simulator's users)
 from . import control as ctl
 from . import model as m
 from .disturbances import seeded
 from .recipes import BOUNDS
-
-BATCH_HOURS = 230.0
-BATCH_SECONDS = 828000
 
 # ------------------------------------------------------------ recorded channels
 #: what the kernel writes for every step (row k = state after step k)
@@ -543,7 +541,7 @@ class Engine:
         rows[:, _R_CER] = np.nan
         return rows
 
-    def clone(self, copies: int, batch: int = 0) -> "Engine":
+    def clone(self, copies: int, batch: int = 0) -> Engine:
         """An engine of `copies` identical copies of one batch's current plant (a perfect model of it)."""
         c = Engine.__new__(Engine)
         c.__dict__.update({k: v for k, v in self.__dict__.items()

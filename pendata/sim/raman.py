@@ -98,7 +98,7 @@ class PLS:
     n_components: int
 
     @classmethod
-    def fit(cls, spec: np.ndarray, y: np.ndarray, n_components: int = 6) -> "PLS":
+    def fit(cls, spec: np.ndarray, y: np.ndarray, n_components: int = 6) -> PLS:
         """Fit on spectra (samples x wavenumbers) and reference values y."""
         x = preprocess(spec)
         x_mean = x.mean(axis=0)

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -61,7 +61,7 @@ class Recipe:
         object.__setattr__(self, "profiles", merged)
 
     @classmethod
-    def from_json(cls, text: str, source: str = "recipe") -> "Recipe":
+    def from_json(cls, text: str, source: str = "recipe") -> Recipe:
         """Parse a PenSimPy-shaped JSON recipe: {"Fs": [{"time": 3, "value": 8}, ...], ...}."""
         try:
             raw = json.loads(text)
@@ -89,7 +89,7 @@ class Recipe:
             raise RecipeError(f"{source}: {exc}") from None
 
     @classmethod
-    def load(cls, path: str | Path) -> "Recipe":
+    def load(cls, path: str | Path) -> Recipe:
         """Read a JSON recipe file."""
         p = Path(path)
         try:

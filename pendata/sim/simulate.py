@@ -1,8 +1,8 @@
 """Whole-batch simulation: seeds and a recipe in, per-step rows and yields out."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
