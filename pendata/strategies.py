@@ -15,6 +15,12 @@ IndPenSim's published 100-batch set mixes four kinds of batches, and so does
 
 Every random choice comes from a ``numpy.random.Generator`` seeded by the
 dataset seed, the batch's simulator seed and a per-purpose stream tag.
+
+The plant the batches run on (``PLANTS``): ``indpensim``, IndPenSim's published
+set, where only APC batches run under the PAA loop (the others take the PAA
+feed from their recipe); ``env``, the control environment's plant
+(``pendata/PenSim-v0``, as PenSimPy), where every batch runs under the PAA
+loop, so that offline learning sees the dynamics it is deployed on.
 """
 from __future__ import annotations
 
@@ -36,6 +42,7 @@ PRBS_FIRST_H = 120.0
 PRBS_EVERY_H = 20.0
 PRBS_STEP = {"Fs": 15.0, "Fpaa": 1.0}
 _STREAM_OPERATOR = 0x4F50  # "OP"
+PLANTS = ("indpensim", "env")
 
 
 @dataclass(frozen=True)
@@ -129,6 +136,17 @@ def plan_batches(seeds: list[int], strategies: list[str], dataset_seed: int) -> 
                 t += PRBS_EVERY_H
             plans.append(Plan(seed, "operator", recipe=Recipe(profiles), prbs=tuple(prbs)))
     return plans
+
+
+def on_plant(plans: list[Plan], plant: str) -> list[Plan]:
+    """The plans run on a plant of ``PLANTS``: ``env`` puts every batch under the PAA loop."""
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r} (choose {', '.join(PLANTS)})")
+    if plant == "indpensim":
+        return plans
+    from dataclasses import replace
+
+    return [replace(p, paa_control=True) for p in plans]
 
 
 # ---------------------------------------------------------------- running plans
