@@ -74,11 +74,13 @@ def _seeds_type(text: str) -> tuple[int, ...]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[str, ...] = ()) -> list[str]:
+def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[str, ...] = (),
+                         defaults: dict | None = None) -> list[str]:
     """One ``--flag`` per field of a config dataclass that has help metadata: its default, type and help.
 
-    A field whose metadata has ``seeds`` takes a seed list (``101-103``). Returns the fields added;
-    ``config_values`` reads them back. The dataclass stays the one place of every default.
+    A field whose metadata has ``seeds`` takes a seed list (``101-103``); a field whose default is None
+    takes a string. ``defaults`` overrides some defaults (e.g. an algorithm's own). Returns the fields
+    added; ``config_values`` reads them back. The dataclass stays the one place of every default.
     """
     import dataclasses
 
@@ -87,6 +89,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[st
         if f.name in exclude or "help" not in f.metadata:
             continue
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        default = (defaults or {}).get(f.name, default)
         flag = "--" + f.name.replace("_", "-")
         if f.metadata.get("seeds"):
             parser.add_argument(flag, dest=f.name, type=_seeds_type, default=tuple(default),
@@ -95,7 +98,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[st
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=default,
                                 help=f.metadata["help"])
         else:
-            parser.add_argument(flag, dest=f.name, type=type(default), default=default, help=f.metadata["help"])
+            kind = str if default is None else type(default)
+            parser.add_argument(flag, dest=f.name, type=kind, default=default, help=f.metadata["help"])
         added.append(f.name)
     return added
 
@@ -267,7 +271,8 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     root = _root(args)
     try:
         config = GenerateConfig(batches=args.batches, seed=args.seed, strategy=args.strategy,
-                                dt_minutes=args.dt_minutes, raman=args.raman, split=_parse_split(args.split))
+                                dt_minutes=args.dt_minutes, raman=args.raman, split=_parse_split(args.split),
+                                plant=args.plant)
         store.check_name(args.name)
         store.check_root(root, create=False)
         _check_creatable(root)
@@ -426,7 +431,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         print("config: " + ", ".join(f"{k} {v}" for k, v in c.items() if k not in skip and not isinstance(v, dict)))
     else:
         print(f"config: batches {c['batches']}, strategy {c['strategy']}, seed {c['seed']}, "
-              f"dt {c['dt_minutes']:g} min, raman {c['raman']}, split {','.join(f'{v:g}' for v in c['split'])}")
+              f"dt {c['dt_minutes']:g} min, raman {c['raman']}, split {','.join(f'{v:g}' for v in c['split'])}, "
+              f"plant {c.get('plant', 'indpensim')}")
     print(f"batches: {s['batches']} ({', '.join(f'{k} {v}' for k, v in s['batches_per_split'].items())}), "
           f"rows per batch: {s['rows_per_batch']}, size {store.folder_size(folder) / 1e6:.1f} MB")
     _print_yields(s)
@@ -491,6 +497,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "then control PAA from a PLS estimate")
     g.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU for large jobs, one for small ones)")
     g.add_argument("--split", default="0.8,0.1,0.1", help="train,val,test fractions by batch (default 0.8,0.1,0.1)")
+    g.add_argument("--plant", default="indpensim", choices=["indpensim", "env"],
+                   help="indpensim: IndPenSim's set, the PAA loop on APC batches only; env: every batch on the "
+                        "control env's plant (PAA loop on), for offline RL on the deployed dynamics")
     g.add_argument("--resume", action="store_true", help="finish an interrupted build of the same config")
     g.add_argument("--backend", default="local", choices=["local", "ray"], help="local processes or Ray tasks")
     g.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
