@@ -5,11 +5,11 @@ import importlib
 from typing import Any
 
 __version__ = "0.1.0"
-__all__ = ["Engine", "Recipe", "Settings", "SimResult", "arrays", "load", "simulate", "__version__"]
+__all__ = ["Engine", "Recipe", "Settings", "SimResult", "arrays", "load", "simulate", "transitions", "__version__"]
 
 _LAZY = {"Engine": "pendata.sim", "Recipe": "pendata.sim", "Settings": "pendata.sim",
          "SimResult": "pendata.sim", "simulate": "pendata.sim", "load": "pendata.loader",
-         "arrays": "pendata.loader"}
+         "arrays": "pendata.loader", "transitions": "pendata.transitions"}
 
 
 def __getattr__(name: str) -> Any:

@@ -82,6 +82,21 @@ def deviation_inputs(base, action):
     return torch.cat([scaled, rest.expand(scaled.shape[:-1] + rest.shape[-1:])], dim=-1)
 
 
+def deviation_of_inputs(base: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The deviation actions (..., 6) that ``deviation_inputs`` maps onto the inputs ``u`` (..., >= 6).
+
+    The inverse of ``deviation_inputs`` from the recipe's inputs ``base``
+    (numpy, float64, unclipped: a logged input beyond +-10 % gives |a| > 1).
+    Where the recipe's value is 0 no action can move the input, and the action is 0.
+    """
+    n = len(ENV_ACTIONS)
+    b = np.asarray(base, dtype=np.float64)[..., :n]
+    x = np.asarray(u, dtype=np.float64)[..., :n]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (x / b - 1.0) / DEVIATION
+    return np.where(b != 0.0, a, 0.0)
+
+
 class _Batches:
     """The shared mechanism: many batches, actions mapped to inputs, observations assembled."""
 
