@@ -11,7 +11,8 @@ them along the same batches:
   ``pendata variant --kalman ukf`` dataset (the env runs the same UKF online).
 - actions: the env's deviation encoding, ``pendata.env.deviation_of_inputs`` of
   the inputs logged over step k + 1 (row k + 1 of the batch) against the
-  default recipe's row k, clipped to [-1, 1]. What the encoding cannot
+  default recipe's row k, clipped to [-1, 1] (a round-off below ``ROUNDOFF`` reads 0, so the
+  recipe is exactly action 0 at any interval). What the encoding cannot
   reproduce (an input beyond +-10 % of the recipe, or a non-zero input where
   the recipe's is zero) is clipped and counted per input; a step whose inputs
   were not logged (a failed integration) gets action 0 and is counted too.
@@ -40,6 +41,9 @@ import pyarrow.parquet as pq
 from . import schema, store
 
 OBS_CHOICES = ("online", "estimated", "oracle")
+#: a logged input is its time average over the step (the engine sums the 12-min segments), so the
+#: recipe's own value can come back a float64 round-off away: deviations below this are that round-off
+ROUNDOFF = 1e-9
 _STEP_COLS = ("batch", "t_h", "dt_h", "yield_kg", "failed")
 
 
@@ -165,7 +169,7 @@ def transitions(dataset_id_or_folder: str | Path, split: str | None = None, obs:
         base = recipe[:n]
         a = deviation_of_inputs(base, u)
         unknown = ~np.isfinite(a)
-        a[unknown] = 0.0
+        a[unknown | (np.abs(a) < ROUNDOFF)] = 0.0
         lost = unknown.any(axis=1)
         bad = ((np.abs(a) > 1.0) | ((base[:, :len(ENV_ACTIONS)] == 0.0) & (u[:, :len(ENV_ACTIONS)] != 0.0))) \
             & ~unknown
