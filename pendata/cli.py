@@ -457,6 +457,27 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from . import store
+    from .export import ExportError, export
+
+    try:
+        res = export(args.dataset, args.format, obs=args.obs, split=args.split, out=args.out, root=args.root,
+                     overwrite=args.overwrite)
+    except (ExportError, store.StoreError) as exc:
+        raise UsageError(str(exc)) from None
+    tr = res.transitions
+    print(res.name)
+    print(f"path: {res.path.resolve()}")
+    print(f"source: {tr.source['id']} (fingerprint {tr.source['fingerprint']})")
+    print(tr.summary())
+    print(f"{res.bytes / 1e6:.1f} MB written in {res.seconds:.1f} s")
+    if args.format == "minari":
+        print(f"load: MINARI_DATASETS_PATH={res.path.parents[2].resolve()} python -c \"import minari; "
+              f"d = minari.load_dataset('{res.name}')\"")
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of the ``pendata`` command."""
     from . import __version__
@@ -524,6 +545,22 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--resume", action="store_true", help="finish an interrupted build of the same variant")
     v.add_argument("--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_cmd_variant)
+
+    ex = sub.add_parser("export", help="export a dataset's transitions for offline RL (Minari, npz)",
+                        description="Write a verified dataset's transitions (pendata.transitions: the env's "
+                                    "observations, deviation actions, rewards in kg, terminations) as a Minari "
+                                    "dataset (one episode per batch, pendata/PenSim-v0's spaces and spec) or as "
+                                    "D4RL-style npz arrays; the export appears complete or not at all.")
+    ex.add_argument("dataset", help="id (pensim/<name>[-v<N>]) or folder")
+    ex.add_argument("--format", required=True, choices=["minari", "npz"], help="minari (extra [minari]) or npz")
+    ex.add_argument("--obs", default="online", choices=["online", "estimated", "oracle"],
+                    help="observation set (estimated needs a `pendata variant --kalman ukf` dataset)")
+    ex.add_argument("--split", choices=["train", "validation", "test"], help="one split (default: all)")
+    ex.add_argument("--out", help="minari: a Minari datasets root (default $MINARI_DATASETS_PATH, else "
+                                  "~/.minari/datasets); npz: a folder (default: the current one)")
+    ex.add_argument("--root", help=root_help)
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing export of the same name")
+    ex.set_defaults(func=_cmd_export)
 
     ls = sub.add_parser("list", help="list the datasets under a root", description="List dataset ids, "
                         "batch counts, sizes and creation times under a root.")
