@@ -101,46 +101,55 @@ def test_minari_export_loads_recovers_our_env_and_equals_the_transitions(ds, tmp
                                                                                  "online-train-v1"]
 
 
-def test_an_interrupted_export_never_looks_complete(ds, tmp_path):
+_HELD = """
+import sys, time, numpy as np
+import pendata.export as ex
+marker = sys.argv.pop(1)
+def held(write):
+    def w(*a, **k):
+        write(*a, **k)
+        open(marker, "w").close()                # the data is being written
+        time.sleep(60)
+    return w
+if "minari" in sys.argv:
+    import minari.dataset._storages.hdf5_storage as h
+    h.HDF5Storage.update_episodes = held(h.HDF5Storage.update_episodes)
+np.savez_compressed = held(np.savez_compressed)
+from pendata.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("fmt", ["minari", "npz"])
+def test_an_interrupted_export_never_looks_complete(ds, tmp_path, fmt):
     """Killed while the export is being written (held there on purpose), nothing that looks complete remains."""
-    pytest.importorskip("minari")
+    if fmt == "minari":
+        pytest.importorskip("minari")
     out = tmp_path / "out"
     marker = tmp_path / "writing"
-    code = textwrap.dedent(f"""
-        import sys, time, numpy as np
-        import minari.dataset._storages.hdf5_storage as h
-        import pendata.export as ex
-        def held(write):
-            def w(*a, **k):
-                write(*a, **k)
-                open({str(marker)!r}, "w").close()
-                time.sleep(60)
-            return w
-        h.HDF5Storage.update_episodes = held(h.HDF5Storage.update_episodes)
-        np.savez_compressed = held(np.savez_compressed)
-        from pendata.cli import main
-        sys.exit(main(sys.argv[1:]))
-    """)
-    for fmt in ("minari", "npz"):
-        marker.unlink(missing_ok=True)
-        proc = subprocess.Popen([sys.executable, "-c", code, "export", str(ds.path), "--format", fmt, "--out",
-                                 str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        deadline = time.time() + 120
-        while not marker.exists() and time.time() < deadline and proc.poll() is None:
-            time.sleep(0.02)
-        assert marker.exists(), proc.stderr.read() if proc.poll() is not None else "never reached the write"
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    visible = [p for p in out.rglob("*") if not any(part.startswith(".") for part in p.relative_to(out).parts)]
-    # only Minari's namespace records (written first) are visible; the dataset and the file are not
-    assert sorted(str(p.relative_to(out)) for p in visible) == ["pensim", "pensim/indpensim",
-                                                               "pensim/indpensim/namespace_metadata.json",
-                                                               "pensim/namespace_metadata.json"]
-    check = run(code="import minari; print(sorted(minari.list_local_datasets()))",
-                env={"MINARI_DATASETS_PATH": str(out)})
-    assert check.returncode == 0 and check.stdout.strip() == "[]", check.stderr
-    # and the same export then completes
-    assert run("export", str(ds.path), "--format", "npz", "--out", str(out)).returncode == 0
+    proc = subprocess.Popen([sys.executable, "-c", _HELD, str(marker), "export", str(ds.path), "--format", fmt,
+                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not marker.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.02)
+    assert marker.exists(), proc.stderr.read() if proc.poll() is not None else "never reached the write"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    visible = sorted(str(p.relative_to(out)) for p in out.rglob("*")
+                     if not any(part.startswith(".") for part in p.relative_to(out).parts))
+    hidden = [p.name for p in out.rglob(".*") if not any(x.startswith(".") for x in p.relative_to(out).parts[:-1])]
+    assert hidden and all(h.endswith(".partial") for h in hidden)            # what was being written
+    if fmt == "npz":
+        assert visible == []
+    else:   # only Minari's namespace records (written first) are visible, the dataset is not
+        assert visible == ["pensim", "pensim/indpensim", "pensim/indpensim/namespace_metadata.json",
+                           "pensim/namespace_metadata.json"]
+        check = run(code="import minari; print(sorted(minari.list_local_datasets()))",
+                    env={"MINARI_DATASETS_PATH": str(out)})
+        assert check.returncode == 0 and check.stdout.strip() == "[]", check.stderr
+    # the same export then completes
+    r = run("export", str(ds.path), "--format", fmt, "--out", str(out))
+    assert r.returncode == 0, r.stderr
 
 
 def test_an_estimated_export_needs_ukf_estimates(ds, tmp_path):
