@@ -21,17 +21,22 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     """
     cfg = model.config
     name = name or folder.name
+    ens = metrics.get("ensemble")
+    fam = getattr(model, "member_family", cfg.family)
     full = metrics["rollout_nrmse"]["full"]
     results = [{"name": f"full-rollout nRMSE {c}", "type": "nrmse", "value": round(full[c], 5)} for c in ("X", "P", "V")]
     results += [{"name": f"one-step nRMSE {c}", "type": "nrmse", "value": round(metrics["one_step_nrmse"][c], 6)}
                 for c in ("X", "P", "V")]
     results.append({"name": "median final-yield error (%)", "type": "mape",
                     "value": round(metrics["yield_error_pct_median"], 4)})
+    if ens:
+        results += [{"name": f"full-rollout {c} coverage of +-2 spreads", "type": "coverage",
+                     "value": round(ens["coverage"]["full"][c], 4)} for c in ("X", "P", "V")]
     front = {
         "library_name": "pendata",
         "license": "mit",
-        "tags": ["world-model", "neural-operator" if cfg.family == "fno" else cfg.family, "indpensim",
-                 "penicillin", "bioprocess", "time-series"],
+        "tags": ["world-model", "neural-operator" if fam == "fno" else fam, "indpensim",
+                 "penicillin", "bioprocess", "time-series"] + (["ensemble"] if ens else []),
         "datasets": [cfg.dataset.get("id", "")],
         "pendata": {"kind": "world-model", "family": cfg.family, "parameters": model.n_params(), "dataset": cfg.dataset,
                     "hyper": cfg.hyper, "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
@@ -43,8 +48,9 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                         "revision": cfg.dataset.get("fingerprint", "")},
             "metrics": results}]}],
     }
+    what = (f"An ensemble of {model.k} {fam.upper()} world models" if ens else f"A {fam.upper()} world model")
     lines = ["---", to_yaml(front), "---", "", f"# {name}", "",
-             f"A {cfg.family.upper()} world model of the IndPenSim penicillin plant ({model.n_params():,} "
+             f"{what} of the IndPenSim penicillin plant ({model.n_params():,} "
              f"parameters): from {cfg.history_hours:g} h of (state, action) history it predicts the state "
              f"after the next interval. Trained on `{cfg.dataset.get('id')}` (fingerprint "
              f"`{cfg.dataset.get('fingerprint')}`), {record['epochs_run']} epochs in "
@@ -59,6 +65,8 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     lines += ["", f"Final-yield error of full rollouts: median |error| {metrics['yield_error_pct_median']:.2f} % "
               f"over {len(metrics['yield_error_pct'])} test batches "
               f"({', '.join(f'{e:+.1f}' for e in metrics['yield_error_pct'])} %).", ""]
+    if ens:
+        lines += _ensemble_lines(model, metrics)
     refs = {r["reference"]: r for r in references or []}
     if refs:
         lines += ["For scale, IndPenSim's own equations replaying the same logged inputs from each batch's true "
@@ -98,3 +106,31 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     (folder / "README.md").write_text("\n".join(lines))
     (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics, "transfer": transfer,
                                                      "references": references}, indent=2))
+
+
+def _ensemble_lines(model, metrics: dict) -> list[str]:
+    """The members beside the ensemble, and the coverage of its spread."""
+    ens = metrics["ensemble"]
+    hp = model.config.hyper
+    seeds = ", ".join(str(hp[f"seed.{k}"]) for k in range(model.k))
+    f = metrics["rollout_nrmse"]["full"]
+    lines = ["## The ensemble and its members", "",
+             f"Members trained under seeds {seeds}" + (", each on its own bootstrap resample of the training "
+                                                      "batches" if hp.get("bootstrap") else " on the same batches")
+             + ". The ensemble's prediction is the mean of its members' own rollouts.", "",
+             "| model | full nRMSE X | P | V | median yield error (%) |", "|---|---:|---:|---:|---:|",
+             f"| ensemble (mean) | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+             f"{metrics['yield_error_pct_median']:.2f} |"]
+    for k, m in enumerate(ens["members"]):
+        f = m["rollout_nrmse"]["full"]
+        lines.append(f"| member {k} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {m['yield_error_pct_median']:.2f} |")
+    sc = ens["spread_scale"]
+    lines += ["", "Coverage: the fraction of true test points inside the members' mean +- 2 spreads, a spread "
+              "being the members' standard deviation times a per-channel factor fitted on the validation batches "
+              f"(so that +-2 spreads hold 95 % of them there; X {sc['X']:.2f}, P {sc['P']:.2f}, V {sc['V']:.2f}); "
+              "in brackets the members' raw standard deviation.", "",
+              "| horizon | X | P | V |", "|---|---:|---:|---:|"]
+    for h, c in ens["coverage"].items():
+        raw = ens["coverage_raw"][h]
+        lines.append(f"| {h} | " + " | ".join(f"{c[x]:.3f} ({raw[x]:.3f})" for x in ("X", "P", "V")) + " |")
+    return lines + [""]

@@ -36,7 +36,7 @@ def _cmd_train(args) -> int:
     from .card import write_model_card
     from .data import load_trajectories
     from .evaluate import benchmark
-    from .train import TrainConfig, train
+    from .train import TrainConfig, train, train_ensemble
 
     try:
         hyper = tuple(parse_hyper(h) for h in args.hyper)
@@ -44,13 +44,21 @@ def _cmd_train(args) -> int:
         raise ValueError(f"--hyper {exc}") from None
     cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
-                      samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper)
+                      samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper,
+                      threads=args.threads)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
     check_output(out, "--out", folder=True)
     log = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr))
-    model, record = train(args.dataset, cfg, root=_root(args), log=log)
+    if args.members < 1:
+        raise ValueError(f"--members must be at least 1 (got {args.members})")
+    if args.bootstrap and args.members < 2:
+        raise ValueError("--bootstrap needs --members 2 or more")
+    if args.members > 1:
+        model, record = train_ensemble(args.dataset, cfg, args.members, args.bootstrap, root=_root(args), log=log)
+    else:
+        model, record = train(args.dataset, cfg, root=_root(args), log=log)
     test = load_trajectories(args.dataset, "test", root=_root(args))
     metrics = benchmark(model, test, out.name, timing=False)
     from pendata.store import atomic_folder
@@ -59,7 +67,8 @@ def _cmd_train(args) -> int:
         model.save(tmp)
         write_model_card(tmp, model, record, metrics, name=out.name)
     print(f"checkpoint: {out.resolve()}")
-    print(f"{out}: {args.family}, {model.n_params()} parameters, {record['epochs_run']} epochs in "
+    kind = args.family if args.members == 1 else f"ensemble of {args.members} {args.family}"
+    print(f"{out}: {kind}, {model.n_params()} parameters, {record['epochs_run']} epochs in "
           f"{record['train_seconds']:.0f} s; test rollout nRMSE (full) X {metrics['rollout_nrmse']['full']['X']:.3f} "
           f"P {metrics['rollout_nrmse']['full']['P']:.3f} V {metrics['rollout_nrmse']['full']['V']:.3f}, "
           f"median yield error {metrics['yield_error_pct_median']:.1f} %")
@@ -81,6 +90,24 @@ def _table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _ensemble_table(r: dict) -> str:
+    """An ensemble's members beside it, and the coverage of its spread by horizon."""
+    e = r["ensemble"]
+    lines = [f"{r['model']}: the ensemble beside its members (full-rollout nRMSE X/P/V, median yield error %)", "",
+             "| model | full rollout nRMSE X/P/V | yield err % (median) |", "|---|---|---:|"]
+    f = r["rollout_nrmse"]["full"]
+    lines.append(f"| ensemble (mean) | {f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | {r['yield_error_pct_median']:.2f} |")
+    for k, m in enumerate(e["members"]):
+        f = m["rollout_nrmse"]["full"]
+        lines.append(f"| member {k} | {f['X']:.3f}/{f['P']:.3f}/{f['V']:.3f} | {m['yield_error_pct_median']:.2f} |")
+    lines += ["", "coverage: fraction of true points inside the mean +- 2 spreads (calibrated; raw std in brackets)", "",
+              "| horizon | X | P | V |", "|---|---:|---:|---:|"]
+    for h, c in e["coverage"].items():
+        raw = e["coverage_raw"][h]
+        lines.append(f"| {h} | " + " | ".join(f"{c[x]:.2f} ({raw[x]:.2f})" for x in ("X", "P", "V")) + " |")
+    return "\n".join(lines)
+
+
 def _cmd_benchmark(args) -> int:
     from .data import load_trajectories
     from .evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s
@@ -89,14 +116,19 @@ def _cmd_benchmark(args) -> int:
     if args.json:
         check_output(args.json, "--json")
     test = load_trajectories(args.dataset, "test", root=_root(args))
-    sim = simulator_steps_per_s()
     names = args.models.split(",")
     models = [load_pretrained(m) for m in names]
-    records = [benchmark(model, test, m, sim_steps_per_s=sim) for model, m in zip(models, names)]
+    sim = None if args.no_timing else simulator_steps_per_s()
+    records = [benchmark(model, test, m, sim_steps_per_s=sim, timing=not args.no_timing)
+               for model, m in zip(models, names)]
     refs = references(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args),
                       known_h=models[0].config.history_hours)
     print(_table(records + refs))
-    print(f"\nsimulator: {sim:,.0f} batch-steps/s (pendata, 100 batches, this machine)")
+    for r in records:
+        if "ensemble" in r:
+            print("\n" + _ensemble_table(r))
+    if sim is not None:
+        print(f"\nsimulator: {sim:,.0f} batch-steps/s (pendata, 100 batches, this machine)")
     if refs:
         print(REFERENCE_NOTE)
     _write_json(args.json, records + refs)
@@ -160,6 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--hyper", action="append", default=[], metavar="KEY=VALUE",
                    help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even); "
                         "default: the family's own")
+    t.add_argument("--threads", type=int, default=TrainConfig.threads, help="torch threads for training")
+    t.add_argument("--members", type=int, default=1,
+                   help="train an ensemble of this many members (seeds --seed, --seed + 1, ...) into one folder")
+    t.add_argument("--bootstrap", action="store_true",
+                   help="each ensemble member trains on its own resample of the training batches")
     t.add_argument("--out", help="checkpoint folder (default <family>-model)")
     t.add_argument("--quiet", action="store_true", help="no progress lines")
     t.set_defaults(func=_cmd_train)
@@ -171,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--root", help=ROOT_HELP)
     b.add_argument("--models", required=True, help="checkpoint folders or zoo names, comma-separated")
     b.add_argument("--json", help="write the records here")
+    b.add_argument("--no-timing", action="store_true", help="skip the throughput measurements")
     b.set_defaults(func=_cmd_benchmark)
     tr = sub.add_parser("transfer", help="one model's rollout error on datasets at other sampling rates",
                         description="Evaluate one model, without retraining, on datasets at other sampling rates "

@@ -79,16 +79,85 @@ def batch_yield(states: np.ndarray, tr: Trajectories, names) -> np.ndarray:
 
 def rollout_metrics(model: WorldModel, tr: Trajectories) -> dict:
     """nRMSE per channel at the horizons of HORIZONS_H, and the final-yield errors."""
-    pred = full_rollouts(model, tr)
-    n_hist = n_history(model, tr)
+    return metrics_of_rollouts(full_rollouts(model, tr), tr, n_history(model, tr), model.config.states)
+
+
+def metrics_of_rollouts(pred: np.ndarray, tr: Trajectories, n_hist: int, names) -> dict:
+    """``rollout_metrics`` of given whole-batch predictions (B, n, S), the first ``n_hist`` points the data's."""
     rng_ = channel_range(tr)
     out = {}
     for name, hours in HORIZONS_H.items():
         end = pred.shape[1] if hours is None else n_hist + int(round(hours / tr.dt_h))
         p = pred[:, n_hist:end].reshape(-1, pred.shape[2])
         t = tr.states[:, n_hist:end].reshape(-1, pred.shape[2])
-        out[name] = dict(zip(model.config.states, _nrmse(p, t, rng_).tolist()))
-    return {"rollout_nrmse": out, **yield_errors(pred, tr, model.config.states)}
+        out[name] = dict(zip(names, _nrmse(p, t, rng_).tolist()))
+    return {"rollout_nrmse": out, **yield_errors(pred, tr, names)}
+
+
+@torch.no_grad()
+def member_full_rollouts(model, tr: Trajectories, chunk: int = 64) -> np.ndarray:
+    """Every ensemble member's open-loop predictions (K, B, n, S) of whole batches; the first window is the data."""
+    n_hist = n_history(model, tr)
+    k0 = n_hist - 1
+    out = []
+    for i in range(0, tr.n_batches, chunk):
+        sl = slice(i, i + chunk)
+        h = History(torch.from_numpy(tr.states[sl, :n_hist]), torch.from_numpy(tr.actions[sl, :n_hist]),
+                    torch.from_numpy(tr.t[sl, :n_hist].astype(np.float32)))
+        fut = torch.from_numpy(tr.actions[sl, k0:-1])
+        dts = torch.from_numpy(np.diff(tr.t[sl, k0:], axis=1).astype(np.float32))
+        pred = model.member_rollouts(h, fut, dts).numpy()
+        first = np.broadcast_to(tr.states[None, sl, :n_hist], (pred.shape[0],) + tr.states[sl, :n_hist].shape)
+        out.append(np.concatenate([first, pred], axis=2))
+    return np.concatenate(out, axis=1)
+
+
+#: the nominal coverage of +-2 standard deviations of a normal distribution
+COVERAGE_2SD = 0.9545
+
+
+def spread_calibration(model, tr: Trajectories) -> list[float]:
+    """Per state channel, the factor on the members' std that makes +-2 spreads hold 95.45 % of ``tr``'s points.
+
+    Scored on the points after the window of whole-batch rollouts (meant for the
+    validation split, never the test split); 1 where the members never disagree.
+    """
+    pred = member_full_rollouts(model, tr)
+    n_hist = n_history(model, tr)
+    mean, sd = pred.mean(axis=0)[:, n_hist:], pred.std(axis=0, ddof=1)[:, n_hist:]
+    err = np.abs(tr.states[:, n_hist:] - mean)
+    out = []
+    for c in range(mean.shape[-1]):
+        ok = sd[..., c] > 0
+        z = err[..., c][ok] / sd[..., c][ok]
+        out.append(float(np.quantile(z, COVERAGE_2SD) / 2) if z.size else 1.0)
+    return [v if np.isfinite(v) and v > 0 else 1.0 for v in out]
+
+
+def coverage(pred: np.ndarray, tr: Trajectories, n_hist: int, names, scale=None) -> dict:
+    """Fraction of true points inside the members' mean +- 2 spreads, per horizon of HORIZONS_H and channel.
+
+    ``pred``: member predictions (K, B, n, S); ``scale``: the spread factor per channel (default 1).
+    """
+    mean, sd = pred.mean(axis=0), pred.std(axis=0, ddof=1)
+    if scale is not None:
+        sd = sd * np.asarray(scale)
+    inside = np.abs(tr.states - mean) <= 2 * sd
+    out = {}
+    for name, hours in HORIZONS_H.items():
+        end = pred.shape[2] if hours is None else n_hist + int(round(hours / tr.dt_h))
+        out[name] = dict(zip(names, inside[:, n_hist:end].reshape(-1, len(names)).mean(axis=0).tolist()))
+    return out
+
+
+def ensemble_metrics(model, tr: Trajectories) -> dict:
+    """Each member's rollout metrics beside the ensemble's, and the coverage of its spread (raw and calibrated)."""
+    pred = member_full_rollouts(model, tr)
+    n_hist, names = n_history(model, tr), model.config.states
+    scale = model.spread_scale.numpy()
+    return {"members": [metrics_of_rollouts(p, tr, n_hist, names) for p in pred],
+            "coverage": coverage(pred, tr, n_hist, names, scale), "coverage_raw": coverage(pred, tr, n_hist, names),
+            "spread_scale": dict(zip(names, scale.tolist()))}
 
 
 def yield_errors(pred: np.ndarray, tr: Trajectories, names) -> dict:
@@ -257,6 +326,8 @@ def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: f
     rec = {"model": name, "family": model.family, "params": model.n_params(), "dataset": tr.source["id"],
            "one_step_nrmse": one_step(model, tr)}
     rec.update(rollout_metrics(model, tr))
+    if hasattr(model, "member_rollouts"):
+        rec["ensemble"] = ensemble_metrics(model, tr)
     if timing:
         rec["steps_per_s_batch1"] = throughput(model, 1)
         rec["steps_per_s_batch1024"] = throughput(model, 1024)

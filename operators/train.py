@@ -11,7 +11,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +22,9 @@ from pendata.schema import window_points
 from .base import BATCH_HOURS, MODEL_INPUTS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
 from .data import all_starts, load_trajectories, windows
 from .registry import FAMILIES
+
+#: the stream tag of a member's bootstrap resample
+_STREAM_BOOTSTRAP = 0x424F4F54  # "BOOT"
 
 
 @dataclass(frozen=True)
@@ -92,8 +95,13 @@ def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generat
 
 
 def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
-          log: Callable[[str], None] = print) -> tuple[WorldModel, dict]:
-    """Train a model; return it (best validation epoch, eval mode) and the training record."""
+          log: Callable[[str], None] = print, sample_batches: np.ndarray | None = None) -> tuple[WorldModel, dict]:
+    """Train a model; return it (best validation epoch, eval mode) and the training record.
+
+    ``sample_batches``: indices into the train split (repeats allowed, e.g. a bootstrap
+    resample) that the training windows are drawn from; the normalisation statistics
+    still come from the whole split. None: every batch once.
+    """
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
@@ -115,6 +123,8 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     steps_per_epoch = max(1, cfg.samples_per_epoch // cfg.batch_size)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
 
+    if sample_batches is not None:                    # after the statistics, which read the whole split
+        tr = _subset(tr, np.asarray(sample_batches, dtype=np.int64))
     hists = {k: window_points(cfg.history_hours, k * tr.dt_h) for k in cfg.strides}
     starts = {k: all_starts(tr, hists[k], cfg.rollout_steps, k) for k in cfg.strides}
     if any(b.size == 0 for b, _ in starts.values()):
@@ -159,3 +169,52 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     record = {"epochs_run": len(history), "best_val_loss": best, "history": history,
               "train_seconds": time.perf_counter() - t0, "n_params": model.n_params()}
     return model.eval(), record
+
+
+def _subset(tr, idx: np.ndarray):
+    """The trajectories of batches ``idx`` (in that order, repeats kept)."""
+    import dataclasses
+
+    if idx.ndim != 1 or idx.size == 0 or idx.min() < 0 or idx.max() >= tr.n_batches:
+        raise ModelError(f"sample_batches must index the {tr.n_batches} training batches")
+    return dataclasses.replace(tr, states=tr.states[idx], actions=tr.actions[idx], t=tr.t[idx],
+                               discharge=tr.discharge[idx], batch_ids=tr.batch_ids[idx])
+
+
+def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, bootstrap: bool = False,
+                   root: Path | None = None, log: Callable[[str], None] = print, calibrate: bool = True):
+    """Train ``members`` models of ``cfg`` (seeds cfg.seed, cfg.seed + 1, ...) as one ensemble.
+
+    ``bootstrap``: each member draws its training windows from its own resample (with
+    replacement, seeded by its seed) of the training batches. ``calibrate``: the spread
+    factor of each state channel is fitted on the validation batches' full open-loop
+    rollouts (``evaluate.spread_calibration``). Returns (ensemble, record).
+    """
+    from .ensemble import Ensemble
+    from .evaluate import spread_calibration
+
+    if isinstance(members, bool) or not isinstance(members, int) or not 1 <= members <= 64:
+        raise ModelError(f"members must be an integer in 1 .. 64 (got {members!r})")
+    if bootstrap and members < 2:
+        raise ModelError("a bootstrapped ensemble needs at least 2 members")
+    n_train = load_trajectories(dataset, "train", root=root).n_batches
+    trained, records = [], []
+    t0 = time.perf_counter()
+    for k in range(members):
+        seed = cfg.seed + k
+        idx = (np.random.default_rng([seed, _STREAM_BOOTSTRAP]).integers(0, n_train, n_train) if bootstrap
+               else None)
+        model, rec = train(dataset, replace(cfg, seed=seed), root=root,
+                           log=lambda s, k=k: log(f"member {k + 1}/{members}: {s}"), sample_batches=idx)
+        trained.append(model)
+        records.append(rec)
+    ens = Ensemble.from_members(trained, bootstrap=bootstrap)
+    scale = None
+    if calibrate and members > 1:
+        scale = spread_calibration(ens, load_trajectories(dataset, "validation", root=root))
+        ens = Ensemble.from_members(trained, spread_scale=scale, bootstrap=bootstrap)
+    record = {"members": records, "epochs_run": max(r["epochs_run"] for r in records),
+              "best_val_loss": float(np.mean([r["best_val_loss"] for r in records])),
+              "train_seconds": time.perf_counter() - t0, "n_params": ens.n_params(),
+              "spread_scale": None if scale is None else list(scale)}
+    return ens, record

@@ -15,7 +15,18 @@ import pyarrow as pa
 
 from . import __version__, schema, store
 from .build import ConfigError, Outcome, Spec, build
-from .strategies import PLANTS, STRATEGIES, Plan, allocate, assign, calibrate_paa, on_plant, plan_batches, run_plans
+from .strategies import (
+    MIXES,
+    PLANTS,
+    STRATEGIES,
+    Plan,
+    allocate,
+    assign,
+    calibrate_paa,
+    on_plant,
+    plan_batches,
+    run_plans,
+)
 
 MAX_BATCHES = 1_000_000
 UNIT_BATCHES = 50
@@ -45,8 +56,8 @@ class GenerateConfig:
             raise ConfigError(f"--batches {self.batches} is more than {MAX_BATCHES}")
         if not isinstance(self.seed, int) or not 0 <= self.seed < 4000:
             raise ConfigError(f"--seed must be an integer in 0..3999 (got {self.seed})")
-        if self.strategy != "mix" and self.strategy not in STRATEGIES:
-            raise ConfigError(f"unknown strategy {self.strategy!r} (choose mix, {', '.join(STRATEGIES)})")
+        if self.strategy not in MIXES and self.strategy not in STRATEGIES:
+            raise ConfigError(f"unknown strategy {self.strategy!r} (choose {', '.join(MIXES)}, {', '.join(STRATEGIES)})")
         if self.plant not in PLANTS:
             raise ConfigError(f"unknown plant {self.plant!r} (choose {', '.join(PLANTS)})")
         from .sim.engine import SimulationError, check_dt_minutes
@@ -199,7 +210,10 @@ class GenerateSpec(Spec):
                  "recipe set-point scaled by a factor in [0.9, 1.1], sugar and PAA feeds held after 95 h and "
                  "stepped by a pseudo-random binary signal every 20 h from 120 h); `apc` (PAA fed back to "
                  "1200 mg/L by IndPenSim's PAT loop, from a Raman PLS estimate when spectra are generated, else "
-                 "from the model's PAA); `fault` (default recipe under one of PenSimPy's fault modes 1-8).", ""]
+                 "from the model's PAA); `fault` (default recipe under one of PenSimPy's fault modes 1-8)"
+                 + ("; `excite` (plant trials: each of Fs, Foil, Fg, pressure, discharge and Fw times its own "
+                    "random steps, a factor uniform in [0.9, 1.1] held 4-24 h)" if "excite" in self.cfg.strategy
+                    else "") + ".", ""]
         if self.cfg.plant == "env":
             from .sim import control as ctl
 

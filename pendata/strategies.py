@@ -12,6 +12,12 @@ IndPenSim's published 100-batch set mixes four kinds of batches, and so does
   loop) from a PAA estimate: a PLS calibration of the simulated Raman spectra
   when spectra are generated, otherwise the model's PAA.
 - ``fault``: the default recipe under one of the fault modes 1-8 (cycled).
+- ``excite``: plant trials for identification: each of the six inputs an agent
+  moves (Fs, Foil, Fg, pressure, discharge, Fw) is the recipe's value times its
+  own random steps, a factor uniform in [0.9, 1.1] held for a random 4-24 h,
+  independently per input from t = 0 (the env's action space; PAA from the
+  recipe). Not part of IndPenSim's set; ``--strategy mix-excite`` puts half of
+  the batches here and the other half in IndPenSim's proportions.
 
 Every random choice comes from a ``numpy.random.Generator`` seeded by the
 dataset seed, the batch's simulator seed and a per-purpose stream tag.
@@ -33,9 +39,15 @@ from .schema import BATCH_HOURS
 from .sim import control as ctl
 from .sim.recipes import BOUNDS, DEFAULT_PROFILES, Recipe
 
-STRATEGIES = ("recipe", "operator", "apc", "fault")
+STRATEGIES = ("recipe", "operator", "apc", "fault", "excite")
 #: IndPenSim's proportions: batches 1-30 recipe, 31-60 operator, 61-90 APC, 91-100 faults
 MIX = {"recipe": 0.3, "operator": 0.3, "apc": 0.3, "fault": 0.1}
+#: the named mixtures of strategies (``--strategy NAME``)
+MIXES = {"mix": MIX, "mix-excite": {"recipe": 0.15, "operator": 0.15, "apc": 0.15, "fault": 0.05, "excite": 0.5}}
+#: the inputs ``excite`` steps (the env's actions), the hold time of a step (h), the largest relative step
+EXCITE_INPUTS = ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
+EXCITE_HOLD_H = (4.0, 24.0)
+_STREAM_EXCITE = 0x4558  # "EX"
 VARIATION = 0.10
 PRBS_HOLD_H = 95.0
 PRBS_FIRST_H = 120.0
@@ -55,6 +67,8 @@ class Plan:
     paa_control: bool = False
     recipe: Recipe = field(default_factory=Recipe)
     prbs: tuple[tuple[float, float, float], ...] = ()   # (t_h, dFs, dFpaa)
+    #: ``excite``: (input, t_h, factor): from t_h on (until the input's next step) the input is factor x recipe
+    steps: tuple[tuple[str, float, float], ...] = ()
 
     def inputs(self, dt_h: float, n_steps: int) -> np.ndarray:
         """(n_steps, 7) manipulated inputs over the batch."""
@@ -70,6 +84,15 @@ class Plan:
                 lo, hi = BOUNDS[name]
                 after = t_end > PRBS_HOLD_H + 1e-9
                 tab[after, j] = np.clip(col[after], lo, hi)
+        elif self.strategy == "excite":
+            t_end = np.arange(1, n_steps + 1) * dt_h
+            for name in EXCITE_INPUTS:
+                j = ctl.MANIPULATED.index(name)
+                factor = np.ones(n_steps)
+                for who, t, f in self.steps:
+                    if who == name:
+                        factor[t_end > t + 1e-9] = f
+                tab[:, j] = np.clip(tab[:, j] * factor, *BOUNDS[name])
         return tab
 
     def metadata(self) -> dict:
@@ -84,7 +107,7 @@ class Plan:
             "paa_control": self.paa_control,
             "recipe_json": self.recipe.to_json(),
             "recipe_factors_json": json.dumps(factors),
-            "prbs_json": json.dumps([list(p) for p in self.prbs]),
+            "prbs_json": json.dumps([list(p) for p in (self.steps if self.strategy == "excite" else self.prbs)]),
         }
 
 
@@ -100,11 +123,11 @@ def allocate(n: int, fractions: dict[str, float]) -> dict[str, int]:
 
 def assign(n: int, strategy: str) -> list[str]:
     """Strategy of each of n batches, in IndPenSim's block order."""
-    if strategy == "mix":
-        counts = allocate(n, MIX)
-        return [s for s in STRATEGIES for _ in range(counts[s])]
+    if strategy in MIXES:
+        counts = allocate(n, MIXES[strategy])
+        return [s for s in STRATEGIES for _ in range(counts.get(s, 0))]
     if strategy not in STRATEGIES:
-        raise ValueError(f"unknown strategy {strategy!r} (choose mix, {', '.join(STRATEGIES)})")
+        raise ValueError(f"unknown strategy {strategy!r} (choose {', '.join(MIXES)}, {', '.join(STRATEGIES)})")
     return [strategy] * n
 
 
@@ -120,6 +143,15 @@ def plan_batches(seeds: list[int], strategies: list[str], dataset_seed: int) -> 
         elif strategy == "fault":
             plans.append(Plan(seed, "fault", fault=n_fault % 8 + 1))
             n_fault += 1
+        elif strategy == "excite":
+            rng = np.random.default_rng([dataset_seed, seed, _STREAM_EXCITE])
+            steps = []
+            for name in EXCITE_INPUTS:
+                t = 0.0
+                while t < BATCH_HOURS - 1e-9:
+                    steps.append((name, t, float(1.0 + VARIATION * rng.uniform(-1.0, 1.0))))
+                    t += float(rng.uniform(*EXCITE_HOLD_H))
+            plans.append(Plan(seed, "excite", steps=tuple(steps)))
         else:
             rng = np.random.default_rng([dataset_seed, seed, _STREAM_OPERATOR])
             profiles = {}

@@ -1,0 +1,198 @@
+"""World-model ensembles: one folder, one model, the members' mean and spread, members evaluated together."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from operators import History, ModelError, load, load_pretrained
+from operators.data import load_trajectories
+from operators.ensemble import Ensemble
+from operators.evaluate import benchmark, coverage, member_full_rollouts, n_history, spread_calibration
+from operators.registry import FAMILIES, MODELS
+from operators.train import TrainConfig, train, train_ensemble
+from pendata.generate import GenerateConfig, generate
+
+FAMS = sorted(FAMILIES)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return generate(GenerateConfig(batches=10, split=(0.6, 0.2, 0.2)), tmp_path_factory.mktemp("ens")).path
+
+
+def _small(family, **kw):
+    return TrainConfig(family=family, epochs=2, samples_per_epoch=512, val_samples=256, rollout_steps=2,
+                       batch_size=128, threads=1, **kw)
+
+
+@pytest.fixture(scope="module")
+def ensembles(data):
+    return {f: train_ensemble(data, _small(f), members=3, log=lambda s: None) for f in FAMS}
+
+
+def _history(model, batch=4):
+    n = model.config.n_history
+    g = torch.Generator().manual_seed(3)
+    return History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
+                   torch.randn(batch, n, len(model.config.actions), generator=g).abs() * model.action_std
+                   + model.action_mean,
+                   torch.arange(n, dtype=torch.float32).repeat(batch, 1) * 0.2 + 20.0)
+
+
+def _future(model, batch=4, steps=6):
+    g = torch.Generator().manual_seed(4)
+    return (torch.randn(batch, steps, len(model.config.actions), generator=g).abs() * model.action_std
+            + model.action_mean), torch.full((batch, steps), 0.2)
+
+
+def test_the_ensemble_is_a_loadable_kind():
+    assert MODELS["ensemble"] is Ensemble and "ensemble" not in FAMILIES
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_members_are_the_seeds_and_the_mean_is_the_members_mean(ensembles, family):
+    ens, record = ensembles[family]
+    assert ens.k == 3 and ens.member_family == family and len(record["members"]) == 3
+    assert [ens.config.hyper[f"seed.{k}"] for k in range(3)] == [0, 1, 2]
+    h = _history(ens)
+    dt = torch.full((4,), 0.2)
+    with torch.no_grad():
+        each = ens.member_forward(h, dt)
+        assert each.shape == (3, 4, ens.n_states)
+        assert torch.equal(ens(h, dt), each.mean(dim=0))
+        # every member evaluated together is that member evaluated alone
+        for k, m in enumerate(ens.members):
+            torch.testing.assert_close(each[k], m(h, dt), rtol=1e-5, atol=1e-4)
+        fut, dts = _future(ens)
+        rolls = ens.member_rollouts(h, fut, dts)
+        assert rolls.shape == (3, 4, 6, ens.n_states)
+        assert torch.equal(ens.rollout(h, fut, dts), rolls.mean(dim=0))
+        for k, m in enumerate(ens.members):
+            torch.testing.assert_close(rolls[k], m.rollout(h, fut, dts), rtol=1e-5, atol=1e-3)
+        assert not torch.equal(rolls[0], rolls[1])             # the seeds differ
+        # the spread and the disagreement come from the members' standard deviation
+        torch.testing.assert_close(ens.spread(rolls), rolls.std(dim=0) * ens.spread_scale)
+        assert ens.disagreement(rolls).shape == (4, 6)
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_an_ensemble_saves_and_loads_bit_identically(ensembles, family, tmp_path):
+    ens, _ = ensembles[family]
+    ens.save(tmp_path / "e")
+    back = load(tmp_path / "e")
+    assert isinstance(back, Ensemble) and back.config == ens.config
+    a, b = ens.state_dict(), back.state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    h = _history(ens)
+    fut, dts = _future(ens)
+    with torch.no_grad():
+        assert torch.equal(back.member_rollouts(h, fut, dts), ens.member_rollouts(h, fut, dts))
+    assert torch.equal(back.spread_scale, ens.spread_scale)
+    frozen = load_pretrained(tmp_path / "e")
+    assert not any(p.requires_grad for p in frozen.parameters())
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_ensemble_rollouts_are_differentiable_in_the_actions(ensembles, family):
+    ens, _ = ensembles[family]
+    h = _history(ens)
+    fut, dts = _future(ens)
+    fut = fut.clone().requires_grad_(True)
+    ens.rollout(h, fut, dts)[..., ens.config.states.index("P")].sum().backward()
+    g = fut.grad.clone()
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+    # the mean's gradient is the mean of the members' gradients
+    total = torch.zeros_like(g)
+    for m in ens.members:
+        f = fut.detach().clone().requires_grad_(True)
+        m.rollout(h, f, dts)[..., ens.config.states.index("P")].sum().backward()
+        total += f.grad
+    torch.testing.assert_close(g, total / ens.k, rtol=1e-3, atol=1e-5)
+
+
+def test_frozen_ensembles_reuse_their_stacked_weights_and_see_new_ones(ensembles):
+    ens, _ = ensembles["mlp"]
+    h, dt = _history(ens), torch.full((4,), 0.2)
+    with torch.no_grad():
+        before = ens(h, dt)
+        ens.members[1].net[0].bias.add_(1.0)          # an in-place change invalidates the stacked copy
+        after = ens(h, dt)
+        ens.members[1].net[0].bias.sub_(1.0)
+    assert not torch.equal(before, after)
+
+
+def test_bootstrap_members_train_on_their_own_resample(data, ensembles):
+    boot, _ = train_ensemble(data, _small("mlp"), members=2, bootstrap=True, log=lambda s: None)
+    plain = ensembles["mlp"][0]
+    assert boot.config.hyper["bootstrap"] is True
+    assert not torch.equal(boot.members[0].net[0].weight, plain.members[0].net[0].weight)
+    # the statistics are the whole training split's, as the plain members' are
+    assert boot.config.stats == plain.config.stats
+    with pytest.raises(ModelError, match="sample_batches"):
+        train(data, _small("mlp"), log=lambda s: None, sample_batches=np.array([99]))
+
+
+def test_spread_calibration_holds_95_percent_where_it_was_fitted(data, ensembles):
+    ens, _ = ensembles["fno"]
+    va = load_trajectories(data, "validation")
+    scale = spread_calibration(ens, va)
+    pred = member_full_rollouts(ens, va)
+    cov = coverage(pred, va, n_history(ens, va), ens.config.states, scale)["full"]
+    for c in ("X", "P", "V"):
+        assert abs(cov[c] - 0.9545) < 0.01
+    raw = coverage(pred, va, n_history(ens, va), ens.config.states)["full"]
+    # a factor above 1 widens, below 1 narrows
+    for c, s in zip(ens.config.states, scale):
+        assert (cov[c] >= raw[c]) == (s >= 1) or cov[c] == raw[c]
+
+
+def test_benchmark_reports_each_member_and_the_coverage(data, ensembles):
+    ens, _ = ensembles["mlp"]
+    rec = benchmark(ens, load_trajectories(data, "test"), "e", timing=False)
+    e = rec["ensemble"]
+    assert len(e["members"]) == 3 and set(e["coverage"]) == {"1h", "10h", "full"}
+    assert all(0 <= v <= 1 for v in e["coverage"]["full"].values())
+    assert rec["family"] == "ensemble" and rec["params"] == 3 * ens.members[0].n_params()
+
+
+def test_a_config_with_a_bad_ensemble_is_refused(ensembles, tmp_path):
+    ens, _ = ensembles["mlp"]
+    ens.save(tmp_path / "e")
+    cfg = json.loads((tmp_path / "e" / "config.json").read_text())
+    for key, value, msg in (("members", 4, "seed.3"), ("family", "gru", "member family"),
+                            ("spread_scale.P", -1.0, "spread_scale")):
+        bad = json.loads(json.dumps(cfg))
+        bad["hyper"][key] = value
+        (tmp_path / "e" / "config.json").write_text(json.dumps(bad))
+        with pytest.raises(ModelError, match=msg):
+            load(tmp_path / "e")
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "operators.cli", *args], capture_output=True, text=True)
+
+
+def test_cli_trains_an_ensemble_into_one_folder_and_benchmarks_it(data, tmp_path):
+    out = tmp_path / "ens"
+    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--samples-per-epoch", "256",
+            "--rollout-steps", "2", "--members", "2", "--threads", "1", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "ensemble of 2 mlp" in r.stdout
+    assert sorted(p.name for p in out.iterdir()) == ["README.md", "config.json", "metrics.json", "model.safetensors"]
+    card = (out / "README.md").read_text()
+    assert "An ensemble of 2 MLP world models" in card and "coverage" in card.lower()
+    assert isinstance(load(out), Ensemble)
+    r = run("benchmark", "--dataset", str(data), "--models", str(out), "--no-timing")
+    assert r.returncode == 0, r.stderr
+    assert "member 1" in r.stdout and "coverage" in r.stdout
+
+
+@pytest.mark.parametrize("args,msg", [(["--members", "0"], "--members"), (["--bootstrap"], "--bootstrap")])
+def test_cli_refuses_bad_ensemble_flags(data, tmp_path, args, msg):
+    out = tmp_path / "bad"
+    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(out), *args)
+    assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not out.exists()

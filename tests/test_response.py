@@ -1,0 +1,173 @@
+"""The response to every input and the action gradient: the plant as its own model is exact."""
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from operators.ensemble import Ensemble
+from operators.response import (
+    ModelResponder,
+    PlantModel,
+    ResponseConfig,
+    gradient_check,
+    held_out_plans,
+    model_gradients,
+    moved_table,
+    plant_gradients,
+    plant_runs,
+    response,
+)
+from operators.train import TrainConfig, train
+from pendata.env import deviation_inputs
+from pendata.generate import GenerateConfig, generate
+from pendata.sim import control as ctl
+from pendata.sim.recipes import BOUNDS
+
+CFG = ResponseConfig(inputs=("Fs", "Fg", "discharge"), switch_h=(8.0, 120.0), horizons_h=(10.0, None))
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return plant_runs(held_out_plans([301, 302], ("recipe", "operator")), CFG)
+
+
+SMALL = TrainConfig(family="mlp", epochs=1, samples_per_epoch=256, val_samples=128, rollout_steps=2, batch_size=128,
+                    threads=1)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return generate(GenerateConfig(batches=10, split=(0.6, 0.2, 0.2)), tmp_path_factory.mktemp("resp")).path
+
+
+@pytest.fixture(scope="module")
+def model(data):
+    return train(data, SMALL, log=lambda s: None)[0]
+
+
+def test_the_plant_as_its_own_model_agrees_on_every_sign_with_ratio_one(runs):
+    rec = response(PlantModel(runs), runs)
+    cells = rec["cells"]
+    assert len(cells) == 3 * 2 * 2 * 2                        # inputs x factors x switches x horizons
+    moving = [c for c in cells if c["plant_batches_nonzero"] > 0]
+    assert len(moving) >= 8                                  # the measure has changes to agree with
+    for c in moving:
+        assert c["sign_agreement"] == 1.0
+        assert c["ratio_q25"] == pytest.approx(1.0, abs=1e-9) and c["ratio_q75"] == pytest.approx(1.0, abs=1e-9)
+        np.testing.assert_allclose(c["pred_kg"], c["true_kg"], rtol=1e-9, atol=1e-9)
+        assert c["pass"]
+    # more sugar from 8 h gives more penicillin by the end of the batch, on every batch
+    fs = next(c for c in cells if (c["input"], c["factor"], c["switch_h"], c["horizon_h"]) == ("Fs", 1.1, 8.0, None))
+    assert min(fs["true_kg"]) > 0 and fs["plant_mean_kg"] > 25
+
+
+def test_a_moved_table_scales_one_input_from_the_switch_within_its_bounds():
+    base = np.tile(np.array([100.0, 30.0, 199.0, 1.0, 0.0, 5.0, 1.0]), (20, 1))
+    out = moved_table(base, "Fg", 1.1, 7)
+    j = ctl.MANIPULATED.index("Fg")
+    assert np.array_equal(out[:7], base[:7]) and np.all(out[7:, j] == BOUNDS["Fg"][1])
+    others = [i for i in range(7) if i != j]
+    assert np.array_equal(out[:, others], base[:, others])
+    assert np.array_equal(moved_table(base, "discharge", 0.9, 0), base)   # zero stays zero
+
+
+def test_a_model_response_record_is_the_mean_of_its_predictions(runs, model):
+    rec = response(ModelResponder(model, runs), runs)
+    assert rec["model"] == "mlp" and rec["seeds"] == [301, 302, 301, 302]
+    for c in rec["cells"]:
+        assert len(c["pred_kg"]) == len(c["true_kg"]) == 4
+        assert c["model_mean_kg"] == pytest.approx(np.mean(c["pred_kg"]))
+        assert c["plant_mean_kg"] == pytest.approx(np.mean(c["true_kg"]))
+        assert c["members"] == 1 and c["member_spread_kg"] == 0.0
+    # the plant's changes are the same whichever model is scored
+    plant = response(PlantModel(runs), runs)
+    assert [c["true_kg"] for c in plant["cells"]] == [c["true_kg"] for c in rec["cells"]]
+
+
+def test_an_ensembles_response_has_its_members_spread(runs, model, data):
+    other = train(data, dataclasses.replace(SMALL, seed=1), log=lambda s: None)[0]
+    ens = Ensemble.from_members([model, other])
+    rec = response(ModelResponder(ens, runs), runs)
+    c = rec["cells"][-1]
+    members = np.array(c["member_pred_kg"])
+    assert members.shape == (2, 4) and c["members"] == 2
+    np.testing.assert_allclose(c["pred_kg"], members.mean(axis=0), rtol=1e-6, atol=1e-6)
+    assert c["member_spread_kg"] == pytest.approx(members.mean(axis=1).std(ddof=1), rel=1e-6)
+
+
+def test_the_plants_finite_differences_are_reproducible_and_zero_where_an_input_is(model):
+    plans = held_out_plans([301], ("recipe",))
+    g1 = plant_gradients(plans, (120.0,), 3, eps=0.1)
+    g2 = plant_gradients(plans, (120.0,), 3, eps=0.2)
+    a, b = g1["grads"][120.0][0], g2["grads"][120.0][0]
+    assert a.shape == (3, 6)
+    assert np.dot(a.ravel(), b.ravel()) / np.linalg.norm(a) / np.linalg.norm(b) > 0.99
+    # the recipe's discharge is zero from 120 to 130 h: a relative change of it changes nothing
+    assert np.all(a[:, ctl.MANIPULATED.index("discharge")] == 0)
+    assert a[:, ctl.MANIPULATED.index("Fs")].sum() > 0          # more sugar, more penicillin in the broth
+
+
+def test_the_models_gradient_is_its_rollouts_derivative(model):
+    plans = held_out_plans([301], ("recipe",))
+    plant = plant_gradients(plans, (120.0,), 3, eps=0.1)
+    g = model_gradients(model, plant, 120.0, 3)
+    assert g.shape == (1, 3, 6) and np.isfinite(g).all()
+    # central finite differences of the model's own predicted gain, in double precision
+    from operators.base import History
+    from operators.response import _window
+    from operators.surrogate import step_yield_kg
+
+    m = model.double()
+    cfg, dt = m.config, plant["dt_h"]
+    k0 = int(round(120.0 / dt))
+    s, a, t = _window(plant["rows"], k0, cfg.n_history, cfg.states, cfg.actions)
+    h = History(torch.tensor(s), torch.tensor(a), torch.tensor(t * dt))
+    base = torch.tensor(plant["tables"][:, k0:k0 + 3])
+    iv, ip, idis = cfg.states.index("V"), cfg.states.index("P"), cfg.actions.index("discharge")
+
+    def gain(act):
+        u = deviation_inputs(base, act)
+        pred = m.rollout(h, u, torch.full(u.shape[:2], dt, dtype=torch.float64))
+        prev = torch.cat([h.states[:, -1:], pred[:, :-1]], dim=1)
+        return float(step_yield_kg(prev[..., iv], prev[..., ip], pred[..., iv], pred[..., ip], u[..., idis], dt).sum())
+
+    with torch.no_grad():
+        for k, j in ((0, 0), (2, 1), (1, 2)):
+            e = torch.zeros(1, 3, 6, dtype=torch.float64)
+            e[0, k, j] = 1e-3
+            fd = (gain(e) - gain(-e)) / 2e-3
+            assert fd == pytest.approx(g[0, k, j], rel=2e-2, abs=1e-4)
+    model.float()
+
+
+def test_gradient_check_records_cosines_and_ratios(model):
+    plans = held_out_plans([301, 302], ("recipe",))
+    out = gradient_check({"mlp": model}, plans, switch_h=(120.0,), horizons=(2,), eps=0.1)
+    (cell,) = out["cells"]
+    m = cell["models"]["mlp"]
+    assert len(m["cosine"]) == 2 and all(-1 <= c <= 1 for c in m["cosine"])
+    assert all(r > 0 for r in m["magnitude_ratio"]) and cell["plant_repro_cosine_median"] > 0.99
+
+
+def test_excite_batches_step_every_agent_input_within_ten_percent_of_the_recipe():
+    from pendata.sim.recipes import Recipe
+    from pendata.strategies import EXCITE_INPUTS, MIXES, assign, plan_batches
+
+    plans = plan_batches([11, 12], ["excite", "excite"], 0)
+    base = Recipe().table(0.2, 1150)
+    tabs = [p.inputs(0.2, 1150) for p in plans]
+    assert not np.array_equal(tabs[0], tabs[1])                              # seeded per batch
+    assert np.array_equal(tabs[0], plan_batches([11], ["excite"], 0)[0].inputs(0.2, 1150))
+    for tab in tabs:
+        for name in EXCITE_INPUTS:
+            j = ctl.MANIPULATED.index(name)
+            on = base[:, j] > 0
+            ratio = tab[on, j] / base[on, j]
+            assert ratio.min() >= 0.9 - 1e-12 and ratio.max() <= 1.1 + 1e-12
+            assert len(np.unique(np.round(ratio, 9))) >= 5                   # several steps over the batch
+            assert np.all(tab[~on, j] == 0)
+        assert np.array_equal(tab[:, ctl.MANIPULATED.index("Fpaa")], base[:, ctl.MANIPULATED.index("Fpaa")])
+    counts = {s: assign(100, "mix-excite").count(s) for s in MIXES["mix-excite"]}
+    assert counts == {"recipe": 15, "operator": 15, "apc": 15, "fault": 5, "excite": 50}
+    assert assign(10, "mix") == ["recipe"] * 3 + ["operator"] * 3 + ["apc"] * 3 + ["fault"]
