@@ -111,8 +111,7 @@ class Entry:
         return dataset_id(self.name, self.version)
 
 
-def entries(root: Path) -> list[Entry]:
-    """Dataset folders (complete and interrupted) under a root, by name and version."""
+def _scan(root: Path) -> list[Entry]:
     out = []
     if not root.is_dir():
         return out
@@ -127,10 +126,31 @@ def entries(root: Path) -> list[Entry]:
     return sorted(out, key=lambda e: (e.name, e.version, e.complete))
 
 
-def resolve(id_or_path: str | Path, root: Path | None = None) -> Path:
+def entries(root: Path) -> list[Entry]:
+    """Dataset folders (complete and interrupted) under a root, by name and version.
+
+    A partial beside the complete folder of its own version is a finished build's
+    leftover (killed between the final rename and the clean-up), not an interrupted
+    build: it is not listed (``leftovers`` names it; the next build removes it).
+    """
+    found = _scan(root)
+    done = {(e.name, e.version) for e in found if e.complete}
+    return [e for e in found if e.complete or (e.name, e.version) not in done]
+
+
+def leftovers(root: Path, name: str | None = None) -> list[Path]:
+    """Partial folders of builds that finished (their complete folder exists): safe to remove."""
+    found = _scan(root)
+    done = {(e.name, e.version) for e in found if e.complete}
+    return [e.path for e in found if not e.complete and (e.name, e.version) in done
+            and (name is None or e.name == name)]
+
+
+def resolve(id_or_path: str | Path, root: str | Path | None = None) -> Path:
     """The folder of a dataset given by id (``pensim/<name>[-v<N>]``) or path."""
     text = str(id_or_path)
     p = Path(text)
+    root = None if root is None else Path(root)
     if p.is_dir():
         if not (p / MANIFEST).exists():
             raise StoreError(f"{text} is not a dataset (no {MANIFEST})")
@@ -215,7 +235,13 @@ def read_manifest(folder: Path) -> dict:
 
 
 def verify(folder: Path) -> dict:
-    """Re-hash every file against the manifest; raise naming the first mismatch."""
+    """Re-hash every file against the manifest, then recompute the content fingerprint from the files
+    and compare it with the manifest's; raise naming the first mismatch.
+
+    The fingerprint check catches what file hashes alone cannot: data changed and
+    the manifest's hashes (and self-hash) rewritten to match.
+    """
+    folder = Path(folder)
     manifest = read_manifest(folder)
     files = manifest.get("files", {})
     for rel in sorted(files):
@@ -229,7 +255,95 @@ def verify(folder: Path) -> dict:
                    and str(p.relative_to(folder)) not in listed)
     if extra:
         raise StoreError(f"{folder / extra[0]}: not listed in the manifest")
+    recorded = manifest.get("fingerprint")
+    actual = content_fingerprint(folder, manifest)
+    if actual != recorded:
+        raise StoreError(f"{folder}: the content fingerprint of its files ({actual[:16]}...) does not match the "
+                         f"manifest's ({str(recorded)[:16]}...): the data changed after the build")
     return manifest
+
+
+def content_fingerprint(folder: Path, manifest: dict | None = None) -> str:
+    """The content fingerprint recomputed from a dataset's files, in the order the build hashed them:
+    each batch's step rows (in the manifest's batch order), each split's per-batch table, the spectra."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    folder = Path(folder)
+    manifest = read_manifest(folder) if manifest is None else manifest
+    files = manifest.get("files", {})
+    fp = Fingerprint()
+    try:
+        groups: dict[int, list] = {}            # batch -> its row groups, (file, index), in file order
+        for split in SPLITS:
+            rel = f"data/steps-{split}.parquet"
+            if rel in files:
+                pf = pq.ParquetFile(folder / rel)
+                for i in range(pf.num_row_groups):
+                    for b in dict.fromkeys(pf.read_row_group(i, columns=["batch"]).column("batch").to_pylist()):
+                        groups.setdefault(int(b), []).append((pf, i))
+        for b in manifest.get("seeds", []):
+            if b not in groups:
+                raise StoreError(f"{folder}: no step rows of batch {b}, which the manifest lists")
+            parts = [pf.read_row_group(i) for pf, i in groups.pop(b)]
+            rows = pa.concat_tables(parts) if len(parts) > 1 else parts[0]
+            if len(parts) > 1 or len(set(rows.column("batch").to_pylist())) > 1:
+                rows = rows.filter(pa.array(np.asarray(rows.column("batch")) == b))
+            fp.add_table(f"steps/{b}", rows)
+        if groups:
+            raise StoreError(f"{folder}: step rows of batch {next(iter(groups))}, which the manifest does not list")
+        tables = {s: pq.read_table(folder / f"data/batches-{s}.parquet") for s in SPLITS
+                  if f"data/batches-{s}.parquet" in files}
+        schema = next(iter(tables.values())).schema if tables else None
+        for split in SPLITS:
+            if split in tables:
+                fp.add_table(f"batches/{split}", tables[split])
+            elif schema is not None:
+                fp.add_table(f"batches/{split}", schema.empty_table())
+        if "raman.h5" in files:
+            import h5py
+
+            with h5py.File(folder / "raman.h5", "r") as h5:
+                inten, ids = h5["intensity"], h5["batch"][:]
+                for i, b in enumerate(ids):
+                    fp.add_array(f"raman/{int(b)}", inten[i])
+    except (OSError, KeyError, ValueError, pa.ArrowException) as exc:
+        raise StoreError(f"{folder}: cannot recompute the content fingerprint "
+                         f"({' '.join(str(exc).split()) or type(exc).__name__})") from None
+    return fp.hexdigest()
+
+
+def checked_sha256(folder: Path, rel: str, manifest: dict) -> str:
+    """The sha256 of one of a dataset's files, refused (StoreError) unless it is the manifest's."""
+    path = Path(folder) / rel
+    want = manifest.get("files", {}).get(rel)
+    if want is None:
+        raise StoreError(f"{path}: not listed in the manifest")
+    try:
+        got = sha256_file(path)
+    except OSError as exc:
+        raise StoreError(f"{path}: unreadable ({exc.strerror or exc})") from None
+    if got != want:
+        raise StoreError(f"{path}: sha256 does not match the manifest (changed after the build; "
+                         "pendata verify checks the whole dataset)")
+    return got
+
+
+def read_checked(folder: Path, rel: str, manifest: dict) -> bytes:
+    """A dataset file's bytes, refused (StoreError) unless their sha256 is the manifest's: the bytes
+    returned are the bytes checked."""
+    path = Path(folder) / rel
+    want = manifest.get("files", {}).get(rel)
+    if want is None:
+        raise StoreError(f"{path}: not listed in the manifest")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise StoreError(f"{path}: unreadable ({exc.strerror or exc})") from None
+    if hashlib.sha256(data).hexdigest() != want:
+        raise StoreError(f"{path}: sha256 does not match the manifest (changed after the build; "
+                         "pendata verify checks the whole dataset)")
+    return data
 
 
 def folder_size(folder: Path) -> int:
@@ -269,20 +383,81 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
 
     On any error the temporary file is removed and ``target`` is left as it was.
     """
-    target = Path(target)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual mode
+    with atomic_paths(target) as (tmp,):
+        yield tmp
+
+
+@contextlib.contextmanager
+def atomic_paths(*targets: str | Path) -> Iterator[list[Path]]:
+    """Temporary paths beside several files written together; on success all are fsynced and renamed
+    into place in the order given, or none is: a failure among the renames removes the ones placed.
+
+    On any error every temporary file is removed.
+    """
+    targets = [Path(t) for t in targets]
+    tmps: list[Path] = []
+    placed: list[Path] = []
     try:
-        yield tmp_path
-        with open(tmp_path, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp_path, target)
-        fsync_dir(target.parent)
+        for target in targets:
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent)
+            os.close(fd)
+            tmps.append(Path(tmp))
+            os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; give the file the usual mode
+        yield tmps
+        for tmp in tmps:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+        for tmp, target in zip(tmps, targets):
+            os.replace(tmp, target)
+            placed.append(target)
+        for parent in dict.fromkeys(t.parent for t in targets):
+            fsync_dir(parent)
     except BaseException:
-        tmp_path.unlink(missing_ok=True)
+        for path in (*placed, *tmps):
+            with contextlib.suppress(OSError):
+                path.unlink(missing_ok=True)
         raise
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether an error is the file system running out of space (or quota)."""
+    import errno
+
+    return isinstance(exc, OSError) and (exc.errno in (errno.ENOSPC, errno.EDQUOT)
+                                         or "No space left on device" in str(exc))
+
+
+#: room kept free beyond an HDF5 write (its metadata, flushed on close)
+SPACE_MARGIN = 16 << 20
+
+
+def ensure_space(path: str | Path, nbytes: int) -> None:
+    """Raise ENOSPC (an OSError, before any byte is written) unless the file system of ``path`` has room
+    for ``nbytes`` more and a margin.
+
+    For HDF5 writes: on a real full disk HDF5 corrupts its own state, floods stderr
+    from its destructors and can crash the interpreter, so its writers ask first
+    (with the uncompressed size, an upper bound).
+    """
+    import errno
+
+    st = os.statvfs(Path(path).parent)
+    free = st.f_bavail * st.f_frsize
+    if free < nbytes + SPACE_MARGIN:
+        raise OSError(errno.ENOSPC, f"No space left on device ({free / 1e6:.0f} MB free in {Path(path).parent}, "
+                                    f"{(nbytes + SPACE_MARGIN) / 1e6:.0f} MB needed)")
+
+
+def discard_writer(writer) -> None:
+    """Close a Parquet writer whose file is being abandoned, quietly: on a full disk closing fails too,
+    and a writer left open would report it again, as a traceback, when it is garbage-collected."""
+    try:
+        writer.close()
+    except Exception:
+        writer.is_open = False
+        with contextlib.suppress(Exception):
+            if getattr(writer, "file_handle", None) is not None:
+                writer.file_handle.close()
 
 
 def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str = "checkpoint"):

@@ -605,8 +605,13 @@ def _kalman_card(spec: VariantSpec, summary: dict) -> list[str]:
 def make_variant(source: str | Path, transform: str, root: Path, name: str | None = None,
                  workers: int | None = None, resume: bool = False, progress=None, log=lambda s: None,
                  **options) -> Outcome:
-    """Build a variant of ``source`` (id or folder) under ``root``."""
+    """Build a variant of ``source`` (id or folder) under ``root``; the parent must pass ``pendata verify``
+    (file hashes and content fingerprint) first, so the lineage recorded is the data read."""
     parent = store.resolve(source, root)
+    try:
+        store.verify(parent)
+    except store.StoreError as exc:
+        raise store.StoreError(f"parent {source} fails verification, not deriving from it: {exc}") from None
     spec = VariantSpec(parent, transform, **options)
     pname = spec.pm.get("name") or parent.name.rsplit("-v", 1)[0]
     return build(spec, root, name or f"{pname}-{spec.cfg.tag}", workers=workers, resume=resume,

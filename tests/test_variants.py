@@ -179,6 +179,8 @@ def test_sources_that_cannot_be_used(root, tmp_path):
                    fake / "data" / "batches-train.parquet")
     m = store.read_manifest(root / "indpensim-v1")
     m["files"] = store.file_table(fake, ["data/steps-train.parquet", "data/batches-train.parquet"])
+    m["seeds"] = [b for b in m["seeds"] if b in m["splits"]["train"]]   # a consistent dataset: it passes verify
+    m["fingerprint"] = store.content_fingerprint(fake, m)
     store.write_manifest(fake, m)
     out = tmp_path / "out"
     r = run("variant", str(fake), "--out", str(out), "--kalman", "ukf")
@@ -211,5 +213,7 @@ def test_a_damaged_parent_table_is_one_line(root, tmp_path):
         steps.write_bytes(bytes(blob))
         r = run("variant", str(parent), "--out", str(tmp_path / damage.replace(" ", "-") / "out"),
                 "--resample", "24min")
-        assert r.returncode == 2 and "pendata verify names a damaged" in r.stderr, (damage, r.stderr)
+        # the parent is verified before it is read: its damaged table is named, nothing is derived
+        assert r.returncode == 2 and "fails verification" in r.stderr and "steps-train.parquet" in r.stderr, \
+            (damage, r.stderr)
         assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
