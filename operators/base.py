@@ -20,6 +20,7 @@ next to ``model.safetensors``; no pickle anywhere).
 from __future__ import annotations
 
 import json
+import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -58,6 +59,17 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 COMMON = {"balances": 0}
 
 
+def _finite(v) -> bool:
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+        return False
+    return isinstance(v, numbers.Integral) or bool(np.isfinite(v))
+
+
+def _short(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def n_inputs(config: ModelConfig) -> int:
     """Channels per history point: states, their rates of change, actions, time features."""
     return 2 * len(config.states) + len(config.actions) + N_TIME
@@ -83,14 +95,42 @@ class ModelConfig:
     schema_version: int = schema.SCHEMA_VERSION
 
     def __post_init__(self) -> None:
+        # every field is checked here, so a config.json that parses but holds a wrong type or a
+        # non-finite statistic is one ModelError naming the field, never a TypeError (or NaN) later
+        if not isinstance(self.family, str) or not self.family:
+            raise ModelError(f"config family must be a family name (got {self.family!r})")
         if not isinstance(self.hyper, dict):
             raise ModelError(f"config hyper must be a mapping (got {self.hyper!r})")
+        for k, v in self.hyper.items():
+            if not isinstance(k, str) or not (isinstance(v, (str, bool, int)) or _finite(v)):
+                raise ModelError(f"config hyper {k!r} must be a number, a string or a boolean (got {v!r})")
         for name in ("history_hours", "train_dt_h"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= BATCH_HOURS:
                 raise ModelError(f"config {name} must be a number of hours in (0, {BATCH_HOURS:g}] (got {v!r})")
+        for name in ("states", "actions"):
+            v = getattr(self, name)
+            if (not isinstance(v, (tuple, list)) or not v or any(not isinstance(c, str) for c in v)
+                    or len(set(v)) != len(v)):
+                raise ModelError(f"config {name} must be a non-empty list of distinct channel names (got {v!r})")
         if any(not isinstance(c, str) for c in (*self.states, *self.actions)):
             raise ModelError("config states and actions must be channel names")
+        if not isinstance(self.stats, dict):
+            raise ModelError(f"config stats must be a mapping of normalisation statistics (got {self.stats!r})")
+        sizes = {"state_mean": len(self.states), "state_std": len(self.states), "rate_std": len(self.states),
+                 "action_mean": len(self.actions), "action_std": len(self.actions)}
+        for k, v in self.stats.items():
+            if k not in sizes:
+                raise ModelError(f"config stats {k!r} is not a statistic (choose {', '.join(sizes)})")
+            if (not isinstance(v, (list, tuple)) or len(v) != sizes[k] or not all(map(_finite, v))
+                    or (k.endswith("_std") and min(v) <= 0)):
+                raise ModelError(f"config stats {k} must be {sizes[k]} finite numbers"
+                                 f"{', all positive' if k.endswith('_std') else ''} (got {_short(v)})")
+        for name in ("dataset", "training"):
+            if not isinstance(getattr(self, name), dict):
+                raise ModelError(f"config {name} must be a mapping (got {getattr(self, name)!r})")
+        if isinstance(self.schema_version, bool) or not isinstance(self.schema_version, int):
+            raise ModelError(f"config schema_version must be an integer (got {self.schema_version!r})")
 
     def to_json(self) -> str:
         d = asdict(self)
@@ -101,8 +141,9 @@ class ModelConfig:
     @classmethod
     def from_json(cls, text: str) -> ModelConfig:
         d = json.loads(text)
-        d["states"] = tuple(d["states"])
-        d["actions"] = tuple(d["actions"])
+        for k in ("states", "actions"):
+            if isinstance(d[k], list):       # anything else is refused by the checks, not coerced
+                d[k] = tuple(d[k])
         return cls(**d)
 
     @property
@@ -265,26 +306,28 @@ class WorldModel(nn.Module):
 
     # -- persistence
     def save(self, folder: str | Path) -> None:
-        """Write model.safetensors and config.json into folder."""
+        """Write model.safetensors and config.json (which records the weights' sha256) into folder."""
         from safetensors.torch import save_file
+
+        from pendata.store import write_checkpoint_config
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
         save_file(tensors, str(folder / "model.safetensors"), metadata={"family": self.family})
-        (folder / "config.json").write_text(self.config.to_json() + "\n")
+        write_checkpoint_config(folder, self.config.to_json())   # with the weights' sha256, checked on load
 
 
 def load(folder: str | Path) -> WorldModel:
     """A world model from a checkpoint folder (config.json + model.safetensors), in eval mode."""
     from pendata.store import read_checkpoint
 
-    from .registry import MODELS
+    from .registry import FAMILIES
 
     config, tensors = read_checkpoint(folder, ModelConfig.from_json, ModelError, "model checkpoint")
-    if config.family not in MODELS:
+    if config.family not in FAMILIES:
         raise ModelError(f"{folder}: unknown model family {config.family!r}")
-    model = MODELS[config.family](config)
+    model = FAMILIES[config.family](config)
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

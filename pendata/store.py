@@ -460,11 +460,35 @@ def discard_writer(writer) -> None:
                 writer.file_handle.close()
 
 
+#: the key of config.json that holds the sha256 of model.safetensors (written by ``write_checkpoint_config``)
+WEIGHTS_SHA256 = "weights_sha256"
+_SHA_RE = re.compile(r"[0-9a-f]{64}")
+
+
+def write_checkpoint_config(folder: str | Path, config_json: str) -> None:
+    """config.json of a checkpoint, its ``weights_sha256`` the hash of the model.safetensors already written
+    beside it (``read_checkpoint`` checks it)."""
+    folder = Path(folder)
+    body = json.loads(config_json)
+    body[WEIGHTS_SHA256] = sha256_file(folder / "model.safetensors")
+    with atomic_path(folder / "config.json") as tmp:
+        tmp.write_text(json.dumps(body, indent=2, sort_keys=True) + "\n")
+
+
+def seal_checkpoint(folder: str | Path) -> str:
+    """Record the sha256 of a checkpoint's current model.safetensors in its config.json (the weights are
+    not touched): for checkpoints saved before weights were hashed, whose weights you trust."""
+    folder = Path(folder)
+    write_checkpoint_config(folder, (folder / "config.json").read_text())
+    return json.loads((folder / "config.json").read_text())[WEIGHTS_SHA256]
+
+
 def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str = "checkpoint"):
     """(config, tensors) of a checkpoint folder: config.json through ``parse``, its schema version checked,
-    model.safetensors read (never executes code); anything unusable raises ``error`` with a one-line message."""
+    model.safetensors checked against the config's ``weights_sha256`` and read from the very bytes hashed
+    (never executes code), every tensor finite; anything unusable raises ``error`` with a one-line message."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from safetensors.torch import load as load_bytes
 
     from .schema import SCHEMA_VERSION
 
@@ -472,7 +496,11 @@ def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str
     if not folder.is_dir():
         raise error(f"{folder}: no such {what} folder")
     try:
-        config = parse((folder / "config.json").read_text())
+        body = json.loads((folder / "config.json").read_text())
+        if not isinstance(body, dict):
+            raise TypeError("not a JSON object")
+        claimed = body.pop(WEIGHTS_SHA256, None)
+        config = parse(json.dumps(body))
     except FileNotFoundError:
         raise error(f"{folder}: no config.json (not a {what})") from None
     except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as exc:
@@ -483,12 +511,28 @@ def read_checkpoint(folder: str | Path, parse, error: type[Exception], what: str
         raise error(f"{folder}/config.json: unreadable ({exc.strerror or exc})") from None
     if config.schema_version != SCHEMA_VERSION:
         raise error(f"{folder}: schema version {config.schema_version}, this pendata reads {SCHEMA_VERSION}")
+    if claimed is None:
+        raise error(f"{folder}/config.json: no {WEIGHTS_SHA256} (saved before weights were hashed); save it "
+                    f"again, or, if you trust its weights, record their hash with "
+                    f"pendata.store.seal_checkpoint('{folder}')")
+    if not isinstance(claimed, str) or not _SHA_RE.fullmatch(claimed):
+        raise error(f"{folder}/config.json: {WEIGHTS_SHA256} must be a sha256 in hex (got {claimed!r})")
     try:
-        tensors = load_file(str(folder / "model.safetensors"))
+        data = (folder / "model.safetensors").read_bytes()
     except FileNotFoundError:
         raise error(f"{folder}: no model.safetensors") from None
+    except OSError as exc:
+        raise error(f"{folder}/model.safetensors: unreadable ({exc.strerror or exc})") from None
+    try:                             # parsing first: a truncated file is "corrupt", not merely changed
+        tensors = load_bytes(data)
     except (SafetensorError, OSError, ValueError) as exc:
-        raise error(f"{folder}/model.safetensors: corrupt ({exc})") from None
+        raise error(f"{folder}/model.safetensors: corrupt ({' '.join(str(exc).split())})") from None
+    if hashlib.sha256(data).hexdigest() != claimed:
+        raise error(f"{folder}/model.safetensors: sha256 does not match config.json's {WEIGHTS_SHA256} "
+                    "(the weights changed after saving)")
+    for name, t in tensors.items():
+        if t.is_floating_point() and not bool(t.isfinite().all()):
+            raise error(f"{folder}/model.safetensors: weights are not finite ({name} holds NaN or inf)")
     return config, tensors
 
 

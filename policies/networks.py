@@ -7,6 +7,7 @@ the weights, so a checkpoint acts on the environment's raw observations.
 from __future__ import annotations
 
 import json
+import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -71,6 +72,9 @@ class PolicyConfig:
     training: dict = field(default_factory=dict)
     schema_version: int = schema.SCHEMA_VERSION
 
+    def __post_init__(self) -> None:
+        _check_config(self)
+
     def to_json(self) -> str:
         d = asdict(self)
         for k in ("obs_names", "obs_mean", "obs_std"):
@@ -81,8 +85,44 @@ class PolicyConfig:
     def from_json(cls, text: str) -> PolicyConfig:
         d = json.loads(text)
         for k in ("obs_names", "obs_mean", "obs_std"):
-            d[k] = tuple(d[k])
+            if isinstance(d.get(k), list):      # anything else is refused by the checks, not coerced
+                d[k] = tuple(d[k])
         return cls(**d)
+
+
+def _check_config(c: PolicyConfig) -> None:
+    """Every field of a policy config, typed and finite (a checkpoint's config.json is input): PolicyError."""
+    def names(v) -> bool:
+        return isinstance(v, (tuple, list)) and all(isinstance(x, str) for x in v)
+
+    def count(v) -> bool:
+        return isinstance(v, numbers.Integral) and not isinstance(v, (bool, np.bool_)) and v >= 1
+
+    def finite(x) -> bool:
+        if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real):
+            return False
+        return isinstance(x, numbers.Integral) or bool(np.isfinite(x))
+
+    inputs = getattr(c, "inputs", ())              # the channels the actor reads, where the config names them
+    checks = [("algo", isinstance(c.algo, str) and c.algo, "an agent name"),
+              ("obs", isinstance(c.obs, str) and c.obs, "an observation set name"),
+              ("obs_names", names(c.obs_names) and c.obs_names, "a list of channel names"),
+              ("inputs", names(inputs), "a list of channel names"),
+              ("n_act", count(c.n_act), "a positive integer"), ("hidden", count(c.hidden), "a positive integer"),
+              ("training", isinstance(c.training, dict), "a mapping"),
+              ("schema_version", isinstance(c.schema_version, int) and not isinstance(c.schema_version, bool),
+               "an integer")]
+    n = len(inputs or c.obs_names) if names(inputs) and names(c.obs_names) else None
+    for key in ("obs_mean", "obs_std"):
+        v = getattr(c, key)
+        ok = (isinstance(v, (tuple, list)) and (n is None or len(v) == n)
+              and all(finite(x) and (key == "obs_mean" or x > 0) for x in v))
+        checks.append((key, ok, f"{n} finite numbers{', all positive' if key == 'obs_std' else ''} "
+                                "(one per channel the actor reads)"))
+    for key, ok, what in checks:
+        if not ok:
+            text = repr(getattr(c, key, None))
+            raise PolicyError(f"config {key} must be {what} (got {text if len(text) <= 60 else text[:57] + '...'})")
 
 
 def normaliser(obs: np.ndarray) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -123,7 +163,7 @@ def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.
     """
     from safetensors.torch import save_file
 
-    from pendata.store import atomic_folder
+    from pendata.store import atomic_folder, write_checkpoint_config
 
     folder = Path(folder)
     try:
@@ -133,7 +173,7 @@ def save_policy(folder: str | Path, config: PolicyConfig, modules: dict[str, nn.
             tensors = {f"{name}.{k}": v.detach().contiguous().cpu() for name, m in modules.items()
                        for k, v in m.state_dict().items()}
             save_file(tensors, str(tmp / "model.safetensors"), metadata={"algo": config.algo})
-            (tmp / "config.json").write_text(config.to_json() + "\n")
+            write_checkpoint_config(tmp, config.to_json())      # with the weights' sha256, checked on load
             (tmp / "README.md").write_text(card)
     except FileExistsError as exc:
         raise PolicyError(str(exc)) from None
