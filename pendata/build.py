@@ -14,10 +14,14 @@ place. Until that rename the only thing under the root is
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
 import shutil
+import signal
+import sys
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -123,10 +127,83 @@ def _work_local(spec: Spec, u: int, parts: str) -> int:
     return batches.num_rows
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent: int | None = None) -> None:
     import numba
 
+    if parent is not None:
+        die_with_parent(parent)
     numba.set_num_threads(max(1, threads))
+
+
+def die_with_parent(parent: int) -> None:
+    """Make this process end when ``parent`` (the build) does, even by SIGKILL.
+
+    On Linux the kernel sends a parent-death signal (prctl PR_SET_PDEATHSIG);
+    elsewhere a watchdog thread polls the parent's pid. Without it a killed
+    build's pool workers would live on, blocked on their task queue or still
+    writing into the partial build.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            ok = libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0          # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            ok = False
+        if ok:
+            if os.getppid() != parent:          # the parent died before the signal was armed
+                os._exit(1)
+            return
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="pendata-parent-watch", daemon=True).start()
+
+
+class DiskFullError(store.StoreError):
+    """The file system filled up during a build; the message says what was kept and how to resume."""
+
+
+@contextlib.contextmanager
+def _interrupt_guard():
+    """Yield a check that raises KeyboardInterrupt if Ctrl-C came, even one Python swallowed.
+
+    A SIGINT whose KeyboardInterrupt lands in a weakref callback or a ``__del__``
+    is only printed as "Exception ignored" and the run goes on (to exit 0). Here
+    the handler also records it, and the build calls the check between units and
+    before it publishes, so a swallowed interrupt still stops it there.
+    """
+    hit = []
+
+    def check() -> None:
+        if hit:
+            raise KeyboardInterrupt
+
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+        yield check                                  # someone else handles SIGINT: leave it to them
+        return
+
+    def handler(signum, frame):
+        hit.append(signum)
+        raise KeyboardInterrupt
+
+    def unraisable(info, previous=sys.unraisablehook):
+        if not (isinstance(info.exc_value, KeyboardInterrupt) and hit):   # re-raised by check(), not lost
+            previous(info)
+
+    previous_hook = sys.unraisablehook
+    signal.signal(signal.SIGINT, handler)
+    sys.unraisablehook = unraisable
+    try:
+        yield check
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        sys.unraisablehook = previous_hook
 
 
 # ---------------------------------------------------------------- the build
@@ -138,12 +215,20 @@ def _next_version(root: Path, name: str, config: dict) -> tuple[int, store.Entry
     for e in store.entries(root):
         if e.name != name:
             continue
-        versions.append(e.version)
         try:
             cfg = (store.read_manifest(e.path).get("config") if e.complete
                    else json.loads((e.path / "config.json").read_text()))
-        except (store.StoreError, OSError, json.JSONDecodeError):
+        except (store.StoreError, OSError, json.JSONDecodeError, UnicodeDecodeError):
+            if not e.complete:
+                if not any((e.path / "parts").glob("unit-*.done")):
+                    # killed before its config was in place: it holds no work; reuse its version
+                    shutil.rmtree(e.path, ignore_errors=True)
+                    continue
+                raise store.StoreError(f"{e.path}: an interrupted build whose config.json is unreadable; "
+                                       "delete that folder") from None
+            versions.append(e.version)
             continue
+        versions.append(e.version)
         if cfg == config:
             if e.complete:
                 same_complete = e
@@ -169,7 +254,9 @@ def build(spec: Spec, root: Path, name: str, workers: int | None = None, resume:
             raise ConfigError("--backend ray needs Ray: pip install -e '.[distributed]'") from None
     store.check_root(root, create=True)
     config = spec.config()
-    with store.name_lock(root, name):
+    with store.name_lock(root, name), _interrupt_guard() as interrupted:
+        for left in store.leftovers(root, name):     # a finished build killed before its clean-up
+            shutil.rmtree(left, ignore_errors=True)
         version, existing, partial = _next_version(root, name, config)
         if existing is not None:
             if partial is not None:
@@ -181,26 +268,44 @@ def build(spec: Spec, root: Path, name: str, workers: int | None = None, resume:
         did = store.dataset_id(name, version)
         work = partial or root / f".{name}-v{version}.partial"
         parts = work / "parts"
-        parts.mkdir(parents=True, exist_ok=True)
-        (work / "config.json").write_text(json.dumps(config, sort_keys=True))
-        units = spec.units()
-        spec.prepare()
-        raman = any(parts.glob("unit-*.raman.npy"))       # spectra were being written: every unit has them
-        todo = [u for u in range(len(units)) if not _unit_intact(parts, u, raman)]
-        done_batches = sum(len(units[u]) for u in range(len(units)) if u not in todo)
-        if done_batches and progress:
-            progress(done_batches)
-        if resume and done_batches:
-            log(f"resuming {did}: {done_batches} of {sum(map(len, units))} batches already done")
-        t0 = time.perf_counter()
-        _run_units(spec, units, todo, parts, workers, backend, address, progress)
-        log(f"units computed in {time.perf_counter() - t0:.1f} s")
         folder = work / "build"
-        if folder.exists():
-            shutil.rmtree(folder)
-        manifest = _assemble(spec, len(units), parts, folder, did, name, version)
-        final = root / f"{name}-v{version}"
-        os.rename(folder, final)
+        try:
+            parts.mkdir(parents=True, exist_ok=True)
+            with store.atomic_path(work / "config.json") as tmp:   # never an empty config.json
+                tmp.write_text(json.dumps(config, sort_keys=True))
+            units = spec.units()
+            spec.prepare()
+            raman = any(parts.glob("unit-*.raman.npy"))       # spectra were being written: every unit has them
+            todo = [u for u in range(len(units)) if not _unit_intact(parts, u, raman)]
+            done_batches = sum(len(units[u]) for u in range(len(units)) if u not in todo)
+            if done_batches and progress:
+                progress(done_batches)
+            if resume and done_batches:
+                log(f"resuming {did}: {done_batches} of {sum(map(len, units))} batches already done")
+            t0 = time.perf_counter()
+
+            def unit_done(n: int) -> None:
+                interrupted()
+                if progress:
+                    progress(n)
+
+            _run_units(spec, units, todo, parts, workers, backend, address, unit_done)
+            log(f"units computed in {time.perf_counter() - t0:.1f} s")
+            interrupted()
+            if folder.exists():
+                shutil.rmtree(folder)
+            manifest = _assemble(spec, len(units), parts, folder, did, name, version)
+            interrupted()
+            final = root / f"{name}-v{version}"
+            os.rename(folder, final)
+        except OSError as exc:
+            if not store.is_disk_full(exc):
+                raise
+            shutil.rmtree(folder, ignore_errors=True)         # the half-assembled copy: free its space
+            kept = store.folder_size(work) / 1e6 if work.exists() else 0.0
+            raise DiskFullError(f"no space left on device under {root} while building {did}; the partial build "
+                                f"is kept at {work} ({kept:.1f} MB of finished units): free some space and "
+                                "rerun with --resume to finish it") from None
         store.fsync_dir(root)
         shutil.rmtree(work, ignore_errors=True)
         return Outcome(did, final, manifest)
@@ -225,14 +330,19 @@ def _run_units(spec: Spec, units, todo: list[int], parts: Path, workers: int | N
     import multiprocessing as mp
 
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(max(1, n_cpu // workers),)) as pool:
+                             initargs=(max(1, n_cpu // workers), os.getpid())) as pool:
         pending = {pool.submit(_work_local, spec, u, str(parts)) for u in todo}
-        while pending:
-            finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in finished:
-                n = f.result()
-                if progress:
-                    progress(n)
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in finished:
+                    n = f.result()
+                    if progress:
+                        progress(n)
+        except BaseException:
+            # a failed unit (a full disk) or an interrupt: start no further unit; those running finish
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
 
 
 def _ray_unit(spec: Spec, u: int):
@@ -297,24 +407,33 @@ def _assemble(spec: Spec, n_units: int, parts: Path, folder: Path, did: str, nam
     split_of = dict(zip(ids.tolist(), split_col.tolist()))
     writers: dict[str, pq.ParquetWriter] = {}
     step_rows = dict.fromkeys(store.SPLITS, 0)
-    for u in units:
-        steps = pq.read_table(_part(parts, u, "steps.parquet"))
-        bcol = np.asarray(steps.column("batch"))
-        for b in dict.fromkeys(bcol.tolist()):
-            rows = steps.filter(pa.array(bcol == b))
-            rows_per_batch.append(rows.num_rows)
-            split = split_of[b]
-            if split not in writers:
-                writers[split] = pq.ParquetWriter(folder / "data" / f"steps-{split}.parquet", rows.schema,
-                                                  compression="zstd")
-            writers[split].write_table(rows, row_group_size=rows.num_rows)
-            fp.add_table(f"steps/{b}", rows)
-            step_rows[split] += rows.num_rows
-            if b in typical:
-                figure_rows[b] = rows
+    closed: list[str] = []
+    try:
+        for u in units:
+            steps = pq.read_table(_part(parts, u, "steps.parquet"))
+            bcol = np.asarray(steps.column("batch"))
+            for b in dict.fromkeys(bcol.tolist()):
+                rows = steps.filter(pa.array(bcol == b))
+                rows_per_batch.append(rows.num_rows)
+                split = split_of[b]
+                if split not in writers:
+                    writers[split] = pq.ParquetWriter(folder / "data" / f"steps-{split}.parquet", rows.schema,
+                                                      compression="zstd")
+                writers[split].write_table(rows, row_group_size=rows.num_rows)
+                fp.add_table(f"steps/{b}", rows)
+                step_rows[split] += rows.num_rows
+                if b in typical:
+                    figure_rows[b] = rows
+        for split in store.SPLITS:
+            if split in writers:
+                writers[split].close()
+                del writers[split]
+                closed.append(split)
+    finally:
+        for w in writers.values():      # only on an error: closed here, not (with a traceback) by the GC
+            store.discard_writer(w)
     for split in store.SPLITS:
-        if split in writers:
-            writers[split].close()
+        if split in closed:
             files.append(f"data/steps-{split}.parquet")
         part = batches.filter(pa.array(split_col == split))
         if part.num_rows:
@@ -368,6 +487,7 @@ def _write_raman(path: Path, n_units: int, parts: Path, ids, split_col, fp) -> s
         i = 0
         for u in range(n_units):
             spec = np.load(_part(parts, u, "raman.npy"), allow_pickle=False)
+            store.ensure_space(path, spec.nbytes)        # HDF5 must never meet a full disk itself
             inten[i:i + spec.shape[0]] = spec
             for j in range(spec.shape[0]):
                 fp.add_array(f"raman/{ids[i + j]}", spec[j])

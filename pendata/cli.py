@@ -17,6 +17,16 @@ class UsageError(Exception):
     """A user mistake: printed as one line, exit code 2."""
 
 
+class Failure(Exception):
+    """A run that could not finish (e.g. the disk filled up): printed as one line, exit code 1."""
+
+
+#: seeds per simulate call of `pendata simulate`: memory is bounded by one chunk, whatever the number of seeds
+SIM_CHUNK = 256
+#: with spectra (a batch's are 1151 x 2200 float32, 10 MB)
+SIM_CHUNK_RAMAN = 16
+
+
 class HelpFormatter(argparse.HelpFormatter):
     """Every option's help ends with its default (unless the help says it, or there is none to say)."""
 
@@ -155,67 +165,82 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         recipe = Recipe.load(args.recipe) if args.recipe else None
         if not 0 <= args.fault <= 8:
             raise UsageError(f"--fault {args.fault}: faults are numbered 0 (none) to 8")
-        result = _simulate_chunked(simulate, seeds, recipe, args)
+        done, yields, failed_at = _simulate_to(simulate, seeds, recipe, args, out, fmt, raman_out)
     except (SimulationError, RecipeError) as exc:
         raise UsageError(str(exc)) from None
-    _write_outputs(result, out, fmt, raman_out, rows_per_batch=result.table.num_rows // len(seeds))
-    for seed, y, f in zip(result.seeds, result.yields, result.failed_at_h):
+    for seed, y, f in zip(done, yields, failed_at):
         if np.isfinite(f):
             print(f"seed {seed}: FAILED at t = {f:g} h (integration diverged; rows flagged failed)")
         else:
             print(f"seed {seed}: yield {y:.2f} kg")
     if raman_out is not None:
         print(f"raman spectra: {raman_out}")
-    return EXIT_FAIL if len(result.failed) else EXIT_OK
+    return EXIT_FAIL if np.isfinite(failed_at).any() else EXIT_OK
 
 
-def _simulate_chunked(simulate, seeds, recipe, args):
-    """Simulate in chunks (bounded memory, progress on a terminal); one result."""
-    import pyarrow as pa
-    from tqdm import tqdm
-
-    from .sim.simulate import SimResult
-
-    chunk = 256
-    parts = []
-    show = sys.stderr.isatty() and not args.quiet and len(seeds) > chunk
-    for i in tqdm(range(0, len(seeds), chunk), disable=not show, desc="simulating", unit="chunk"):
-        parts.append(simulate(seeds[i:i + chunk], recipe=recipe, dt_minutes=args.dt_minutes, fault=args.fault,
-                              raman=args.raman, paa_control=not args.no_paa_control,
-                              timing="pensimpy" if args.pensimpy_timing else "exact"))
-    if len(parts) == 1:
-        return parts[0]
-    return SimResult(np.concatenate([p.seeds for p in parts]), np.concatenate([p.yields for p in parts]),
-                     np.concatenate([p.failed_at_h for p in parts]), pa.concat_tables([p.table for p in parts]),
-                     None if parts[0].raman is None else np.concatenate([p.raman for p in parts]))
-
-
-def _write_outputs(result, out: Path, fmt: str, raman_out: Path | None, rows_per_batch: int) -> None:
-    """The rows (and the Raman spectra): both files are written, or neither is."""
+def _simulate_to(simulate, seeds, recipe, args, out: Path, fmt: str, raman_out: Path | None):
+    """Simulate in chunks straight into the output (and spectra) file: memory is one chunk's, whatever the
+    number of seeds; both files are written, or neither is. (seeds, yields, failure times) of every batch."""
     import h5py
     import pyarrow.csv as pacsv
     import pyarrow.parquet as pq
+    from tqdm import tqdm
 
     from .sim.raman import WAVENUMBERS
-    from .store import atomic_path
+    from .store import atomic_paths, discard_writer, ensure_space, is_disk_full
 
+    chunk = min(SIM_CHUNK, SIM_CHUNK_RAMAN) if raman_out is not None else SIM_CHUNK
+    show = sys.stderr.isatty() and not args.quiet and len(seeds) > chunk
+    done, yields, failed_at = [], [], []
+    writer = h5 = None
     try:
-        with contextlib.ExitStack() as stack:
-            tmp = stack.enter_context(atomic_path(out))
-            if fmt == ".parquet":
-                pq.write_table(result.table, tmp, row_group_size=rows_per_batch, compression="zstd")
-            else:
-                pacsv.write_csv(result.table, tmp)
-            if raman_out is not None:
-                spectra = result.raman
-                with h5py.File(stack.enter_context(atomic_path(raman_out)), "w") as h5:
-                    h5.create_dataset("wavenumber", data=WAVENUMBERS)
-                    h5.create_dataset("batch", data=result.seeds)
-                    h5.create_dataset("intensity", data=spectra, chunks=(1, spectra.shape[1], spectra.shape[2]),
-                                      compression="gzip", compression_opts=4, shuffle=True)
-                    h5.attrs["layout"] = "intensity[batch, row, wavenumber]; rows as in the step table"
+        with atomic_paths(out, *([raman_out] if raman_out is not None else [])) as tmps:
+            try:
+                for i in tqdm(range(0, len(seeds), chunk), disable=not show, desc="simulating", unit="chunk"):
+                    part = simulate(seeds[i:i + chunk], recipe=recipe, dt_minutes=args.dt_minutes, fault=args.fault,
+                                    raman=args.raman, paa_control=not args.no_paa_control,
+                                    timing="pensimpy" if args.pensimpy_timing else "exact")
+                    table = part.table
+                    if fmt == ".parquet":
+                        writer = writer or pq.ParquetWriter(tmps[0], table.schema, compression="zstd")
+                        writer.write_table(table, row_group_size=table.num_rows // len(part.seeds))
+                    else:
+                        writer = writer or pacsv.CSVWriter(tmps[0], table.schema)
+                        writer.write_table(table)
+                    if raman_out is not None:
+                        spectra = part.raman
+                        ensure_space(tmps[1], spectra.nbytes)     # HDF5 must never meet a full disk itself
+                        if h5 is None:
+                            h5 = h5py.File(tmps[1], "w")
+                            h5.create_dataset("wavenumber", data=WAVENUMBERS)
+                            h5.create_dataset("batch", data=np.asarray(seeds, dtype=np.int64))
+                            h5.create_dataset("intensity", shape=(len(seeds), *spectra.shape[1:]), dtype=spectra.dtype,
+                                              chunks=(1, *spectra.shape[1:]), compression="gzip", compression_opts=4,
+                                              shuffle=True)
+                            h5.attrs["layout"] = "intensity[batch, row, wavenumber]; rows as in the step table"
+                        h5["intensity"][i:i + len(spectra)] = spectra
+                    done.append(part.seeds)
+                    yields.append(part.yields)
+                    failed_at.append(part.failed_at_h)
+                writer.close()
+                writer = None
+                if h5 is not None:
+                    h5.close()
+                    h5 = None
+            finally:                   # after an error only: the files are dropped, quietly
+                if writer is not None and fmt == ".parquet":
+                    discard_writer(writer)
+                elif writer is not None:
+                    with contextlib.suppress(Exception):
+                        writer.close()
+                if h5 is not None:
+                    with contextlib.suppress(Exception):
+                        h5.close()
     except OSError as exc:
+        if is_disk_full(exc):
+            raise Failure(f"--out {out}: no space left on device; nothing was written") from None
         raise UsageError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
+    return np.concatenate(done), np.concatenate(yields), np.concatenate(failed_at)
 
 
 def _root(args: argparse.Namespace) -> Path:
@@ -241,13 +266,14 @@ def _build(command: str, quiet: bool, total: int | None, run):
     from tqdm import tqdm
 
     from . import store
-    from .build import ConfigError
+    from .build import ConfigError, DiskFullError
 
     bar = tqdm(total=total, desc="batches", unit="batch", disable=not (sys.stderr.isatty() and not quiet))
     try:
         return run(bar)
-    except store.LockedError as exc:
-        print(f"pendata {command}: error: {exc}", file=sys.stderr)
+    except (store.LockedError, DiskFullError) as exc:
+        bar.close()
+        print(f"pendata {command}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_FAIL
     except (ConfigError, store.StoreError) as exc:
         raise UsageError(str(exc)) from None
@@ -453,7 +479,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     except store.StoreError as exc:
         print(f"pendata verify: FAILED: {exc}", file=sys.stderr)
         return EXIT_FAIL
-    print(f"{m['id']}: OK ({len(m['files'])} files match the manifest; fingerprint {m['fingerprint']})")
+    print(f"{m['id']}: OK ({len(m['files'])} files match the manifest; content fingerprint {m['fingerprint']} "
+          "recomputed from them)")
     return EXIT_OK
 
 
@@ -571,8 +598,8 @@ def build_parser() -> argparse.ArgumentParser:
     inf.add_argument("--root", help=root_help)
     inf.set_defaults(func=_cmd_info)
     ver = sub.add_parser("verify", help="re-hash a dataset's files against its manifest",
-                         description="Re-hash every file of a dataset against its manifest; name the first "
-                                     "mismatch and exit 1.")
+                         description="Re-hash every file of a dataset against its manifest and recompute the "
+                                     "content fingerprint from the files; name the first mismatch and exit 1.")
     ver.add_argument("dataset", help="id (pensim/<name>[-v<N>]) or folder")
     ver.add_argument("--root", help=root_help)
     ver.set_defaults(func=_cmd_verify)
@@ -585,6 +612,9 @@ def run_cli(prog: str, parser: argparse.ArgumentParser, argv: Sequence[str] | No
     args = parser.parse_args(argv)
     try:
         return args.func(args)
+    except Failure as exc:
+        print(f"{prog} {args.command}: error: {one_line(exc)}", file=sys.stderr)
+        return EXIT_FAIL
     except (UsageError, *user_errors) as exc:
         print(f"{prog} {args.command}: error: {one_line(exc)}", file=sys.stderr)
         return EXIT_USAGE
