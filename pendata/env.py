@@ -13,7 +13,11 @@ adds a UKF's estimates and standard deviations of X, P, S, PAA, NH3 and
 viscosity from those measurements and the plant's delayed assays;
 ``oracle`` adds the simulator's state. Reward: penicillin gained in the step
 (kg). One episode is one batch; reset by seed is reproducible. A NaN or
-out-of-bounds action is clipped and counted in ``info["constraint_violations"]``.
+out-of-bounds action is clipped and counted in ``info["constraint_violations"]``
+(NaN holds the recipe; +-inf, like any value beyond the bounds, is clipped to
+the bound); an action that is not a numeric array of the action space's shape
+is a ``ValueError``, a step after the batch's end (or before ``reset``)
+gymnasium's ``ResetNeeded``, a seed outside 0 .. ``MAX_SEED`` a ``ValueError``.
 
 What agents and planners may read (both environments, ``PlantView``):
 ``obs_names``, ``num_batches``, ``dt_h``, ``n_steps``, ``k`` (steps taken),
@@ -31,11 +35,13 @@ import numpy as np
 try:
     import gymnasium as gym
     from gymnasium import spaces
+    from gymnasium.error import ResetNeeded
     from gymnasium.vector import AutoresetMode, VectorEnv
 except ImportError as exc:  # pragma: no cover
     raise ImportError("pendata.env needs gymnasium: pip install gymnasium") from exc
 
 from .sim import control as ctl
+from .sim.disturbances import MAX_SEED
 from .sim.engine import RECORD, Engine
 from .sim.recipes import Recipe
 
@@ -61,6 +67,27 @@ _EST_COL = {f"{c}_{k}": j * len(_EST_CHANNELS) + i for i, c in enumerate(_EST_CH
             for j, k in enumerate(("hat", "std"))}
 OBS_SETS = {"online": ONLINE, "estimated": ONLINE + ESTIMATED, "oracle": ONLINE + HIDDEN}
 _YIELD, _FAILED = RECORD.index("yield_kg"), RECORD.index("failed")
+
+
+def check_seed(seed) -> int:
+    """A batch seed as an int, or a ValueError naming the range (PenSimPy's seeding scheme's)."""
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise ValueError(f"seed {seed!r} is out of range: batch seeds are integers in 0 .. {MAX_SEED}")
+    return int(seed)
+
+
+def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
+    """An action as a float64 array of ``shape``, or one ValueError saying what is wrong with it."""
+    try:
+        a = np.asarray(action)
+    except (ValueError, TypeError) as exc:          # ragged nesting
+        raise ValueError(f"action must be a numeric array of shape {shape} ({' '.join(str(exc).split())})") from None
+    if a.dtype.kind not in "iuf":
+        raise ValueError(f"action must be a numeric array of shape {shape} (got {type(action).__name__} "
+                         f"of dtype {a.dtype})")
+    if a.shape != shape:
+        raise ValueError(f"action must be a numeric array of shape {shape} (got shape {a.shape})")
+    return np.array(a, dtype=np.float64)
 
 
 def deviation_inputs(base, action):
@@ -125,6 +152,7 @@ class _Batches:
     def reset(self, seeds) -> np.ndarray:
         from .sim.assays import assay_rows
 
+        seeds = [check_seed(s) for s in seeds]
         rows = self.engine.reset(seeds)
         self.violations = np.zeros(self.n, dtype=np.int64)
         self.last_rows = rows
@@ -142,8 +170,8 @@ class _Batches:
 
     def inputs(self, action: np.ndarray) -> np.ndarray:
         """Manipulated inputs (n x 7) of actions (n x 6); clipping counts as a violation."""
-        a = np.array(action, dtype=np.float64).reshape(self.n, len(ENV_ACTIONS))
-        bad = ~np.isfinite(a)
+        a = check_action(action, (self.n, len(ENV_ACTIONS)))
+        bad = np.isnan(a)                         # no direction: the recipe's value; +-inf is clipped below
         a[bad] = 0.0
         clipped = np.minimum(np.maximum(a, self._lo), self._hi)
         self.violations += (bad | (clipped != a)).any(axis=1)
@@ -155,6 +183,11 @@ class _Batches:
         return u
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if not hasattr(self, "violations"):
+            raise ResetNeeded("cannot step the plant before reset(): call reset() first")
+        if self.done:
+            raise ResetNeeded(f"the batch ended at {self.engine.n_steps * self.engine.dt_h:g} h: call reset() "
+                              "to start another")
         rows = self.engine.step(self.inputs(action))
         self.last_rows = rows
         self._rows_seen.append(rows)
@@ -284,13 +317,17 @@ class PenSimEnv(PlantView, gym.Env):
         self.observation_space, self.action_space = _spaces(obs, action_mode)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            check_seed(seed)
         super().reset(seed=seed)
         batch_seed = seed if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
         obs = self._b.reset([batch_seed])
         return obs[0], {"seed": batch_seed, "t_h": 0.0}
 
     def step(self, action):
-        obs, reward = self._b.step(np.asarray(action)[None])
+        if hasattr(self._b, "violations") and not self._b.done:
+            action = check_action(action, (len(ENV_ACTIONS),))[None]
+        obs, reward = self._b.step(action)
         terminated = self._b.done
         failed = bool(self._b.last_rows[0, _FAILED] > 0.5)
         info = {"constraint_violations": int(self._b.violations[0]), "t_h": self._b.engine.k * self._b.engine.dt_h,
@@ -316,10 +353,16 @@ class PenSimVectorEnv(PlantView, VectorEnv):
         if seed is None:
             rng = np.random.default_rng()
             seeds = rng.integers(0, 2**31 - 1, self.num_envs)
-        elif isinstance(seed, (int, np.integer)):
-            seeds = [int(seed) + i for i in range(self.num_envs)]
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            seeds = [check_seed(seed) + i for i in range(self.num_envs)]
         else:
-            seeds = list(seed)
+            try:
+                seeds = [check_seed(s) for s in seed]
+            except TypeError:                  # not a list: a bool, a float, ...
+                check_seed(seed)
+                raise
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} batches")
         self._seeds = np.asarray(seeds)
         self._needs_reset = False
         return self._b.reset(seeds), {"seed": self._seeds.copy()}

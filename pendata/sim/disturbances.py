@@ -57,10 +57,14 @@ class Seeded:
         }
 
 
+#: the largest seed: PenSimPy's scheme seeds legacy generators with seed + offsets up to 64 (below 2**32)
+MAX_SEED = 2**32 - 1 - 64
+
+
 def seeded(seed: int) -> Seeded:
     """Initial state, seeded parameters and disturbance sequence of one seed."""
-    if seed < 0 or seed > 2**32 - 1 - 64:
-        raise ValueError(f"seed {seed} is out of range (0 .. 4294967231)")
+    if seed < 0 or seed > MAX_SEED:
+        raise ValueError(f"seed {seed} is out of range (0 .. {MAX_SEED})")
     b = 31 + seed
     rs = np.random.RandomState()
     x_init = 0.5 + 0.05 * _draw(rs, b)
