@@ -76,12 +76,15 @@ def figure(path, results: list[dict]) -> None:
 
     chans = [("P", "P [g/L]"), ("X", "X [g/L]"), ("Fs", "Fs [L/h]"), ("V", "V [L]")]
     n = min(4, len(results[0]["seeds"]))
+    names = [r["policy"] for r in results]
+    # one policy run on two observation sets (the MPC over a model, oracle and estimated) is two lines
+    labels = [f"{r['policy']} ({r['obs']})" if names.count(r["policy"]) > 1 else r["policy"] for r in results]
     fig, axes = plt.subplots(len(chans), n, figsize=(3.6 * n, 8), squeeze=False, constrained_layout=True)
     for j in range(n):
-        for r in results:
+        for r, name in zip(results, labels):
             tr = r["traces"][j]
             for i, (c, label) in enumerate(chans):
-                axes[i, j].plot(tr["t_h"][1:], tr[c][1:], lw=1, label=r["policy"])
+                axes[i, j].plot(tr["t_h"][1:], tr[c][1:], lw=1, label=name)
                 axes[i, j].set_ylabel(label, fontsize=8)
         axes[0, j].set_title(f"seed {results[0]['seeds'][j]}", fontsize=9)
         axes[-1, j].set_xlabel("t [h]", fontsize=8)
