@@ -119,12 +119,23 @@ def _train_config(args):
     from dataclasses import asdict, replace
 
     from .registry import AGENTS
+    from .td3 import TD3Config
     from .train import RESUMABLE, AgentConfig, resumed_config
 
     spec = AGENTS[args.algo]
+    run = config_values(args, args.sections[None])
+    if getattr(args, "online_batches", None) is not None:
+        from pendata.schema import batch_steps
+
+        if args.online_batches < 1:
+            raise UsageError(f"--online-batches {args.online_batches}: must be at least 1")
+        run["steps"] = args.online_batches * batch_steps(0.2)          # batch-steps at the plant's 12 min
     try:
-        cfg = AgentConfig(algo=args.algo, **config_values(args, args.agent_fields),
-                          **{spec.config_field: spec.config(**config_values(args, args.algo_fields))})
+        extra = {}
+        if spec.config_field != "td3":
+            extra[spec.config_field] = spec.config(**config_values(args, args.sections[spec.config_field]))
+        cfg = AgentConfig(algo=args.algo, **run, td3=TD3Config(**config_values(args, args.sections["td3"])),
+                          **extra)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     if not args.resume:
@@ -132,13 +143,14 @@ def _train_config(args):
     saved = resumed_config(args.out or f"{args.algo}-agent")
     if saved.algo != args.algo:
         raise UsageError(f"--resume: the run being resumed trains {saved.algo}, not {args.algo}")
-    default, given, old = (asdict(c) for c in (AgentConfig(algo=args.algo), cfg, saved))
-    for key in (*args.agent_fields, *args.algo_fields):
-        section = spec.config_field if key in args.algo_fields else None
-        d, g, o = ((x[section] if section else x)[key] for x in (default, given, old))
-        if key not in RESUMABLE and g != d and g != o:
-            raise UsageError(f"--{key.replace('_', '-')} {g}: the run being resumed has {o} (only "
-                             f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may change)")
+    default, given, old = (asdict(c) for c in (AgentConfig(algo=args.algo, **{k: v for k, v in spec.defaults.items()}),
+                                               cfg, saved))
+    for section, keys in args.sections.items():
+        for key in keys:
+            d, g, o = ((x[section] if section else x)[key] for x in (default, given, old))
+            if key not in RESUMABLE and g != d and g != o:
+                raise UsageError(f"--{key.replace('_', '-')} {g}: the run being resumed has {o} (only "
+                                 f"{', '.join('--' + k.replace('_', '-') for k in RESUMABLE)} may change)")
     return replace(saved, steps=cfg.steps, eval_seeds=cfg.eval_seeds, threads=cfg.threads)
 
 
@@ -183,6 +195,7 @@ def build_parser():
     e.add_argument("--figure", help="figure path (default: beside --json)")
     e.set_defaults(func=_cmd_evaluate)
     from .registry import AGENTS
+    from .td3 import TD3Config
     from .train import AgentConfig
 
     t = sub.add_parser("train", help="train an agent",
@@ -194,14 +207,18 @@ def build_parser():
                              help=", ".join(AGENTS))
     for name, spec in AGENTS.items():
         a = algos.add_parser(name, help=spec.summary, description=f"Train {spec.summary}.")
-        agent_fields = add_config_arguments(a, AgentConfig, exclude=("algo",))
-        algo_fields = add_config_arguments(a, spec.config)
+        sections = {None: add_config_arguments(a, AgentConfig, exclude=("algo",), defaults=spec.defaults),
+                    "td3": add_config_arguments(a, TD3Config)}
+        if spec.config_field != "td3":
+            sections[spec.config_field] = add_config_arguments(a, spec.config)
+        a.add_argument("--online-batches", type=int,
+                       help="the online plant budget in batches (sets --steps to this many 230-h batches)")
         a.add_argument("--out", help=f"checkpoint folder (default: {name}-agent)")
         a.add_argument("--resume", action="store_true",
                        help="continue the run in --out (or the interrupted one beside it) to --steps, exactly as "
                             "one uninterrupted run would")
         a.add_argument("--quiet", action="store_true", help="no progress output")
-        a.set_defaults(func=_cmd_train, agent_fields=agent_fields, algo_fields=algo_fields)
+        a.set_defaults(func=_cmd_train, sections=sections)
     return p
 
 

@@ -10,7 +10,7 @@ from pendata.sim.engine import RECORD
 
 from .metrics import DEFAULT_TARGETS, batch_metrics, summarize
 
-_TRACE = ("t_h", "X", "P", "S", "V", "Fs", "yield_kg")
+_TRACE = ("t_h", "X", "P", "S", "V", "Fs", "viscosity", "yield_kg")
 
 
 def run_policy(policy, seeds: list[int], obs: str = "online", targets: dict | None = None) -> dict:

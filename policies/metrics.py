@@ -16,6 +16,10 @@ from __future__ import annotations
 import numpy as np
 
 DEFAULT_TARGETS = {"X": 25.0, "P": 30.0}
+#: broth viscosity above which a step counts as a viscosity violation (cP): no batch of the default
+#: dataset (recipe, operator, APC and fault batches, seeds 1-100) reaches it (their highest: 108 cP).
+#: A policy that games the yield reward can drive the broth there (RL on PenSimPy has seen it)
+VISCOSITY_LIMIT = 110.0
 
 
 def tracking(y: np.ndarray, target: float, t_h: np.ndarray) -> dict[str, float]:
@@ -37,6 +41,10 @@ def batch_metrics(rows: dict[str, np.ndarray], targets: dict[str, float] | None 
     sel = t > 0
     out = {"yield_kg": float(np.nansum(rows["yield_kg"])), "final_P_g_L": float(rows["P"][-1]),
            "constraint_violations": int(violations), "plant_steps": int(sel.sum())}
+    if "viscosity" in rows:
+        visc = np.asarray(rows["viscosity"], dtype=float)[sel]
+        out["viscosity_max"] = float(np.nanmax(visc)) if np.isfinite(visc).any() else float("nan")
+        out["viscosity_violations"] = int((visc > VISCOSITY_LIMIT).sum())
     for name, target in targets.items():
         for k, v in tracking(np.asarray(rows[name])[sel], target, t[sel]).items():
             out[f"{name}_{k}"] = v

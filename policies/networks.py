@@ -71,23 +71,41 @@ class PolicyConfig:
     obs_std: tuple[float, ...]
     training: dict = field(default_factory=dict)
     schema_version: int = schema.SCHEMA_VERSION
+    #: the channels the actor reads, in order (empty: the whole observation); a name missing from the
+    #: observation is read from its estimate ``<name>_hat`` (the hybrid agent reads a world model's states)
+    inputs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _check_config(self)
 
     def to_json(self) -> str:
         d = asdict(self)
-        for k in ("obs_names", "obs_mean", "obs_std"):
+        for k in ("obs_names", "obs_mean", "obs_std", "inputs"):
             d[k] = list(d[k])
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> PolicyConfig:
         d = json.loads(text)
-        for k in ("obs_names", "obs_mean", "obs_std"):
+        for k in ("obs_names", "obs_mean", "obs_std", "inputs"):
             if isinstance(d.get(k), list):      # anything else is refused by the checks, not coerced
                 d[k] = tuple(d[k])
         return cls(**d)
+
+    def input_columns(self) -> list[int] | None:
+        """Columns of the observation the actor reads (None: all of them)."""
+        if not self.inputs:
+            return None
+        names = list(self.obs_names)
+        cols = []
+        for c in self.inputs:
+            if c in names:
+                cols.append(names.index(c))
+            elif f"{c}_hat" in names:
+                cols.append(names.index(f"{c}_hat"))
+            else:
+                raise PolicyError(f"the policy reads {c!r}, which its observation set {self.obs!r} does not hold")
+        return cols
 
 
 def _check_config(c: PolicyConfig) -> None:
@@ -140,9 +158,13 @@ class ActorPolicy(BasePolicy):
         self.model_steps = 0
         self._mean = torch.tensor(config.obs_mean, dtype=torch.float32)
         self._std = torch.tensor(config.obs_std, dtype=torch.float32)
+        self._cols = config.input_columns()
 
     def normalise(self, obs) -> torch.Tensor:
-        return (torch.as_tensor(obs, dtype=torch.float32) - self._mean) / self._std
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        if self._cols is not None:
+            x = x[..., self._cols]
+        return (x - self._mean) / self._std
 
     def reset(self, env) -> None:
         super().reset(env)
@@ -197,7 +219,7 @@ def load_policy(folder: str | Path):
     from .registry import agent_spec
 
     config, weights = load_checkpoint(folder)
-    if not len(config.obs_names) == len(config.obs_mean) == len(config.obs_std):
+    if not len(config.inputs or config.obs_names) == len(config.obs_mean) == len(config.obs_std):
         raise PolicyError(f"{folder}/config.json: the normaliser does not match the observation names")
     try:
         spec = agent_spec(config.algo)
@@ -208,7 +230,7 @@ def load_policy(folder: str | Path):
 
 def actor_policy(config: PolicyConfig, weights: dict[str, dict[str, torch.Tensor]], folder: Path) -> ActorPolicy:
     """The frozen actor of a checkpoint (every TD3-family agent acts through its actor)."""
-    actor = Actor(len(config.obs_names), config.n_act, config.hidden)
+    actor = Actor(len(config.obs_mean), config.n_act, config.hidden)
     try:
         actor.load_state_dict(weights.get("actor", {}), strict=True)
     except RuntimeError as exc:

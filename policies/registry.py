@@ -8,8 +8,10 @@ build the learner, and how to load a trained checkpoint as a policy.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from .cql import CQL, CQLConfig
+from .hybrid import HybridConfig, HybridTD3
 from .networks import actor_policy
 from .td3 import TD3, TD3Config
 
@@ -22,13 +24,26 @@ class AgentSpec:
     summary: str
     config: type
     config_field: str
-    make: Callable       # (n_obs, n_act, algorithm config, seed) -> learner with update(), actor, modules()
+    make: Callable       # (n_obs, n_act, AgentConfig, seed) -> learner with update(), actor, modules()
     policy: Callable     # (PolicyConfig, weights per module, folder) -> a frozen policy
+    #: the algorithm's own defaults of shared run settings (``policies train ALGO`` shows them)
+    defaults: dict = field(default_factory=dict)
 
 
 AGENTS: dict[str, AgentSpec] = {
     "td3": AgentSpec("td3", "TD3 on the plant (twin critics, delayed actor, target smoothing)", TD3Config, "td3",
-                     lambda n_obs, n_act, cfg, seed: TD3(n_obs, n_act, cfg, seed=seed), actor_policy),
+                     lambda n_obs, n_act, cfg, seed: TD3(n_obs, n_act, cfg.td3, seed=seed), actor_policy),
+    "cql": AgentSpec("cql", "CQL on a dataset alone (TD3's twin critics with the conservative penalty; no plant "
+                     "batch)", CQLConfig, "cql",
+                     lambda n_obs, n_act, cfg, seed: CQL(n_obs, n_act, cfg.td3, cfg.cql, seed=seed), actor_policy),
+    "cql-td3": AgentSpec("cql-td3", "CQL on a dataset, then TD3 fine-tuning on the plant with the offline "
+                         "transitions kept in the buffer", CQLConfig, "cql",
+                         lambda n_obs, n_act, cfg, seed: CQL(n_obs, n_act, cfg.td3, cfg.cql, seed=seed),
+                         actor_policy, defaults={"start_steps": 0}),
+    "hybrid": AgentSpec("hybrid", "the hybrid world-model TD3: lam * L_TD3 + (1 - lam) * L_WM through a frozen "
+                        "world model, warmed up in it, then on the plant", HybridConfig, "hybrid",
+                        lambda n_obs, n_act, cfg, seed: HybridTD3(n_obs, n_act, cfg.td3, cfg.hybrid, seed=seed),
+                        actor_policy, defaults={"obs": "estimated", "start_steps": 0}),
 }
 
 

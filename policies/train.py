@@ -28,10 +28,12 @@ import torch
 
 from pendata import store
 from pendata.card import to_yaml
-from pendata.env import ENV_ACTIONS, PenSimVectorEnv
+from pendata.env import ENV_ACTIONS, OBS_SETS, PenSimVectorEnv
 
 from .buffer import ReplayBuffer
 from .checkpoint import has_state, read_state, rng_state, set_rng_state, write_state
+from .cql import CQLConfig
+from .hybrid import HybridConfig
 from .networks import ActorPolicy, PolicyConfig, PolicyError, normaliser, save_policy
 from .registry import AGENTS, agent_spec
 from .td3 import TD3Config
@@ -61,10 +63,16 @@ class AgentConfig:
     #: small networks: a second thread costs more than it gives
     threads: int = field(default=1, metadata={"help": "torch threads"})
     td3: TD3Config = field(default_factory=TD3Config)
+    #: the algorithm's own settings (None where the algorithm has none)
+    cql: CQLConfig | None = None
+    hybrid: HybridConfig | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in AGENTS:
             raise ValueError(f"unknown algorithm {self.algo!r} (choose {', '.join(AGENTS)})")
+        spec = AGENTS[self.algo]
+        if spec.config_field != "td3" and getattr(self, spec.config_field) is None:
+            object.__setattr__(self, spec.config_field, spec.config())
         for name in ("steps", "envs", "buffer", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1 (got {getattr(self, name)})")
@@ -81,6 +89,8 @@ class AgentConfig:
         d = {k: v for k, v in d.items() if k in {f.name for f in fields(cls)}}
         d["eval_seeds"] = tuple(d.get("eval_seeds", ()))
         d["td3"] = TD3Config(**d.get("td3", {}))
+        for name, kind in (("cql", CQLConfig), ("hybrid", HybridConfig)):
+            d[name] = kind(**d[name]) if d.get(name) is not None else None
         return cls(**d)
 
 
@@ -100,6 +110,8 @@ class _Progress:
     losses: list = field(default_factory=list)       # the last critic losses (for the log)
     ep_actions: list = field(default_factory=list)   # the open episode's actions, to replay the plant
     seconds: float = 0.0
+    offline_updates: int = 0               # updates of the offline stage done (cql, cql-td3)
+    batch_yields: list = field(default_factory=list)  # every finished episode's batch yields (kg)
 
 
 def _save_state(folder: Path, cfg: AgentConfig, pcfg: PolicyConfig, agent, buf: ReplayBuffer,
@@ -113,7 +125,8 @@ def _save_state(folder: Path, cfg: AgentConfig, pcfg: PolicyConfig, agent, buf: 
             "policy_config": pcfg.to_json(),
             "progress": {"done_steps": prog.done_steps, "episode": prog.episode, "debt": prog.debt,
                          "returns": prog.returns, "losses": prog.losses[-200:], "seconds": prog.seconds,
-                         "episode_steps": len(prog.ep_actions)}}
+                         "episode_steps": len(prog.ep_actions), "offline_updates": prog.offline_updates,
+                         "batch_yields": prog.batch_yields}}
     write_state(folder, tensors, meta)
 
 
@@ -142,13 +155,8 @@ def _resume_source(out: Path) -> Path:
     raise PolicyError(f"--resume: {out} holds no training state (nor {partial.name} beside it)")
 
 
-def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = print,
-                progress: bool = False, resume: bool = False) -> tuple[Path, dict]:
-    """Train, evaluate against the recipe on ``eval_seeds``, write the checkpoint; return (folder, record)."""
-    from .baselines import RecipePolicy
-    from .evaluate import run_policy, versus
-
-    out = Path(out)
+def _prepare_out(out: Path, resume: bool, cfg: AgentConfig):
+    """Check --out (and --resume's state) before any work; return the saved state or None."""
     partial = resume_folder(out)
     saved = None
     if resume:
@@ -165,13 +173,56 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         store.check_writable(out, folder=True)
     except store.StoreError as exc:
         raise PolicyError(f"--out {exc}") from None
+    return saved
+
+
+def offline_transitions(cfg: AgentConfig):
+    """The dataset's transitions in the env's encoding for this run's observation set (CQL's data)."""
+    import pendata
+
+    try:
+        tr = pendata.transitions(cfg.cql.dataset, split="train", obs=cfg.obs,
+                                 root=Path(cfg.cql.root) if cfg.cql.root else None)
+    except (store.StoreError, ValueError, KeyError) as exc:
+        raise PolicyError(f"--dataset {cfg.cql.dataset}: {' '.join(str(exc).split())}") from None
+    if tuple(tr.obs_names) != tuple(OBS_SETS[cfg.obs]):
+        raise PolicyError(f"--dataset {cfg.cql.dataset}: its observations are not the env's {cfg.obs!r} set")
+    return tr
+
+
+def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = print,
+                progress: bool = False, resume: bool = False) -> tuple[Path, dict]:
+    """Train, evaluate against the recipe on ``eval_seeds``, write the checkpoint; return (folder, record).
+
+    td3: online on the plant. cql: offline on a dataset only (no plant batch). cql-td3: the same
+    offline stage, then online TD3 fine-tuning with the offline transitions kept in the buffer.
+    hybrid: see ``policies.hybrid.train_hybrid``.
+    """
+    from .baselines import RecipePolicy
+    from .evaluate import run_policy, versus
+
+    if cfg.algo == "hybrid":
+        from .hybrid import train_hybrid
+
+        return train_hybrid(cfg, out, log=log, progress=progress, resume=resume)
+    out = Path(out)
+    partial = resume_folder(out)
+    saved = _prepare_out(out, resume, cfg)
+    offline = cfg.algo in ("cql", "cql-td3")
+    data = offline_transitions(cfg) if offline else None
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
     n_act = len(ENV_ACTIONS)
     spec = agent_spec(cfg.algo)
 
-    if saved is None:                      # the normaliser, fixed from one round of recipe batches
+    if saved is not None:
+        pcfg = replace(PolicyConfig.from_json(saved[1]["policy_config"]), training=asdict(cfg))
+    elif offline:                          # the normaliser, fixed from the data itself: no plant batch
+        mean, std = normaliser(data.observations)
+        pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
+                            hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg))
+    else:                                  # the normaliser, fixed from one round of recipe batches
         o, _ = env.reset(seed=[TRAIN_SEED0 - 1 - i for i in range(cfg.envs)])
         seen = [o]
         while not env.done:
@@ -180,12 +231,16 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         mean, std = normaliser(np.concatenate(seen))
         pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
                             hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg))
-    else:
-        pcfg = replace(PolicyConfig.from_json(saved[1]["policy_config"]), training=asdict(cfg))
     n_obs = len(pcfg.obs_mean)
-    agent = spec.make(n_obs, n_act, getattr(cfg, spec.config_field), cfg.seed)
+    agent = spec.make(n_obs, n_act, cfg, cfg.seed)
     policy = ActorPolicy(pcfg, agent.actor)
     buf = ReplayBuffer(n_obs, n_act, cfg.buffer)
+    off_buf = None
+    if offline:
+        off_buf = ReplayBuffer(n_obs, n_act, len(data.rewards))
+        nrm = lambda x: policy.normalise(x).numpy()
+        off_buf.add_arrays(nrm(data.observations), data.actions, data.rewards, nrm(data.next_observations),
+                           data.terminations.astype(np.float32))
     prog = _Progress()
     if saved is not None:
         tensors, meta = saved
@@ -194,18 +249,45 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         set_rng_state(rng, meta["rng"])
         p = meta["progress"]
         prog = _Progress(p["done_steps"], p["episode"], p["debt"], list(p["returns"]), list(p["losses"]),
-                         list(tensors["episode_actions"].numpy()) if p["episode_steps"] else [], p["seconds"])
+                         list(tensors["episode_actions"].numpy()) if p["episode_steps"] else [], p["seconds"],
+                         p.get("offline_updates", 0), [list(b) for b in p.get("batch_yields", [])])
         log(f"resuming at {prog.done_steps:,} steps ({len(prog.returns)} episodes done, "
             f"{agent.updates:,} updates)")
 
     t0 = time.perf_counter() - prog.seconds
+    offline_record = {}
+    if offline and prog.offline_updates < cfg.cql.updates:      # the offline stage: the dataset alone
+        for i in range(prog.offline_updates, cfg.cql.updates):
+            info = agent.update(off_buf.sample(cfg.td3.batch_size, rng))
+            prog.losses.append(info["critic_loss"])
+            if (i + 1) % max(1, cfg.cql.updates // 10) == 0:
+                log(f"offline update {i + 1:,}/{cfg.cql.updates:,}: critic loss {np.mean(prog.losses[-200:]):.4g}, "
+                    f"CQL penalty {agent.last_penalty:.4g}")
+            del prog.losses[:-200]
+        prog.offline_updates = cfg.cql.updates
+        offline_record = {"offline_updates": cfg.cql.updates, "offline_seconds": time.perf_counter() - t0,
+                          "offline_transitions": int(len(data.rewards)), "offline_dataset": data.source,
+                          "clipped_actions": data.clipped}
+    if offline:
+        agent.alpha = cfg.cql.online_alpha        # online fine-tuning is TD3's (unless asked otherwise)
+    online_steps = 0 if cfg.algo == "cql" else cfg.steps
+
+    def sample():
+        if off_buf is None:
+            return buf.sample(cfg.td3.batch_size, rng)
+        n_off = int(round(cfg.cql.offline_ratio * cfg.td3.batch_size)) if buf.size else cfg.td3.batch_size
+        parts = [off_buf.sample(n_off, rng)] if n_off else []
+        if n_off < cfg.td3.batch_size:
+            parts.append(buf.sample(cfg.td3.batch_size - n_off, rng))
+        return tuple(torch.cat(x) for x in zip(*parts))
+
     bar = None
-    if progress:
+    if progress and online_steps:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.steps, initial=prog.done_steps, unit="step", desc=cfg.algo)
+        bar = tqdm(total=online_steps, initial=prog.done_steps, unit="step", desc=cfg.algo)
     open_return = None
-    while prog.done_steps < cfg.steps:
+    while prog.done_steps < online_steps:
         seeds = [TRAIN_SEED0 + (prog.episode if not prog.ep_actions else prog.episode - 1) * cfg.envs + i
                  for i in range(cfg.envs)]
         o, _ = env.reset(seed=seeds)
@@ -218,7 +300,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                 alive &= ~term
         else:
             prog.episode += 1
-        while not env.done and prog.done_steps < cfg.steps:
+        while not env.done and prog.done_steps < online_steps:
             if prog.done_steps < cfg.start_steps:
                 a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32)
             else:
@@ -235,23 +317,24 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             prog.done_steps += cfg.envs
             if bar is not None:
                 bar.update(cfg.envs)
-            if prog.done_steps >= cfg.start_steps and buf.size >= cfg.td3.batch_size:
+            if prog.done_steps >= cfg.start_steps and (buf.size >= cfg.td3.batch_size or off_buf is not None):
                 prog.debt += cfg.envs * cfg.updates_per_step
                 while prog.debt >= 1.0:
-                    info = agent.update(buf.sample(cfg.td3.batch_size, rng))
+                    info = agent.update(sample())
                     prog.losses.append(info["critic_loss"])
                     prog.debt -= 1.0
                 del prog.losses[:-200]
         ended = env.done
         if ended:
             prog.returns.append(float(ep_ret.mean()))
+            prog.batch_yields.append(ep_ret.tolist())
             prog.ep_actions = []
         else:
             open_return = float(ep_ret.mean())
         log(f"episode {prog.episode - 1}{'' if ended else ' (to the step budget)'}: mean batch yield "
             f"{ep_ret.mean():.1f} kg over {cfg.envs} batches, {prog.done_steps:,} steps, {agent.updates:,} updates"
             + (f", critic loss {np.mean(prog.losses):.4g}" if prog.losses else " (random actions, no update yet)"))
-        if ended and prog.done_steps < cfg.steps:          # a resumable point: the state of a finished episode
+        if ended and prog.done_steps < online_steps:       # a resumable point: the state of a finished episode
             prog.seconds = time.perf_counter() - t0
             with store.atomic_folder(partial, replace=True) as tmp:
                 _save_state(tmp, cfg, pcfg, agent, buf, rng, prog)
@@ -266,7 +349,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
               "updates": agent.updates, "episode_mean_yield_kg": returns, "eval_seeds": seeds,
               "eval_yield_kg": ev["summary"]["yield_kg"]["mean"],
               "recipe_yield_kg": rec["summary"]["yield_kg"]["mean"], "versus_recipe": versus(ev, rec),
-              "eval_summary": ev["summary"], "constraint_violations": ev["summary"]["constraint_violations"]["mean"]}
+              "eval_summary": ev["summary"], "constraint_violations": ev["summary"]["constraint_violations"]["mean"],
+              "batch_yields_kg": prog.batch_yields, **offline_record}
     pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
     folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record),
                          extra=lambda tmp: _save_state(tmp, cfg, pcfg, agent, buf, rng, prog), replace=resume)
@@ -278,11 +362,17 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
     """A policy's card: YAML front matter (model-index) and the figures of its training run, all from ``record``."""
     v = record["versus_recipe"]
     t = config.training
+    lineage = {}
+    if record.get("offline_dataset"):
+        lineage["dataset"] = {k: record["offline_dataset"].get(k) for k in ("id", "fingerprint")}
+    if record.get("world_model"):
+        wm = record["world_model"]
+        lineage["world_model"] = {"name": wm["name"], "family": wm["family"], "dataset": wm["dataset"]}
     front = {
         "library_name": "pendata",
         "license": "mit",
         "tags": ["reinforcement-learning", "process-control", "indpensim", config.algo],
-        "pendata": {"kind": "policy", "algo": config.algo, "obs": config.obs},
+        "pendata": {"kind": "policy", "algo": config.algo, "obs": config.obs, **lineage},
         "model-index": [{"name": name, "results": [{
             "task": {"type": "batch-control", "name": "IndPenSim fed-batch penicillin yield"},
             "dataset": {"type": "pendata/PenSim-v0", "name": "held-out seeds " + ",".join(map(str, record["eval_seeds"]))},
@@ -293,6 +383,14 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
              f"A {config.algo.upper()} agent for IndPenSim (`policies train {config.algo}`), observations "
              f"`{config.obs}` ({len(config.obs_names)} channels), actions: deviations in [-1, 1] of "
              + ", ".join(ENV_ACTIONS) + " (±10 % of the recipe).", "",
+             *([f"Offline data: `{lineage['dataset']['id']}` (fingerprint `{lineage['dataset']['fingerprint']}`), "
+                f"{record['offline_transitions']:,} transitions, {record['offline_updates']:,} offline updates; actions "
+                "the encoding could not reproduce (clipped): "
+                + (", ".join(f"{k} {v:,}" for k, v in record.get("clipped_actions", {}).items() if v) or "none")
+                + ".", ""] if "dataset" in lineage else []),
+             *([f"World model: `{lineage['world_model']['name']}` ({lineage['world_model']['family']}), trained on "
+                f"`{lineage['world_model']['dataset'].get('id')}` (fingerprint "
+                f"`{lineage['world_model']['dataset'].get('fingerprint')}`).", ""] if "world_model" in lineage else []),
              "## Training", "",
              f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
              f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}.",

@@ -1,0 +1,102 @@
+"""Conservative Q-learning (Kumar et al. 2020) on TD3's twin critics and deterministic actor.
+
+The critics minimise TD3's clipped double-Q TD error plus the CQL(H) penalty
+
+    alpha * ( T * logsumexp_i [ Q(s, a_i) / T - log mu(a_i) ]  -  Q(s, a_data) )
+
+for each critic, over ``samples`` actions from each of three proposals (as
+CORL and d3rlpy do for SAC): uniform on [-1, 1]^6, and the actor's action at
+s and at s' with Gaussian noise of std ``sample_noise`` (clipped to the
+bounds; the clip is ignored in the density). The importance weights 1/mu make
+the logsumexp an estimate of log of the integral of exp(Q) over the action
+box. It pushes Q down on actions the data does not support and up on the
+data's, so an actor that maximises Q stays near the data. The actor is TD3's
+(deterministic; its loss is -Q1(s, pi(s))), as the method paper's TD3-based
+agents are. ``alpha = 0`` is TD3 exactly.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from .td3 import TD3, TD3Config
+
+
+@dataclass(frozen=True)
+class CQLConfig:
+    """CQL's own settings, on top of TD3's (the defaults follow CORL's CQL: alpha 10, 10 samples)."""
+
+    dataset: str = field(default="pensim/indpensim", metadata={
+        "help": "offline dataset: id (newest version without -v<N>) or folder; its train split"})
+    root: str | None = field(default=None, metadata={"help": "dataset root (default $PENDATA_HOME, else ./datasets)"})
+    alpha: float = field(default=10.0, metadata={"help": "weight of the conservative penalty (CORL 10, d3rlpy 5)"})
+    samples: int = field(default=10, metadata={"help": "sampled actions per proposal in the logsumexp"})
+    temperature: float = field(default=1.0, metadata={"help": "temperature of the logsumexp"})
+    sample_noise: float = field(default=0.3, metadata={"help": "std of the Gaussian proposals around the actor"})
+    updates: int = field(default=20_000, metadata={"help": "offline gradient updates on the dataset"})
+    #: CQL's online fine-tuning is TD3's (alpha 0 online); a positive value keeps some conservatism
+    online_alpha: float = field(default=0.0, metadata={"help": "penalty weight in online fine-tuning (cql-td3)"})
+    offline_ratio: float = field(default=0.5, metadata={
+        "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "online_alpha", "sample_noise"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
+        if not (self.temperature > 0 and math.isfinite(self.temperature)):
+            raise ValueError(f"temperature must be a positive number (got {self.temperature})")
+        if not 0.0 <= self.offline_ratio <= 1.0:
+            raise ValueError(f"offline_ratio must be in [0, 1] (got {self.offline_ratio})")
+        for name in ("samples", "updates"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer (got {v!r})")
+
+
+class CQL(TD3):
+    """TD3 whose critics carry the CQL(H) penalty (weight ``alpha``, settable between stages)."""
+
+    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, cql: CQLConfig, seed: int = 0) -> None:
+        super().__init__(n_obs, n_act, cfg, seed=seed)
+        self.cql = cql
+        self.alpha = cql.alpha
+        self.last_penalty = float("nan")
+
+    def _proposal(self, obs: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """n noisy actor actions per state (B, n, A) and their log density under the Gaussian."""
+        s = self.cql.sample_noise
+        with torch.no_grad():
+            mean = self.actor(obs)
+        eps = torch.randn((obs.shape[0], n, mean.shape[-1]), generator=self.gen)
+        a = (mean[:, None] + s * eps).clamp(-1.0, 1.0)
+        logp = (-0.5 * eps ** 2 - math.log(s * math.sqrt(2 * math.pi))).sum(-1) if s > 0 else torch.zeros(eps.shape[:2])
+        return a, logp
+
+    def penalty(self, obs, act, nxt) -> torch.Tensor:
+        """The CQL(H) penalty of both critics (a scalar; its gradient reaches the critics only)."""
+        b, n, d = obs.shape[0], self.cql.samples, act.shape[-1]
+        rand = torch.rand((b, n, d), generator=self.gen) * 2.0 - 1.0
+        logp_rand = torch.full((b, n), -d * math.log(2.0))
+        a_pi, logp_pi = self._proposal(obs, n)
+        a_nx, logp_nx = self._proposal(nxt, n)
+        acts = torch.cat([rand, a_pi, a_nx], dim=1)                         # (B, 3n, A)
+        logp = torch.cat([logp_rand, logp_pi, logp_nx], dim=1)
+        o = obs[:, None].expand(-1, acts.shape[1], -1)
+        t = self.cql.temperature
+        total = torch.zeros(())
+        for critic in (self.critic1, self.critic2):
+            q = critic(o, acts)                                               # (B, 3n)
+            lse = t * torch.logsumexp(q / t - logp, dim=1)
+            total = total + (lse - critic(obs, act)).mean()
+        return total
+
+    def critic_loss(self, obs, act, rew, nxt, done) -> torch.Tensor:
+        loss = super().critic_loss(obs, act, rew, nxt, done)
+        if self.alpha == 0:
+            return loss
+        pen = self.penalty(obs, act, nxt)
+        self.last_penalty = float(pen.detach())
+        return loss + self.alpha * pen

@@ -1,0 +1,520 @@
+"""The hybrid world-model TD3 agent of the method paper: L_actor = lam * L_TD3 + (1 - lam) * L_WM.
+
+L_WM back-propagates through short imagined rollouts of a frozen, differentiable
+world model (Dreamer-like, the value gradient of MAAC):
+
+    L_WM = -mean over start points of [ sum_{j<H} gamma^j r_hat_j + gamma^H min(Q1, Q2)(s_H, pi(s_H)) ]
+
+from history windows sampled from the replay buffer, actions from the actor (no
+exploration noise), r_hat by IndPenSim's bookkeeping on the predicted V and P
+(``operators.surrogate.step_yield_kg``, in the critics' units: times TD3's
+reward scale). Neither the world model's nor the critics' weights take a
+gradient from it: the world model is frozen, the critics are switched off
+for the term. Both terms estimate the same discounted return in the same units;
+the L_WM term is multiplied by the detached ratio mean|Q| / mean|G| (TD3+BC's
+device) so that lam alone sets the two gradients' shares. lam = 1 is TD3
+exactly (L_WM is not even computed).
+
+What the actor sees (``ModelView``): the time and the world model's state
+channels, each normalised by the world model's training statistics. On the
+plant those are the measured channels and, for the unmeasured ones (X, P, S,
+PAA, NH3, viscosity), the UKF's estimates of the ``estimated`` observation set;
+in imagination they are the world model's own predictions. The two are the
+same channels, so one actor reads both: an actor trained on the plant's full
+observation could not be evaluated inside an imagined rollout, where only
+the model's state exists.
+
+Stages (``train_hybrid``): a warm-up of imagined batches stepped by the frozen
+model (or ensemble) from logged 8-h windows of its training data (no plant
+batch), the imagined reward penalised by the members' disagreement on it
+(MOPO) and an imagined batch cut where their states disagree (MOReL); then
+online plant batches on the vector environment, the world model optionally
+refit every ``refit_every`` plant batches on its training data plus the new
+batches, as a new checkpoint.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from pendata.env import DEVIATION, ENV_ACTIONS, INPUTS, deviation_inputs
+from pendata.schema import BATCH_HOURS, window_points
+
+from .td3 import TD3, TD3Config
+
+#: the PAA feed is the plant's loop's, not the agent's: imagination carries its recent offset from the recipe
+_FPAA = INPUTS.index("Fpaa")
+
+
+@dataclass(frozen=True)
+class HybridConfig:
+    """The hybrid agent's own settings (on top of TD3's and the training run's)."""
+
+    model: str = field(default="fno-pensim-v1", metadata={
+        "help": "world model (a zoo name or a checkpoint folder; an ensemble gives the warm-up its uncertainty)"})
+    root: str | None = field(default=None, metadata={
+        "help": "root of the world model's training dataset, where the warm-up takes its logged windows from "
+                "(default $PENDATA_HOME, else ./datasets)"})
+    lam: float = field(default=0.5, metadata={"help": "weight of L_TD3 in the actor loss (1: TD3 exactly)"})
+    horizon: int = field(default=10, metadata={"help": "imagined steps H of the model-based actor loss"})
+    wm_batch: int = field(default=64, metadata={"help": "start points of each model-based actor loss"})
+    warmup_batches: int = field(default=32, metadata={"help": "imagined batches before any plant batch (0: none)"})
+    warmup_envs: int = field(default=16, metadata={"help": "imagined batches stepped together"})
+    warmup_updates_per_step: float = field(default=0.25, metadata={
+        "help": "gradient updates per imagined transition"})
+    penalty: float = field(default=1.0, metadata={
+        "help": "MOPO coefficient: imagined reward minus this times the members' std of it (0: none)"})
+    cut: float = field(default=0.25, metadata={
+        "help": "MOReL threshold: an imagined batch ends where the members' state std, in units of each "
+                "channel's spread, averages above this (0: never)"})
+    refit_every: int = field(default=0, metadata={"help": "plant batches between world-model refits (0: never)"})
+    refit_epochs: int = field(default=2, metadata={"help": "epochs of each refit, from the current weights"})
+    zero_init: bool = field(default=True, metadata={
+        "help": "start the actor at the recipe (zero output layer): prior knowledge every method has"})
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.lam <= 1.0):
+            raise ValueError(f"lam must be in [0, 1] (got {self.lam})")
+        for name in ("horizon", "wm_batch", "warmup_envs", "refit_epochs"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer (got {v!r})")
+        for name in ("warmup_batches", "refit_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name} must be a whole number >= 0 (got {v!r})")
+        for name in ("penalty", "cut", "warmup_updates_per_step"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
+
+
+class ModelView:
+    """The actor's observation: time and a world model's state channels, normalised by its statistics."""
+
+    def __init__(self, model) -> None:
+        cfg = model.config
+        self.states = tuple(cfg.states)
+        self.names = ("t_h",) + self.states
+        st = cfg.stats
+        s_mean = np.asarray(st.get("state_mean", [0.0] * len(self.states)), dtype=np.float64)
+        s_std = np.asarray(st.get("state_std", [1.0] * len(self.states)), dtype=np.float64)
+        # the culture time is uniform over the batch
+        self.mean = np.concatenate([[BATCH_HOURS / 2], s_mean]).astype(np.float32)
+        self.std = np.concatenate([[BATCH_HOURS / math.sqrt(12)], s_std]).astype(np.float32)
+        self._mean_t, self._std_t = torch.from_numpy(self.mean), torch.from_numpy(self.std)
+        self.model_inputs = [INPUTS.index(a) for a in cfg.actions]
+        self.iv, self.ip = self.states.index("V"), self.states.index("P")
+        self.idis = list(cfg.actions).index("discharge")
+
+    def columns(self, obs_names) -> list[int]:
+        """Columns of an observation set holding each view channel (a state, else its ``_hat`` estimate)."""
+        obs_names = list(obs_names)
+        cols = []
+        for c in self.names:
+            if c in obs_names:
+                cols.append(obs_names.index(c))
+            elif f"{c}_hat" in obs_names:
+                cols.append(obs_names.index(f"{c}_hat"))
+            else:
+                raise ValueError(f"the world model's state {c!r} is not observed: use obs 'estimated' or 'oracle'")
+        return cols
+
+    def encode(self, s: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """z (B, 1 + S) of physical states (B, S) at times t (B)."""
+        return (torch.cat([t[:, None], s], dim=-1) - self._mean_t) / self._std_t
+
+
+class Imagination:
+    """Rollouts of a frozen world model under the actor: the model-based actor loss and imagined batches."""
+
+    def __init__(self, model, view: ModelView, recipe: np.ndarray, dt_h: float, gamma: float, reward_scale: float,
+                 horizon: int, batch: int) -> None:
+        self.model, self.view, self.dt_h = model.eval().requires_grad_(False), view, dt_h     # frozen
+        self.recipe = torch.from_numpy(recipe.astype(np.float32))           # (T, 7) INPUTS order
+        self.T = recipe.shape[0]
+        self.gamma, self.reward_scale, self.H, self.batch = gamma, reward_scale, horizon, batch
+        self.n_hist = window_points(model.config.history_hours, dt_h)
+        self.model_steps = 0
+
+    def members(self, h, dt: torch.Tensor) -> torch.Tensor:
+        """Next states of every member (K, B, S): an ensemble's members, or the one model."""
+        per = getattr(self.model, "forward_members", None)
+        return per(h, dt) if per is not None else self.model(h, dt)[None]
+
+    def inputs(self, k: torch.Tensor, a: torch.Tensor, paa_offset: torch.Tensor) -> torch.Tensor:
+        """The plant's inputs (B, 7) at steps k under actions a: the recipe's deviations, the PAA feed offset."""
+        u = deviation_inputs(self.recipe[k.clamp(max=self.T - 1)], a)
+        fpaa = (u[:, _FPAA] + paa_offset).clamp_min(0.0)
+        return torch.cat([u[:, :_FPAA], fpaa[:, None], u[:, _FPAA + 1:]], dim=-1)
+
+    def loss(self, buf, rng: np.random.Generator, actor, critics) -> tuple[torch.Tensor, torch.Tensor]:
+        """L_WM on ``batch`` start points from the buffer, and the mean |return| it estimates (detached)."""
+        from operators.base import History
+        from operators.surrogate import step_yield_kg
+
+        v = self.view
+        e, k = buf.sample_steps(self.batch, rng, first=self.n_hist - 1)
+        rows = k[:, None] + np.arange(-self.n_hist + 1, 1)[None]
+        states = torch.from_numpy(buf.states[e[:, None], rows])
+        acts = torch.from_numpy(buf.inputs[e[:, None], rows][..., v.model_inputs])
+        t = torch.from_numpy(buf.t[e[:, None], rows])
+        paa = torch.from_numpy(buf.inputs[e[:, None], rows[:, :-1]][..., _FPAA]).mean(1)
+        kk = torch.from_numpy(k)
+        paa_offset = paa - self.recipe[(kk[:, None] + torch.arange(-self.n_hist + 1, 0)).clamp(min=0), _FPAA].mean(1)
+        dt = torch.full((len(k),), self.dt_h)
+        for c in critics:
+            c.requires_grad_(False)
+        try:
+            s, tk, G = states[:, -1], t[:, -1], torch.zeros(len(k))
+            alive, disc = torch.ones(len(k)), 1.0
+            for j in range(self.H):
+                a = actor(v.encode(s, tk))
+                u = self.inputs(kk + j, a, paa_offset)
+                um = u[:, v.model_inputs]
+                acts = torch.cat([acts[:, :-1], um[:, None]], dim=1)
+                nxt = self.model(History(states, acts, t), dt)
+                r = step_yield_kg(s[:, v.iv], s[:, v.ip], nxt[:, v.iv], nxt[:, v.ip], um[:, v.idis], self.dt_h)
+                G = G + disc * alive * r * self.reward_scale
+                alive = alive * ((kk + j + 1) < self.T).float()
+                disc *= self.gamma
+                states = torch.cat([states[:, 1:], nxt[:, None]], dim=1)
+                acts = torch.cat([acts[:, 1:], um[:, None]], dim=1)
+                tk = tk + self.dt_h
+                t = torch.cat([t[:, 1:], tk[:, None]], dim=1)
+                s = nxt
+            z = v.encode(s, tk)
+            a = actor(z)
+            q = torch.min(critics[0](z, a), critics[1](z, a))
+            G = G + disc * alive * q
+        finally:
+            for c in critics:
+                c.requires_grad_(True)
+        self.model_steps += self.H * len(k)
+        return -G.mean(), G.detach().abs().mean()
+
+    def episodes(self, history, k0: int, act, penalty: float, cut: float, on_step=None) -> dict:
+        """Imagined batches from logged windows ending at row k0 to the batch's end (or their cut).
+
+        ``history``: operators.base.History of the windows (B, n_hist, .), physical units, the
+        inputs after each point (the last one's is the first imagined step's and is replaced);
+        ``act(z, k)`` gives actions (B, 6). Returns the rows and steps for an EpisodeBuffer, the
+        penalised rewards, the mean disagreement and where each batch was cut. ``on_step(k, step)``
+        is called after each step (the trainer's updates).
+        """
+        from operators.base import History
+        from operators.surrogate import step_yield_kg
+
+        v = self.view
+        B, T = history.states.shape[0], self.T
+        states, acts, t = history.states.clone(), history.actions[..., :].clone(), history.t.clone()
+        paa_offset = self._paa_offset(history, k0)
+        dt = torch.full((B,), self.dt_h)
+        std = torch.as_tensor(np.asarray(self.model.config.stats.get("state_std", [1.0] * len(v.states)),
+                                         dtype=np.float32))
+        alive = np.ones(B, dtype=bool)
+        cut_at = np.full(B, -1)
+        disagreement = []
+        s, tk = states[:, -1], t[:, -1]
+        for k in range(k0, T):
+            with torch.no_grad():
+                a = torch.as_tensor(act(v.encode(s, tk), k), dtype=torch.float32)
+                u = self.inputs(torch.full((B,), k), a, paa_offset)
+                um = u[:, v.model_inputs]
+                acts = torch.cat([acts[:, :-1], um[:, None]], dim=1)
+                m = self.members(History(states, acts, t), dt)                     # (K, B, S)
+                nxt = m.mean(0)
+                r_m = step_yield_kg(s[:, v.iv], s[:, v.ip], m[..., v.iv], m[..., v.ip], um[:, v.idis], self.dt_h)
+                spread_r = r_m.std(0, unbiased=False) if m.shape[0] > 1 else torch.zeros(B)
+                d = (m.std(0, unbiased=False) / std).mean(-1) if m.shape[0] > 1 else torch.zeros(B)
+                r = r_m.mean(0) - penalty * spread_r
+            done = np.zeros(B, dtype=bool)
+            if k == T - 1:
+                done[:] = True
+            if cut > 0:
+                stop = (d.numpy() > cut) & alive
+                cut_at[stop] = k
+                done |= stop
+            disagreement.append(float(d[torch.from_numpy(alive)].mean()) if alive.any() else float("nan"))
+            tk = tk + self.dt_h
+            step = {"k": k, "live": alive.copy(), "z_next": v.encode(nxt, tk).numpy(), "act": a.numpy(),
+                    "rew": r.numpy(), "done": done.astype(np.float32), "states_next": nxt.numpy(),
+                    "inputs": u.numpy(), "t_next": tk.numpy()}
+            self.model_steps += int(alive.sum()) * m.shape[0]
+            if on_step is not None:
+                on_step(k, step)
+            alive &= ~done
+            if not alive.any():
+                break
+            states = torch.cat([states[:, 1:], nxt[:, None]], dim=1)
+            acts = torch.cat([acts[:, 1:], um[:, None]], dim=1)
+            t = torch.cat([t[:, 1:], tk[:, None]], dim=1)
+            s = nxt
+        return {"cut_at": cut_at, "disagreement": disagreement}
+
+    def _paa_offset(self, history, k0: int) -> torch.Tensor:
+        """The PAA feed's mean offset from the recipe over the window (the plant's loop moves it)."""
+        from operators.base import MODEL_INPUTS
+
+        names = list(self.model.config.actions)
+        if "Fpaa" not in names:
+            return torch.zeros(history.states.shape[0])
+        j = names.index("Fpaa")
+        assert MODEL_INPUTS.index("Fpaa") == _FPAA
+        past = history.actions[:, :-1, j].mean(1)
+        rec = self.recipe[max(0, k0 - self.n_hist + 1):k0, _FPAA].mean()
+        return past - rec
+
+
+class HybridTD3(TD3):
+    """TD3 whose actor loss blends in the model-based term; lam = 1 is TD3 update for update."""
+
+    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, hyb: HybridConfig, seed: int = 0) -> None:
+        super().__init__(n_obs, n_act, cfg, seed=seed)
+        self.hyb = hyb
+        self.imagination: Imagination | None = None
+        self.buffer = None
+        self.rng: np.random.Generator | None = None
+        self.last = {}
+        if hyb.zero_init:
+            with torch.no_grad():
+                last = self.actor.net[-1]
+                last.weight.zero_()
+                last.bias.zero_()
+            self.actor_t.load_state_dict(self.actor.state_dict())
+            self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+
+    def attach(self, imagination: Imagination, buffer, rng: np.random.Generator) -> None:
+        """Where the model-based term draws its windows and its randomness from."""
+        self.imagination, self.buffer, self.rng = imagination, buffer, rng
+
+    def hybrid_actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
+        l_td3 = self.actor_loss(obs)
+        lam = self.hyb.lam
+        if lam == 1.0 or self.imagination is None:
+            return l_td3
+        l_wm, g_abs = self.imagination.loss(self.buffer, self.rng, self.actor, (self.critic1, self.critic2))
+        scale = l_td3.detach().abs() / g_abs.clamp_min(1e-8)
+        self.last = {"l_td3": float(l_td3.detach()), "l_wm": float(l_wm.detach()), "scale": float(scale)}
+        return lam * l_td3 + (1.0 - lam) * scale * l_wm
+
+    def update(self, batch, actor_loss_fn=None) -> dict:
+        return super().update(batch, actor_loss_fn or self.hybrid_actor_loss)
+
+
+def describe() -> str:
+    """One line on the action encoding the hybrid's imagination uses (for cards)."""
+    return (f"actions: deviations in [-1, 1] of {', '.join(ENV_ACTIONS)} (±{DEVIATION:.0%} of the recipe), "
+            "the PAA feed at the recipe plus its recent offset (the plant's loop sets it)")
+
+
+def _warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):
+    """n logged windows (the first n_hist points of batches of the model's own training data): History, k0."""
+    from operators.base import History
+    from operators.data import load_trajectories
+
+    from .networks import PolicyError
+
+    did = model.config.dataset.get("id")
+    if not did:
+        raise PolicyError("the world model names no training dataset to start its imagined batches from")
+    try:
+        tr = load_trajectories(did, "train", states=model.config.states, actions=model.config.actions, root=root)
+    except ValueError as exc:      # ModelError: the dataset is not under the root
+        raise PolicyError(f"the warm-up starts from the world model's training data: {' '.join(str(exc).split())}"
+                          ) from None
+    fp = model.config.dataset.get("fingerprint")
+    if fp and tr.source.get("fingerprint") != fp:
+        raise PolicyError(f"{did} under the root is not the data the world model was trained on (fingerprint "
+                          f"{tr.source.get('fingerprint', '')[:12]}, the model's {fp[:12]})")
+    b = rng.integers(0, tr.n_batches, n)
+    hist = History(torch.from_numpy(tr.states[b, :n_hist]), torch.from_numpy(tr.actions[b, :n_hist]),
+                   torch.from_numpy(tr.t[b, :n_hist].astype(np.float32)))
+    return hist, n_hist - 1, tr.source
+
+
+def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = False) -> tuple:
+    """Warm up in the frozen world model, then train on the plant; evaluate, write the policy folder."""
+    import time
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from operators import load_pretrained
+    from operators.base import ModelError
+    from pendata.env import OBS_SETS, PenSimVectorEnv
+
+    from .baselines import RecipePolicy
+    from .buffer import EpisodeBuffer
+    from .evaluate import run_policy, versus
+    from .networks import ActorPolicy, PolicyConfig, PolicyError, save_policy
+    from .registry import agent_spec
+    from .train import TRAIN_SEED0, policy_card
+
+    if resume:
+        raise PolicyError("--resume: the hybrid agent does not resume mid-run (scripts/agents.py caches whole runs)")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise PolicyError(f"--out {out}: exists and is not an empty folder")
+    from pendata import store
+
+    try:
+        store.check_writable(out, folder=True)
+    except store.StoreError as exc:
+        raise PolicyError(f"--out {exc}") from None
+    hyb = cfg.hybrid
+    try:
+        model = load_pretrained(hyb.model)
+    except ModelError as exc:
+        raise PolicyError(f"--model {exc}") from None
+    view = ModelView(model)
+    try:
+        view.columns(OBS_SETS[cfg.obs])
+    except ValueError as exc:
+        raise PolicyError(f"--obs {cfg.obs}: {exc}") from None
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng([cfg.seed, 7])
+    env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
+    T, n_act = env.n_steps, len(ENV_ACTIONS)
+    cols = view.columns(env.obs_names)
+    input_cols = [list(env.obs_names).index(c) for c in INPUTS]
+    agent = agent_spec("hybrid").make(len(view.names), n_act, cfg, cfg.seed)
+    n_eps = hyb.warmup_batches + -(-cfg.steps // T)          # imagined and plant batches
+    buf = EpisodeBuffer(len(view.names), n_act, len(view.states), len(INPUTS), T,
+                        capacity=max(1, min(n_eps + cfg.envs, -(-cfg.buffer // T) + cfg.envs)))
+    imag = Imagination(model, view, env.recipe, env.dt_h, cfg.td3.gamma, cfg.td3.reward_scale, hyb.horizon,
+                       hyb.wm_batch)
+    agent.attach(imag, buf, rng)
+    pcfg = PolicyConfig(algo="hybrid", obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
+                        hidden=cfg.td3.hidden, obs_mean=tuple(map(float, view.mean)),
+                        obs_std=tuple(map(float, view.std)), training=asdict(cfg), inputs=view.names)
+    policy = ActorPolicy(pcfg, agent.actor)
+    losses: list[float] = []
+    debt = [0.0]
+
+    def updates(n_new: float, per: float) -> None:
+        debt[0] += n_new * per
+        while debt[0] >= 1.0 and buf.transitions >= cfg.td3.batch_size:
+            info = agent.update(buf.sample(cfg.td3.batch_size, rng))
+            losses.append(info["critic_loss"])
+            debt[0] -= 1.0
+        del losses[:-200]
+
+    def noisy(a: np.ndarray) -> np.ndarray:
+        return np.clip(a + cfg.td3.exploration_noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+
+    t0 = time.perf_counter()
+    record: dict = {"world_model": {"name": str(hyb.model), "family": model.config.family,
+                                    "dataset": dict(model.config.dataset)}}
+    # -- the warm-up: imagined batches only, from logged windows of the model's training data
+    warm = {"batches": 0, "imagined_steps": 0, "cut": 0, "mean_yield_kg": [], "disagreement": []}
+    if hyb.warmup_batches:
+        hist, k0, source = _warmup_windows(model, hyb.warmup_batches, imag.n_hist, rng,
+                                           Path(hyb.root) if hyb.root else None)
+        record["warmup_windows"] = source
+        for c0 in range(0, hyb.warmup_batches, hyb.warmup_envs):
+            sl = slice(c0, min(c0 + hyb.warmup_envs, hyb.warmup_batches))
+            from operators.base import History
+
+            h = History(hist.states[sl], hist.actions[sl], hist.t[sl])
+            n = h.states.shape[0]
+            z0 = torch.stack([view.encode(h.states[:, i], h.t[:, i]) for i in range(k0 + 1)], dim=1)
+            slots = buf.begin(n, {"z": z0.numpy(), "states": h.states.numpy(), "t": h.t.numpy(),
+                                  "inputs": _inputs_of(h.actions.numpy(), model)[:, :k0 + 1]}, first=k0,
+                              imagined=True)
+            gained = np.zeros(n)
+
+            def act(z, k):
+                with torch.no_grad():
+                    return noisy(agent.actor(z).numpy())
+
+            def on_step(k, st, slots=slots, gained=gained):
+                live = st["live"]
+                buf.write(slots, k, live, st["z_next"], st["act"], st["rew"], st["done"], st["states_next"],
+                          st["inputs"], st["t_next"])
+                gained[live] += st["rew"][live]
+                updates(int(live.sum()), hyb.warmup_updates_per_step)
+
+            res = imag.episodes(h, k0, act, hyb.penalty, hyb.cut, on_step)
+            warm["batches"] += n
+            warm["cut"] += int((res["cut_at"] >= 0).sum())
+            warm["mean_yield_kg"].append(float(gained.mean()))
+            warm["disagreement"].append(float(np.nanmean(res["disagreement"])))
+            log(f"warm-up batches {c0 + n}/{hyb.warmup_batches}: imagined gain after {k0 * env.dt_h:g} h "
+                f"{gained.mean():.0f} kg (penalised), {warm['cut']} cut, {agent.updates:,} updates"
+                + (f", critic loss {np.mean(losses):.4g}" if losses else ""))
+        warm["imagined_steps"] = int(buf.transitions)
+        warm["seconds"] = time.perf_counter() - t0
+    record["warmup"] = warm
+    # -- the online stage: plant batches
+    t1 = time.perf_counter()
+    done_steps, episode, returns, batch_yields = 0, 0, [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, unit="step", desc="hybrid")
+    while done_steps < cfg.steps:
+        seeds = [TRAIN_SEED0 + episode * cfg.envs + i for i in range(cfg.envs)]
+        o, _ = env.reset(seed=seeds)
+        x = o[:, cols]
+        slots = buf.begin(cfg.envs, {"z": policy.normalise(o).numpy()[:, None], "states": x[:, None, 1:],
+                                     "t": x[:, None, 0], "inputs": np.zeros((cfg.envs, 1, len(INPUTS)))}, first=0)
+        ep_ret = np.zeros(cfg.envs)
+        alive = np.ones(cfg.envs, dtype=bool)
+        while not env.done and done_steps < cfg.steps:
+            k = env.k
+            z = policy.normalise(o)
+            if done_steps < cfg.start_steps:
+                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32)
+            else:
+                with torch.no_grad():
+                    a = noisy(agent.actor(z).numpy())
+            o2, r, term, _, _ = env.step(a)
+            x2 = o2[:, cols]
+            buf.write(slots, k, alive, policy.normalise(o2).numpy(), a, r.astype(np.float32),
+                      term.astype(np.float32), x2[:, 1:], o2[:, input_cols], x2[:, 0])
+            ep_ret += r * alive
+            n_live = int(alive.sum())
+            alive &= ~term
+            o = o2
+            done_steps += cfg.envs
+            if bar is not None:
+                bar.update(cfg.envs)
+            if done_steps >= cfg.start_steps:
+                updates(n_live, cfg.updates_per_step)
+        returns.append(float(ep_ret.mean()))
+        if env.done:
+            batch_yields.append(ep_ret.tolist())
+        log(f"plant episode {episode}: mean batch yield {ep_ret.mean():.1f} kg over {cfg.envs} batches, "
+            f"{done_steps:,} steps, {agent.updates:,} updates"
+            + (f", critic loss {np.mean(losses):.4g}" if losses else "")
+            + (f", L_WM x{agent.last.get('scale', float('nan')):.3g}" if agent.last else ""))
+        episode += 1
+    if bar is not None:
+        bar.close()
+    train_s = time.perf_counter() - t0
+    seeds = list(cfg.eval_seeds)
+    ev = run_policy(policy, seeds, obs=cfg.obs)
+    rec = run_policy(RecipePolicy(), seeds, obs=cfg.obs)
+    record.update({"train_seconds": train_s, "online_seconds": time.perf_counter() - t1, "plant_steps": done_steps,
+                   "episodes": episode, "updates": agent.updates, "model_steps": imag.model_steps,
+                   "episode_mean_yield_kg": returns, "batch_yields_kg": batch_yields, "eval_seeds": seeds,
+                   "eval_yield_kg": ev["summary"]["yield_kg"]["mean"],
+                   "recipe_yield_kg": rec["summary"]["yield_kg"]["mean"], "versus_recipe": versus(ev, rec),
+                   "eval_summary": ev["summary"],
+                   "constraint_violations": ev["summary"]["constraint_violations"]["mean"]})
+    pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
+    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record))
+    return folder, record
+
+
+def _inputs_of(actions: np.ndarray, model) -> np.ndarray:
+    """A world model's inputs (..., A, its order) as the plant's seven (``INPUTS`` order; absent ones 0)."""
+    names = list(model.config.actions)
+    u = np.zeros(actions.shape[:-1] + (len(INPUTS),), dtype=np.float32)
+    for j, c in enumerate(names):
+        u[..., INPUTS.index(c)] = actions[..., j]
+    return u

@@ -1,0 +1,337 @@
+"""The method's comparison: TD3, CQL, CQL -> TD3, the hybrid world-model TD3 (FNO, MLP) and its ablations.
+
+Every method trains under several seeds with the same online plant budget
+(``--online-batches`` plant batches, ``--envs`` stepped together per episode,
+on the same fresh training seeds from 1,000,000 up), then its final policy is
+evaluated by one protocol (``policies.evaluate.run_policy``) on the held-out
+seeds (default 101-120; never tuned on). Reference rows on the same seeds:
+the recipe, a fixed +10 % sugar feed, the perfect-model MPC and the MPC over
+the FNO. Writes ``results/agents-v1/``: ``results.json``, ``README.md`` (the
+tables, written here), ``learning_curves.png``.
+
+Per method: the learning curve (the yield of every online plant batch, mean
+and std over training seeds, against the recipe's and the perfect-model
+MPC's yields on the same training seeds); the first online batch's gain over
+the recipe and the lowest of the first five (the dip); the plant batches until
+an episode's mean gain reaches the recipe's and the MPC's; the cumulative
+regret against the perfect-model MPC over the budget; the final policy's
+yield, final P, X/P tracking metrics and constraint and viscosity counts on
+the held-out seeds; wall time and gradient updates. Paired differences of
+the final policies' yields, hybrid-fno against every other method, by
+held-out seed, with 95 % t-intervals.
+
+Each (method, seed) run is cached under ``--work`` by a hash of its config,
+so an interrupted comparison continues where it stopped and a rerun with the
+same settings trains nothing.
+
+    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--online-batches 20] [--envs 4]
+                             [--eval-seeds 101-120] [--work agents-work] [--out results/agents-v1]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pendata.cli import parse_seeds
+from pendata.schema import batch_steps
+from pendata.store import atomic_folder, atomic_path
+from policies.cql import CQLConfig
+from policies.hybrid import HybridConfig
+from policies.td3 import TD3Config
+from policies.train import TRAIN_SEED0, AgentConfig, train_agent
+
+REPO = Path(__file__).resolve().parent.parent
+STEPS_PER_BATCH = batch_steps(0.2)
+#: gamma for a 1150-step batch: TD-MPC2's heuristic clip((T/5 - 1)/(T/5), 0.95, 0.995) gives 0.995, an
+#: effective horizon of ~200 steps (40 h): 0.99 sees ~20 h of a 230-h batch, where the feed's effect on the
+#: penicillin builds up over tens of hours; every method gets the same
+GAMMA = 0.995
+
+
+def method_configs(online_batches: int, envs: int, updates_per_step: float, eval_seeds: tuple[int, ...],
+                   world_fno: str, world_mlp: str, dataset: str, root: str | None) -> dict[str, AgentConfig]:
+    """Every method's training config (seed 0); a run's seed replaces it."""
+    steps = online_batches * STEPS_PER_BATCH
+    td3 = TD3Config(gamma=GAMMA)
+    common = dict(steps=steps, envs=envs, updates_per_step=updates_per_step, eval_seeds=eval_seeds, td3=td3)
+    cql = CQLConfig(dataset=dataset, root=root)
+    hyb = HybridConfig(model=world_fno, root=root)
+    return {
+        # TD3 as its authors run it: the first episode acts at random
+        "td3": AgentConfig(algo="td3", obs="online", start_steps=envs * STEPS_PER_BATCH, **common),
+        "cql": AgentConfig(algo="cql", obs="online", cql=cql, **common),
+        "cql-td3": AgentConfig(algo="cql-td3", obs="online", start_steps=0, cql=cql, **common),
+        "hybrid-fno": AgentConfig(algo="hybrid", obs="estimated", start_steps=0, hybrid=hyb, **common),
+        "hybrid-mlp": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
+                                  hybrid=replace(hyb, model=world_mlp), **common),
+        "hybrid-fno-no-warmup": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
+                                            hybrid=replace(hyb, warmup_batches=0), **common),
+        "hybrid-fno-no-penalty": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
+                                             hybrid=replace(hyb, penalty=0.0, cut=0.0), **common),
+    }
+
+
+def _key(cfg: AgentConfig) -> str:
+    return hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def run(method: str, cfg: AgentConfig, work: Path, log) -> dict:
+    """Train one (method, seed) run, or read it back from the cache; its record."""
+    folder = work / f"{method}-s{cfg.seed}-{_key(cfg)}"
+    if (folder / "config.json").is_file():
+        return json.loads((folder / "config.json").read_text())["training"]["record"]
+    shutil.rmtree(folder, ignore_errors=True)
+    t0 = time.perf_counter()
+    _, record = train_agent(cfg, folder, log=lambda s: log(f"[{method} s{cfg.seed}] {s}"))
+    log(f"[{method} s{cfg.seed}] done in {time.perf_counter() - t0:.0f} s")
+    return record
+
+
+def references(eval_seeds: list[int], train_seeds: list[int], log) -> dict:
+    """The reference rows on the held-out seeds, and the recipe's and the MPC's yields on the training seeds."""
+    from operators import load_pretrained
+    from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy
+    from policies.evaluate import run_policy
+
+    out = {}
+    for name, pol, obs in (("recipe", RecipePolicy(), "online"), ("Fs+10%", ConstantPolicy({"Fs": 1.0}), "online"),
+                           ("mpc", MPCPolicy(MPCConfig()), "oracle"),
+                           ("mpc:fno-pensim-v1", LearnedMPCPolicy(load_pretrained("fno-pensim-v1"), MPCConfig(),
+                                                                  name="mpc:fno-pensim-v1"), "estimated")):
+        t0 = time.perf_counter()
+        out[name] = run_policy(pol, eval_seeds, obs=obs)
+        out[name].pop("traces")
+        log(f"[reference] {name}: {out[name]['summary']['yield_kg']['mean']:.1f} kg ({time.perf_counter() - t0:.0f} s)")
+    train = {}
+    for name, pol in (("recipe", RecipePolicy()), ("mpc", MPCPolicy(MPCConfig()))):
+        r = run_policy(pol, train_seeds, obs="oracle")
+        train[name] = [b["yield_kg"] for b in r["per_batch"]]
+    return {"eval": out, "train_seeds": train_seeds, "train": train}
+
+
+def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
+    from scipy import stats
+
+    m = float(d.mean())
+    if d.size < 2:
+        return m, float("nan"), float("nan")
+    h = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
+    return m, m - h, m + h
+
+
+def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
+    """Per method: curves, dip, batches to the recipe and the MPC, regret, final metrics; paired differences."""
+    rec_train = np.array(refs["train"]["recipe"])
+    mpc_train = np.array(refs["train"]["mpc"])
+    out = {}
+    for name, runs in methods.items():
+        curves = [np.concatenate([np.asarray(ep) for ep in r.get("batch_yields_kg", [])]) if r.get("batch_yields_kg")
+                  else np.zeros(0) for r in runs]
+        n = min((c.size for c in curves), default=0)
+        curves = np.array([c[:n] for c in curves]) if n else np.zeros((len(runs), 0))
+        gain = curves - rec_train[:n][None]
+        regret = (mpc_train[:n][None] - curves).sum(1) if n else np.zeros(len(runs))
+
+        def reach(target, gain=gain):
+            hits = []
+            for g in gain:
+                eps = [g[i:i + envs].mean() for i in range(0, g.size, envs)]
+                j = next((i for i, e in enumerate(eps) if e >= target), None)
+                hits.append(float((j + 1) * envs) if j is not None else float("nan"))
+            return hits
+
+        mpc_gain = float((mpc_train[:n] - rec_train[:n]).mean()) if n else float("nan")
+        per_seed = np.array([[b["yield_kg"] for b in r["eval"]["per_batch"]] for r in runs])
+        summ = {k: float(np.mean([r["eval"]["summary"][k]["mean"] for r in runs]))
+                for k in runs[0]["eval"]["summary"]}
+        out[name] = {
+            "curve_mean": curves.mean(0).tolist() if n else [], "curve_std": curves.std(0).tolist() if n else [],
+            "first_gain_kg": [float(g[0]) for g in gain] if n else [],
+            "dip_kg": [float(g[:5].min()) for g in gain] if n else [],
+            "batches_to_recipe": reach(0.0) if n else [], "batches_to_mpc": reach(mpc_gain) if n else [],
+            "regret_kg": regret.tolist(), "final_yield_per_seed": per_seed.mean(0).tolist(),
+            "final_yield_kg": [float(y) for y in per_seed.mean(1)], "summary": summ,
+            "train_seconds": [r["train_seconds"] for r in runs], "updates": [r["updates"] for r in runs],
+            "plant_batches": n,
+        }
+    base = "hybrid-fno"
+    paired = {}
+    if base in out:
+        for name in out:
+            if name == base:
+                continue
+            d = np.array(out[base]["final_yield_per_seed"]) - np.array(out[name]["final_yield_per_seed"])
+            m, lo, hi = _t_interval(d)
+            paired[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size)}
+    return {"methods": out, "paired_vs_hybrid_fno": paired,
+            "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
+
+
+def _ms(x, fmt=".1f") -> str:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)] if x.size else x
+    if x.size == 0:
+        return "–"
+    return f"{x.mean():{fmt}} ± {x.std(ddof=1) if x.size > 1 else 0.0:{fmt}}"
+
+
+def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) -> None:
+    m, refs = res["analysis"]["methods"], res["references"]["eval"]
+    rec = refs["recipe"]["summary"]["yield_kg"]["mean"]
+    lines = ["# The method's comparison (written by `scripts/agents.py`)", "",
+             f"Training seeds {', '.join(map(str, seeds))} per method; the same online budget of "
+             f"{args.online_batches} plant batches ({args.envs} stepped together per episode, on the fresh seeds "
+             f"{TRAIN_SEED0}..); final policies evaluated on the held-out seeds {eval_seeds[0]}–{eval_seeds[-1]} "
+             f"({len(eval_seeds)} batches; never tuned on). gamma {GAMMA} for every agent. Mean ± std over training "
+             "seeds unless stated. Gains are against the recipe on the same seeds.", "",
+             "## Final policies on the held-out seeds", "",
+             "| method | plant batches | yield kg | gain vs recipe kg | final P g/L | X MAE | P MAE | P ITAE | "
+             "violations/batch | viscosity max cP | updates | train s |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, r in refs.items():
+        s = r["summary"]
+        lines.append(f"| {name} (reference) | – | {s['yield_kg']['mean']:.1f} | {s['yield_kg']['mean'] - rec:+.1f} | "
+                     f"{s['final_P_g_L']['mean']:.2f} | {s['X_MAE']['mean']:.2f} | {s['P_MAE']['mean']:.2f} | "
+                     f"{s['P_ITAE']['mean']:.0f} | {s['constraint_violations']['mean']:.0f} | "
+                     f"{s.get('viscosity_max', {}).get('mean', float('nan')):.1f} | – | – |")
+    for name, r in m.items():
+        s = r["summary"]
+        lines.append(f"| {name} | {r['plant_batches']} | {_ms(r['final_yield_kg'])} | "
+                     f"{_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} | {s['final_P_g_L']:.2f} | "
+                     f"{s['X_MAE']:.2f} | {s['P_MAE']:.2f} | {s['P_ITAE']:.0f} | {s['constraint_violations']:.0f} | "
+                     f"{s.get('viscosity_max', float('nan')):.1f} | {_ms(r['updates'], ',.0f')} | "
+                     f"{_ms(r['train_seconds'], '.0f')} |")
+    lines += ["", "## Learning on the plant", "",
+              f"Against the recipe on the same training seeds; the perfect-model MPC gains "
+              f"{res['analysis']['mpc_gain_on_train_seeds_kg']:+.1f} kg on them. Batches to reach a target: the "
+              "first episode whose mean gain reaches it (– : not within the budget). Regret: the sum over the "
+              "online batches of the perfect-model MPC's yield minus the batch's.", "",
+              "| method | first batch gain kg | lowest of first 5 kg | batches to recipe | batches to MPC | "
+              "regret kg |", "|---|---:|---:|---:|---:|---:|"]
+    for name, r in m.items():
+        lines.append(f"| {name} | {_ms(r['first_gain_kg'], '+.1f')} | {_ms(r['dip_kg'], '+.1f')} | "
+                     f"{_ms(r['batches_to_recipe'], '.0f')} | {_ms(r['batches_to_mpc'], '.0f')} | "
+                     f"{_ms(r['regret_kg'], ',.0f')} |")
+    lines += ["", "![learning curves](learning_curves.png)", "", "## hybrid-fno against each method", "",
+              "Paired by held-out seed (each method's yield averaged over its training seeds), mean difference "
+              "with a 95 % t-interval over the seeds:", "", "| hybrid-fno minus | kg | 95 % interval | hybrid better on |",
+              "|---|---:|---|---:|"]
+    for name, p in res["analysis"]["paired_vs_hybrid_fno"].items():
+        lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} |")
+    lines += ["", "## Stage timings", ""] + [f"- {k}: {v:.0f} s" for k, v in timings.items()]
+    lines += ["", f"Command: `python scripts/agents.py --methods {args.methods} --seeds {args.seeds} "
+              f"--online-batches {args.online_batches} --envs {args.envs} --updates-per-step {args.updates_per_step} "
+              f"--eval-seeds {args.eval_seeds}`; torch {torch.__version__}.", ""]
+    path.write_text("\n".join(lines))
+
+
+def figure(path: Path, res: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a, refs = res["analysis"]["methods"], res["references"]
+    fig, ax = plt.subplots(figsize=(8, 4.5), constrained_layout=True)
+    for name, r in a.items():
+        if not r["curve_mean"]:
+            continue
+        m, s = np.array(r["curve_mean"]), np.array(r["curve_std"])
+        x = np.arange(1, m.size + 1)
+        ax.plot(x, m, lw=1.2, label=name)
+        ax.fill_between(x, m - s, m + s, alpha=0.15)
+    n = max((len(r["curve_mean"]) for r in a.values()), default=0)
+    if n:
+        ax.plot(np.arange(1, n + 1), refs["train"]["recipe"][:n], "k--", lw=1, label="recipe (same seeds)")
+        ax.plot(np.arange(1, n + 1), refs["train"]["mpc"][:n], "k:", lw=1, label="perfect-model MPC (same seeds)")
+    ax.set_xlabel("online plant batch")
+    ax.set_ylabel("batch yield [kg]")
+    ax.legend(fontsize=7, ncol=2)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
+                                         "hybrid-fno-no-penalty")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--online-batches", type=int, default=20)
+    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--updates-per-step", type=float, default=0.25)
+    ap.add_argument("--eval-seeds", default="101-120")
+    ap.add_argument("--world-fno", default="fno-pensim-v1", help="the hybrid's FNO world model (zoo name or folder)")
+    ap.add_argument("--world-mlp", default="mlp-pensim-v1", help="the MLP ablation's world model")
+    ap.add_argument("--dataset", default="pensim/indpensim", help="CQL's offline data (and the world models')")
+    ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
+    ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
+    ap.add_argument("--out", default=str(REPO / "results" / "agents-v1"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    eval_seeds = parse_seeds(args.eval_seeds)
+    configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
+                             args.world_fno, args.world_mlp, args.dataset, args.root)
+    names = args.methods.split(",")
+    unknown = [n for n in names if n not in configs]
+    if unknown:
+        ap.error(f"--methods: unknown {', '.join(unknown)} (choose {', '.join(configs)})")
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    timings = {}
+    t0 = time.perf_counter()
+    train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
+    refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
+    if refs_file.is_file():
+        refs = json.loads(refs_file.read_text())
+    else:
+        refs = references(eval_seeds, train_seeds, log)
+        with atomic_path(refs_file) as tmp:
+            tmp.write_text(json.dumps(refs))
+    timings["references"] = time.perf_counter() - t0
+    methods = {}
+    for name in names:
+        t1 = time.perf_counter()
+        methods[name] = []
+        for s in seeds:
+            cfg = replace(configs[name], seed=s)
+            rec = run(name, cfg, work, log)
+            from policies import load_pretrained
+            from policies.evaluate import run_policy
+
+            folder = work / f"{name}-s{s}-{_key(cfg)}"
+            ev_file = folder.with_suffix(".eval.json")
+            if ev_file.is_file():
+                ev = json.loads(ev_file.read_text())
+            else:
+                ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
+                ev.pop("traces")
+                with atomic_path(ev_file) as tmp:
+                    tmp.write_text(json.dumps(ev))
+            methods[name].append({**rec, "eval": ev})
+        timings[name] = time.perf_counter() - t1
+    res = {"references": refs, "analysis": analyse(methods, refs, args.envs),
+           "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
+           "runs": {n: [{k: v for k, v in r.items() if k != "eval"} for r in rs] for n, rs in methods.items()}}
+    out = Path(args.out)
+    with atomic_folder(out, replace=True) as tmp:
+        (tmp / "results.json").write_text(json.dumps(res, indent=1))
+        figure(tmp / "learning_curves.png", res)
+        write_readme(tmp / "README.md", res, args, seeds, eval_seeds, timings)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""The method's agents: CQL, the hybrid world-model TD3 (its loss, its stages), their checkpoints and CLI."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from policies.buffer import EpisodeBuffer
+from policies.cql import CQL, CQLConfig
+from policies.hybrid import HybridConfig, HybridTD3, Imagination, ModelView
+from policies.td3 import TD3, TD3Config
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A tiny dataset and a small MLP world model trained on it (1 epoch): a model with the real contract."""
+    from operators.train import TrainConfig, train
+    from pendata.generate import GenerateConfig, generate
+
+    root = tmp_path_factory.mktemp("method")
+    ds = generate(GenerateConfig(batches=6, split=(0.5, 0.25, 0.25)), root / "datasets").path
+    model, _ = train(ds, TrainConfig(family="mlp", epochs=1, samples_per_epoch=256, val_samples=128, rollout_steps=2,
+                                     batch_size=64, hyper=(("hidden", 16),)), log=lambda s: None)
+    model.save(root / "wm")
+    return {"root": root, "dataset": ds, "model_dir": root / "wm", "model": model}
+
+
+def _synthetic(n_obs=5, n_act=6, n=512, seed=0):
+    from policies.buffer import ReplayBuffer
+
+    rng = np.random.default_rng(seed)
+    buf = ReplayBuffer(n_obs, n_act, n)
+    obs = rng.standard_normal((n, n_obs)).astype(np.float32)
+    act = np.clip(0.1 * rng.standard_normal((n, n_act)), -1, 1).astype(np.float32)      # the data stays near 0
+    buf.add_arrays(obs, act, (obs[:, 0] - (act ** 2).sum(1)).astype(np.float32), rng.standard_normal((n, n_obs)),
+                   (rng.random(n) < 0.05).astype(np.float32))
+    return buf, rng
+
+
+def _params(m):
+    return torch.cat([p.detach().flatten() for p in m.parameters()])
+
+
+def test_cql_with_alpha_0_is_td3_and_its_penalty_pushes_unseen_actions_down():
+    buf, rng = _synthetic()
+    batches = [buf.sample(128, np.random.default_rng(i)) for i in range(20)]
+    td3 = TD3(5, 6, TD3Config(hidden=32), seed=3)
+    cql0 = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=0.0), seed=3)
+    for b in batches:
+        td3.update(b)
+        cql0.update(b)
+    assert torch.equal(_params(td3.critic1), _params(cql0.critic1)) and torch.equal(_params(td3.actor),
+                                                                                      _params(cql0.actor))
+    cql = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=5.0), seed=3)
+    plain = TD3(5, 6, TD3Config(hidden=32), seed=3)
+    for _ in range(300):
+        b = buf.sample(128, rng)
+        cql.update(b)
+        plain.update(b)
+    obs = torch.from_numpy(buf.obs[:256])
+    far = torch.rand((256, 6), generator=torch.Generator().manual_seed(0)) * 2 - 1
+    gap = lambda agent: float((agent.critic1(obs, torch.zeros(256, 6)) - agent.critic1(obs, far)).mean().detach())
+    # the data's actions are near 0: the penalty lifts them above the unseen ones (1.2 when written); plain
+    # TD3 leaves them level (-0.004)
+    assert gap(cql) > 0.5 and abs(gap(plain)) < 0.1
+    assert np.isfinite(cql.last_penalty)
+
+
+def test_cql_config_refuses_bad_values():
+    for kw, msg in (({"alpha": -1.0}, "alpha"), ({"samples": 0}, "samples"), ({"offline_ratio": 1.5}, "offline"),
+                    ({"temperature": 0.0}, "temperature")):
+        with pytest.raises(ValueError, match=msg):
+            CQLConfig(**kw)
+    for kw, msg in (({"lam": 1.5}, "lam"), ({"lam": -0.1}, "lam"), ({"horizon": 0}, "horizon"),
+                    ({"penalty": float("nan")}, "penalty")):
+        with pytest.raises(ValueError, match=msg):
+            HybridConfig(**kw)
+
+
+def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0):
+    """A hybrid agent with a buffer of two logged batches (the dataset's), ready for L_WM."""
+    from operators.data import load_trajectories
+    from pendata.env import INPUTS
+    from pendata.sim.recipes import Recipe
+    from policies.hybrid import _inputs_of
+
+    model = world["model"]
+    view = ModelView(model)
+    tr = load_trajectories(world["dataset"], "train")
+    T = tr.t.shape[1] - 1
+    buf = EpisodeBuffer(len(view.names), 6, len(view.states), len(INPUTS), T, capacity=4)
+    st, t = torch.from_numpy(tr.states[:2]), torch.from_numpy(tr.t[:2].astype(np.float32))
+    z = torch.stack([view.encode(st[:, i], t[:, i]) for i in range(T + 1)], 1).numpy()
+    slots = buf.begin(2, {"z": z[:, :1], "states": tr.states[:2, :1], "t": tr.t[:2, :1],
+                          "inputs": _inputs_of(tr.actions[:2, :1], model)}, first=0)
+    u = _inputs_of(tr.actions[:2], model)
+    for k in range(T):
+        buf.write(slots, k, np.ones(2, bool), z[:, k + 1], np.zeros((2, 6), np.float32), np.ones(2, np.float32),
+                  np.zeros(2, np.float32), tr.states[:2, k + 1], u[:, k], tr.t[:2, k + 1])
+    imag = Imagination(model, view, Recipe().table(0.2, T), 0.2, 0.995, 0.1, horizon, batch)
+    agent = HybridTD3(len(view.names), 6, TD3Config(hidden=32), HybridConfig(lam=lam, horizon=horizon,
+                                                                              zero_init=zero_init), seed=seed)
+    agent.attach(imag, buf, np.random.default_rng(seed))
+    return agent, imag, buf
+
+
+def test_lam_1_is_td3_update_for_update(world):
+    agent, _, buf = _imagination(world, lam=1.0)
+    td3 = TD3(agent.actor.net[0].in_features, 6, TD3Config(hidden=32), seed=0)
+    rng = np.random.default_rng(5)
+    for _ in range(12):
+        b = buf.sample(64, rng)
+        agent.update(b)
+        td3.update(b)
+    for m1, m2 in ((agent.actor, td3.actor), (agent.critic1, td3.critic1), (agent.critic2_t, td3.critic2_t)):
+        assert torch.equal(_params(m1), _params(m2))
+    assert agent.imagination.model_steps == 0          # L_WM was not computed
+
+
+def test_the_model_based_loss_reaches_the_actor_through_the_world_model_only(world):
+    agent, imag, buf = _imagination(world, lam=0.5, horizon=3, batch=8)
+    for p in world["model"].parameters():
+        p.grad = None                                   # training left its last gradients
+    loss, g = imag.loss(buf, np.random.default_rng(1), agent.actor, (agent.critic1, agent.critic2))
+    loss.backward()
+    assert all(p.grad is None for p in agent.critic1.parameters())          # the critics take no gradient
+    assert all(p.grad is None for p in world["model"].parameters())         # nor the frozen world model
+    bias = agent.actor.net[-1].bias
+    grad = bias.grad.clone()
+    assert grad.abs().sum() > 0 and float(g) > 0
+    # the analytic gradient matches central finite differences of the same rollouts (same start points)
+    eps = 1e-2
+    for j in (0, 2):                            # Fs, Fg: an input the model reads in its rollouts
+        vals = []
+        for sgn in (1, -1):
+            with torch.no_grad():
+                bias[j] += sgn * eps
+            loss_j, _ = imag.loss(buf, np.random.default_rng(1), agent.actor, (agent.critic1, agent.critic2))
+            vals.append(float(loss_j.detach()))
+            with torch.no_grad():
+                bias[j] -= sgn * eps
+        fd = (vals[0] - vals[1]) / (2 * eps)
+        assert fd == pytest.approx(float(grad[j]), rel=0.05, abs=1e-4), (j, fd, float(grad[j]))
+
+
+def test_the_hybrid_trains_warms_up_and_its_folder_loads_to_the_same_actions(world, tmp_path):
+    from pendata.env import OBS_SETS
+    from policies import load_pretrained
+    from policies.networks import PolicyError
+    from policies.train import AgentConfig, train_agent
+
+    cfg = AgentConfig(algo="hybrid", obs="estimated", steps=300, envs=1, start_steps=0, updates_per_step=0.1,
+                      eval_seeds=(101,), buffer=5000,
+                      hybrid=HybridConfig(model=str(world["model_dir"]), root=str(world["root"] / "datasets"),
+                                          warmup_batches=2, warmup_envs=2, warmup_updates_per_step=0.02, horizon=2,
+                                          wm_batch=8))
+    folder, rec = train_agent(cfg, tmp_path / "h", log=lambda s: None)
+    assert rec["warmup"]["batches"] == 2 and rec["warmup"]["imagined_steps"] > 0 and rec["model_steps"] > 0
+    assert rec["plant_steps"] == 300 and rec["updates"] > 0
+    card = (folder / "README.md").read_text()
+    assert 'kind: "policy"' in card and "world_model:" in card and world["model"].config.dataset["fingerprint"] in card
+    pol = load_pretrained(folder)
+    obs = np.random.default_rng(0).uniform(0, 1, (5, len(OBS_SETS["estimated"]))).astype(np.float32) * 100
+    again = load_pretrained(folder)
+    assert np.array_equal(pol.act(obs), again.act(obs)) and pol.act(obs).shape == (5, 6)
+    with pytest.raises(PolicyError, match="reads 'S'"):
+        pol.config.__class__(**{**pol.config.__dict__, "obs_names": OBS_SETS["online"]}).input_columns()
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "policies.cli", *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_cql_trains_on_a_dataset_alone(world, tmp_path):
+    r = _cli("train", "cql", "--dataset", str(world["dataset"]), "--updates", "40", "--batch-size", "64",
+             "--eval-seeds", "101", "--out", str(tmp_path / "c"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    rec = json.loads((tmp_path / "c" / "config.json").read_text())["training"]["record"]
+    assert rec["plant_steps"] == 0 and rec["offline_updates"] == 40 and rec["updates"] == 40
+    assert rec["offline_transitions"] == 3 * 1150 and rec["offline_dataset"]["fingerprint"]
+
+
+@pytest.mark.parametrize("args,msg", [
+    (["hybrid", "--lam", "1.5"], "lam must be in [0, 1]"),
+    (["hybrid", "--horizon", "0"], "horizon must be a positive integer"),
+    (["hybrid", "--obs", "online", "--model", "mlp-pensim-v1"], "is not observed: use obs 'estimated'"),
+    (["hybrid", "--model", "td3-nope"], "neither a checkpoint folder nor a zoo world-model"),
+    (["cql", "--obs", "estimated", "--dataset", "{dataset}"], "_hat"),
+    (["cql", "--dataset", "{tmp}/nothing"], "neither a dataset folder"),
+    (["ppo"], "invalid choice"),
+])
+def test_the_method_cli_refuses_bad_input(world, tmp_path, args, msg):
+    args = [a.format(dataset=world["dataset"], tmp=tmp_path) for a in args]
+    r = _cli("train", *args, "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "x").exists()
