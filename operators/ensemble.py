@@ -9,7 +9,7 @@ the members' own open-loop rollouts (each member feeds back its own
 predictions), both differentiable in the actions. What an uncertainty-aware
 agent needs besides:
 
-- ``member_forward(h, dt) -> (K, B, S)`` and ``member_rollouts(h, a, dts) ->
+- ``member_forward(h, dt) -> (K, B, S)`` (alias ``forward_members``) and ``member_rollouts(h, a, dts) ->
   (K, B, T, S)``: every member, evaluated together;
 - ``spread(preds) -> (..., S)``: the members' standard deviation times the
   per-channel ``spread_scale`` calibrated on the validation batches (so
@@ -250,6 +250,9 @@ class Ensemble(WorldModel):
     def member_forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """Every member's state (K, B, S) at t_k + dt_next after the history's last point."""
         return self._member_step(h.states.expand((self.k,) + h.states.shape), h.actions, h.t, dt_next)
+
+    #: the name policies.hybrid reads
+    forward_members = member_forward
 
     def member_rollouts(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
         """Every member's own open-loop rollout (K, B, T, S), as ``WorldModel.rollout``; differentiable."""

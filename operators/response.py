@@ -65,9 +65,10 @@ class ResponseConfig:
     factors: tuple = FACTORS
     switch_h: tuple = SWITCH_H
     horizons_h: tuple = HORIZONS_H
-    #: ``dataset``: each batch under its strategy's own plant settings (recipe and operator batches
-    #: without the PAA loop, as ``pendata generate`` makes them); ``env``: the environment's plant (PAA loop on)
-    plant: str = "dataset"
+    #: ``env``: the control environment's plant (IndPenSim's PAA loop on, as ``pendata/PenSim-v0``), where
+    #: agents and planners act; ``dataset``: each batch under its strategy's own settings (recipe and operator
+    #: batches without the PAA loop, as ``pendata generate`` makes them by default)
+    plant: str = "env"
     dt_minutes: float = 12.0
     #: a batch whose plant change is smaller than this (kg) counts in neither sign agreement nor ratio
     min_change_kg: float = 1.0
@@ -203,9 +204,13 @@ class ModelResponder:
         r, cfg = self.runs, self.model.config
         m, b = tables.shape[:2]
         s, a, t = _window(r.base_rows, k0, self.n_hist, cfg.states, cfg.actions)
+        off = paa_offset(a, r.base_tables, k0, cfg.actions) if r.cfg.plant == "env" else np.zeros(b)
         s, a, t = (np.tile(x, (m,) + (1,) * (x.ndim - 1)) for x in (s, a, t))      # case-major, as tables
         flat = tables.reshape((m * b,) + tables.shape[2:])
         fut = flat[:, k0:k0 + steps][:, :, self._a]
+        if "Fpaa" in cfg.actions:
+            j = cfg.actions.index("Fpaa")
+            fut[..., j] = np.maximum(fut[..., j] + np.tile(off, m)[:, None], 0.0)
         dis = flat[:, k0:k0 + steps, ctl.MANIPULATED.index("discharge")]
         members = getattr(self.model, "member_rollouts", None)
         out = []
@@ -223,6 +228,21 @@ class ModelResponder:
             out.append(g.numpy())
         g = np.concatenate(out, axis=1)
         return g.reshape(g.shape[0], m, b, steps)
+
+
+def paa_offset(window_actions: np.ndarray, tables: np.ndarray, k0: int, actions) -> np.ndarray:
+    """Per batch, the PAA loop's mean offset from the commanded feed over the window before row k0 (B,).
+
+    Under the control env's plant the PAA loop, not the recipe, sets the feed; a model is
+    given the commanded feed plus this recent offset, as ``policies.baselines``' learned
+    MPC does, since nobody knows the loop's future output.
+    """
+    if "Fpaa" not in actions:
+        return np.zeros(len(tables))
+    n = window_actions.shape[1]
+    j, col = list(actions).index("Fpaa"), ctl.MANIPULATED.index("Fpaa")
+    applied = window_actions[:, :-1, j]                      # the inputs held over the window's intervals
+    return applied.mean(axis=1) - tables[:, k0 - n + 1:k0, col].mean(axis=1)
 
 
 def _horizon_steps(runs: Runs, k0: int, hours) -> int:
@@ -311,7 +331,7 @@ def _cosine(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / (na * nb)) if na > 0 and nb > 0 else float("nan")
 
 
-def plant_gradients(plans: list[Plan], switch_h, steps: int, eps: float = 0.1, plant: str = "dataset",
+def plant_gradients(plans: list[Plan], switch_h, steps: int, eps: float = 0.1, plant: str = "env",
                     dt_minutes: float = 12.0) -> dict:
     """Central finite differences d(sum of the next ``steps`` gains)/d a (B, steps, 6) on engine clones.
 
@@ -341,7 +361,7 @@ def plant_gradients(plans: list[Plan], switch_h, steps: int, eps: float = 0.1, p
                 total += clone.step(deviation_inputs(base[j], a[:, j]))[:, _Y]
             grads[b] = ((total[:n] - total[n:]) / (2 * eps)).reshape(k_end - k0, n_act)
         out[s] = grads
-    return {"grads": out, "rows": np.stack(rows, axis=1), "tables": tables, "dt_h": eng.dt_h}
+    return {"grads": out, "rows": np.stack(rows, axis=1), "tables": tables, "dt_h": eng.dt_h, "plant": plant}
 
 
 def model_gradients(model: WorldModel, plant: dict, switch_h: float, steps: int) -> np.ndarray:
@@ -353,7 +373,11 @@ def model_gradients(model: WorldModel, plant: dict, switch_h: float, steps: int)
     s, a, t = _window(plant["rows"], k0, n_hist, cfg.states, cfg.actions)
     h = History(torch.tensor(s, dtype=torch.float32), torch.tensor(a, dtype=torch.float32),
                 torch.tensor(t * dt_h, dtype=torch.float32))
-    base = torch.tensor(plant["tables"][:, k0:k_end], dtype=torch.float32)
+    tab = plant["tables"][:, k0:k_end].copy()
+    if plant.get("plant") == "env":            # the PAA loop's recent offset, as in the response measure
+        j = ctl.MANIPULATED.index("Fpaa")
+        tab[..., j] = np.maximum(tab[..., j] + paa_offset(a, plant["tables"], k0, cfg.actions)[:, None], 0.0)
+    base = torch.tensor(tab, dtype=torch.float32)
     act = torch.zeros(base.shape[:2] + (len(ENV_ACTIONS),), requires_grad=True)
     u = deviation_inputs(base, act)[..., [ctl.MANIPULATED.index(c) for c in cfg.actions]]
     dts = torch.full(u.shape[:2], dt_h)
@@ -367,7 +391,7 @@ def model_gradients(model: WorldModel, plant: dict, switch_h: float, steps: int)
 
 
 def gradient_check(models: dict, plans: list[Plan], switch_h=SWITCH_H, horizons=(10, 50), eps: float = 0.1,
-                   plant: str = "dataset") -> dict:
+                   plant: str = "env") -> dict:
     """Cosine similarity and magnitude ratio of each model's action gradient against the plant's, per batch.
 
     ``horizons`` in steps. The plant's reproducibility: its eps gradient against its 2 eps gradient.
