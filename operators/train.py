@@ -218,3 +218,94 @@ def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, boot
               "train_seconds": time.perf_counter() - t0, "n_params": ens.n_params(),
               "spread_scale": None if scale is None else list(scale)}
     return ens, record
+
+
+def fine_tune(model: WorldModel, trajectories: list, validation, epochs: int = 2, seed: int = 0,
+              lr_factor: float = 0.25, log: Callable[[str], None] = print, note: dict | None = None):
+    """Continue training a copy of ``model`` on the batches of ``trajectories`` (the method's periodic refit).
+
+    The copy keeps the model's normalisation statistics and training config (its loss, rollout
+    length, strides, batch size); the learning rate is ``lr_factor`` times the config's, cosine-annealed
+    over ``epochs``; the weights kept are those of the best epoch on ``validation`` (the original's
+    validation split), the starting weights included. An ensemble's members are refit one by one, each
+    on its own seed. ``note`` is recorded in the copy's ``config.dataset["refit"]`` (what it was refit
+    on). Returns (model, record).
+    """
+    import copy
+    import dataclasses
+
+    from .ensemble import Ensemble
+
+    if isinstance(epochs, bool) or not isinstance(epochs, int) or epochs < 1:
+        raise ModelError(f"epochs must be a positive integer (got {epochs!r})")
+    shapes = {(tr.dt_h, tr.states.shape[1:], tr.actions.shape[2]) for tr in [*trajectories, validation]}
+    if len(shapes) != 1:
+        raise ModelError("the refit's batches must share the sampling interval, length and channels")
+    base = trajectories[0]
+    tr = dataclasses.replace(base, states=np.concatenate([t.states for t in trajectories]),
+                             actions=np.concatenate([t.actions for t in trajectories]),
+                             t=np.concatenate([t.t for t in trajectories]),
+                             discharge=np.concatenate([t.discharge for t in trajectories]),
+                             batch_ids=np.concatenate([t.batch_ids for t in trajectories]))
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    tc = {k: (tuple(tuple(x) for x in v) if k == "hyper" else tuple(v) if k == "strides" else v)
+          for k, v in model.config.training.items() if k in known}
+    cfg = dataclasses.replace(TrainConfig(**tc), epochs=epochs, seed=seed)
+    members = list(model.members) if isinstance(model, Ensemble) else [model]
+    t0 = time.perf_counter()
+    refit, best_losses = [], []
+    for i, member in enumerate(members):
+        m = copy.deepcopy(member).train()
+        m.requires_grad_(True)
+        torch.manual_seed(seed + i)
+        gen = torch.Generator().manual_seed(seed + i + 1)
+        rng = np.random.default_rng([seed, i])
+        opt = torch.optim.AdamW(m.parameters(), lr=cfg.lr * lr_factor, weight_decay=cfg.weight_decay)
+        steps = max(1, cfg.samples_per_epoch // cfg.batch_size)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=epochs * steps)
+        n_hist = window_points(m.config.history_hours, tr.dt_h)
+        hists = {k: window_points(m.config.history_hours, k * tr.dt_h) for k in cfg.strides}
+        starts = {k: all_starts(tr, hists[k], cfg.rollout_steps, k) for k in cfg.strides}
+        vb, vk = all_starts(validation, n_hist, cfg.rollout_steps)
+        vsel = np.random.default_rng([seed, i, 1]).choice(vb.size, size=min(cfg.val_samples, vb.size), replace=False)
+        val = windows(validation, n_hist, vk[vsel], vb[vsel], cfg.rollout_steps)
+
+        def val_loss(m=m, val=val):
+            m.eval()
+            with torch.no_grad():
+                return float(np.mean([_loss(m, {k: x[j:j + 1024] for k, x in val.items()}).item()
+                                      for j in range(0, len(val["states"]), 1024)]))
+
+        best, best_state = val_loss(), {k: x.detach().clone() for k, x in m.state_dict().items()}
+        for epoch in range(epochs):
+            m.train()
+            for j in range(steps):
+                k = cfg.strides[j % len(cfg.strides)]
+                tb, tk = starts[k]
+                idx = rng.choice(tb.size, size=min(cfg.batch_size, tb.size), replace=False)
+                loss = _loss(m, windows(tr, hists[k], tk[idx], tb[idx], cfg.rollout_steps, k), cfg.input_noise, gen)
+                opt.zero_grad()
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(m.parameters(), 1.0)
+                opt.step()
+                sched.step()
+            v = val_loss()
+            log(f"refit member {i + 1}/{len(members)} epoch {epoch + 1}: val {v:.5f} (best {best:.5f})")
+            if v < best:
+                best, best_state = v, {k: x.detach().clone() for k, x in m.state_dict().items()}
+        m.load_state_dict(best_state)
+        refit.append(m.eval().requires_grad_(False))
+        best_losses.append(best)
+    dataset = {**model.config.dataset, "refit": {**(note or {}), "batches_added": int(tr.n_batches - base.n_batches
+                                                                                      if len(trajectories) > 1 else 0),
+                                               "epochs": epochs, "seed": seed}}
+    if isinstance(model, Ensemble):
+        out = Ensemble.from_members(refit, spread_scale=model.spread_scale.tolist(),
+                                    bootstrap=bool(model.config.hyper.get("bootstrap", False)))
+        out.config = dataclasses.replace(out.config, dataset=dataset)
+    else:
+        out = refit[0]
+        out.config = dataclasses.replace(out.config, dataset=dataset)
+    out.requires_grad_(False)
+    return out.eval(), {"best_val_loss": best_losses, "seconds": time.perf_counter() - t0,
+                        "batches": int(tr.n_batches)}

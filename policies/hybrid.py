@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -340,7 +341,6 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     """Warm up in the frozen world model, then train on the plant; evaluate, write the policy folder."""
     import time
     from dataclasses import asdict
-    from pathlib import Path
 
     from operators import load_pretrained
     from operators.base import ModelError
@@ -451,6 +451,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     # -- the online stage: plant batches
     t1 = time.perf_counter()
     done_steps, episode, returns, batch_yields = 0, 0, [], []
+    plant_rows, refits = [], []            # the plant batches so far (the refit's new data), the refit models
     bar = None
     if progress:
         from tqdm import tqdm
@@ -459,6 +460,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     while done_steps < cfg.steps:
         seeds = [TRAIN_SEED0 + episode * cfg.envs + i for i in range(cfg.envs)]
         o, _ = env.reset(seed=seeds)
+        rows = [env.rows]
         x = o[:, cols]
         slots = buf.begin(cfg.envs, {"z": policy.normalise(o).numpy()[:, None], "states": x[:, None, 1:],
                                      "t": x[:, None, 0], "inputs": np.zeros((cfg.envs, 1, len(INPUTS)))}, first=0)
@@ -473,6 +475,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
                 with torch.no_grad():
                     a = noisy(agent.actor(z).numpy())
             o2, r, term, _, _ = env.step(a)
+            rows.append(env.rows)
             x2 = o2[:, cols]
             buf.write(slots, k, alive, policy.normalise(o2).numpy(), a, r.astype(np.float32),
                       term.astype(np.float32), x2[:, 1:], o2[:, input_cols], x2[:, 0])
@@ -488,6 +491,12 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         returns.append(float(ep_ret.mean()))
         if env.done:
             batch_yields.append(ep_ret.tolist())
+            plant_rows.append((np.stack(rows, axis=1), seeds))
+            n_plant = sum(len(sd) for _, sd in plant_rows)
+            if hyb.refit_every and n_plant // hyb.refit_every > len(refits) and done_steps < cfg.steps:
+                model = _refit(model, plant_rows, hyb, cfg.seed + len(refits), log)
+                refits.append(model)
+                imag.model = model
         log(f"plant episode {episode}: mean batch yield {ep_ret.mean():.1f} kg over {cfg.envs} batches, "
             f"{done_steps:,} steps, {agent.updates:,} updates"
             + (f", critic loss {np.mean(losses):.4g}" if losses else "")
@@ -506,9 +515,40 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
                    "recipe_yield_kg": rec["summary"]["yield_kg"]["mean"], "versus_recipe": versus(ev, rec),
                    "eval_summary": ev["summary"],
                    "constraint_violations": ev["summary"]["constraint_violations"]["mean"]})
+    record["refits"] = [dict(m.config.dataset.get("refit", {})) for m in refits]
     pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
-    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record))
+
+    def save_refits(tmp):
+        for i, m in enumerate(refits):        # each refit world model, a checkpoint naming what it was refit on
+            m.save(tmp / "world-models" / f"refit-{i + 1}")
+
+    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record), extra=save_refits)
     return folder, record
+
+
+def _refit(model, plant_rows, hyb: HybridConfig, seed: int, log):
+    """The world model refit on its training data plus the plant batches so far, from its current weights."""
+    from operators.data import load_trajectories, simulated_trajectories
+    from operators.train import fine_tune
+
+    root = Path(hyb.root) if hyb.root else None
+    did = model.config.dataset.get("id")
+    base = load_trajectories(did, "train", states=model.config.states, actions=model.config.actions, root=root)
+    val = load_trajectories(did, "validation", states=model.config.states, actions=model.config.actions, root=root)
+    rows = np.concatenate([r for r, _ in plant_rows])
+    seeds = [s for _, sd in plant_rows for s in sd]
+    new = simulated_trajectories(rows, base.dt_h, seeds, model.config.states, model.config.actions)
+    ok = np.isfinite(new.states).all(axis=(1, 2))                 # a failed batch teaches nothing
+    import dataclasses
+
+    new = dataclasses.replace(new, states=new.states[ok], actions=new.actions[ok], t=new.t[ok],
+                              discharge=new.discharge[ok], batch_ids=new.batch_ids[ok])
+    refit, rec = fine_tune(model, [base, new], val, epochs=hyb.refit_epochs, seed=seed, log=log,
+                           note={"plant_batches": [int(s) for s in np.asarray(seeds)[ok]],
+                                 "base": {"id": did, "fingerprint": model.config.dataset.get("fingerprint")}})
+    log(f"world model refit on {base.n_batches} + {new.n_batches} plant batches in {rec['seconds']:.0f} s "
+        f"(validation {rec['best_val_loss']})")
+    return refit
 
 
 def _inputs_of(actions: np.ndarray, model) -> np.ndarray:

@@ -196,3 +196,23 @@ def test_the_method_cli_refuses_bad_input(world, tmp_path, args, msg):
     r = _cli("train", *args, "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_the_refit_continues_from_the_current_weights_and_names_its_data(world):
+    from pendata.sim import Engine, Recipe
+    from policies.hybrid import _refit
+
+    model = world["model"]
+    eng = Engine()
+    rows0 = eng.reset([501])
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
+    rows = np.concatenate([rows0[:, None], eng.run(tab[None])], axis=1)
+    hyb = HybridConfig(root=str(world["root"] / "datasets"), refit_epochs=1)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    new = _refit(model, [(rows, [501])], hyb, seed=0, log=lambda s: None)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())      # the original is untouched
+    assert new is not model and not any(p.requires_grad for p in new.parameters())
+    refit = new.config.dataset["refit"]
+    assert refit["plant_batches"] == [501] and refit["base"]["id"] == model.config.dataset["id"]
+    assert new.config.dataset["fingerprint"] == model.config.dataset["fingerprint"]
+    assert torch.equal(new.state_mean, model.state_mean)                              # the normaliser is kept
