@@ -1,4 +1,5 @@
-"""Control policies for the IndPenSim plant: baselines (recipe, MPCs), agents (TD3), one evaluation protocol.
+"""Control policies for the IndPenSim plant: baselines (recipe, MPCs), agents (TD3, CQL, CQL -> TD3, the hybrid
+world-model TD3), one evaluation protocol.
 
 ``policies.load_pretrained(name)`` loads a published policy from the zoo (or a
 checkpoint folder); ``policies.registry.AGENTS`` lists the algorithms
