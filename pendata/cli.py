@@ -21,10 +21,14 @@ class Failure(Exception):
     """A run that could not finish (e.g. the disk filled up): printed as one line, exit code 1."""
 
 
-#: seeds per simulate call of `pendata simulate`: memory is bounded by one chunk, whatever the number of seeds
-SIM_CHUNK = 256
+#: seeds per simulate call of `pendata simulate`: memory is one chunk's, whatever the number of seeds
+#: (64 batches step as fast per batch as 256 and need a quarter of the memory)
+SIM_CHUNK = 64
 #: with spectra (a batch's are 1151 x 2200 float32, 10 MB)
-SIM_CHUNK_RAMAN = 16
+SIM_CHUNK_RAMAN = 8
+#: seeds in one Parquet output: the writer keeps every row group's metadata (one row group per batch,
+#: ~40 kB in memory each) until it closes the file, so memory grows with the seeds; CSV does not
+MAX_PARQUET_SEEDS = 10_000
 
 
 class HelpFormatter(argparse.HelpFormatter):
@@ -156,6 +160,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     fmt = out.suffix.lower()
     if fmt not in (".parquet", ".csv"):
         raise UsageError(f"--out {out}: the file must end in .parquet or .csv")
+    if fmt == ".parquet" and len(seeds) > MAX_PARQUET_SEEDS:
+        raise UsageError(f"--seeds names {len(seeds)} seeds; a .parquet --out holds at most {MAX_PARQUET_SEEDS} "
+                         "(one row group per batch, whose metadata the writer keeps in memory, ~40 kB each): "
+                         "split the seeds over several runs, or write .csv, which streams in constant memory")
     raman_out = out.with_suffix(".raman.h5") if args.raman else None
     for path in (out, raman_out):
         if path is not None:
