@@ -35,6 +35,13 @@ class CQLConfig:
     samples: int = field(default=10, metadata={"help": "sampled actions per proposal in the logsumexp"})
     temperature: float = field(default=1.0, metadata={"help": "temperature of the logsumexp"})
     sample_noise: float = field(default=0.3, metadata={"help": "std of the Gaussian proposals around the actor"})
+    #: the penalty costs 3 x samples critic evaluations per state: estimating its mean on part of the
+    #: mini-batch (which is drawn at random anyway) cuts that cost in proportion
+    penalty_batch: int = field(default=0, metadata={
+        "help": "states of each mini-batch the penalty is estimated on (0: all of them)"})
+    init: str | None = field(default=None, metadata={
+        "help": "cql-td3: start from this cql run's folder (its networks, targets and optimisers) instead of "
+                "training the offline stage again"})
     updates: int = field(default=20_000, metadata={"help": "offline gradient updates on the dataset"})
     #: CQL's online fine-tuning is TD3's (alpha 0 online); a positive value keeps some conservatism
     online_alpha: float = field(default=0.0, metadata={"help": "penalty weight in online fine-tuning (cql-td3)"})
@@ -50,6 +57,8 @@ class CQLConfig:
             raise ValueError(f"temperature must be a positive number (got {self.temperature})")
         if not 0.0 <= self.offline_ratio <= 1.0:
             raise ValueError(f"offline_ratio must be in [0, 1] (got {self.offline_ratio})")
+        if isinstance(self.penalty_batch, bool) or not isinstance(self.penalty_batch, int) or self.penalty_batch < 0:
+            raise ValueError(f"penalty_batch must be a whole number >= 0 (got {self.penalty_batch!r})")
         for name in ("samples", "updates"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -77,6 +86,9 @@ class CQL(TD3):
 
     def penalty(self, obs, act, nxt) -> torch.Tensor:
         """The CQL(H) penalty of both critics (a scalar; its gradient reaches the critics only)."""
+        if 0 < self.cql.penalty_batch < obs.shape[0]:
+            m = self.cql.penalty_batch
+            obs, act, nxt = obs[:m], act[:m], nxt[:m]
         b, n, d = obs.shape[0], self.cql.samples, act.shape[-1]
         rand = torch.rand((b, n, d), generator=self.gen) * 2.0 - 1.0
         logp_rand = torch.full((b, n), -d * math.log(2.0))

@@ -17,6 +17,7 @@ the current step from the episode's seeds and actions: it is deterministic).
 """
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from collections.abc import Callable
@@ -190,6 +191,22 @@ def offline_transitions(cfg: AgentConfig):
     return tr
 
 
+def _cql_init(cfg: AgentConfig):
+    """The training state of the cql run ``cfg.cql.init`` names, checked to be this run's offline stage."""
+    folder = Path(cfg.cql.init)
+    tensors, meta = read_state(folder, PolicyError)
+    other = AgentConfig.from_dict(meta["config"])
+    same = ("obs", "seed", "buffer", "threads")
+    mine, theirs = asdict(cfg), asdict(other)
+    offline_keys = [k for k in asdict(cfg.cql) if k not in ("init", "online_alpha", "offline_ratio")]
+    differ = [k for k in same if mine[k] != theirs[k]] + [k for k in ("td3",) if mine[k] != theirs[k]]
+    differ += [f"cql.{k}" for k in offline_keys if other.cql is None or mine["cql"][k] != theirs["cql"][k]]
+    if other.algo != "cql" or differ:
+        raise PolicyError(f"--init {folder}: not the offline stage of this run ({other.algo}"
+                          + (f"; differs in {', '.join(differ)}" if differ else "") + ")")
+    return tensors, meta
+
+
 def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = print,
                 progress: bool = False, resume: bool = False) -> tuple[Path, dict]:
     """Train, evaluate against the recipe on ``eval_seeds``, write the checkpoint; return (folder, record).
@@ -216,8 +233,11 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     n_act = len(ENV_ACTIONS)
     spec = agent_spec(cfg.algo)
 
+    init = _cql_init(cfg) if saved is None and cfg.algo == "cql-td3" and cfg.cql.init else None
     if saved is not None:
         pcfg = replace(PolicyConfig.from_json(saved[1]["policy_config"]), training=asdict(cfg))
+    elif init is not None:                 # the offline stage of a cql run: its normaliser and networks
+        pcfg = replace(PolicyConfig.from_json(init[1]["policy_config"]), algo=cfg.algo, training=asdict(cfg))
     elif offline:                          # the normaliser, fixed from the data itself: no plant batch
         mean, std = normaliser(data.observations)
         pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
@@ -242,6 +262,15 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         off_buf.add_arrays(nrm(data.observations), data.actions, data.rewards, nrm(data.next_observations),
                            data.terminations.astype(np.float32))
     prog = _Progress()
+    offline_record = {}
+    if init is not None:                   # exactly where the cql run's offline stage ended
+        agent.load_training_state(init[0], init[1]["agent"])
+        set_rng_state(rng, init[1]["rng"])
+        prog.offline_updates = cfg.cql.updates
+        prog.seconds = init[1]["progress"]["seconds"]
+        done = json.loads((Path(cfg.cql.init) / "config.json").read_text())["training"]["record"]
+        offline_record = {k: v for k, v in done.items() if k.startswith("offline_") or k == "clipped_actions"}
+        offline_record["offline_from"] = str(cfg.cql.init)
     if saved is not None:
         tensors, meta = saved
         agent.load_training_state(tensors, meta["agent"])
@@ -255,7 +284,6 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             f"{agent.updates:,} updates)")
 
     t0 = time.perf_counter() - prog.seconds
-    offline_record = {}
     if offline and prog.offline_updates < cfg.cql.updates:      # the offline stage: the dataset alone
         for i in range(prog.offline_updates, cfg.cql.updates):
             info = agent.update(off_buf.sample(cfg.td3.batch_size, rng))

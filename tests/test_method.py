@@ -216,3 +216,23 @@ def test_the_refit_continues_from_the_current_weights_and_names_its_data(world):
     assert refit["plant_batches"] == [501] and refit["base"]["id"] == model.config.dataset["id"]
     assert new.config.dataset["fingerprint"] == model.config.dataset["fingerprint"]
     assert torch.equal(new.state_mean, model.state_mean)                              # the normaliser is kept
+
+
+def test_cql_td3_from_a_cql_run_is_the_run_without_it(world, tmp_path):
+    from policies.train import AgentConfig, train_agent
+
+    quiet = lambda s: None
+    cql = CQLConfig(dataset=str(world["dataset"]), updates=30, penalty_batch=32)
+    base = dict(obs="online", steps=240, envs=1, start_steps=0, eval_seeds=(101,), buffer=2000,
+                td3=TD3Config(batch_size=64))
+    train_agent(AgentConfig(algo="cql", cql=cql, **base), tmp_path / "cql", log=quiet)
+    _, a = train_agent(AgentConfig(algo="cql-td3", cql=cql, **base), tmp_path / "full", log=quiet)
+    from dataclasses import replace
+
+    _, b = train_agent(AgentConfig(algo="cql-td3", cql=replace(cql, init=str(tmp_path / "cql")), **base),
+                       tmp_path / "from", log=quiet)
+    assert (tmp_path / "full" / "model.safetensors").read_bytes() == (tmp_path / "from" / "model.safetensors").read_bytes()
+    assert a["updates"] == b["updates"] == 30 + 240 and b["offline_updates"] == 30
+    with pytest.raises(ValueError, match="not the offline stage of this run"):
+        train_agent(AgentConfig(algo="cql-td3", cql=replace(cql, init=str(tmp_path / "cql"), updates=31), **base),
+                    tmp_path / "bad", log=quiet)
