@@ -322,12 +322,12 @@ def load(folder: str | Path) -> WorldModel:
     """A world model from a checkpoint folder (config.json + model.safetensors), in eval mode."""
     from pendata.store import read_checkpoint
 
-    from .registry import FAMILIES
+    from .registry import MODELS
 
     config, tensors = read_checkpoint(folder, ModelConfig.from_json, ModelError, "model checkpoint")
-    if config.family not in FAMILIES:
+    if config.family not in MODELS:
         raise ModelError(f"{folder}: unknown model family {config.family!r}")
-    model = FAMILIES[config.family](config)
+    model = MODELS[config.family](config)
     try:
         model.load_state_dict(tensors, strict=True)
     except RuntimeError as exc:

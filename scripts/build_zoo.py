@@ -1,14 +1,26 @@
-"""Train and publish the world-model zoo: cards/fno-pensim-v1, cards/mlp-pensim-v1, cards/lstm-pensim-v1.
+"""Train and publish the world-model zoo: the v1 single models and the v2 ensembles, under cards/.
 
-Generates the default dataset (``pendata generate --batches 100``, seed 0) and
-its 6-min (re-simulated) and 24-min (decimated) variants, trains each family
-with its default training config, benchmarks it on the held-out test batches
-(the mechanistic information floor beside it), evaluates it without
-retraining at 6 and 24 min, and writes each checkpoint folder (weights,
-config, card, metrics.json) plus ``cards/README.md`` and ``cards/zoo.json``.
-Every number in the cards comes from this run.
+v1 (``--families``, default fno,mlp,lstm): generates the default dataset
+(``pendata generate --batches 100``, seed 0) and its 6-min (re-simulated) and
+24-min (decimated) variants, trains each family with its default training
+config, benchmarks it on the held-out test batches (the mechanistic
+information floor beside it), evaluates it without retraining at 6 and 24 min.
 
-    python scripts/build_zoo.py [--families fno,mlp,lstm] [--root DIR] [--out cards]
+v2 (``--ensembles``, default fno,mlp): an ensemble of ``--members`` (5)
+models of each family, seeds 0..K-1, trained on ``--ensemble-data`` (default
+1000 batches of ``--strategy mix-excite``: half IndPenSim's mix, half plant
+trials stepping every agent input within +-10 %, generator seed 4, so its
+simulator seeds are disjoint from the default dataset's and the held-out
+ones), the spread calibrated on its validation batches, benchmarked on the
+default dataset's test batches like v1 (ensemble beside members, coverage).
+
+Writes each checkpoint folder (weights, config, card, metrics.json) plus
+``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
+their ``zoo.json`` entries (and their folders). Every number in the cards
+comes from a run of this script.
+
+    python scripts/build_zoo.py [--families fno,mlp,lstm] [--ensembles fno,mlp] [--members 5] [--root DIR]
+                                [--out cards]
 """
 from __future__ import annotations
 
@@ -24,7 +36,7 @@ from operators.base import STATES
 from operators.card import write_model_card
 from operators.data import load_trajectories
 from operators.evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s, transfer
-from operators.train import TrainConfig, train
+from operators.train import TrainConfig, train, train_ensemble
 from pendata.generate import GenerateConfig, generate
 from pendata.variants import make_variant
 
@@ -33,26 +45,41 @@ REPO = Path(__file__).resolve().parent.parent
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--families", default="fno,mlp,lstm")
+    ap.add_argument("--families", default="fno,mlp,lstm", help="v1 single models (empty: keep the published ones)")
+    ap.add_argument("--ensembles", default="fno,mlp", help="v2 ensembles (empty: none)")
+    ap.add_argument("--members", type=int, default=5)
+    ap.add_argument("--ensemble-batches", type=int, default=1000)
+    ap.add_argument("--ensemble-strategy", default="mix-excite")
+    ap.add_argument("--ensemble-threads", type=int, default=1,
+                    help="torch threads per ensemble member (1: the machine is shared)")
     ap.add_argument("--root", help="dataset root (default: a temporary folder)")
     ap.add_argument("--out", default=str(REPO / "cards"))
     ap.add_argument("--version", default="v1")
+    ap.add_argument("--ensemble-version", default="v2")
+    ap.add_argument("--readme-only", action="store_true", help="rewrite README.md from zoo.json (no training)")
     args = ap.parse_args()
+    if args.readme_only:
+        z = json.loads((Path(args.out) / "zoo.json").read_text())
+        _write_readme(Path(args.out), z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"])
+        return 0
+    families = [f for f in args.families.split(",") if f]
+    ensembles = [f for f in args.ensembles.split(",") if f]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="zoo-data-"))
 
     t0 = time.perf_counter()
     ds = generate(GenerateConfig(batches=100), root).path
-    v6 = make_variant(ds, "resample", root, dt_minutes=6.0).path
-    v24 = make_variant(ds, "resample", root, dt_minutes=24.0).path
-    print(f"datasets in {time.perf_counter() - t0:.0f} s: {ds}, {v6}, {v24}", flush=True)
+    if families:                    # the v1 cards' transfer to other sampling rates
+        v6 = make_variant(ds, "resample", root, dt_minutes=6.0).path
+        v24 = make_variant(ds, "resample", root, dt_minutes=24.0).path
+        print(f"datasets in {time.perf_counter() - t0:.0f} s: {ds}, {v6}, {v24}", flush=True)
     test = load_trajectories(ds, "test")
     sim = simulator_steps_per_s()
     refs = references(ds, test, list(STATES))
 
     summary = []
-    for fam in args.families.split(","):
+    for fam in families:
         name = f"{fam}-pensim-{args.version}"
         model, record = train(ds, TrainConfig(family=fam), log=lambda s, f=fam: print(f"[{f}] {s}", flush=True))
         metrics = benchmark(model, test, name, sim_steps_per_s=sim)
@@ -80,6 +107,43 @@ def main() -> int:
                                       "yield_error_pct_median": r["yield_error_pct_median"]} for r in moved]})
         print(f"{name}: {model.n_params():,} parameters, {size / 1e6:.2f} MB, trained in "
               f"{record['train_seconds']:.0f} s", flush=True)
+    if ensembles:
+        t1 = time.perf_counter()
+        eds = generate(GenerateConfig(batches=args.ensemble_batches, seed=4, strategy=args.ensemble_strategy),
+                       root, name="indpensim-excite", workers=1).path
+        print(f"ensemble data in {time.perf_counter() - t1:.0f} s: {eds}", flush=True)
+    for fam in ensembles:
+        name = f"{fam}-pensim-{args.ensemble_version}"
+        cfg = TrainConfig(family=fam, threads=args.ensemble_threads)
+        model, record = train_ensemble(eds, cfg, members=args.members,
+                                       log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
+        metrics = benchmark(model, test, name, sim_steps_per_s=sim)
+        stage = out / f".{name}.partial"
+        shutil.rmtree(stage, ignore_errors=True)
+        model.save(stage)
+        write_model_card(stage, model, record, metrics, references=refs, name=name)
+        final = out / name
+        if final.exists():
+            shutil.rmtree(final)
+        stage.rename(final)
+        size = sum(p.stat().st_size for p in final.iterdir())
+        e = metrics["ensemble"]
+        summary.append({"model": name, "family": fam, "members": model.k, "params": model.n_params(), "bytes": size,
+                        "train_seconds": record["train_seconds"], "epochs_run": record["epochs_run"],
+                        "training_dataset": model.config.dataset,
+                        "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
+                        "yield_error_pct": metrics["yield_error_pct"],
+                        "yield_error_pct_median": metrics["yield_error_pct_median"],
+                        "members_full_nrmse": [m["rollout_nrmse"]["full"] for m in e["members"]],
+                        "members_yield_error_pct_median": [m["yield_error_pct_median"] for m in e["members"]],
+                        "coverage": e["coverage"], "coverage_raw": e["coverage_raw"],
+                        "spread_scale": e["spread_scale"],
+                        "steps_per_s_batch1": metrics["steps_per_s_batch1"],
+                        "steps_per_s_batch1024": metrics["steps_per_s_batch1024"],
+                        "pensimpy_speedup": metrics["pensimpy_speedup"]})
+        print(f"{name}: {model.k} members, {model.n_params():,} parameters, trained in "
+              f"{record['train_seconds']:.0f} s", flush=True)
+    summary = _merge(out, summary)
     dataset = {"id": test.source["id"], "fingerprint": test.source["fingerprint"]}
     (out / "zoo.json").write_text(json.dumps({"dataset": dataset, "simulator_steps_per_s": sim,
                                               "references": refs, "models": summary}, indent=2) + "\n")
@@ -87,8 +151,22 @@ def main() -> int:
     return 0
 
 
+def _merge(out: Path, summary: list[dict]) -> list[dict]:
+    """This run's entries, with the published entries of models it did not rebuild (v1 first, then v2)."""
+    try:
+        old = json.loads((out / "zoo.json").read_text())["models"]
+    except (OSError, ValueError, KeyError):
+        old = []
+    built = {r["model"] for r in summary}
+    kept = [r for r in old if r["model"] not in built and (out / r["model"]).is_dir()]
+    return sorted(kept + summary, key=lambda r: ("members" in r, ["fno", "mlp", "lstm"].index(r["family"])
+                                                 if r["family"] in ("fno", "mlp", "lstm") else 9))
+
+
 def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict], sim: float) -> None:
-    lines = ["# Model zoo", "", "Written by `python scripts/build_zoo.py`; every figure below comes from that run.",
+    lines = ["# Model zoo", "", "Written by `python scripts/build_zoo.py`; every figure below comes from a run of it "
+             "(a run that rebuilds only some models keeps the others' figures from the run that built them; the "
+             "simulator's speed is the latest run's).",
              "", f"Training data: `{dataset['id']}` (the default `pendata generate --batches 100`), fingerprint "
              f"`{dataset['fingerprint']}`. Metrics on its 10 held-out test batches; nRMSE = RMSE / range of the "
              "channel in the test batches; rollouts are open loop over the whole batch (230 h) from its first "
@@ -96,9 +174,9 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
              "| model | params | trained (s) | full nRMSE X | P | V | median yield error (%) | "
              "6 min / 24 min vs 12 min (P) | batch-steps/s @1024 | x PenSimPy |",
              "|---|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
-    for r in summary:
+    for r in (r for r in summary if "members" not in r):
         f = r["rollout_nrmse"]["full"]
-        ratios = {round(t["dt_h"] * 60): t["ratio_to_training_rate"]["P"] for t in r["transfer"]}
+        ratios = {round(t["dt_h"] * 60): t["ratio_to_training_rate"]["P"] for t in r.get("transfer", [])}
         lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['params']:,} | {r['train_seconds']:.0f} | "
                      f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {r['yield_error_pct_median']:.2f} | "
                      f"{ratios.get(6, float('nan')):.2f} / {ratios.get(24, float('nan')):.2f} | "
@@ -109,6 +187,31 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                      f"{f['V']:.4f} | {ref['yield_error_pct_median']:.2f} | – | – | – |")
     if refs:
         lines += ["", REFERENCE_NOTE]
+    ens = [r for r in summary if "members" in r]
+    if ens:
+        lines += ["", "## Ensembles (v2)", "",
+                  "Each an ensemble of K members (training seeds 0..K-1) trained on "
+                  + ", ".join(f"`{r['training_dataset']['id']}`" for r in ens[:1])
+                  + " (`--strategy mix-excite`: half IndPenSim's mix, half plant trials stepping every agent input "
+                  "within +-10 %), one folder that loads as one model (`operators.load_pretrained`), its prediction "
+                  "the mean of the members' rollouts, its spread their standard deviation times a per-channel factor "
+                  "fitted on its validation batches. Scored on the same 10 test batches as above; the members' "
+                  "range beside the ensemble; coverage = fraction of true points inside +-2 spreads (full rollout; "
+                  "the members' raw std in brackets). Throughput: batch-steps/s of the whole ensemble (every member "
+                  "each step) at batch 1024, members evaluated together.", "",
+                  "| model | K | params | trained (s) | full nRMSE X | P | V | median yield error (%) | members' P "
+                  "nRMSE (min-max) | coverage X / P / V | batch-steps/s @1024 | x PenSimPy |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|"]
+        for r in ens:
+            f, c, raw = r["rollout_nrmse"]["full"], r["coverage"]["full"], r["coverage_raw"]["full"]
+            mp = [m["P"] for m in r["members_full_nrmse"]]
+            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {r['params']:,} | "
+                         f"{r['train_seconds']:.0f} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+                         f"{r['yield_error_pct_median']:.2f} | {min(mp):.4f}-{max(mp):.4f} | "
+                         + " / ".join(f"{c[x]:.2f} ({raw[x]:.2f})" for x in ("X", "P", "V"))
+                         + f" | {r['steps_per_s_batch1024']:,.0f} | {r['pensimpy_speedup']:,.0f} |")
+        lines += ["", "How each model responds to every input against the plant, and its action gradient: "
+                  "[results/response-v1](../results/response-v1/README.md) (`python scripts/response.py`)."]
     lines += ["", "One training run per family on 10 test batches does not rank the families: "
               "[results/families-v1](../results/families-v1/README.md) (`python scripts/compare_families.py`) "
               "trains each under three seeds and compares them on 50 further held-out batches."]

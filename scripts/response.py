@@ -1,0 +1,447 @@
+"""The response of world models to every manipulated input, and their action gradients, against the plant's.
+
+Writes ``results/response-v1/`` (``README.md``, ``results.json``), every figure
+computed here:
+
+- **Response** (``operators.response``): held-out recipe and operator batches
+  (``--seeds``, each seed as a batch of both strategies; never trained or tuned
+  on) run on the simulator under their own inputs and with each of Fs, Foil,
+  Fg, pressure, discharge and Fw x0.9 and x1.1 from 8, 50 and 120 h; each model
+  reads the plant's window up to the switch and rolls out under the same
+  inputs. Per input: the plant's mean yield change over 10 h, 50 h and to the
+  end of the batch, the model's, sign agreement, the ratio predicted/true and,
+  for ensembles, the spread of the members' mean changes.
+- **Gradient**: d(sum_{k<H} r_k)/d a of each model by autograd through its
+  rollout against central finite differences of the plant on engine clones
+  (H = 10 and 50 steps), as cosine similarity and magnitude ratio per batch.
+- **What the response error comes from** (``--ablation``): models (``--ablation-family``) trained under
+  several training seeds on different data (the default 100 batches; 1000
+  batches of the same mix; 1000 batches of which half are ``excite`` plant
+  trials, every agent input stepped at random within +-10 %; the same on the
+  control env's plant, ``--plant env``), scored on
+  separate development seeds (``--dev-seeds``), the only seeds any choice was
+  made on.
+
+Trained models, datasets and evaluations are cached under ``--root`` and reused
+by a rerun with the same root.
+
+    python scripts/response.py [--models fno-pensim-v1,...] [--seeds 101-110] [--dev-seeds 201-210]
+                               [--ablation default,mix1000,excite1000,excite1000env] [--root DIR] [--out results/response-v1]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from operators import load_pretrained
+from operators.base import STATES, load
+from operators.data import load_trajectories
+from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
+from operators.response import (
+    INPUTS,
+    ModelResponder,
+    PlantModel,
+    ResponseConfig,
+    gradient_check,
+    held_out_plans,
+    plant_runs,
+    response,
+)
+from operators.train import TrainConfig, train
+from pendata.generate import GenerateConfig, generate
+from pendata.store import atomic_folder
+
+REPO = Path(__file__).resolve().parent.parent
+#: the data variants of the ablation: the generator config of each (seeds disjoint from the held-out ones)
+DATA = {"default": GenerateConfig(batches=100),
+        "mix1000": GenerateConfig(batches=1000, seed=2),
+        "excite1000": GenerateConfig(batches=1000, seed=4, strategy="mix-excite"),
+        "excite1000env": GenerateConfig(batches=1000, seed=5, strategy="mix-excite", plant="env")}
+#: the dataset names (the zoo's build uses the same, so a shared root shares the data)
+NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indpensim-excite",
+         "excite1000env": "indpensim-excite-env"}
+GRAD_SWITCH_H = (50.0, 120.0, 180.0)
+#: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
+EXTERNAL = GenerateConfig(batches=50, seed=1)
+GRAD_STEPS = (10, 50)
+
+
+def seed_list(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def _fingerprint(folder: Path) -> str:
+    return hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()[:16]
+
+
+def _cached(root: Path, kind: str, key: dict, compute):
+    """A JSON result cached under root/evals by its key."""
+    path = root / "evals" / f"{kind}-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    out = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(out))
+    tmp.rename(path)
+    return out
+
+
+def trained_model(root: Path, variant: str, family: str, seed: int) -> tuple[Path, float]:
+    """An FNO (or other family) of the default training config on a data variant, trained once and cached."""
+    folder = root / "models" / f"{variant}-{family}-s{seed}"
+    if (folder / "record.json").exists():
+        return folder, json.loads((folder / "record.json").read_text())["train_seconds"]
+    ds = generate(DATA[variant], root / "datasets", name=NAMES[variant], workers=1).path
+    cfg = TrainConfig(family=family, seed=seed, threads=1)
+    model, record = _zoo_member(ds, cfg)
+    if model is None:
+        model, record = train(ds, cfg, log=lambda s: print(f"[{variant} {family} s{seed}] {s}", file=sys.stderr,
+                                                           flush=True))
+    with atomic_folder(folder, replace=True) as tmp:
+        model.save(tmp)
+        (tmp / "record.json").write_text(json.dumps(record, indent=2) + "\n")
+    return folder, record["train_seconds"]
+
+
+def _accuracy(model, tr) -> dict:
+    """Full-rollout nRMSE and yield errors; for an ensemble also its members' and its coverage by horizon."""
+    out = rollout_metrics(model, tr)
+    if hasattr(model, "member_rollouts"):
+        out["ensemble"] = ensemble_metrics(model, tr)
+    return out
+
+
+def _zoo_member(ds: Path, cfg: TrainConfig):
+    """The zoo v2 ensemble's member trained with exactly ``cfg`` on ``ds`` (same data, same config), if any.
+
+    Returns (model, its training record) or (None, None): the ensemble's members are the runs this
+    script would train, so the ablation reuses them instead of training them again.
+    """
+    import dataclasses
+
+    from operators.data import load_trajectories as _lt
+
+    folder = REPO / "cards" / f"{cfg.family}-pensim-v2"
+    try:
+        ens = load(folder)
+        record = json.loads((folder / "metrics.json").read_text())["record"]
+    except (ValueError, OSError, KeyError):
+        return None, None
+    if not hasattr(ens, "members") or ens.config.dataset != _lt(ds, "validation").source:
+        return None, None
+    for k, m in enumerate(ens.members):
+        if m.config.training == json.loads(json.dumps(dataclasses.asdict(cfg))):
+            return m, record["members"][k]
+    return None, None
+
+
+def _summary(cells: list[dict]) -> dict:
+    """Counts over a response record's cells: passing cells overall and by (switch, horizon)."""
+    by = {}
+    for c in cells:
+        k = f"{c['switch_h']:g} h / {'end' if c['horizon_h'] is None else format(c['horizon_h'], 'g') + ' h'}"
+        by.setdefault(k, [0, 0])
+        by[k][0] += int(c["pass"])
+        by[k][1] += 1
+    return {"pass": sum(int(c["pass"]) for c in cells), "cells": len(cells), "by_window": by}
+
+
+def _cell(rec: dict, name: str, factor: float, switch: float, horizon) -> dict:
+    return next(c for c in rec["cells"] if c["input"] == name and c["factor"] == factor and c["switch_h"] == switch
+                and c["horizon_h"] == horizon)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1,fno-pensim-v2,mlp-pensim-v2",
+                    help="zoo names or checkpoint folders (missing zoo names are skipped)")
+    ap.add_argument("--seeds", default="101-110", help="held-out seeds (each as a recipe and an operator batch)")
+    ap.add_argument("--grad-seeds", default="101-105", help="held-out seeds of the gradient check (both strategies)")
+    ap.add_argument("--dev-seeds", default="201-210", help="development seeds of the ablation")
+    ap.add_argument("--ablation", default="default,mix1000,excite1000,excite1000env",
+                    help="data variants (empty: none)")
+    ap.add_argument("--ablation-seeds", default="0,1", help="training seeds per variant")
+    ap.add_argument("--ablation-family", default="fno", help="the family the ablation trains (default config)")
+    ap.add_argument("--root", default=str(Path("/tmp") / "response-root"))
+    ap.add_argument("--out", default=str(REPO / "results" / "response-v1"))
+    ap.add_argument("--ablation-only", action="store_true", help="only the ablation (no zoo models, no output)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    root = Path(args.root)
+    try:
+        seeds, dev, gseeds = seed_list(args.seeds), seed_list(args.dev_seeds), seed_list(args.grad_seeds)
+        tseeds = [int(s) for s in args.ablation_seeds.split(",")]
+    except ValueError:
+        ap.error("seed lists are comma-separated integers or ranges such as 101-110")
+    variants = [v for v in args.ablation.split(",") if v]
+    bad = [v for v in variants if v not in DATA]
+    if bad:
+        ap.error(f"--ablation: unknown variant(s) {', '.join(bad)} (choose {', '.join(DATA)})")
+    if set(seeds) & set(dev):
+        ap.error("--seeds and --dev-seeds must be disjoint")
+    cfg = ResponseConfig()
+    t0 = time.perf_counter()
+
+    # ---- the ablation, on development seeds
+    ablation = []
+    if variants:
+        dev_runs = plant_runs(held_out_plans(dev), cfg)
+        default_test = load_trajectories(generate(DATA["default"], root / "datasets", name=NAMES["default"]).path,
+                                         "test")
+        for v in variants:
+            for s in tseeds:
+                folder, secs = trained_model(root, v, args.ablation_family, s)
+                fp = _fingerprint(folder)
+                model = load(folder)
+                rec = _cached(root, "response", {"model": fp, "seeds": dev, "cfg": cfg.to_dict()},
+                              lambda m=model: response(ModelResponder(m, dev_runs), dev_runs))
+                acc = _cached(root, "rollout", {"model": fp, "data": default_test.source},
+                              lambda m=model: rollout_metrics(m, default_test))
+                ablation.append({"variant": v, "family": args.ablation_family, "seed": s, "train_seconds": secs,
+                                 "response": rec,
+                                 "summary": _summary(rec["cells"]), "test_full_nrmse": acc["rollout_nrmse"]["full"],
+                                 "test_yield_error_pct_median": acc["yield_error_pct_median"]})
+                print(f"ablation {v} s{s}: {ablation[-1]['summary']['pass']}/{ablation[-1]['summary']['cells']} "
+                      f"cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    if args.ablation_only:
+        print("\n".join(_ablation_lines(ablation, variants, dev)))
+        return 0
+
+    # ---- the models, on held-out seeds
+    runs = plant_runs(held_out_plans(seeds), cfg)
+    plant_rec = response(PlantModel(runs), runs)
+    models, records = {}, {}
+    for name in args.models.split(","):
+        try:
+            models[name] = load_pretrained(name)
+        except ValueError as exc:
+            print(f"skipping {name}: {exc}", file=sys.stderr)
+    for name, model in models.items():
+        folder = Path(name) if Path(name).is_dir() else REPO / "cards" / name
+        fp = _fingerprint(folder)
+        records[name] = _cached(root, "response", {"model": fp, "seeds": seeds, "cfg": cfg.to_dict()},
+                                lambda m=model: response(ModelResponder(m, runs), runs))
+        print(f"{name}: {_summary(records[name]['cells'])['pass']} cells pass ({time.perf_counter() - t0:.0f} s)",
+              file=sys.stderr, flush=True)
+    # open-loop accuracy and the ensembles' coverage on 50 held-out batches (compare_families' external set)
+    ext_ds = generate(EXTERNAL, root / "datasets", name="indpensim-external").path
+    ext = load_trajectories(ext_ds, None)
+    accuracy = {}
+    for name, model in models.items():
+        fp = _fingerprint(Path(name) if Path(name).is_dir() else REPO / "cards" / name)
+        accuracy[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source}, lambda m=model: _accuracy(m, ext))
+    refs = _cached(root, "references", {"data": ext.source},
+                   lambda: references(ext_ds, ext, list(STATES), split=None))
+    gplans = held_out_plans(gseeds)
+    grads = _cached(root, "gradient", {"models": {n: _fingerprint(Path(n) if Path(n).is_dir() else REPO / "cards" / n)
+                                                  for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
+                                       "steps": GRAD_STEPS},
+                    lambda: gradient_check(models, gplans, GRAD_SWITCH_H, GRAD_STEPS))
+    text = _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models,
+                   accuracy, refs, ext)
+    print(text)
+    with atomic_folder(Path(args.out), replace=True) as tmp:
+        (tmp / "results.json").write_text(json.dumps(
+            {"config": cfg.to_dict(), "seeds": seeds, "dev_seeds": dev, "grad_seeds": gseeds,
+             "plant_as_model": {"summary": _summary(plant_rec["cells"])},
+             "models": {n: {"summary": _summary(r["cells"]), "cells": r["cells"]} for n, r in records.items()},
+             "gradient": grads, "accuracy": {"dataset": ext.source, "models": accuracy, "references": refs},
+             "ablation": [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]}
+                          for a in ablation]}, indent=1) + "\n")
+        (tmp / "README.md").write_text(text)
+    print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    return 0
+
+
+def _fmt(v: float, spec: str = "+.0f") -> str:
+    return "–" if v is None or not np.isfinite(v) else format(v, spec)
+
+
+def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -> list[str]:
+    if not ablation:
+        return []
+    fam = ablation[0]["family"]
+    L = [f"## What the response error comes from ({fam.upper()}, development seeds)", "",
+         f"{fam.upper()}s of the default training config (`operators train {fam}`) under training seeds "
+         f"{', '.join(str(s) for s in sorted({a['seed'] for a in ablation}))} on each data variant: "
+         + "; ".join(f"`{v}`: {DATA[v].batches} batches, strategy `{DATA[v].strategy}`, generator seed "
+                     f"{DATA[v].seed}" + (", on the control env's plant (`--plant env`, the PAA loop on)"
+                                          if DATA[v].plant == "env" else "") for v in variants)
+         + f". Scored on development seeds {dev[0]}–{dev[-1]} (a recipe and an operator batch each), which no "
+         "other section uses. Cells pass as in the acceptance: within +-25 kg where the plant's mean effect is "
+         "below 25 kg, else sign right on >= 90 % of batches and the mean within +-25 % of the plant's. Open-loop "
+         "accuracy on the default dataset's 10 test batches beside it.", "",
+         "| data | cells passing (of 108), per training seed | Fs x1.1 8 h->end: model kg (plant) | "
+         "Fg x1.1 8 h->end | pressure x1.1 8 h->end | Foil x1.1 8 h->end | test full nRMSE P | "
+         "median yield error % |", "|---|---|---|---|---|---|---:|---:|"]
+    for v in variants:
+        rs = [a for a in ablation if a["variant"] == v]
+        passes = ", ".join(str(a["summary"]["pass"]) for a in rs)
+
+        def col(name, rs=rs):
+            cs = [_cell(a["response"], name, 1.1, 8.0, None) for a in rs]
+            return (", ".join(_fmt(c["model_mean_kg"]) for c in cs) + f" ({_fmt(cs[0]['plant_mean_kg'])})")
+        p = [a["test_full_nrmse"]["P"] for a in rs]
+        y = [a["test_yield_error_pct_median"] for a in rs]
+        L.append(f"| {v} | {passes} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | "
+                 f"{np.mean(p):.4f} ± {np.std(p, ddof=1) if len(p) > 1 else 0:.4f} | {np.mean(y):.2f} |")
+    return L + [""]
+
+
+def _acceptance_lines(cfg, names, records, grads, accuracy) -> list[str]:
+    """Issue 17's acceptance figures, per model, computed from the sections above."""
+    def yes(ok):
+        return "met" if ok else "not met"
+
+    L = ["## Acceptance figures (issue 17), per model", "",
+         "Response: the cells of the switch at 8 h to the end of the batch, both factors, per input (the criterion "
+         "of the first section). Gradient: the median cosine at H = 10 (>= 0.8 asked). Coverage: full-rollout P points "
+         "inside +-2 spreads on the 50 batches (>= 80 % asked). Accuracy: full-rollout X, P, V nRMSE and median yield "
+         "error on the 50 batches no worse than fno-pensim-v1's.", "",
+         "| criterion | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for name in INPUTS:
+        row = f"| response {name} (8 h -> end) |"
+        for n in names:
+            cs = [_cell(records[n], name, f, cfg.switch_h[0], None) for f in cfg.factors]
+            row += f" {yes(all(c['pass'] for c in cs))} ({', '.join(_fmt(c['model_mean_kg']) for c in cs)} kg) |"
+        L.append(row)
+    row = "| response, every switch, to the end |"
+    for n in names:
+        cs = [c for c in records[n]["cells"] if c["horizon_h"] is None]
+        row += f" {sum(c['pass'] for c in cs)}/{len(cs)} cells |"
+    L.append(row)
+    for c in (c for c in grads["cells"] if c["steps"] == 10):
+        row = f"| gradient H = 10 at {c['switch_h']:g} h: median cosine |"
+        for n in names:
+            v = c["models"][n]["cosine_median"]
+            row += f" {yes(v >= 0.8)} ({v:.2f}) |"
+        L.append(row)
+    row = "| coverage of full-rollout P |"
+    for n in names:
+        e = accuracy[n].get("ensemble")
+        row += " – |" if e is None else f" {yes(e['coverage']['full']['P'] >= 0.8)} ({e['coverage']['full']['P']:.2f}) |"
+    L.append(row)
+    base = accuracy.get("fno-pensim-v1")
+    if base:
+        row = "| open loop no worse than fno-pensim-v1 (X, P, V, yield) |"
+        b = base["rollout_nrmse"]["full"]
+        for n in names:
+            a = accuracy[n]
+            f = a["rollout_nrmse"]["full"]
+            worse = [c for c in ("X", "P", "V") if f[c] > b[c]] + (
+                ["yield"] if a["yield_error_pct_median"] > base["yield_error_pct_median"] else [])
+            row += f" {yes(not worse)}" + (f" (worse: {', '.join(worse)})" if worse else "") + " |"
+        L.append(row)
+    L += ["| MPC over the ensemble in results/control-v1 | " + " | ".join("not measured" for _ in names) + " |", ""]
+    return L
+
+
+def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models,
+            accuracy, refs, ext) -> str:
+    names = list(records)
+    n_b = len(runs.plans)
+    L = ["# Response to every input, and the action gradient (written by `scripts/response.py`)", "",
+         f"Held-out batches: seeds {seeds[0]}–{seeds[-1]}, each as a `recipe` and an `operator` batch "
+         f"({n_b} batches; `pendata.strategies`), on the plant they are generated on (`plant={cfg.plant}`: recipe "
+         "and operator batches without the PAA loop, as in the training data). Each batch runs under its own "
+         "inputs and with one input scaled by 0.9 or 1.1 from the switch time on (within its bounds; the plant's "
+         "loops react). A model reads the plant's history window up to the switch and rolls out open loop under "
+         "the same commanded inputs; the yield change is IndPenSim's bookkeeping (V, P, discharge) over the "
+         "horizon after the switch. *Sign* counts the batches whose plant change is at least "
+         f"{cfg.min_change_kg:g} kg; *ratio* is predicted/true on those (median [quartiles]); *spread* is the "
+         "standard deviation of the ensemble members' mean changes. A cell passes as the acceptance asks: where "
+         f"the plant's mean effect is below {cfg.near_zero_kg:g} kg the model's is within +-{cfg.near_zero_kg:g} kg, "
+         "elsewhere sign right on >= 90 % of batches, mean within +-25 % of the plant's and (ensembles) spread <= "
+         "25 % of the mean.", "",
+         f"The plant scored as its own model (`operators.response.PlantModel`, the same scoring code): "
+         f"{_summary(plant_rec['cells'])['pass']}/{len(plant_rec['cells'])} cells pass, sign 100 %, ratio 1.", ""]
+    # the acceptance window: switch 8 h, to the end of the batch
+    for switch in cfg.switch_h:
+        L += [f"## Switch at {switch:g} h, yield change to the end of the batch (kg, mean over {n_b} batches)", "",
+              "| input | plant | " + " | ".join(names) + " |", "|---|---:|" + "---|" * len(names)]
+        for name in INPUTS:
+            for f in cfg.factors:
+                pc = _cell(plant_rec, name, f, switch, None)
+                row = f"| {name} x{f:g} | {_fmt(pc['plant_mean_kg'])} |"
+                for n in names:
+                    c = _cell(records[n], name, f, switch, None)
+                    sign = "–" if not np.isfinite(c["sign_agreement"]) else f"{c['sign_agreement'] * 100:.0f} %"
+                    spread = f", ±{c['member_spread_kg']:.0f}" if c["members"] > 1 else ""
+                    row += (f" {_fmt(c['model_mean_kg'])}{spread} (sign {sign}, ratio {_fmt(c['ratio_median'], '.2f')}"
+                            f" [{_fmt(c['ratio_q25'], '.2f')}, {_fmt(c['ratio_q75'], '.2f')}]) "
+                            f"{'**pass**' if c['pass'] else 'fail'} |")
+                L.append(row)
+        L.append("")
+    L += ["## Cells passing, by switch time and horizon", "",
+          "| model | all | " + " | ".join(_summary(plant_rec["cells"])["by_window"]) + " |",
+          "|---|---:|" + "---:|" * len(_summary(plant_rec["cells"])["by_window"])]
+    for n in ["plant", *names]:
+        s = _summary((plant_rec if n == "plant" else records[n])["cells"])
+        L.append(f"| {n} | {s['pass']}/{s['cells']} | " + " | ".join(f"{a}/{b}" for a, b in s["by_window"].values())
+                 + " |")
+    L.append("")
+    # gradients
+    L += ["## The action gradient of imagined yield", "",
+          f"d(sum_(k<H) r_k)/d a over an H-step rollout from the plant's state at the switch (actions: deviations "
+          f"in [-1, 1], `pendata.env.deviation_inputs`; zero is the batch's own inputs), seeds {gseeds[0]}–"
+          f"{gseeds[-1]} as recipe and operator batches. The model's by autograd through its rollout; the plant's "
+          f"by central differences (eps = {grads['eps']:g}) on engine clones of the same state. Median over batches "
+          "of the cosine similarity of the two (H x 6) gradients and of the ratio of their norms; *plant repro.*: the "
+          "plant's eps gradient against its 2 eps gradient (how well a finite difference of the plant is defined). "
+          "Before about 30 h no penicillin is made, so the gradient is zero for plant and models; the switches "
+          "start at 50 h.", "",
+          "| H (steps) | switch | plant repro. | " + " | ".join(f"{n} cos / ratio" for n in names) + " |",
+          "|---:|---:|---:|" + "---:|" * len(names)]
+    for c in grads["cells"]:
+        row = f"| {c['steps']} | {c['switch_h']:g} h | {c['plant_repro_cosine_median']:.3f} |"
+        for n in names:
+            m = c["models"][n]
+            row += f" {m['cosine_median']:.2f} / {m['magnitude_ratio_median']:.2f} |"
+        L.append(row)
+    L.append("")
+    L += [f"## Open-loop accuracy and calibration on {ext.n_batches} held-out batches", "",
+          f"All {ext.n_batches} batches of `{ext.source['id']}` (`pendata generate --batches {ext.n_batches} --seed 1`, "
+          "the external set of results/families-v1), full open-loop rollouts from the first 8 h under the logged "
+          "inputs; nRMSE = RMSE / range of the channel. Ensembles: their members' range, and the coverage of their "
+          "spread (fraction of true points after the window inside the members' mean +- 2 spreads; the spread "
+          "calibrated on the training data's validation batches, the raw std in brackets).", "",
+          "| model | full nRMSE X | P | V | median yield error (%) | members' P nRMSE | coverage P 1 h / 10 h / full |",
+          "|---|---:|---:|---:|---:|---|---|"]
+    for n in names:
+        a = accuracy[n]
+        f = a["rollout_nrmse"]["full"]
+        mem, cov = "–", "–"
+        if "ensemble" in a:
+            mp = [m["rollout_nrmse"]["full"]["P"] for m in a["ensemble"]["members"]]
+            mem = f"{min(mp):.4f}–{max(mp):.4f}"
+            c, r = a["ensemble"]["coverage"], a["ensemble"]["coverage_raw"]
+            cov = " / ".join(f"{c[h]['P']:.2f} ({r[h]['P']:.2f})" for h in ("1h", "10h", "full"))
+        L.append(f"| {n} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {a['yield_error_pct_median']:.2f} | {mem} | "
+                 f"{cov} |")
+    for ref in refs:
+        f = ref["rollout_nrmse"]["full"]
+        L.append(f"| {ref['model']} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {ref['yield_error_pct_median']:.2f} "
+                 "| – | – |")
+    L += ["", REFERENCE_NOTE, ""]
+    L += _ablation_lines(ablation, variants, dev)
+    L += _acceptance_lines(cfg, names, records, grads, accuracy)
+    L += [f"Command: `python scripts/response.py --models {args.models} --seeds {args.seeds} --grad-seeds "
+          f"{args.grad_seeds} --dev-seeds {args.dev_seeds} --ablation {args.ablation} --ablation-seeds "
+          f"{args.ablation_seeds}`; torch {torch.__version__}.", ""]
+    return "\n".join(L)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
