@@ -197,3 +197,23 @@ def test_cli_refuses_bad_ensemble_flags(data, tmp_path, args, msg):
     r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(out), *args)
     assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name,family", [("fno-pensim-v2", "fno"), ("mlp-pensim-v2", "mlp")])
+def test_the_published_v2_ensembles_load_as_one_model_and_predict(name, family, data):
+    from operators.evaluate import one_step
+    from operators.zoo import zoo_root
+
+    folder = zoo_root() / name
+    assert sum(p.stat().st_size for p in folder.iterdir()) < 10e6
+    ens = load_pretrained(name)
+    assert isinstance(ens, Ensemble) and ens.k == 5 and ens.member_family == family
+    assert ens.config.dataset["id"] == "pensim/indpensim-excite-v1"
+    assert [ens.config.hyper[f"seed.{k}"] for k in range(5)] == list(range(5))
+    metrics = json.loads((folder / "metrics.json").read_text())["metrics"]
+    card = (folder / "README.md").read_text()
+    full = metrics["rollout_nrmse"]["full"]
+    assert f"| ensemble (mean) | {full['X']:.4f} | {full['P']:.4f} |" in card
+    assert f"{metrics['ensemble']['coverage']['full']['P']:.3f}" in card
+    err = one_step(ens, load_trajectories(data, "test"))
+    assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
