@@ -422,7 +422,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             n = h.states.shape[0]
             z0 = torch.stack([view.encode(h.states[:, i], h.t[:, i]) for i in range(k0 + 1)], dim=1)
             slots = buf.begin(n, {"z": z0.numpy(), "states": h.states.numpy(), "t": h.t.numpy(),
-                                  "inputs": _inputs_of(h.actions.numpy(), model)[:, :k0 + 1]}, first=k0,
+                                  "inputs": plant_inputs(h.actions.numpy(), model)[:, :k0 + 1]}, first=k0,
                               imagined=True)
             gained = np.zeros(n)
 
@@ -551,7 +551,7 @@ def _refit(model, plant_rows, hyb: HybridConfig, seed: int, log):
     return refit
 
 
-def _inputs_of(actions: np.ndarray, model) -> np.ndarray:
+def plant_inputs(actions: np.ndarray, model) -> np.ndarray:
     """A world model's inputs (..., A, its order) as the plant's seven (``INPUTS`` order; absent ones 0)."""
     names = list(model.config.actions)
     u = np.zeros(actions.shape[:-1] + (len(INPUTS),), dtype=np.float32)

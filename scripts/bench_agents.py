@@ -26,7 +26,7 @@ def _buffer(model, batches: int = 4):
     from pendata.env import INPUTS
     from pendata.sim import Engine, Recipe
     from policies.buffer import EpisodeBuffer
-    from policies.hybrid import ModelView, _inputs_of
+    from policies.hybrid import ModelView, plant_inputs
 
     eng = Engine()
     rows0 = eng.reset(list(range(201, 201 + batches)))
@@ -39,7 +39,7 @@ def _buffer(model, batches: int = 4):
     buf = EpisodeBuffer(len(view.names), 6, len(view.states), len(INPUTS), T, capacity=batches)
     st, t = torch.from_numpy(tr.states), torch.from_numpy(tr.t.astype(np.float32))
     z = torch.stack([view.encode(st[:, i], t[:, i]) for i in range(T + 1)], 1).numpy()
-    u = _inputs_of(tr.actions, model)
+    u = plant_inputs(tr.actions, model)
     slots = buf.begin(batches, {"z": z[:, :1], "states": tr.states[:, :1], "t": tr.t[:, :1], "inputs": u[:, :1]})
     for k in range(T):
         buf.write(slots, k, np.ones(batches, bool), z[:, k + 1], np.zeros((batches, 6), np.float32),

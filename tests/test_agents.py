@@ -72,7 +72,7 @@ def test_training_is_deterministic_and_the_checkpoint_round_trips(tmp_path):
     a = pol.act(obs.astype(np.float32))
     assert a.shape == (7, 6) and np.array_equal(a, load_policy(f1).act(obs.astype(np.float32)))
     card = (f1 / "README.md").read_text()
-    assert card.startswith("---\nlibrary_name: pendata") and f"{r1['eval_yield_kg']:.2f}" in card
+    assert card.startswith("---\nlibrary_name: \"pendata\"") and f"{r1['eval_yield_kg']:.2f}" in card
     with pytest.raises(ValueError, match="not an empty folder"):
         train_agent(AgentConfig(**TINY), tmp_path / "a")
 

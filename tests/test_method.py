@@ -84,7 +84,7 @@ def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0):
     from operators.data import load_trajectories
     from pendata.env import INPUTS
     from pendata.sim.recipes import Recipe
-    from policies.hybrid import _inputs_of
+    from policies.hybrid import plant_inputs
 
     model = world["model"]
     view = ModelView(model)
@@ -94,8 +94,8 @@ def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0):
     st, t = torch.from_numpy(tr.states[:2]), torch.from_numpy(tr.t[:2].astype(np.float32))
     z = torch.stack([view.encode(st[:, i], t[:, i]) for i in range(T + 1)], 1).numpy()
     slots = buf.begin(2, {"z": z[:, :1], "states": tr.states[:2, :1], "t": tr.t[:2, :1],
-                          "inputs": _inputs_of(tr.actions[:2, :1], model)}, first=0)
-    u = _inputs_of(tr.actions[:2], model)
+                          "inputs": plant_inputs(tr.actions[:2, :1], model)}, first=0)
+    u = plant_inputs(tr.actions[:2], model)
     for k in range(T):
         buf.write(slots, k, np.ones(2, bool), z[:, k + 1], np.zeros((2, 6), np.float32), np.ones(2, np.float32),
                   np.zeros(2, np.float32), tr.states[:2, k + 1], u[:, k], tr.t[:2, k + 1])
