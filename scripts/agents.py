@@ -261,6 +261,40 @@ def figure(path: Path, res: dict) -> None:
     plt.close(fig)
 
 
+#: the published policies: the seed-0 run of these methods, as zoo cards
+PUBLISHED = {"td3": "td3-pensim-v1", "cql": "cql-pensim-v1", "hybrid-fno": "hybrid-fno-pensim-v1",
+             "hybrid-mlp": "hybrid-mlp-pensim-v1"}
+
+
+def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log) -> list[dict]:
+    """The seed-0 run of each published method (trained here unless cached) as a zoo card folder.
+
+    The folder holds the policy's config, weights and card (its figures written by the training run,
+    on the held-out seeds of its config) and any refit world models; not the training state.
+    """
+    rows = []
+    for method, name in PUBLISHED.items():
+        cfg = replace(configs[method], seed=0)
+        rec = run(method, cfg, work, log)
+        src = work / f"{method}-s0-{_key(cfg)}"
+        with atomic_folder(cards / name, replace=True) as tmp:
+            for f in ("config.json", "model.safetensors"):
+                shutil.copy2(src / f, tmp / f)
+            if (src / "world-models").is_dir():
+                shutil.copytree(src / "world-models", tmp / "world-models")
+            card = (src / "README.md").read_text().replace(f"# {src.name}", f"# {name}", 1)
+            card = card.replace(f"- name: {json.dumps(src.name)}", f"- name: {json.dumps(name)}", 1)
+            (tmp / "README.md").write_text(card + f"\nPublished by `python scripts/build_zoo.py --policies` "
+                                                 f"(the seed-0 run of `{method}` in `scripts/agents.py`).\n")
+        v = rec["versus_recipe"]
+        rows.append({"model": name, "method": method, "algo": cfg.algo, "eval_seeds": rec["eval_seeds"],
+                     "yield_kg": rec["eval_yield_kg"], "gain_kg": v["gain_kg"], "gain_pct": v["gain_pct"],
+                     "wins": v["wins"], "n": v["n"], "plant_batches": rec["plant_steps"] // STEPS_PER_BATCH,
+                     "lineage": {k: rec.get(k) for k in ("offline_dataset", "world_model") if rec.get(k)}})
+        log(f"[publish] {name}: {rec['eval_yield_kg']:.1f} kg ({v['gain_kg']:+.1f} vs recipe)")
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
