@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .checkpoint import load_optimizer_state, optimizer_state
 from .td3 import TD3, TD3Config
 
 
@@ -39,6 +40,12 @@ class CQLConfig:
     #: mini-batch (which is drawn at random anyway) cuts that cost in proportion
     penalty_batch: int = field(default=0, metadata={
         "help": "states of each mini-batch the penalty is estimated on (0: all of them)"})
+    #: CQL-Lagrange (Kumar et al. 2020, d3rlpy's default): alpha is learned so that the penalty (the gap
+    #: between the sampled actions' soft maximum and the data's Q) settles at this value, instead of
+    #: growing without bound (measured here with a fixed alpha: Q(data) at -200 against Monte-Carlo
+    #: returns of +30)
+    target_gap: float = field(default=0.0, metadata={
+        "help": "CQL-Lagrange: learn alpha so that the penalty settles at this gap (0: a fixed --alpha)"})
     init: str | None = field(default=None, metadata={
         "help": "cql-td3: start from this cql run's folder (its networks, targets and optimisers) instead of "
                 "training the offline stage again"})
@@ -49,7 +56,7 @@ class CQLConfig:
         "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "online_alpha", "sample_noise"):
+        for name in ("alpha", "online_alpha", "sample_noise", "target_gap"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
@@ -73,6 +80,9 @@ class CQL(TD3):
         self.cql = cql
         self.alpha = cql.alpha
         self.last_penalty = float("nan")
+        self.log_alpha = torch.tensor(math.log(max(cql.alpha, 1e-8)), requires_grad=True)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_critic)
+        self.lagrange = cql.target_gap > 0
 
     def _proposal(self, obs: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """n noisy actor actions per state (B, n, A) and their log density under the Gaussian."""
@@ -111,4 +121,28 @@ class CQL(TD3):
             return loss
         pen = self.penalty(obs, act, nxt)
         self.last_penalty = float(pen.detach())
-        return loss + self.alpha * pen
+        if not self.lagrange:
+            return loss + self.alpha * pen
+        # the dual step: alpha grows while the penalty is above the target gap, shrinks below it
+        alpha = self.log_alpha.exp().clamp(0.0, 1e6)
+        loss_alpha = -(alpha * (pen.detach() - self.cql.target_gap))
+        self.opt_alpha.zero_grad(set_to_none=True)
+        loss_alpha.backward()
+        self.opt_alpha.step()
+        self.last_alpha = float(alpha.detach())
+        return loss + alpha.detach() * (pen - self.cql.target_gap)
+
+    def training_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        tensors, meta = super().training_state()
+        tensors["log_alpha"] = self.log_alpha.detach().clone().reshape(1)
+        t, meta["opt_alpha"] = optimizer_state(self.opt_alpha, "opt_alpha")
+        tensors.update(t)
+        meta["alpha"] = self.alpha
+        return tensors, meta
+
+    def load_training_state(self, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+        super().load_training_state(tensors, meta)
+        if "log_alpha" in tensors:
+            with torch.no_grad():
+                self.log_alpha.copy_(tensors["log_alpha"].reshape(()))
+            load_optimizer_state(self.opt_alpha, "opt_alpha", tensors, meta["opt_alpha"])

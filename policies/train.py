@@ -290,7 +290,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             prog.losses.append(info["critic_loss"])
             if (i + 1) % max(1, cfg.cql.updates // 10) == 0:
                 log(f"offline update {i + 1:,}/{cfg.cql.updates:,}: critic loss {np.mean(prog.losses[-200:]):.4g}, "
-                    f"CQL penalty {agent.last_penalty:.4g}")
+                    f"CQL penalty {agent.last_penalty:.4g}"
+                    + (f", alpha {agent.last_alpha:.3g}" if getattr(agent, "lagrange", False) else ""))
             del prog.losses[:-200]
         prog.offline_updates = cfg.cql.updates
         offline_record = {"offline_updates": cfg.cql.updates, "offline_seconds": time.perf_counter() - t0,

@@ -236,3 +236,21 @@ def test_cql_td3_from_a_cql_run_is_the_run_without_it(world, tmp_path):
     with pytest.raises(ValueError, match="not the offline stage of this run"):
         train_agent(AgentConfig(algo="cql-td3", cql=replace(cql, init=str(tmp_path / "cql"), updates=31), **base),
                     tmp_path / "bad", log=quiet)
+
+
+def test_cql_lagrange_moves_alpha_toward_the_target_gap_and_resumes_it():
+    buf, rng = _synthetic()
+    low = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=1.0, target_gap=50.0), seed=0)    # gap far above
+    high = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=1.0, target_gap=0.01), seed=0)  # far below
+    for _ in range(20):
+        b = buf.sample(64, rng)
+        low.update(b)
+        high.update(b)
+    assert low.last_alpha < 1.0 < high.last_alpha             # the penalty (about 6.6 for a flat Q) sits between
+    tensors, meta = high.training_state()
+    again = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=1.0, target_gap=0.01), seed=9)
+    again.load_training_state(tensors, meta)
+    b = buf.sample(64, rng)
+    high.update(b)
+    again.update(b)
+    assert torch.equal(high.log_alpha, again.log_alpha) and torch.equal(_params(high.critic1), _params(again.critic1))
