@@ -32,7 +32,10 @@ class CQLConfig:
     dataset: str = field(default="pensim/indpensim", metadata={
         "help": "offline dataset: id (newest version without -v<N>) or folder; its train split"})
     root: str | None = field(default=None, metadata={"help": "dataset root (default $PENDATA_HOME, else ./datasets)"})
-    alpha: float = field(default=10.0, metadata={"help": "weight of the conservative penalty (CORL 10, d3rlpy 5)"})
+    #: CORL's 10 (d3rlpy's 5) is for rewards of about 1-10 per step; ours are 0.1 kg-units (TD3's reward
+    #: scale), ten times smaller, so the same balance of penalty and reward is alpha about 1 here
+    alpha: float = field(default=1.0, metadata={
+        "help": "weight of the conservative penalty (CORL's 10 and d3rlpy's 5, rescaled to our reward scale)"})
     samples: int = field(default=10, metadata={"help": "sampled actions per proposal in the logsumexp"})
     temperature: float = field(default=1.0, metadata={"help": "temperature of the logsumexp"})
     sample_noise: float = field(default=0.3, metadata={"help": "std of the Gaussian proposals around the actor"})
@@ -50,13 +53,19 @@ class CQLConfig:
         "help": "cql-td3: start from this cql run's folder (its networks, targets and optimisers) instead of "
                 "training the offline stage again"})
     updates: int = field(default=20_000, metadata={"help": "offline gradient updates on the dataset"})
+    #: the offline stage's TD targets bootstrap from the target actor's own action: with TD3's
+    #: smoothing noise (0.2) the targets read the actions the penalty pushes down, and the values
+    #: spiral downward (measured on the default dataset: Q(data) near -200 where the Monte-Carlo
+    #: returns are +6 to +70); online fine-tuning (cql-td3) uses TD3's own smoothing
+    target_noise: float = field(default=0.0, metadata={
+        "help": "target policy smoothing std of the offline stage (TD3's --policy-noise online)"})
     #: CQL's online fine-tuning is TD3's (alpha 0 online); a positive value keeps some conservatism
     online_alpha: float = field(default=0.0, metadata={"help": "penalty weight in online fine-tuning (cql-td3)"})
     offline_ratio: float = field(default=0.5, metadata={
         "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "online_alpha", "sample_noise", "target_gap"):
+        for name in ("alpha", "online_alpha", "sample_noise", "target_gap", "target_noise"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
@@ -79,6 +88,7 @@ class CQL(TD3):
         super().__init__(n_obs, n_act, cfg, seed=seed)
         self.cql = cql
         self.alpha = cql.alpha
+        self.target_noise = cql.target_noise
         self.last_penalty = float("nan")
         self.log_alpha = torch.tensor(math.log(max(cql.alpha, 1e-8)), requires_grad=True)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_critic)

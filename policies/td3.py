@@ -70,6 +70,8 @@ class TD3:
                                            lr=cfg.lr_critic)
         self.gen = torch.Generator().manual_seed(seed)
         self.updates = 0
+        #: the target policy smoothing's std (CQL's offline stage sets its own)
+        self.target_noise = cfg.policy_noise
 
     def modules(self) -> dict:
         """The modules a checkpoint stores."""
@@ -105,7 +107,7 @@ class TD3:
         """Twin-critic TD error against the clipped double-Q target with target policy smoothing."""
         cfg = self.cfg
         with torch.no_grad():
-            noise = (torch.randn(act.shape, generator=self.gen) * cfg.policy_noise).clamp(-cfg.noise_clip,
+            noise = (torch.randn(act.shape, generator=self.gen) * self.target_noise).clamp(-cfg.noise_clip,
                                                                                         cfg.noise_clip)
             a2 = (self.actor_t(nxt) + noise).clamp(-1.0, 1.0)
             q_t = torch.min(self.critic1_t(nxt, a2), self.critic2_t(nxt, a2))

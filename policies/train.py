@@ -297,8 +297,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         offline_record = {"offline_updates": cfg.cql.updates, "offline_seconds": time.perf_counter() - t0,
                           "offline_transitions": int(len(data.rewards)), "offline_dataset": data.source,
                           "clipped_actions": data.clipped}
-    if offline:
-        agent.alpha = cfg.cql.online_alpha        # online fine-tuning is TD3's (unless asked otherwise)
+    if offline:                            # online fine-tuning is TD3's (unless asked otherwise)
+        agent.alpha, agent.target_noise = cfg.cql.online_alpha, cfg.td3.policy_noise
     online_steps = 0 if cfg.algo == "cql" else cfg.steps
 
     def sample():

@@ -11,7 +11,15 @@ zero-padded default), for the cost of the mirrored window; and the first FNO
 above rolled out through its autograd code path (gradients on, none needed),
 the baseline of the buffer-reusing path it takes without autograd.
 
+Ensembles (``--ensembles``, the zoo's v2 ones where published): the rollout
+of all K members evaluated together (stacked weights) against the same
+members rolled out one after another in the same process (the baseline),
+at batch 1024 and 256, and the cost of the gradient a hybrid agent takes:
+an H = 10 rollout at batch 256 with the gradient of the predicted yield
+with respect to the actions, against the same rollout without autograd.
+
     python scripts/bench_operators.py [--skip-train] [--models fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1]
+                                      [--ensembles fno-pensim-v2,mlp-pensim-v2] [--threads 2]
 """
 from __future__ import annotations
 
@@ -54,12 +62,79 @@ def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50, repeats: int 
     return statistics.median(rates)
 
 
+def _inputs(model, batch: int, steps: int):
+    n = model.config.n_history
+    g = torch.Generator().manual_seed(0)
+    h = History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
+                torch.zeros(batch, n, len(model.config.actions)) + model.action_mean,
+                torch.arange(n, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h + 60.0)
+    fut = torch.zeros(batch, steps, len(model.config.actions)) + model.action_mean
+    return h, fut, torch.full((batch, steps), model.config.train_dt_h)
+
+
+def _median_rate(fn, work: int, repeats: int = 3) -> float:
+    fn()
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        rates.append(work / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def bench_ensemble(name: str, ens) -> None:
+    """Members together against members one by one; the action-gradient pass against the plain rollout."""
+    from pendata.env import deviation_inputs
+
+    print(f"\n{name}: {ens.k} {ens.member_family} members, {ens.n_params():,} parameters")
+    print("| batch | together: ensemble batch-steps/s | one member after another (baseline) | ratio | x PenSimPy |")
+    print("|---:|---:|---:|---:|---:|")
+    for batch in (1024, 256):
+        h, fut, dts = _inputs(ens, batch, 20)
+        with torch.no_grad():
+            together = _median_rate(lambda h=h, f=fut, d=dts: ens.member_rollouts(h, f, d), batch * 20)
+            looped = _median_rate(lambda h=h, f=fut, d=dts: [m.rollout(h, f, d) for m in ens.members], batch * 20)
+        print(f"| {batch} | {together:,.0f} | {looped:,.0f} | {together / looped:.2f} | "
+              f"{together / PENSIMPY_STEPS_PER_S:,.0f} |")
+    batch, H = 256, 10
+    h, fut, dts = _inputs(ens, batch, H)
+    cfg = ens.config
+    iv, ip = cfg.states.index("V"), cfg.states.index("P")
+
+    def grad_pass():
+        a = torch.zeros(batch, H, 6, requires_grad=True)
+        u = deviation_inputs(fut, a)
+        pred = ens.rollout(h, u, dts)
+        r = pred[:, -1, iv] * pred[:, -1, ip] - h.states[:, -1, iv] * h.states[:, -1, ip]
+        torch.autograd.grad(r.sum(), a)
+
+    def plain():
+        with torch.no_grad():
+            ens.rollout(h, fut, dts)
+
+    g, p = _median_rate(grad_pass, batch * H), _median_rate(plain, batch * H)
+    print(f"gradient of imagined yield wrt the actions, H = {H}, batch {batch}: {g:,.0f} batch-steps/s with the "
+          f"backward pass, {p:,.0f} without autograd: the gradient costs {p / g:.2f}x the rollout "
+          f"({batch * H / g * 1e3:.0f} ms per actor update's world-model part)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-train", action="store_true", help="only the throughput part")
     ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1")
+    ap.add_argument("--ensembles", default="fno-pensim-v2,mlp-pensim-v2", help="ensembles (missing ones skipped)")
+    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
+    for name in [n for n in args.ensembles.split(",") if n]:
+        try:
+            ens = load_pretrained(name)
+        except ValueError as exc:
+            print(f"skipping {name}: {exc}")
+            continue
+        bench_ensemble(name, ens)
+    if not args.models:
+        return
     models = {}
     if not args.skip_train:
         root = Path(tempfile.mkdtemp(prefix="bench-operators-"))

@@ -47,7 +47,8 @@ def test_cql_with_alpha_0_is_td3_and_its_penalty_pushes_unseen_actions_down():
     buf, rng = _synthetic()
     batches = [buf.sample(128, np.random.default_rng(i)) for i in range(20)]
     td3 = TD3(5, 6, TD3Config(hidden=32), seed=3)
-    cql0 = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=0.0), seed=3)
+    # alpha 0 and TD3's target smoothing: TD3 exactly
+    cql0 = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=0.0, target_noise=TD3Config().policy_noise), seed=3)
     for b in batches:
         td3.update(b)
         cql0.update(b)
@@ -70,7 +71,7 @@ def test_cql_with_alpha_0_is_td3_and_its_penalty_pushes_unseen_actions_down():
 
 def test_cql_config_refuses_bad_values():
     for kw, msg in (({"alpha": -1.0}, "alpha"), ({"samples": 0}, "samples"), ({"offline_ratio": 1.5}, "offline"),
-                    ({"temperature": 0.0}, "temperature")):
+                    ({"temperature": 0.0}, "temperature"), ({"target_noise": -0.1}, "target_noise")):
         with pytest.raises(ValueError, match=msg):
             CQLConfig(**kw)
     for kw, msg in (({"lam": 1.5}, "lam"), ({"lam": -0.1}, "lam"), ({"horizon": 0}, "horizon"),
