@@ -8,11 +8,13 @@ information floor beside it), evaluates it without retraining at 6 and 24 min.
 
 v2 (``--ensembles``, default fno,mlp): an ensemble of ``--members`` (5)
 models of each family, seeds 0..K-1, trained on ``--ensemble-data`` (default
-1000 batches of ``--strategy mix-excite``: half IndPenSim's mix, half plant
-trials stepping every agent input within +-10 %, generator seed 4, so its
-simulator seeds are disjoint from the default dataset's and the held-out
-ones), the spread calibrated on its validation batches, benchmarked on the
-default dataset's test batches like v1 (ensemble beside members, coverage).
+1000 batches of ``--strategy mix-excite`` on ``--ensemble-plant env``: half
+IndPenSim's mix, half plant trials stepping every agent input within +-10 %,
+every batch on the control env's plant, the PAA loop on; generator seed 5, so
+its simulator seeds are disjoint from the default dataset's and the held-out
+ones: chosen on the development seeds of results/response-v1's ablation), the
+spread calibrated on its validation batches, benchmarked on its own test
+batches (ensemble beside members, coverage) and on the v1 test batches.
 
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
@@ -32,10 +34,17 @@ import tempfile
 import time
 from pathlib import Path
 
-from operators.base import STATES
+from operators.base import STATES, load
 from operators.card import write_model_card
 from operators.data import load_trajectories
-from operators.evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s, transfer
+from operators.evaluate import (
+    REFERENCE_NOTE,
+    benchmark,
+    references,
+    rollout_metrics,
+    simulator_steps_per_s,
+    transfer,
+)
 from operators.train import TrainConfig, train, train_ensemble
 from pendata.generate import GenerateConfig, generate
 from pendata.variants import make_variant
@@ -50,17 +59,36 @@ def main() -> int:
     ap.add_argument("--members", type=int, default=5)
     ap.add_argument("--ensemble-batches", type=int, default=1000)
     ap.add_argument("--ensemble-strategy", default="mix-excite")
+    ap.add_argument("--ensemble-plant", default="env",
+                    help="the plant the ensembles' data runs on (env: the control env's, the PAA loop on)")
     ap.add_argument("--ensemble-threads", type=int, default=1,
                     help="torch threads per ensemble member (1: the machine is shared)")
+    ap.add_argument("--ensembles-from-cards", action="store_true",
+                    help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
+                         "after writing them; training is deterministic) and only recompute their zoo entries")
     ap.add_argument("--root", help="dataset root (default: a temporary folder)")
     ap.add_argument("--out", default=str(REPO / "cards"))
     ap.add_argument("--version", default="v1")
     ap.add_argument("--ensemble-version", default="v2")
-    ap.add_argument("--readme-only", action="store_true", help="rewrite README.md from zoo.json (no training)")
+    ap.add_argument("--policies", action="store_true",
+                    help="publish the seed-0 policies of --agents-results (their runs read from --agents-work, "
+                         "trained there unless cached) as policy cards; no world model is built")
+    ap.add_argument("--agents-results", default=str(REPO / "results" / "agents-v1" / "results.json"),
+                    help="the comparison whose settings the published policies are trained with")
+    ap.add_argument("--agents-work", default="agents-work", help="scripts/agents.py's run cache")
+    ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and every card from zoo.json and the cards' metrics.json (no training)")
     args = ap.parse_args()
+    if args.policies:
+        return _publish_policies(args)
     if args.readme_only:
         z = json.loads((Path(args.out) / "zoo.json").read_text())
-        _write_readme(Path(args.out), z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"])
+        for r in z["models"]:               # each card again from the metrics its build recorded
+            folder = Path(args.out) / r["model"]
+            m = json.loads((folder / "metrics.json").read_text())
+            write_model_card(folder, load(folder), m["record"], m["metrics"], transfer=m.get("transfer"),
+                             references=m.get("references"), name=r["model"])
+        _write_readme(Path(args.out), z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"],
+                      z.get("policies", []))
         return 0
     families = [f for f in args.families.split(",") if f]
     ensembles = [f for f in args.ensembles.split(",") if f]
@@ -109,23 +137,36 @@ def main() -> int:
               f"{record['train_seconds']:.0f} s", flush=True)
     if ensembles:
         t1 = time.perf_counter()
-        eds = generate(GenerateConfig(batches=args.ensemble_batches, seed=4, strategy=args.ensemble_strategy),
-                       root, name="indpensim-excite", workers=1).path
+        env = args.ensemble_plant == "env"
+        eds = generate(GenerateConfig(batches=args.ensemble_batches, seed=5 if env else 4,
+                                      strategy=args.ensemble_strategy, plant=args.ensemble_plant),
+                       root, name="indpensim-excite-env" if env else "indpensim-excite", workers=1).path
+        etest = load_trajectories(eds, "test")
+        erefs = None if args.ensembles_from_cards else references(eds, etest, list(STATES))
         print(f"ensemble data in {time.perf_counter() - t1:.0f} s: {eds}", flush=True)
     for fam in ensembles:
         name = f"{fam}-pensim-{args.ensemble_version}"
-        cfg = TrainConfig(family=fam, threads=args.ensemble_threads)
-        model, record = train_ensemble(eds, cfg, members=args.members,
-                                       log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
-        metrics = benchmark(model, test, name, sim_steps_per_s=sim)
-        stage = out / f".{name}.partial"
-        shutil.rmtree(stage, ignore_errors=True)
-        model.save(stage)
-        write_model_card(stage, model, record, metrics, references=refs, name=name)
         final = out / name
-        if final.exists():
-            shutil.rmtree(final)
-        stage.rename(final)
+        if args.ensembles_from_cards:
+            model = load(final)
+            if model.config.dataset.get("fingerprint") != etest.source["fingerprint"]:
+                print(f"build_zoo: {final} was not trained on {etest.source['id']}", file=sys.stderr)
+                return 2
+            m = json.loads((final / "metrics.json").read_text())
+            record, metrics, erefs = m["record"], m["metrics"], m["references"]
+        else:
+            cfg = TrainConfig(family=fam, threads=args.ensemble_threads)
+            model, record = train_ensemble(eds, cfg, members=args.members,
+                                           log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
+            metrics = benchmark(model, etest, name, sim_steps_per_s=sim)   # its own data's held-out test batches
+            stage = out / f".{name}.partial"
+            shutil.rmtree(stage, ignore_errors=True)
+            model.save(stage)
+            write_model_card(stage, model, record, metrics, references=erefs, name=name)
+            if final.exists():
+                shutil.rmtree(final)
+            stage.rename(final)
+        default = rollout_metrics(model, test)                              # and the v1 models' test batches
         size = sum(p.stat().st_size for p in final.iterdir())
         e = metrics["ensemble"]
         summary.append({"model": name, "family": fam, "members": model.k, "params": model.n_params(), "bytes": size,
@@ -136,6 +177,9 @@ def main() -> int:
                         "yield_error_pct_median": metrics["yield_error_pct_median"],
                         "members_full_nrmse": [m["rollout_nrmse"]["full"] for m in e["members"]],
                         "members_yield_error_pct_median": [m["yield_error_pct_median"] for m in e["members"]],
+                        "test_dataset": etest.source, "test_batches": etest.n_batches, "references": erefs,
+                        "default_test_full_nrmse": default["rollout_nrmse"]["full"],
+                        "default_test_yield_error_pct_median": default["yield_error_pct_median"],
                         "coverage": e["coverage"], "coverage_raw": e["coverage_raw"],
                         "spread_scale": e["spread_scale"],
                         "steps_per_s_batch1": metrics["steps_per_s_batch1"],
@@ -145,9 +189,48 @@ def main() -> int:
               f"{record['train_seconds']:.0f} s", flush=True)
     summary = _merge(out, summary)
     dataset = {"id": test.source["id"], "fingerprint": test.source["fingerprint"]}
-    (out / "zoo.json").write_text(json.dumps({"dataset": dataset, "simulator_steps_per_s": sim,
-                                              "references": refs, "models": summary}, indent=2) + "\n")
-    _write_readme(out, dataset, summary, refs, sim)
+    policies = _published_policies(out)
+    (out / "zoo.json").write_text(json.dumps({"dataset": dataset, "simulator_steps_per_s": sim, "references": refs,
+                                              "models": summary, "policies": policies}, indent=2) + "\n")
+    _write_readme(out, dataset, summary, refs, sim, policies)
+    return 0
+
+
+def _published_policies(out: Path) -> list[dict]:
+    try:
+        old = json.loads((out / "zoo.json").read_text()).get("policies", [])
+    except (OSError, ValueError):
+        old = []
+    return [r for r in old if (out / r["model"]).is_dir()]
+
+
+def _publish_policies(args) -> int:
+    """The seed-0 runs of the comparison's published methods as policy cards, listed in zoo.json and README."""
+    sys.path.insert(0, str(REPO / "scripts"))
+    import agents
+
+    from policies.train import AgentConfig
+
+    out = Path(args.out)
+    try:
+        res = json.loads(Path(args.agents_results).read_text())
+    except (OSError, ValueError) as exc:
+        print(f"build_zoo: --agents-results {args.agents_results}: {exc} (run scripts/agents.py first)",
+              file=sys.stderr)
+        return 2
+    missing = [m for m in agents.PUBLISHED if m not in res["configs"]]
+    if missing:
+        print(f"build_zoo: --agents-results holds no {', '.join(missing)} run", file=sys.stderr)
+        return 2
+    configs = {m: AgentConfig.from_dict(res["configs"][m]) for m in agents.PUBLISHED}
+    rows = agents.publish(configs, Path(args.agents_work), out, lambda s: print(s, flush=True))
+    for r in rows:
+        r["comparison"] = str(Path(args.agents_results).resolve().relative_to(REPO)
+                              if Path(args.agents_results).resolve().is_relative_to(REPO) else args.agents_results)
+    z = json.loads((out / "zoo.json").read_text())
+    z["policies"] = rows
+    (out / "zoo.json").write_text(json.dumps(z, indent=2) + "\n")
+    _write_readme(out, z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"], rows)
     return 0
 
 
@@ -163,7 +246,8 @@ def _merge(out: Path, summary: list[dict]) -> list[dict]:
                                                  if r["family"] in ("fno", "mlp", "lstm") else 9))
 
 
-def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict], sim: float) -> None:
+def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict], sim: float,
+                  policies: list[dict] | None = None) -> None:
     lines = ["# Model zoo", "", "Written by `python scripts/build_zoo.py`; every figure below comes from a run of it "
              "(a run that rebuilds only some models keeps the others' figures from the run that built them; the "
              "simulator's speed is the latest run's).",
@@ -192,29 +276,61 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
         lines += ["", "## Ensembles (v2)", "",
                   "Each an ensemble of K members (training seeds 0..K-1) trained on "
                   + ", ".join(f"`{r['training_dataset']['id']}`" for r in ens[:1])
-                  + " (`--strategy mix-excite`: half IndPenSim's mix, half plant trials stepping every agent input "
-                  "within +-10 %), one folder that loads as one model (`operators.load_pretrained`), its prediction "
-                  "the mean of the members' rollouts, its spread their standard deviation times a per-channel factor "
-                  "fitted on its validation batches. Scored on the same 10 test batches as above; the members' "
-                  "range beside the ensemble; coverage = fraction of true points inside +-2 spreads (full rollout; "
-                  "the members' raw std in brackets). Throughput: batch-steps/s of the whole ensemble (every member "
-                  "each step) at batch 1024, members evaluated together.", "",
-                  "| model | K | params | trained (s) | full nRMSE X | P | V | median yield error (%) | members' P "
-                  "nRMSE (min-max) | coverage X / P / V | batch-steps/s @1024 | x PenSimPy |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|---|---|---:|---:|"]
+                  + " (`--strategy mix-excite --plant env`: half IndPenSim's mix, half plant trials stepping every "
+                  "agent input within +-10 %, every batch on the control env's plant, the PAA loop on), one folder "
+                  "that loads as one model (`operators.load_pretrained`), its prediction the mean of the members' "
+                  "rollouts, its spread their standard deviation times a per-channel factor fitted on its validation "
+                  "batches. Scored on the held-out test batches of its own dataset (the plant it is for), the "
+                  "mechanistic references on the same batches beside it; the members' range; coverage = fraction "
+                  "of true points inside +-2 spreads (full rollout; the members' raw std in brackets); and on the v1 "
+                  "models' 10 test batches above (IndPenSim's plant without the PAA loop for recipe and operator "
+                  "batches, not the plant the ensemble was trained for). Throughput: batch-steps/s of the whole "
+                  "ensemble (every member each step) at batch 1024, members evaluated together.", "",
+                  "| model | K | params | trained (s) | test batches | full nRMSE X | P | V | median yield error (%) | "
+                  "members' P nRMSE (min-max) | coverage X / P / V | v1 test: P nRMSE, yield error (%) | "
+                  "batch-steps/s @1024 | x PenSimPy |",
+                  "|---|---:|---:|---:|---|---:|---:|---:|---:|---|---|---|---:|---:|"]
         for r in ens:
             f, c, raw = r["rollout_nrmse"]["full"], r["coverage"]["full"], r["coverage_raw"]["full"]
             mp = [m["P"] for m in r["members_full_nrmse"]]
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {r['params']:,} | "
-                         f"{r['train_seconds']:.0f} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+                         f"{r['train_seconds']:.0f} | {r['test_batches']} of `{r['test_dataset']['id']}` | "
+                         f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                          f"{r['yield_error_pct_median']:.2f} | {min(mp):.4f}-{max(mp):.4f} | "
                          + " / ".join(f"{c[x]:.2f} ({raw[x]:.2f})" for x in ("X", "P", "V"))
+                         + f" | {r['default_test_full_nrmse']['P']:.4f}, {r['default_test_yield_error_pct_median']:.2f}"
                          + f" | {r['steps_per_s_batch1024']:,.0f} | {r['pensimpy_speedup']:,.0f} |")
+        for ref in ens[0]["references"]:
+            f = ref["rollout_nrmse"]["full"]
+            lines.append(f"| {ref['model']} | – | – | – | the same | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+                         f"{ref['yield_error_pct_median']:.2f} | – | – | – | – | – |")
         lines += ["", "How each model responds to every input against the plant, and its action gradient: "
                   "[results/response-v1](../results/response-v1/README.md) (`python scripts/response.py`)."]
     lines += ["", "One training run per family on 10 test batches does not rank the families: "
               "[results/families-v1](../results/families-v1/README.md) (`python scripts/compare_families.py`) "
               "trains each under three seeds and compares them on 50 further held-out batches."]
+    if policies:
+        lines += ["", "## Policies", "",
+                  "The seed-0 run of each published method of the comparison "
+                  f"([{policies[0]['comparison']}]({Path('..') / Path(policies[0]['comparison']).parent}/README.md)"
+                  "), evaluated on the held-out seeds "
+                  f"{policies[0]['eval_seeds'][0]}–{policies[0]['eval_seeds'][-1]} against the recipe on the same "
+                  "seeds; lineage: the offline dataset or the world model (and its dataset) it was trained from. "
+                  "Load one with `policies.load_pretrained(NAME)`.", "",
+                  "| policy | method | plant batches | yield kg | vs recipe kg (%) | better than recipe on | "
+                  "trained from |", "|---|---|---:|---:|---:|---:|---|"]
+        for r in policies:
+            lin = r["lineage"]
+            src = []
+            if "offline_dataset" in lin:
+                d = lin["offline_dataset"]
+                src.append(f"`{d.get('id')}` ({str(d.get('fingerprint', ''))[:12]})")
+            if "world_model" in lin:
+                w = lin["world_model"]
+                src.append(f"`{w['name']}` on `{w['dataset'].get('id')}` ({str(w['dataset'].get('fingerprint', ''))[:12]})")
+            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['method']} | {r['plant_batches']} | "
+                         f"{r['yield_kg']:.1f} | {r['gain_kg']:+.1f} ({r['gain_pct']:+.2f} %) | {r['wins']}/{r['n']} | "
+                         f"{', '.join(src) or 'the plant only'} |")
     lines += ["", f"Our compiled simulator on the same machine: {sim:,.0f} batch-steps/s (100 batches, 2 cores).",
               "", "Load one with `operators.load_pretrained(\"fno-pensim-v1\")`.", ""]
     (out / "README.md").write_text("\n".join(lines))

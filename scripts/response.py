@@ -18,7 +18,8 @@ computed here:
   several training seeds on different data (the default 100 batches; 1000
   batches of the same mix; 1000 batches of which half are ``excite`` plant
   trials, every agent input stepped at random within +-10 %; the same on the
-  control env's plant, ``--plant env``), scored on
+  control env's plant, ``--plant env``; ``excite1000-r128`` on request: training
+  rollouts of 128 steps instead of 32), scored on
   separate development seeds (``--dev-seeds``), the only seeds any choice was
   made on.
 
@@ -67,9 +68,15 @@ DATA = {"default": GenerateConfig(batches=100),
 #: the dataset names (the zoo's build uses the same, so a shared root shares the data)
 NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indpensim-excite",
          "excite1000env": "indpensim-excite-env"}
+#: variants that change the training, not the data: (data variant, TrainConfig fields)
+TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
+#: the same batches on the control env's plant (the PAA loop on), the plant agents act on
+EXTERNAL_ENV = GenerateConfig(batches=50, seed=1, plant="env")
+#: the ablation's own accuracy check on the env's plant (development data, disjoint from the held-out sets)
+DEV_ENV = GenerateConfig(batches=20, seed=7, plant="env")
 GRAD_STEPS = (10, 50)
 
 
@@ -103,8 +110,9 @@ def trained_model(root: Path, variant: str, family: str, seed: int) -> tuple[Pat
     folder = root / "models" / f"{variant}-{family}-s{seed}"
     if (folder / "record.json").exists():
         return folder, json.loads((folder / "record.json").read_text())["train_seconds"]
-    ds = generate(DATA[variant], root / "datasets", name=NAMES[variant], workers=1).path
-    cfg = TrainConfig(family=family, seed=seed, threads=1)
+    data, fields = TRAINING.get(variant, (variant, {}))
+    ds = generate(DATA[data], root / "datasets", name=NAMES[data], workers=1).path
+    cfg = TrainConfig(family=family, seed=seed, threads=1, **fields)
     model, record = _zoo_member(ds, cfg)
     if model is None:
         model, record = train(ds, cfg, log=lambda s: print(f"[{variant} {family} s{seed}] {s}", file=sys.stderr,
@@ -186,9 +194,9 @@ def main() -> int:
     except ValueError:
         ap.error("seed lists are comma-separated integers or ranges such as 101-110")
     variants = [v for v in args.ablation.split(",") if v]
-    bad = [v for v in variants if v not in DATA]
+    bad = [v for v in variants if v not in DATA and v not in TRAINING]
     if bad:
-        ap.error(f"--ablation: unknown variant(s) {', '.join(bad)} (choose {', '.join(DATA)})")
+        ap.error(f"--ablation: unknown variant(s) {', '.join(bad)} (choose {', '.join([*DATA, *TRAINING])})")
     if set(seeds) & set(dev):
         ap.error("--seeds and --dev-seeds must be disjoint")
     cfg = ResponseConfig()
@@ -200,6 +208,7 @@ def main() -> int:
         dev_runs = plant_runs(held_out_plans(dev), cfg)
         default_test = load_trajectories(generate(DATA["default"], root / "datasets", name=NAMES["default"]).path,
                                          "test")
+        dev_env = load_trajectories(generate(DEV_ENV, root / "datasets", name="indpensim-dev-env").path, None)
         for v in variants:
             for s in tseeds:
                 folder, secs = trained_model(root, v, args.ablation_family, s)
@@ -209,7 +218,11 @@ def main() -> int:
                               lambda m=model: response(ModelResponder(m, dev_runs), dev_runs))
                 acc = _cached(root, "rollout", {"model": fp, "data": default_test.source},
                               lambda m=model: rollout_metrics(m, default_test))
+                acc_env = _cached(root, "rollout", {"model": fp, "data": dev_env.source},
+                                  lambda m=model: rollout_metrics(m, dev_env))
                 ablation.append({"variant": v, "family": args.ablation_family, "seed": s, "train_seconds": secs,
+                                 "dev_env_full_nrmse": acc_env["rollout_nrmse"]["full"],
+                                 "dev_env_yield_error_pct_median": acc_env["yield_error_pct_median"],
                                  "response": rec,
                                  "summary": _summary(rec["cells"]), "test_full_nrmse": acc["rollout_nrmse"]["full"],
                                  "test_yield_error_pct_median": acc["yield_error_pct_median"]})
@@ -236,28 +249,33 @@ def main() -> int:
         print(f"{name}: {_summary(records[name]['cells'])['pass']} cells pass ({time.perf_counter() - t0:.0f} s)",
               file=sys.stderr, flush=True)
     # open-loop accuracy and the ensembles' coverage on 50 held-out batches (compare_families' external set)
-    ext_ds = generate(EXTERNAL, root / "datasets", name="indpensim-external").path
-    ext = load_trajectories(ext_ds, None)
-    accuracy = {}
-    for name, model in models.items():
-        fp = _fingerprint(Path(name) if Path(name).is_dir() else REPO / "cards" / name)
-        accuracy[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source}, lambda m=model: _accuracy(m, ext))
-    refs = _cached(root, "references", {"data": ext.source},
-                   lambda: references(ext_ds, ext, list(STATES), split=None))
+    sets = {}
+    for key, gcfg, dname in (("indpensim", EXTERNAL, "indpensim-external"),
+                             ("env", EXTERNAL_ENV, "indpensim-external-env")):
+        ext_ds = generate(gcfg, root / "datasets", name=dname).path
+        ext = load_trajectories(ext_ds, None)
+        acc = {}
+        for name, model in models.items():
+            fp = _fingerprint(Path(name) if Path(name).is_dir() else REPO / "cards" / name)
+            acc[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source}, lambda m=model, e=ext: _accuracy(m, e))
+        refs = _cached(root, "references", {"data": ext.source},
+                       lambda d=ext_ds, e=ext: references(d, e, list(STATES), split=None))
+        sets[key] = {"tr": ext, "accuracy": acc, "references": refs}
     gplans = held_out_plans(gseeds)
     grads = _cached(root, "gradient", {"models": {n: _fingerprint(Path(n) if Path(n).is_dir() else REPO / "cards" / n)
                                                   for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
                                        "steps": GRAD_STEPS},
                     lambda: gradient_check(models, gplans, GRAD_SWITCH_H, GRAD_STEPS))
-    text = _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models,
-                   accuracy, refs, ext)
+    text = _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets)
     print(text)
     with atomic_folder(Path(args.out), replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(
             {"config": cfg.to_dict(), "seeds": seeds, "dev_seeds": dev, "grad_seeds": gseeds,
              "plant_as_model": {"summary": _summary(plant_rec["cells"])},
              "models": {n: {"summary": _summary(r["cells"]), "cells": r["cells"]} for n, r in records.items()},
-             "gradient": grads, "accuracy": {"dataset": ext.source, "models": accuracy, "references": refs},
+             "gradient": grads,
+             "accuracy": {k: {"dataset": v["tr"].source, "models": v["accuracy"], "references": v["references"]}
+                          for k, v in sets.items()},
              "ablation": [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]}
                           for a in ablation]}, indent=1) + "\n")
         (tmp / "README.md").write_text(text)
@@ -269,6 +287,14 @@ def _fmt(v: float, spec: str = "+.0f") -> str:
     return "–" if v is None or not np.isfinite(v) else format(v, spec)
 
 
+def _variant_text(v: str) -> str:
+    data, fields = TRAINING.get(v, (v, {}))
+    d = DATA[data]
+    text = (f"`{v}`: {d.batches} batches, strategy `{d.strategy}`, generator seed {d.seed}"
+            + (", on the control env's plant (`--plant env`, the PAA loop on)" if d.plant == "env" else ""))
+    return text + "".join(f", training {k}={val}" for k, val in fields.items())
+
+
 def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -> list[str]:
     if not ablation:
         return []
@@ -276,16 +302,17 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
     L = [f"## What the response error comes from ({fam.upper()}, development seeds)", "",
          f"{fam.upper()}s of the default training config (`operators train {fam}`) under training seeds "
          f"{', '.join(str(s) for s in sorted({a['seed'] for a in ablation}))} on each data variant: "
-         + "; ".join(f"`{v}`: {DATA[v].batches} batches, strategy `{DATA[v].strategy}`, generator seed "
-                     f"{DATA[v].seed}" + (", on the control env's plant (`--plant env`, the PAA loop on)"
-                                          if DATA[v].plant == "env" else "") for v in variants)
+         + "; ".join(_variant_text(v) for v in variants)
          + f". Scored on development seeds {dev[0]}–{dev[-1]} (a recipe and an operator batch each), which no "
          "other section uses. Cells pass as in the acceptance: within +-25 kg where the plant's mean effect is "
          "below 25 kg, else sign right on >= 90 % of batches and the mean within +-25 % of the plant's. Open-loop "
-         "accuracy on the default dataset's 10 test batches beside it.", "",
-         "| data | cells passing (of 108), per training seed | Fs x1.1 8 h->end: model kg (plant) | "
-         "Fg x1.1 8 h->end | pressure x1.1 8 h->end | Foil x1.1 8 h->end | test full nRMSE P | "
-         "median yield error % |", "|---|---|---|---|---|---|---:|---:|"]
+         "accuracy (mean over the seeds) on the default dataset's 10 test batches and on 20 development batches of "
+         f"the env's plant (`pendata generate --batches {DEV_ENV.batches} --seed {DEV_ENV.seed} --plant env`) "
+         "beside it.", "",
+         "| data | cells passing (of 108), per training seed | mean abs. error of the cells' mean change, 10 h / "
+         "end of batch (kg) | Fs x1.1 8 h->end: model kg (plant) | Fg x1.1 8 h->end | pressure x1.1 8 h->end | "
+         "Foil x1.1 8 h->end | default test split: full nRMSE P, median yield error % | env plant (20 development "
+         "batches): full nRMSE P, median yield error % |", "|---|---|---|---|---|---|---|---|---|"]
     for v in variants:
         rs = [a for a in ablation if a["variant"] == v]
         passes = ", ".join(str(a["summary"]["pass"]) for a in rs)
@@ -295,12 +322,18 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
             return (", ".join(_fmt(c["model_mean_kg"]) for c in cs) + f" ({_fmt(cs[0]['plant_mean_kg'])})")
         p = [a["test_full_nrmse"]["P"] for a in rs]
         y = [a["test_yield_error_pct_median"] for a in rs]
-        L.append(f"| {v} | {passes} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | "
-                 f"{np.mean(p):.4f} ± {np.std(p, ddof=1) if len(p) > 1 else 0:.4f} | {np.mean(y):.2f} |")
+        pe = [a["dev_env_full_nrmse"]["P"] for a in rs]
+        ye = [a["dev_env_yield_error_pct_median"] for a in rs]
+        def mae(h, rs=rs):
+            return [np.mean([abs(c["model_mean_kg"] - c["plant_mean_kg"]) for c in a["response"]["cells"]
+                             if c["horizon_h"] == h]) for a in rs]
+        err = ", ".join(f"{x:.1f} / {y:.0f}" for x, y in zip(mae(10.0), mae(None)))
+        L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | "
+                 f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} |")
     return L + [""]
 
 
-def _acceptance_lines(cfg, names, records, grads, accuracy) -> list[str]:
+def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
     """Issue 17's acceptance figures, per model, computed from the sections above."""
     def yes(ok):
         return "met" if ok else "not met"
@@ -308,8 +341,8 @@ def _acceptance_lines(cfg, names, records, grads, accuracy) -> list[str]:
     L = ["## Acceptance figures (issue 17), per model", "",
          "Response: the cells of the switch at 8 h to the end of the batch, both factors, per input (the criterion "
          "of the first section). Gradient: the median cosine at H = 10 (>= 0.8 asked). Coverage: full-rollout P points "
-         "inside +-2 spreads on the 50 batches (>= 80 % asked). Accuracy: full-rollout X, P, V nRMSE and median yield "
-         "error on the 50 batches no worse than fno-pensim-v1's.", "",
+         "inside +-2 spreads on the 50 held-out batches of each plant (>= 80 % asked). Accuracy: full-rollout X, P, V "
+         "nRMSE and median yield error on them no worse than fno-pensim-v1's.", "",
          "| criterion | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for name in INPUTS:
         row = f"| response {name} (8 h -> end) |"
@@ -328,34 +361,40 @@ def _acceptance_lines(cfg, names, records, grads, accuracy) -> list[str]:
             v = c["models"][n]["cosine_median"]
             row += f" {yes(v >= 0.8)} ({v:.2f}) |"
         L.append(row)
-    row = "| coverage of full-rollout P |"
-    for n in names:
-        e = accuracy[n].get("ensemble")
-        row += " – |" if e is None else f" {yes(e['coverage']['full']['P'] >= 0.8)} ({e['coverage']['full']['P']:.2f}) |"
-    L.append(row)
-    base = accuracy.get("fno-pensim-v1")
-    if base:
-        row = "| open loop no worse than fno-pensim-v1 (X, P, V, yield) |"
-        b = base["rollout_nrmse"]["full"]
+    for key, st in sets.items():
+        accuracy, label = st["accuracy"], "env plant" if key == "env" else "default plant"
+        row = f"| coverage of full-rollout P ({label}) |"
         for n in names:
-            a = accuracy[n]
-            f = a["rollout_nrmse"]["full"]
-            worse = [c for c in ("X", "P", "V") if f[c] > b[c]] + (
-                ["yield"] if a["yield_error_pct_median"] > base["yield_error_pct_median"] else [])
-            row += f" {yes(not worse)}" + (f" (worse: {', '.join(worse)})" if worse else "") + " |"
+            e = accuracy[n].get("ensemble")
+            row += (" – |" if e is None else
+                    f" {yes(e['coverage']['full']['P'] >= 0.8)} ({e['coverage']['full']['P']:.2f}) |")
         L.append(row)
+        base = accuracy.get("fno-pensim-v1")
+        if base:
+            row = f"| open loop no worse than fno-pensim-v1 ({label}; X, P, V, yield) |"
+            b = base["rollout_nrmse"]["full"]
+            for n in names:
+                a = accuracy[n]
+                f = a["rollout_nrmse"]["full"]
+                worse = [c for c in ("X", "P", "V") if f[c] > b[c]] + (
+                    ["yield"] if a["yield_error_pct_median"] > base["yield_error_pct_median"] else [])
+                row += f" {yes(not worse)}" + (f" (worse: {', '.join(worse)})" if worse else "") + " |"
+            L.append(row)
     L += ["| MPC over the ensemble in results/control-v1 | " + " | ".join("not measured" for _ in names) + " |", ""]
     return L
 
 
-def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models,
-            accuracy, refs, ext) -> str:
+def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets) -> str:
     names = list(records)
     n_b = len(runs.plans)
     L = ["# Response to every input, and the action gradient (written by `scripts/response.py`)", "",
          f"Held-out batches: seeds {seeds[0]}–{seeds[-1]}, each as a `recipe` and an `operator` batch "
-         f"({n_b} batches; `pendata.strategies`), on the plant they are generated on (`plant={cfg.plant}`: recipe "
-         "and operator batches without the PAA loop, as in the training data). Each batch runs under its own "
+         f"({n_b} batches; `pendata.strategies`), on "
+         + ("the control environment's plant (`plant=env`: IndPenSim's PAA loop on, as `pendata/PenSim-v0`, where "
+            "agents and planners act; a model is given the commanded PAA feed plus the loop's mean offset over its "
+            "window, as the learned MPC does)" if cfg.plant == "env" else
+            "the plant each strategy is generated on (`plant=dataset`: recipe and operator batches without the PAA "
+            "loop)") + ". Each batch runs under its own "
          "inputs and with one input scaled by 0.9 or 1.1 from the switch time on (within its bounds; the plant's "
          "loops react). A model reads the plant's history window up to the switch and rolls out open loop under "
          "the same commanded inputs; the yield change is IndPenSim's bookkeeping (V, P, discharge) over the "
@@ -411,32 +450,39 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
             row += f" {m['cosine_median']:.2f} / {m['magnitude_ratio_median']:.2f} |"
         L.append(row)
     L.append("")
-    L += [f"## Open-loop accuracy and calibration on {ext.n_batches} held-out batches", "",
-          f"All {ext.n_batches} batches of `{ext.source['id']}` (`pendata generate --batches {ext.n_batches} --seed 1`, "
-          "the external set of results/families-v1), full open-loop rollouts from the first 8 h under the logged "
-          "inputs; nRMSE = RMSE / range of the channel. Ensembles: their members' range, and the coverage of their "
-          "spread (fraction of true points after the window inside the members' mean +- 2 spreads; the spread "
-          "calibrated on the training data's validation batches, the raw std in brackets).", "",
-          "| model | full nRMSE X | P | V | median yield error (%) | members' P nRMSE | coverage P 1 h / 10 h / full |",
-          "|---|---:|---:|---:|---:|---|---|"]
-    for n in names:
-        a = accuracy[n]
-        f = a["rollout_nrmse"]["full"]
-        mem, cov = "–", "–"
-        if "ensemble" in a:
-            mp = [m["rollout_nrmse"]["full"]["P"] for m in a["ensemble"]["members"]]
-            mem = f"{min(mp):.4f}–{max(mp):.4f}"
-            c, r = a["ensemble"]["coverage"], a["ensemble"]["coverage_raw"]
-            cov = " / ".join(f"{c[h]['P']:.2f} ({r[h]['P']:.2f})" for h in ("1h", "10h", "full"))
-        L.append(f"| {n} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {a['yield_error_pct_median']:.2f} | {mem} | "
-                 f"{cov} |")
-    for ref in refs:
-        f = ref["rollout_nrmse"]["full"]
-        L.append(f"| {ref['model']} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {ref['yield_error_pct_median']:.2f} "
-                 "| – | – |")
-    L += ["", REFERENCE_NOTE, ""]
+    for key, st in sets.items():
+        ext, accuracy, refs = st["tr"], st["accuracy"], st["references"]
+        where = ("on the control env's plant (`--plant env`, the PAA loop on)" if key == "env" else
+                 "on IndPenSim's plant as `pendata generate` makes it by default (recipe and operator batches "
+                 "without the PAA loop)")
+        L += [f"## Open-loop accuracy and calibration on {ext.n_batches} held-out batches, {where}", "",
+              f"All {ext.n_batches} batches of `{ext.source['id']}` (`pendata generate --batches {ext.n_batches} "
+              f"--seed 1{' --plant env' if key == 'env' else ''}`; the external set of results/families-v1"
+              f"{' on the env plant' if key == 'env' else ''}), full open-loop rollouts from the first 8 h under the "
+              "logged inputs; nRMSE = RMSE / range of the channel. Ensembles: their members' range, and the coverage "
+              "of their spread (fraction of true points after the window inside the members' mean +- 2 spreads; the "
+              "spread calibrated on the training data's validation batches, the raw std in brackets).", "",
+              "| model | full nRMSE X | P | V | median yield error (%) | members' P nRMSE | coverage P 1 h / 10 h / "
+              "full |", "|---|---:|---:|---:|---:|---|---|"]
+        for n in names:
+            a = accuracy[n]
+            f = a["rollout_nrmse"]["full"]
+            mem, cov = "–", "–"
+            if "ensemble" in a:
+                mp = [m["rollout_nrmse"]["full"]["P"] for m in a["ensemble"]["members"]]
+                mem = f"{min(mp):.4f}–{max(mp):.4f}"
+                c, r = a["ensemble"]["coverage"], a["ensemble"]["coverage_raw"]
+                cov = " / ".join(f"{c[h]['P']:.2f} ({r[h]['P']:.2f})" for h in ("1h", "10h", "full"))
+            L.append(f"| {n} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {a['yield_error_pct_median']:.2f} | "
+                     f"{mem} | {cov} |")
+        for ref in refs:
+            f = ref["rollout_nrmse"]["full"]
+            L.append(f"| {ref['model']} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+                     f"{ref['yield_error_pct_median']:.2f} | – | – |")
+        L.append("")
+    L += [REFERENCE_NOTE, ""]
     L += _ablation_lines(ablation, variants, dev)
-    L += _acceptance_lines(cfg, names, records, grads, accuracy)
+    L += _acceptance_lines(cfg, names, records, grads, sets)
     L += [f"Command: `python scripts/response.py --models {args.models} --seeds {args.seeds} --grad-seeds "
           f"{args.grad_seeds} --dev-seeds {args.dev_seeds} --ablation {args.ablation} --ablation-seeds "
           f"{args.ablation_seeds}`; torch {torch.__version__}.", ""]

@@ -208,7 +208,7 @@ def test_the_published_v2_ensembles_load_as_one_model_and_predict(name, family, 
     assert sum(p.stat().st_size for p in folder.iterdir()) < 10e6
     ens = load_pretrained(name)
     assert isinstance(ens, Ensemble) and ens.k == 5 and ens.member_family == family
-    assert ens.config.dataset["id"] == "pensim/indpensim-excite-v1"
+    assert ens.config.dataset["id"] == "pensim/indpensim-excite-env-v1"
     assert [ens.config.hyper[f"seed.{k}"] for k in range(5)] == list(range(5))
     metrics = json.loads((folder / "metrics.json").read_text())["metrics"]
     card = (folder / "README.md").read_text()
