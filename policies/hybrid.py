@@ -73,6 +73,12 @@ class HybridConfig:
                 "channel's spread, averages above this (0: never)"})
     refit_every: int = field(default=0, metadata={"help": "plant batches between world-model refits (0: never)"})
     refit_epochs: int = field(default=2, metadata={"help": "epochs of each refit, from the current weights"})
+    #: with the actor trained from the first update, its gradient is an untrained critic's: in a
+    #: measured run (2 warm-up batches, seeds 201-202) every action went to a corner of the box in
+    #: 400 actor updates (Fs -1, Fg +1, pressure +1, ...) and the plant batch lost 500 kg; the critic
+    #: first learns the recipe's neighbourhood from the imagined batches, as TD3's random steps do
+    actor_start: int = field(default=2000, metadata={
+        "help": "critic updates before the actor's first (the actor stays at the recipe meanwhile; 0: none)"})
     zero_init: bool = field(default=True, metadata={
         "help": "start the actor at the recipe (zero output layer): prior knowledge every method has"})
 
@@ -83,7 +89,7 @@ class HybridConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer (got {v!r})")
-        for name in ("warmup_batches", "refit_every"):
+        for name in ("warmup_batches", "refit_every", "actor_start"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be a whole number >= 0 (got {v!r})")
@@ -303,7 +309,17 @@ class HybridTD3(TD3):
         return lam * l_td3 + (1.0 - lam) * scale * l_wm
 
     def update(self, batch, actor_loss_fn=None) -> dict:
-        return super().update(batch, actor_loss_fn or self.hybrid_actor_loss)
+        if self.updates >= self.hyb.actor_start:
+            return super().update(batch, actor_loss_fn or self.hybrid_actor_loss)
+        obs, act, rew, nxt, done = batch           # the critics alone; their targets follow as in TD3
+        loss_c = self.critic_loss(obs, act, rew, nxt, done)
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss_c.backward()
+        self.opt_critic.step()
+        self.updates += 1
+        if self.updates % self.cfg.policy_delay == 0:
+            self._soft_update()
+        return {"critic_loss": float(loss_c.detach())}
 
 
 def describe() -> str:

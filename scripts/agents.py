@@ -58,13 +58,16 @@ GAMMA = 0.995
 
 
 def method_configs(online_batches: int, envs: int, updates_per_step: float, eval_seeds: tuple[int, ...],
-                   world_fno: str, world_mlp: str, dataset: str, root: str | None) -> dict[str, AgentConfig]:
-    """Every method's training config (seed 0); a run's seed replaces it."""
+                   world_fno: str, world_mlp: str, dataset: str, root: str | None,
+                   cql_fields: dict | None = None, hybrid_fields: dict | None = None) -> dict[str, AgentConfig]:
+    """Every method's training config (seed 0); a run's seed replaces it. ``cql_fields`` and
+    ``hybrid_fields`` override CQLConfig's and HybridConfig's defaults (None values ignored)."""
     steps = online_batches * STEPS_PER_BATCH
     td3 = TD3Config(gamma=GAMMA)
     common = dict(steps=steps, envs=envs, updates_per_step=updates_per_step, eval_seeds=eval_seeds, td3=td3)
-    cql = CQLConfig(dataset=dataset, root=root)
-    hyb = HybridConfig(model=world_fno, root=root)
+    cql = CQLConfig(dataset=dataset, root=root, **{k: v for k, v in (cql_fields or {}).items() if v is not None})
+    hyb = HybridConfig(model=world_fno, root=root,
+                       **{k: v for k, v in (hybrid_fields or {}).items() if v is not None})
     return {
         # TD3 as its authors run it: the first episode acts at random
         "td3": AgentConfig(algo="td3", obs="online", start_steps=envs * STEPS_PER_BATCH, **common),
@@ -228,9 +231,23 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
     for name, p in res["analysis"]["paired_vs_hybrid_fno"].items():
         lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} |")
     lines += ["", "## Stage timings", ""] + [f"- {k}: {v:.0f} s" for k, v in timings.items()]
-    lines += ["", f"Command: `python scripts/agents.py --methods {args.methods} --seeds {args.seeds} "
-              f"--online-batches {args.online_batches} --envs {args.envs} --updates-per-step {args.updates_per_step} "
-              f"--eval-seeds {args.eval_seeds}`; torch {torch.__version__}.", ""]
+    cfgs = res["configs"]
+    lines += ["", "## Settings", ""]
+    for name, c in cfgs.items():
+        extra = ""
+        if c["algo"] in ("cql", "cql-td3"):
+            q = c["cql"]
+            extra = (f"; offline data `{q['dataset']}`, alpha {q['alpha']}, {q['samples']} samples, "
+                     f"{q['updates']:,} offline updates, penalty batch {q['penalty_batch'] or 'all'}, "
+                     f"offline ratio {q['offline_ratio']}")
+        elif c["algo"] == "hybrid":
+            h = c["hybrid"]
+            extra = (f"; world model `{h['model']}`, lambda {h['lam']}, H {h['horizon']}, {h['wm_batch']} start "
+                     f"points, {h['warmup_batches']} warm-up batches, penalty {h['penalty']}, cut {h['cut']}, "
+                     f"refit every {h['refit_every'] or 'never'}")
+        lines.append(f"- {name}: obs `{c['obs']}`, {c['updates_per_step']} updates per transition, "
+                     f"{c['start_steps']:,} random-action steps" + extra)
+    lines += ["", f"Command: `python scripts/agents.py {' '.join(sys.argv[1:])}`; torch {torch.__version__}.", ""]
     path.write_text("\n".join(lines))
 
 
@@ -308,6 +325,11 @@ def main() -> int:
     ap.add_argument("--world-mlp", default="mlp-pensim-v1", help="the MLP ablation's world model")
     ap.add_argument("--dataset", default="pensim/indpensim", help="CQL's offline data (and the world models')")
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
+    ap.add_argument("--cql-updates", type=int, help="CQL's offline updates (default CQLConfig's)")
+    ap.add_argument("--penalty-batch", type=int, help="CQL's penalty mini-batch (default CQLConfig's: all)")
+    ap.add_argument("--horizon", type=int, help="the hybrid's imagined horizon H (default HybridConfig's)")
+    ap.add_argument("--wm-batch", type=int, help="the hybrid's start points per actor update (default HybridConfig's)")
+    ap.add_argument("--warmup-batches", type=int, help="the hybrid's imagined warm-up batches (default HybridConfig's)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
     ap.add_argument("--out", default=str(REPO / "results" / "agents-v1"))
     args = ap.parse_args()
@@ -315,7 +337,10 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     eval_seeds = parse_seeds(args.eval_seeds)
     configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
-                             args.world_fno, args.world_mlp, args.dataset, args.root)
+                             args.world_fno, args.world_mlp, args.dataset, args.root,
+                             {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
+                             {"horizon": args.horizon, "wm_batch": args.wm_batch,
+                              "warmup_batches": args.warmup_batches})
     names = args.methods.split(",")
     unknown = [n for n in names if n not in configs]
     if unknown:
@@ -340,6 +365,10 @@ def main() -> int:
         methods[name] = []
         for s in seeds:
             cfg = replace(configs[name], seed=s)
+            cql_run = work / f"cql-s{s}-{_key(replace(configs['cql'], seed=s))}"
+            if name == "cql-td3" and (cql_run / "state.json").is_file():
+                # the same seed's cql run is this one's offline stage (bit-identical to training it again)
+                cfg = replace(cfg, cql=replace(cfg.cql, init=str(cql_run.resolve())))
             rec = run(name, cfg, work, log)
             from policies import load_pretrained
             from policies.evaluate import run_policy

@@ -80,7 +80,7 @@ def test_cql_config_refuses_bad_values():
             HybridConfig(**kw)
 
 
-def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0):
+def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0, actor_start=0):
     """A hybrid agent with a buffer of two logged batches (the dataset's), ready for L_WM."""
     from operators.data import load_trajectories
     from pendata.env import INPUTS
@@ -102,7 +102,8 @@ def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0):
                   np.zeros(2, np.float32), tr.states[:2, k + 1], u[:, k], tr.t[:2, k + 1])
     imag = Imagination(model, view, Recipe().table(0.2, T), 0.2, 0.995, 0.1, horizon, batch)
     agent = HybridTD3(len(view.names), 6, TD3Config(hidden=32), HybridConfig(lam=lam, horizon=horizon,
-                                                                              zero_init=zero_init), seed=seed)
+                                                                              zero_init=zero_init,
+                                                                              actor_start=actor_start), seed=seed)
     agent.attach(imag, buf, np.random.default_rng(seed))
     return agent, imag, buf
 
@@ -118,6 +119,21 @@ def test_lam_1_is_td3_update_for_update(world):
     for m1, m2 in ((agent.actor, td3.actor), (agent.critic1, td3.critic1), (agent.critic2_t, td3.critic2_t)):
         assert torch.equal(_params(m1), _params(m2))
     assert agent.imagination.model_steps == 0          # L_WM was not computed
+
+
+def test_the_actor_waits_for_actor_start_critic_updates(world):
+    agent, _, buf = _imagination(world, lam=0.5, actor_start=6)
+    actor0, critic0, actor_t0 = _params(agent.actor), _params(agent.critic1), _params(agent.actor_t)
+    rng = np.random.default_rng(5)
+    for _ in range(6):
+        assert "actor_loss" not in agent.update(buf.sample(64, rng))
+    assert torch.equal(_params(agent.actor), actor0) and torch.allclose(_params(agent.actor_t), actor_t0, atol=1e-6)
+    assert not torch.equal(_params(agent.critic1), critic0) and agent.imagination.model_steps == 0
+    infos = [agent.update(buf.sample(64, rng)) for _ in range(2)]
+    assert "actor_loss" in infos[1] and not torch.equal(_params(agent.actor), actor0)
+    assert agent.imagination.model_steps > 0
+    with pytest.raises(ValueError, match="actor_start"):
+        HybridConfig(actor_start=-1)
 
 
 def test_the_model_based_loss_reaches_the_actor_through_the_world_model_only(world):
@@ -156,7 +172,7 @@ def test_the_hybrid_trains_warms_up_and_its_folder_loads_to_the_same_actions(wor
                       eval_seeds=(101,), buffer=5000,
                       hybrid=HybridConfig(model=str(world["model_dir"]), root=str(world["root"] / "datasets"),
                                           warmup_batches=2, warmup_envs=2, warmup_updates_per_step=0.02, horizon=2,
-                                          wm_batch=8))
+                                          wm_batch=8, actor_start=4))
     folder, rec = train_agent(cfg, tmp_path / "h", log=lambda s: None)
     assert rec["warmup"]["batches"] == 2 and rec["warmup"]["imagined_steps"] > 0 and rec["model_steps"] > 0
     assert rec["plant_steps"] == 300 and rec["updates"] > 0
