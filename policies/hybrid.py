@@ -574,3 +574,38 @@ def plant_inputs(actions: np.ndarray, model) -> np.ndarray:
     for j, c in enumerate(names):
         u[..., INPUTS.index(c)] = actions[..., j]
     return u
+
+
+def imagined_gain(policy, model, seeds) -> dict:
+    """How much a world model believes a policy gains over the recipe: its yield from the end of the
+    history window to the batch's end, the policy's actions against zero deviations, in the model's
+    rollouts from the simulator's first hours under the recipe (``operators.surrogate.SurrogateEnv``).
+
+    ``policy``: an ActorPolicy whose inputs are the model's view (a hybrid agent's); returns the
+    per-seed imagined yields and the mean predicted gain (kg). Compare with the plant's gain on the
+    same seeds to see how far an agent exploits its model's errors.
+    """
+    from operators.surrogate import SurrogateEnv
+    from pendata.env import PenSimVectorEnv
+
+    view = ModelView(model)
+    seeds = [int(s) for s in seeds]
+    env = PenSimVectorEnv(1)
+    sur = SurrogateEnv(model)
+    sur.reset(seeds)
+    imag = Imagination(model, view, env.recipe, env.dt_h, 1.0, 1.0, 1, 1)
+
+    def run(act) -> np.ndarray:
+        total = np.zeros(len(seeds))
+
+        def on_step(k, st):
+            total[st["live"]] += st["rew"][st["live"]]
+
+        imag.episodes(sur.history, sur.k, act, 0.0, 0.0, on_step)
+        return total
+
+    with torch.no_grad():
+        pol = run(lambda z, k: policy.actor(z).numpy())
+        rec = run(lambda z, k: np.zeros((z.shape[0], len(ENV_ACTIONS)), np.float32))
+    return {"seeds": seeds, "from_h": sur.k * env.dt_h, "policy_kg": pol.tolist(), "recipe_kg": rec.tolist(),
+            "gain_kg": float(np.mean(pol - rec))}

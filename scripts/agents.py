@@ -166,6 +166,8 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
             "train_seconds": [r["train_seconds"] for r in runs], "updates": [r["updates"] for r in runs],
             "plant_batches": n,
         }
+        if all("imagined" in r for r in runs):
+            out[name]["imagined_gain_kg"] = [r["imagined"]["gain_kg"] for r in runs]
     base = "hybrid-fno"
     paired = {}
     if base in out:
@@ -230,6 +232,17 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
               "|---|---:|---|---:|"]
     for name, p in res["analysis"]["paired_vs_hybrid_fno"].items():
         lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} |")
+    hyb = {n: r for n, r in m.items() if r.get("imagined_gain_kg")}
+    if hyb:
+        lines += ["", "## What the world model promised", "",
+                  "Each hybrid's final policy against the recipe on the held-out seeds, as its frozen world model "
+                  "predicts it (open-loop rollouts from the simulator's first 8 h under the recipe, "
+                  "`policies.hybrid.imagined_gain`) and as the plant gives it (the table above). A predicted gain "
+                  "the plant does not give is the model's error the agent learned to exploit.", "",
+                  "| method | world model | predicted gain kg | plant gain kg |", "|---|---|---:|---:|"]
+        for name, r in hyb.items():
+            lines.append(f"| {name} | `{res['configs'][name]['hybrid']['model']}` | "
+                         f"{_ms(r['imagined_gain_kg'], '+.1f')} | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} |")
     lines += ["", "## Stage timings", ""] + [f"- {k}: {v:.0f} s" for k, v in timings.items()]
     cfgs = res["configs"]
     lines += ["", "## Settings", ""]
@@ -382,6 +395,18 @@ def main() -> int:
                 ev.pop("traces")
                 with atomic_path(ev_file) as tmp:
                     tmp.write_text(json.dumps(ev))
+            if cfg.algo == "hybrid":         # what its world model believes the final policy gains
+                im_file = folder.with_suffix(".imagined.json")
+                if im_file.is_file():
+                    rec = {**rec, "imagined": json.loads(im_file.read_text())}
+                else:
+                    from operators import load_pretrained as load_world_model
+                    from policies.hybrid import imagined_gain
+
+                    im = imagined_gain(load_pretrained(folder), load_world_model(cfg.hybrid.model), eval_seeds)
+                    with atomic_path(im_file) as tmp:
+                        tmp.write_text(json.dumps(im))
+                    rec = {**rec, "imagined": im}
             methods[name].append({**rec, "eval": ev})
         timings[name] = time.perf_counter() - t1
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs),

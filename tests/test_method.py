@@ -271,3 +271,23 @@ def test_cql_lagrange_moves_alpha_toward_the_target_gap_and_resumes_it():
     high.update(b)
     again.update(b)
     assert torch.equal(high.log_alpha, again.log_alpha) and torch.equal(_params(high.critic1), _params(again.critic1))
+
+
+def test_imagined_gain_is_zero_for_the_recipe_and_moves_with_the_actions(world):
+    from pendata.env import OBS_SETS
+    from policies.hybrid import imagined_gain
+    from policies.networks import ActorPolicy, PolicyConfig
+
+    model = world["model"]
+    view = ModelView(model)
+    agent = HybridTD3(len(view.names), 6, TD3Config(hidden=16), HybridConfig(zero_init=True), seed=0)
+    pcfg = PolicyConfig(algo="hybrid", obs="estimated", obs_names=tuple(OBS_SETS["estimated"]), n_act=6, hidden=16,
+                        obs_mean=tuple(map(float, view.mean)), obs_std=tuple(map(float, view.std)),
+                        inputs=view.names)
+    pol = ActorPolicy(pcfg, agent.actor)
+    r = imagined_gain(pol, model, [201, 202])
+    assert r["gain_kg"] == 0.0 and r["from_h"] == model.config.history_hours and len(r["policy_kg"]) == 2
+    with torch.no_grad():
+        agent.actor.net[-1].bias[0] = 3.0               # the sugar feed held near +10 %
+    moved = imagined_gain(pol, model, [201, 202])
+    assert moved["recipe_kg"] == r["recipe_kg"] and moved["gain_kg"] != 0.0 and np.isfinite(moved["gain_kg"])
