@@ -24,7 +24,7 @@ Each (method, seed) run is cached under ``--work`` by a hash of its config,
 so an interrupted comparison continues where it stopped and a rerun with the
 same settings trains nothing.
 
-    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--online-batches 20] [--envs 4]
+    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--ablation-seeds 0] [--online-batches 20] [--envs 4]
                              [--eval-seeds 101-120] [--work agents-work] [--out results/agents-v1]
 """
 from __future__ import annotations
@@ -193,7 +193,8 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
     m, refs = res["analysis"]["methods"], res["references"]["eval"]
     rec = refs["recipe"]["summary"]["yield_kg"]["mean"]
     lines = ["# The method's comparison (written by `scripts/agents.py`)", "",
-             f"Training seeds {', '.join(map(str, seeds))} per method; the same online budget of "
+             "Training seeds per method: " + "; ".join(f"{n} {', '.join(map(str, seeds[n]))}" for n in m)
+             + ". The same online budget of "
              f"{args.online_batches} plant batches ({args.envs} stepped together per episode, on the fresh seeds "
              f"{TRAIN_SEED0}..); final policies evaluated on the held-out seeds {eval_seeds[0]}–{eval_seeds[-1]} "
              f"({len(eval_seeds)} batches; never tuned on). gamma {GAMMA} for every agent. Mean ± std over training "
@@ -330,6 +331,7 @@ def main() -> int:
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
                                          "hybrid-fno-no-penalty")
     ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--ablation-seeds", help="training seeds of the hybrid's two ablations (default --seeds)")
     ap.add_argument("--online-batches", type=int, default=20)
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--updates-per-step", type=float, default=0.25)
@@ -347,7 +349,11 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "results" / "agents-v1"))
     args = ap.parse_args()
     torch.set_num_threads(1)
-    seeds = [int(s) for s in args.seeds.split(",")]
+    try:
+        main_seeds = [int(s) for s in args.seeds.split(",")]
+        abl_seeds = [int(s) for s in args.ablation_seeds.split(",")] if args.ablation_seeds else main_seeds
+    except ValueError:
+        ap.error("--seeds and --ablation-seeds are comma-separated integers")
     eval_seeds = parse_seeds(args.eval_seeds)
     configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
                              args.world_fno, args.world_mlp, args.dataset, args.root,
@@ -358,6 +364,7 @@ def main() -> int:
     unknown = [n for n in names if n not in configs]
     if unknown:
         ap.error(f"--methods: unknown {', '.join(unknown)} (choose {', '.join(configs)})")
+    seeds = {n: abl_seeds if n.startswith("hybrid-fno-no-") else main_seeds for n in names}
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, file=sys.stderr, flush=True)
@@ -376,7 +383,7 @@ def main() -> int:
     for name in names:
         t1 = time.perf_counter()
         methods[name] = []
-        for s in seeds:
+        for s in seeds[name]:
             cfg = replace(configs[name], seed=s)
             cql_run = work / f"cql-s{s}-{_key(replace(configs['cql'], seed=s))}"
             if name == "cql-td3" and (cql_run / "state.json").is_file():
