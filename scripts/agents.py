@@ -24,7 +24,7 @@ Each (method, seed) run is cached under ``--work`` by a hash of its config,
 so an interrupted comparison continues where it stopped and a rerun with the
 same settings trains nothing.
 
-    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--ablation-seeds 0] [--online-batches 20] [--envs 4]
+    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 20] [--envs 4]
                              [--eval-seeds 101-120] [--work agents-work] [--out results/agents-v1]
 """
 from __future__ import annotations
@@ -331,7 +331,8 @@ def main() -> int:
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
                                          "hybrid-fno-no-penalty")
     ap.add_argument("--seeds", default="0,1,2")
-    ap.add_argument("--ablation-seeds", help="training seeds of the hybrid's two ablations (default --seeds)")
+    ap.add_argument("--method-seeds", action="append", default=[], metavar="METHOD=SEEDS",
+                    help="one method's training seeds instead of --seeds, e.g. hybrid-fno-no-warmup=0 (repeatable)")
     ap.add_argument("--online-batches", type=int, default=20)
     ap.add_argument("--envs", type=int, default=4)
     ap.add_argument("--updates-per-step", type=float, default=0.25)
@@ -351,9 +352,12 @@ def main() -> int:
     torch.set_num_threads(1)
     try:
         main_seeds = [int(s) for s in args.seeds.split(",")]
-        abl_seeds = [int(s) for s in args.ablation_seeds.split(",")] if args.ablation_seeds else main_seeds
+        own = {}
+        for item in args.method_seeds:
+            method, _, lst = item.partition("=")
+            own[method] = [int(s) for s in lst.split(",")]
     except ValueError:
-        ap.error("--seeds and --ablation-seeds are comma-separated integers")
+        ap.error("--seeds takes comma-separated integers, --method-seeds METHOD=comma-separated integers")
     eval_seeds = parse_seeds(args.eval_seeds)
     configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
                              args.world_fno, args.world_mlp, args.dataset, args.root,
@@ -364,7 +368,9 @@ def main() -> int:
     unknown = [n for n in names if n not in configs]
     if unknown:
         ap.error(f"--methods: unknown {', '.join(unknown)} (choose {', '.join(configs)})")
-    seeds = {n: abl_seeds if n.startswith("hybrid-fno-no-") else main_seeds for n in names}
+    if set(own) - set(names):
+        ap.error(f"--method-seeds: {', '.join(sorted(set(own) - set(names)))} not among --methods")
+    seeds = {n: own.get(n, main_seeds) for n in names}
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, file=sys.stderr, flush=True)
