@@ -244,7 +244,16 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         for name, r in hyb.items():
             lines.append(f"| {name} | `{res['configs'][name]['hybrid']['model']}` | "
                          f"{_ms(r['imagined_gain_kg'], '+.1f')} | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} |")
-    lines += ["", "## Stage timings", ""] + [f"- {k}: {v:.0f} s" for k, v in timings.items()]
+    runs = res["runs"]
+    lines += ["", "## Stage timings", "",
+              "Training wall time of each method's runs as each run recorded it (summed over its seeds; runs "
+              "read back from the cache cost nothing in this invocation, whose own time is beside it), the "
+              "evaluations on the held-out seeds not included:", ""]
+    lines += [f"- {n}: {sum(r['train_seconds'] for r in rs):,.0f} s over {len(rs)} run(s); this invocation "
+              f"{timings.get(n, 0.0):,.0f} s" for n, rs in runs.items()]
+    total = sum(r["train_seconds"] for rs in runs.values() for r in rs)
+    lines += [f"- references (recipe, Fs+10 %, both MPCs on the held-out and training seeds): this invocation "
+              f"{timings.get('references', 0.0):,.0f} s", f"- all training: {total / 3600:.2f} h"]
     cfgs = res["configs"]
     lines += ["", "## Settings", ""]
     for name, c in cfgs.items():

@@ -312,7 +312,7 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
     if policies:
         lines += ["", "## Policies", "",
                   "The seed-0 run of each published method of the comparison "
-                  f"([{policies[0]['comparison']}]({Path('..') / Path(policies[0]['comparison']).parent}/README.md)"
+                  f"([{Path(policies[0]['comparison']).parent}]({Path('..') / Path(policies[0]['comparison']).parent}/README.md)"
                   "), evaluated on the held-out seeds "
                   f"{policies[0]['eval_seeds'][0]}–{policies[0]['eval_seeds'][-1]} against the recipe on the same "
                   "seeds; lineage: the offline dataset or the world model (and its dataset) it was trained from. "
