@@ -231,8 +231,24 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
               "Paired by held-out seed (each method's yield averaged over its training seeds), mean difference "
               "with a 95 % t-interval over the seeds:", "", "| hybrid-fno minus | kg | 95 % interval | hybrid better on |",
               "|---|---:|---|---:|"]
-    for name, p in res["analysis"]["paired_vs_hybrid_fno"].items():
+    paired = res["analysis"]["paired_vs_hybrid_fno"]
+    for name, p in paired.items():
         lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} |")
+
+    def verdict(name: str) -> str:
+        p = paired[name]
+        how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
+        return f"hybrid-fno {how} {name} ({p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}])"
+
+    said = [verdict(n) for n in ("td3", "cql-td3", "hybrid-mlp") if n in paired]
+    if said:
+        lines += ["", "Verdict (from the intervals above, over held-out seeds; training seeds as stated at the top): "
+                  + "; ".join(said) + "."]
+        if "hybrid-mlp" in paired:
+            p = paired["hybrid-mlp"]
+            lines.append("Does the FNO matter? " + ("yes, for the better" if p["lo_kg"] > 0 else
+                                                     "yes, for the worse: the MLP world model does better"
+                                                     if p["hi_kg"] < 0 else "not resolved at these seeds") + ".")
     hyb = {n: r for n, r in m.items() if r.get("imagined_gain_kg")}
     if hyb:
         lines += ["", "## What the world model promised", "",
