@@ -533,6 +533,9 @@ _SIGINT_IN_CALLBACK = """
     import os, signal, sys, weakref
     import pendata.generate as g
 
+    # as in a terminal: a job started in the background (`cmd &`) inherits SIGINT ignored
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
     compute = g.GenerateSpec.compute
     def interrupted_compute(self, u):
         class Obj:
