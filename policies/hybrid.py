@@ -309,17 +309,9 @@ class HybridTD3(TD3):
         return lam * l_td3 + (1.0 - lam) * scale * l_wm
 
     def update(self, batch, actor_loss_fn=None) -> dict:
-        if self.updates >= self.hyb.actor_start:
-            return super().update(batch, actor_loss_fn or self.hybrid_actor_loss)
-        obs, act, rew, nxt, done = batch           # the critics alone; their targets follow as in TD3
-        loss_c = self.critic_loss(obs, act, rew, nxt, done)
-        self.opt_critic.zero_grad(set_to_none=True)
-        loss_c.backward()
-        self.opt_critic.step()
-        self.updates += 1
-        if self.updates % self.cfg.policy_delay == 0:
-            self._soft_update()
-        return {"critic_loss": float(loss_c.detach())}
+        # the critics alone (their targets following as in TD3) until actor_start updates are done
+        return super().update(batch, actor_loss_fn or self.hybrid_actor_loss,
+                              train_actor=self.updates >= self.hyb.actor_start)
 
 
 def describe() -> str:

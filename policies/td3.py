@@ -118,8 +118,9 @@ class TD3:
         """L_TD3: minus the first critic's value of the actor's action."""
         return -self.critic1(obs, self.actor(obs)).mean()
 
-    def update(self, batch, actor_loss_fn=None) -> dict:
-        """One critic step; every ``policy_delay``-th call an actor step and soft target updates."""
+    def update(self, batch, actor_loss_fn=None, train_actor: bool = True) -> dict:
+        """One critic step; every ``policy_delay``-th call an actor step (unless ``train_actor`` is
+        false) and soft target updates."""
         obs, act, rew, nxt, done = batch
         loss_c = self.critic_loss(obs, act, rew, nxt, done)
         self.opt_critic.zero_grad(set_to_none=True)
@@ -128,12 +129,13 @@ class TD3:
         self.updates += 1
         out = {"critic_loss": float(loss_c.detach())}
         if self.updates % self.cfg.policy_delay == 0:
-            loss_a = (actor_loss_fn or self.actor_loss)(obs)
-            self.opt_actor.zero_grad(set_to_none=True)
-            loss_a.backward()
-            self.opt_actor.step()
+            if train_actor:
+                loss_a = (actor_loss_fn or self.actor_loss)(obs)
+                self.opt_actor.zero_grad(set_to_none=True)
+                loss_a.backward()
+                self.opt_actor.step()
+                out["actor_loss"] = float(loss_a.detach())
             self._soft_update()
-            out["actor_loss"] = float(loss_a.detach())
         return out
 
     @torch.no_grad()

@@ -87,9 +87,24 @@ def _key(cfg: AgentConfig) -> str:
     return hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:12]
 
 
+def run_folder(work: Path, method: str, cfg: AgentConfig) -> Path:
+    """Where one (method, seed) run is cached: named by its method, seed and config hash."""
+    return work / f"{method}-s{cfg.seed}-{_key(cfg)}"
+
+
+def _json_cached(path: Path, compute):
+    """The JSON at ``path``, else ``compute()`` written there atomically."""
+    if path.is_file():
+        return json.loads(path.read_text())
+    value = compute()
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(value))
+    return value
+
+
 def run(method: str, cfg: AgentConfig, work: Path, log) -> dict:
     """Train one (method, seed) run, or read it back from the cache; its record."""
-    folder = work / f"{method}-s{cfg.seed}-{_key(cfg)}"
+    folder = run_folder(work, method, cfg)
     if (folder / "config.json").is_file():
         return json.loads((folder / "config.json").read_text())["training"]["record"]
     shutil.rmtree(folder, ignore_errors=True)
@@ -332,7 +347,7 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log) -> li
     for method, name in PUBLISHED.items():
         cfg = replace(configs[method], seed=0)
         rec = run(method, cfg, work, log)
-        src = work / f"{method}-s0-{_key(cfg)}"
+        src = run_folder(work, method, cfg)
         with atomic_folder(cards / name, replace=True) as tmp:
             for f in ("config.json", "model.safetensors"):
                 shutil.copy2(src / f, tmp / f)
@@ -403,12 +418,7 @@ def main() -> int:
     t0 = time.perf_counter()
     train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
     refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
-    if refs_file.is_file():
-        refs = json.loads(refs_file.read_text())
-    else:
-        refs = references(eval_seeds, train_seeds, log)
-        with atomic_path(refs_file) as tmp:
-            tmp.write_text(json.dumps(refs))
+    refs = _json_cached(refs_file, lambda: references(eval_seeds, train_seeds, log))
     timings["references"] = time.perf_counter() - t0
     methods = {}
     for name in names:
@@ -416,7 +426,7 @@ def main() -> int:
         methods[name] = []
         for s in seeds[name]:
             cfg = replace(configs[name], seed=s)
-            cql_run = work / f"cql-s{s}-{_key(replace(configs['cql'], seed=s))}"
+            cql_run = run_folder(work, "cql", replace(configs["cql"], seed=s))
             if name == "cql-td3" and (cql_run / "state.json").is_file():
                 # the same seed's cql run is this one's offline stage (bit-identical to training it again)
                 cfg = replace(cfg, cql=replace(cfg.cql, init=str(cql_run.resolve())))
@@ -424,27 +434,22 @@ def main() -> int:
             from policies import load_pretrained
             from policies.evaluate import run_policy
 
-            folder = work / f"{name}-s{s}-{_key(cfg)}"
-            ev_file = folder.with_suffix(".eval.json")
-            if ev_file.is_file():
-                ev = json.loads(ev_file.read_text())
-            else:
+            folder = run_folder(work, name, cfg)
+
+            def evaluate(folder=folder, cfg=cfg):
                 ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
                 ev.pop("traces")
-                with atomic_path(ev_file) as tmp:
-                    tmp.write_text(json.dumps(ev))
-            if cfg.algo == "hybrid":         # what its world model believes the final policy gains
-                im_file = folder.with_suffix(".imagined.json")
-                if im_file.is_file():
-                    rec = {**rec, "imagined": json.loads(im_file.read_text())}
-                else:
-                    from operators import load_pretrained as load_world_model
-                    from policies.hybrid import imagined_gain
+                return ev
 
-                    im = imagined_gain(load_pretrained(folder), load_world_model(cfg.hybrid.model), eval_seeds)
-                    with atomic_path(im_file) as tmp:
-                        tmp.write_text(json.dumps(im))
-                    rec = {**rec, "imagined": im}
+            ev = _json_cached(folder.with_suffix(".eval.json"), evaluate)
+            if cfg.algo == "hybrid":         # what its world model believes the final policy gains
+                from operators import load_pretrained as load_world_model
+                from policies.hybrid import imagined_gain
+
+                rec = {**rec, "imagined": _json_cached(
+                    folder.with_suffix(".imagined.json"),
+                    lambda folder=folder, cfg=cfg: imagined_gain(load_pretrained(folder),
+                                                                 load_world_model(cfg.hybrid.model), eval_seeds))}
             methods[name].append({**rec, "eval": ev})
         timings[name] = time.perf_counter() - t1
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs),
