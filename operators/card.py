@@ -23,6 +23,8 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     name = name or folder.name
     ens = metrics.get("ensemble")
     fam = getattr(model, "member_family", cfg.family)
+    # sorted as config.json stores them, so a card written after training reads as one rewritten from disk
+    training, dataset = (json.loads(json.dumps(d, sort_keys=True)) for d in (cfg.training, cfg.dataset))
     full = metrics["rollout_nrmse"]["full"]
     results = [{"name": f"full-rollout nRMSE {c}", "type": "nrmse", "value": round(full[c], 5)} for c in ("X", "P", "V")]
     results += [{"name": f"one-step nRMSE {c}", "type": "nrmse", "value": round(metrics["one_step_nrmse"][c], 6)}
@@ -38,9 +40,9 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
         "tags": ["world-model", "neural-operator" if fam == "fno" else fam, "indpensim",
                  "penicillin", "bioprocess", "time-series"] + (["ensemble"] if ens else []),
         "datasets": [cfg.dataset.get("id", "")],
-        "pendata": {"kind": "world-model", "family": cfg.family, "parameters": model.n_params(), "dataset": cfg.dataset,
+        "pendata": {"kind": "world-model", "family": cfg.family, "parameters": model.n_params(), "dataset": dataset,
                     "hyper": cfg.hyper, "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
-                    "states": list(cfg.states), "actions": list(cfg.actions), "training": cfg.training,
+                    "states": list(cfg.states), "actions": list(cfg.actions), "training": training,
                     "schema_version": cfg.schema_version},
         "model-index": [{"name": name, "results": [{
             "task": {"type": "time-series-forecasting", "name": "IndPenSim one-step and open-loop prediction"},
@@ -102,7 +104,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                   f"{metrics['steps_per_s_batch1024']:,.0f} batch-steps/s at batch 1024 "
                   f"({metrics['pensimpy_speedup']:,.0f}x PenSimPy's 421).", ""]
     lines += ["## Use", "", "```python", "import operators", f"model = operators.load_pretrained(\"{name}\")",
-              "```", "", "## Training config", "", "```json", json.dumps(cfg.training, indent=2), "```", ""]
+              "```", "", "## Training config", "", "```json", json.dumps(training, indent=2), "```", ""]
     (folder / "README.md").write_text("\n".join(lines))
     (folder / "metrics.json").write_text(json.dumps({"record": record, "metrics": metrics, "transfer": transfer,
                                                      "references": references}, indent=2))

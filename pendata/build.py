@@ -34,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import __version__, schema, store
+from .parallel import BackendError, check_backend, ray_map
 from .strategies import STRATEGIES
 
 
@@ -245,13 +246,10 @@ def build(spec: Spec, root: Path, name: str, workers: int | None = None, resume:
     """Build (or find) the dataset of ``spec`` under ``root`` as ``pensim/<name>-v<N>``."""
     store.check_name(name)
     store.check_root(root, create=False)
-    if backend not in ("local", "ray"):
-        raise ConfigError(f"unknown backend {backend!r} (choose local or ray)")
-    if backend == "ray":
-        try:
-            import ray  # noqa: F401  (only whether it is installed)
-        except ImportError:
-            raise ConfigError("--backend ray needs Ray: pip install -e '.[distributed]'") from None
+    try:
+        check_backend(backend)
+    except BackendError as exc:
+        raise ConfigError(str(exc)) from None
     store.check_root(root, create=True)
     config = spec.config()
     with store.name_lock(root, name), _interrupt_guard() as interrupted:
@@ -362,31 +360,10 @@ def _from_ipc(data: bytes) -> pa.Table:
 
 
 def _run_units_ray(spec: Spec, units, todo, parts, address, progress) -> None:
-    import ray
-
-    started_here = not ray.is_initialized()
-    if started_here:
-        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False)
-    try:
-        remote = ray.remote(_ray_unit)
-        spec_ref = ray.put(spec)
-        limit = max(2, int(ray.cluster_resources().get("CPU", 2)) * 2)
-        queue = list(todo)
-        inflight: dict = {}
-        while queue or inflight:
-            while queue and len(inflight) < limit:
-                u = queue.pop(0)
-                inflight[remote.remote(spec_ref, u)] = u
-            ready, _ = ray.wait(list(inflight), num_returns=1)
-            for ref in ready:
-                u = inflight.pop(ref)
-                steps_b, batches_b, spectra = ray.get(ref)
-                write_unit(parts, u, _from_ipc(steps_b), _from_ipc(batches_b), spectra)
-                if progress:
-                    progress(len(units[u]))
-    finally:
-        if started_here:
-            ray.shutdown()
+    for i, (steps_b, batches_b, spectra) in ray_map(_ray_unit, [(spec, u) for u in todo], address):
+        write_unit(parts, todo[i], _from_ipc(steps_b), _from_ipc(batches_b), spectra)
+        if progress:
+            progress(len(units[todo[i]]))
 
 
 # ---------------------------------------------------------------- assembly

@@ -22,7 +22,9 @@ held-out seed, with 95 % t-intervals.
 
 Each (method, seed) run is cached under ``--work`` by a hash of its config,
 so an interrupted comparison continues where it stopped and a rerun with the
-same settings trains nothing.
+same settings trains nothing. ``--backend ray [--address ...]`` runs the
+independent runs (and the reference rows) as Ray tasks, cql-td3 after the
+cql runs it starts from; results are those of the local run.
 
     python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 20] [--envs 4]
                              [--eval-seeds 101-120] [--work agents-work] [--out results/agents-v1]
@@ -42,6 +44,7 @@ import numpy as np
 import torch
 
 from pendata.cli import parse_seeds
+from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
 from policies.cql import CQLConfig
@@ -112,6 +115,48 @@ def run(method: str, cfg: AgentConfig, work: Path, log) -> dict:
     _, record = train_agent(cfg, folder, log=lambda s: log(f"[{method} s{cfg.seed}] {s}"))
     log(f"[{method} s{cfg.seed}] done in {time.perf_counter() - t0:.0f} s")
     return record
+
+
+def job(kind: str, *args):
+    """``references_job(*args)`` or ``method_job(*args)``: what ``run_jobs`` runs, locally or as a Ray task."""
+    return references_job(*args) if kind == "references" else method_job(*args)
+
+
+def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -> dict:
+    """One (method, seed) run end to end, each step cached under ``work``: trained, evaluated on
+    ``eval_seeds`` and, for a hybrid, what its world model promises; its record with ``eval`` (and
+    ``imagined``) and the seconds this call took. A job of ``pendata.parallel.run_jobs``: local or a Ray task."""
+    from operators import load_pretrained as load_world_model
+    from policies import load_pretrained
+    from policies.evaluate import run_policy
+    from policies.hybrid import imagined_gain
+
+    torch.set_num_threads(1)            # evaluation as the driver runs it (training sets cfg.threads)
+    t0 = time.perf_counter()
+    log = lambda s: print(s, file=sys.stderr, flush=True)
+    rec = run(name, cfg, work, log)
+    folder = run_folder(work, name, cfg)
+
+    def evaluate():
+        ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
+        ev.pop("traces")
+        return ev
+
+    ev = _json_cached(folder.with_suffix(".eval.json"), evaluate)
+    if cfg.algo == "hybrid":         # what its world model believes the final policy gains
+        rec = {**rec, "imagined": _json_cached(
+            folder.with_suffix(".imagined.json"),
+            lambda: imagined_gain(load_pretrained(folder), load_world_model(cfg.hybrid.model), eval_seeds))}
+    return {**rec, "eval": ev, "job_seconds": time.perf_counter() - t0}
+
+
+def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int]) -> dict:
+    """The reference rows (cached at ``path``) and the seconds this call took; a job like method_job."""
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    refs = _json_cached(path, lambda: references(eval_seeds, train_seeds,
+                                                 lambda s: print(s, file=sys.stderr, flush=True)))
+    return {**refs, "job_seconds": time.perf_counter() - t0}
 
 
 def references(eval_seeds: list[int], train_seeds: list[int], log) -> dict:
@@ -388,7 +433,15 @@ def main() -> int:
     ap.add_argument("--warmup-batches", type=int, help="the hybrid's imagined warm-up batches (default HybridConfig's)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
     ap.add_argument("--out", default=str(REPO / "results" / "agents-v1"))
+    ap.add_argument("--backend", default="local", choices=BACKENDS,
+                    help="run the independent (method, seed) runs one after another here, or as Ray tasks")
+    ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --work must be on a "
+                                      "filesystem every node sees)")
     args = ap.parse_args()
+    try:
+        check_backend(args.backend, args.address)
+    except BackendError as exc:
+        ap.error(str(exc))
     torch.set_num_threads(1)
     try:
         main_seeds = [int(s) for s in args.seeds.split(",")]
@@ -400,7 +453,8 @@ def main() -> int:
         ap.error("--seeds takes comma-separated integers, --method-seeds METHOD=comma-separated integers")
     eval_seeds = parse_seeds(args.eval_seeds)
     configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
-                             args.world_fno, args.world_mlp, args.dataset, args.root,
+                             args.world_fno, args.world_mlp, args.dataset,
+                             str(Path(args.root).resolve()) if args.root else None,
                              {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
                              {"horizon": args.horizon, "wm_batch": args.wm_batch,
                               "warmup_batches": args.warmup_batches})
@@ -411,47 +465,33 @@ def main() -> int:
     if set(own) - set(names):
         ap.error(f"--method-seeds: {', '.join(sorted(set(own) - set(names)))} not among --methods")
     seeds = {n: own.get(n, main_seeds) for n in names}
-    work = Path(args.work)
+    work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     log = lambda s: print(s, file=sys.stderr, flush=True)
-    timings = {}
-    t0 = time.perf_counter()
     train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
     refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
-    refs = _json_cached(refs_file, lambda: references(eval_seeds, train_seeds, log))
-    timings["references"] = time.perf_counter() - t0
-    methods = {}
+    plan = []                      # (method, cfg), in the order of --methods and its seeds
     for name in names:
-        t1 = time.perf_counter()
-        methods[name] = []
         for s in seeds[name]:
             cfg = replace(configs[name], seed=s)
             cql_run = run_folder(work, "cql", replace(configs["cql"], seed=s))
-            if name == "cql-td3" and (cql_run / "state.json").is_file():
+            if name == "cql-td3" and ((cql_run / "state.json").is_file() or s in seeds.get("cql", ())):
                 # the same seed's cql run is this one's offline stage (bit-identical to training it again)
                 cfg = replace(cfg, cql=replace(cfg.cql, init=str(cql_run.resolve())))
-            rec = run(name, cfg, work, log)
-            from policies import load_pretrained
-            from policies.evaluate import run_policy
-
-            folder = run_folder(work, name, cfg)
-
-            def evaluate(folder=folder, cfg=cfg):
-                ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
-                ev.pop("traces")
-                return ev
-
-            ev = _json_cached(folder.with_suffix(".eval.json"), evaluate)
-            if cfg.algo == "hybrid":         # what its world model believes the final policy gains
-                from operators import load_pretrained as load_world_model
-                from policies.hybrid import imagined_gain
-
-                rec = {**rec, "imagined": _json_cached(
-                    folder.with_suffix(".imagined.json"),
-                    lambda folder=folder, cfg=cfg: imagined_gain(load_pretrained(folder),
-                                                                 load_world_model(cfg.hybrid.model), eval_seeds))}
-            methods[name].append({**rec, "eval": ev})
-        timings[name] = time.perf_counter() - t1
+            plan.append((name, cfg))
+    # two waves: a cql-td3 run starts from its cql run, which the first wave trains
+    waves = [[p for p in plan if p[1].cql is None or not p[1].cql.init],
+             [p for p in plan if p[1].cql is not None and p[1].cql.init]]
+    t0 = time.perf_counter()
+    refs, *done = run_jobs(job, [("references", refs_file, eval_seeds, train_seeds)]
+                           + [("method", n, c, work, eval_seeds) for n, c in waves[0]], args.backend, args.address)
+    done += run_jobs(job, [("method", n, c, work, eval_seeds) for n, c in waves[1]], args.backend, args.address)
+    log(f"all runs in {time.perf_counter() - t0:.0f} s ({args.backend})")
+    methods = {name: [] for name in names}
+    timings = {"references": refs.pop("job_seconds", 0.0)}
+    for (name, _), rec in sorted(zip(waves[0] + waves[1], done), key=lambda x: plan.index(x[0])):
+        timings[name] = timings.get(name, 0.0) + rec.pop("job_seconds")
+        methods[name].append(rec)
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
            "runs": {n: [{k: v for k, v in r.items() if k != "eval"} for r in rs] for n, rs in methods.items()}}

@@ -60,6 +60,7 @@ from operators.evaluate import (
 from operators.registry import FAMILIES
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
+from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.store import atomic_folder
 
 REPO = Path(__file__).resolve().parent.parent
@@ -129,6 +130,16 @@ def trained(spec: str, seed: int, ds: Path, models: Path, epochs: int | None = N
     return model, record["train_seconds"]
 
 
+def family_job(fam: str, seed: int, ds: Path, models: Path, epochs: int | None, sets: dict, threads: int) -> dict:
+    """One (family, seed) run: trained (or read back from ``models``), evaluated on ``sets`` and by its
+    sugar-feed response; a job of ``pendata.parallel.run_jobs`` (local or a Ray task), its evaluation on
+    ``threads`` torch threads wherever it runs."""
+    torch.set_num_threads(threads)
+    model, secs = trained(fam, seed, ds, models, epochs)
+    return {"family": fam, "seed": seed, "params": model.n_params(), "train_seconds": secs,
+            **evaluate(model, sets), "action_response": action_response(model, RESPONSE_SEEDS)}
+
+
 def _same_run(model, cfg: TrainConfig) -> bool:
     """Whether a cached checkpoint was trained with cfg (hyper-parameters compared as resolved)."""
     want = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg))).items() if k != "hyper"}
@@ -159,7 +170,15 @@ def main() -> int:
     ap.add_argument("--epochs", type=int, help="override the default training epochs (a quick check)")
     ap.add_argument("--root", help="datasets and trained checkpoints (default: a temporary folder)")
     ap.add_argument("--out", default=str(REPO / "results" / "families-v1"))
+    ap.add_argument("--backend", default="local", choices=BACKENDS,
+                    help="train and evaluate the (family, seed) runs one after another here, or as Ray tasks")
+    ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --root must be on a "
+                                      "filesystem every node sees)")
     args = ap.parse_args()
+    try:
+        check_backend(args.backend, args.address)
+    except BackendError as exc:
+        ap.error(str(exc))
     families = args.families.split(",")
     for spec in families:
         try:
@@ -174,7 +193,7 @@ def main() -> int:
         ap.error(f"--seeds must be comma-separated integers (got {args.seeds!r})")
     if args.external_batches < 2:
         ap.error("--external-batches must be at least 2")
-    root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="families-"))
+    root = Path(args.root).resolve() if args.root else Path(tempfile.mkdtemp(prefix="families-"))
     t0 = time.perf_counter()
     ds = generate(GenerateConfig(batches=100), root / "datasets").path
     ext = generate(GenerateConfig(batches=args.external_batches, seed=1), root / "datasets").path
@@ -183,15 +202,13 @@ def main() -> int:
             "test": references(ds, sets["test"], list(STATES))}
     print(f"datasets in {time.perf_counter() - t0:.0f} s: {ds}, {ext}", file=sys.stderr, flush=True)
 
-    runs = []
-    for fam in families:
-        for seed in seeds:
-            model, secs = trained(fam, seed, ds, root / "models", args.epochs)
-            runs.append({"family": fam, "seed": seed, "params": model.n_params(), "train_seconds": secs,
-                         **evaluate(model, sets), "action_response": action_response(model, RESPONSE_SEEDS)})
-            e = runs[-1]["external"]
-            print(f"{fam} s{seed}: external full nRMSE " + " ".join(f"{c} {e['full_nrmse'][c]:.4f}" for c in KEY)
-                  + f", median yield error {e['yield_error_pct_median']:.2f} %", file=sys.stderr, flush=True)
+    calls = [(fam, seed, ds, root / "models", args.epochs, sets, torch.get_num_threads())
+             for fam in families for seed in seeds]
+    runs = run_jobs(family_job, calls, args.backend, args.address, num_cpus=TrainConfig().threads)
+    for r in runs:
+        e = r["external"]
+        print(f"{r['family']} s{r['seed']}: external full nRMSE " + " ".join(f"{c} {e['full_nrmse'][c]:.4f}" for c in KEY)
+              + f", median yield error {e['yield_error_pct_median']:.2f} %", file=sys.stderr, flush=True)
 
     summary, paired = {}, {}
     for name in sets:

@@ -254,7 +254,7 @@ def test_raman_datasets_store_spectra_and_apc_controls_from_the_estimate(tmp_pat
 
 
 def test_the_ray_backend_gives_the_local_fingerprint(tmp_path):
-    pytest.importorskip("ray")
+    # Ray is in the test extra: no skip, so a broken Ray path fails CI
     cfg = GenerateConfig(batches=60)
     ray_out = generate(cfg, tmp_path / "ray", backend="ray")
     local = generate(cfg, tmp_path / "local", workers=1)
