@@ -38,7 +38,8 @@ try:
     from gymnasium.error import ResetNeeded
     from gymnasium.vector import AutoresetMode, VectorEnv
 except ImportError as exc:  # pragma: no cover
-    raise ImportError("pendata.env needs gymnasium: pip install gymnasium") from exc
+    # AutoresetMode came with gymnasium 1.1 (d3rlpy 2.8.1, for one, pins 1.0.0)
+    raise ImportError("pendata.env needs gymnasium>=1.1 (pip install 'gymnasium>=1.1'): " + str(exc)) from exc
 
 from .sim import control as ctl
 from .sim.disturbances import MAX_SEED

@@ -1,4 +1,5 @@
 """`pendata export`: Minari and D4RL-style npz exports equal pendata.transitions, written atomically."""
+import importlib.util
 import json
 import os
 import signal
@@ -211,3 +212,15 @@ def test_minari_absent_is_one_line(ds, tmp_path):
     assert r.returncode == 2 and one_line(r) and "pip install -e '.[minari]'" in r.stderr
     assert not (tmp_path / "m").exists()
     assert Path(tmp_path).exists()
+
+
+def test_the_d3rlpy_peer_script_refuses_bad_input_in_one_line():
+    """scripts/peer_d3rlpy.py without d3rlpy (the test extra leaves it out: its gymnasium pin conflicts with ours)
+    says how to install it; bad budgets are refused before anything is read."""
+    script = str(Path(__file__).resolve().parent.parent / "scripts" / "peer_d3rlpy.py")
+    cases = [(["--steps", "500,100"], "ascending positive integers"), (["--steps", "x"], "ascending positive")]
+    if importlib.util.find_spec("d3rlpy") is None:
+        cases.append(([], "pip install --no-deps d3rlpy==2.8.1"))
+    for args, msg in cases:
+        r = subprocess.run([sys.executable, script, *args], capture_output=True, text=True)
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -91,3 +91,4 @@ def test_the_scripts_refuse_a_bad_backend_in_one_line(script):
         r = subprocess.run([sys.executable, str(REPO / "scripts" / f"{script}.py"), *args],
                            capture_output=True, text=True)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+
