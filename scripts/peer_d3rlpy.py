@@ -112,19 +112,24 @@ def write_readme(path: Path, res: dict) -> None:
         L.append(f"| {name} | {r.get('steps', 0):,} | {r.get('train_seconds', 0.0):,.0f} | {y.mean():.1f} ± {y.std(ddof=1):.1f} | "
                  + (f"{p['mean']:+.1f} | [{p['ci95'][0]:+.1f}, {p['ci95'][1]:+.1f}] | {p['wins']}/{p['n']} |" if p
                     else "0.0 | | |"))
-    L += ["", "Paired by seed, d3rlpy minus ours (`cql-pensim-v1`):", ""]
-    for name, p in res["versus_ours"].items():
-        L.append(f"- {name}: {p['mean']:+.1f} kg [{p['ci95'][0]:+.1f}, {p['ci95'][1]:+.1f}], better on {p['wins']} of {p['n']}")
+    L += ["", "Paired by seed, d3rlpy minus ours (mean kg, 95 % t-interval, seeds where d3rlpy is better):", "",
+          "| d3rlpy | " + " | ".join(res["versus_ours"][next(iter(res["versus_ours"]))]) + " |",
+          "|---|" + "---|" * len(res["versus_ours"][next(iter(res["versus_ours"]))])]
+    for name, per in res["versus_ours"].items():
+        L.append(f"| {name} | " + " | ".join(f"{p['mean']:+.1f} [{p['ci95'][0]:+.1f}, {p['ci95'][1]:+.1f}], "
+                                            f"{p['wins']}/{p['n']}" for p in per.values()) + " |")
     L += ["", "## Setup", "",
           f"- d3rlpy: `CQLConfig()` defaults ({', '.join(f'{k} {v}' for k, v in res['d3rlpy_config'].items())}) plus "
           "`StandardObservationScaler` fitted on the dataset; seed " f"{res['seed']}; device CPU, "
-          f"{res['threads']} torch thread(s).",
-          f"- ours: `cql-pensim-v1` from the zoo, as published ({res['ours']['updates']:,} updates, trained in "
-          f"{res['ours']['train_seconds']:,.0f} s on the same split: CQL(H) on TD3's twin critics, alpha "
-          f"{res['ours']['alpha']}, {res['ours']['samples']} sampled actions, gamma {res['ours']['gamma']}, "
-          f"reward scale {res['ours']['reward_scale']}); its card's number is its own training record, "
-          "re-evaluated here by the same call as d3rlpy's.",
-          "- versions that resolved together: " + ", ".join(f"{k} {v}" for k, v in res["versions"].items()) + ".",
+          f"{res['threads']} torch thread(s)" + (f"; its rows are the earlier run's of this exact config, read back "
+                                                 f"from `results.json` ({res['d3rlpy_reused']})" if res.get("d3rlpy_reused")
+                                                 else "") + "."]
+    for name, o in res["ours"].items():
+        L.append(f"- {name}: {o['updates']:,} updates, trained in {o['train_seconds']:,.0f} s on "
+                 f"`{o['dataset']}`: CQL(H) on TD3's twin critics, alpha {o['alpha']}, {o['samples']} sampled "
+                 f"actions (penalty on {o['penalty_batch']} states per mini-batch), gamma {o['gamma']}, reward scale "
+                 f"{o['reward_scale']}, batch {o['batch_size']}; evaluated here by the same call as d3rlpy's.")
+    L += ["- versions that resolved together: " + ", ".join(f"{k} {v}" for k, v in res["versions"].items()) + ".",
           "", f"Command: `{res['command']}`.", ""]
     L += res["notes"]
     path.write_text("\n".join(L) + "\n")
@@ -141,7 +146,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--eval-seeds", default="101-120")
-    ap.add_argument("--ours", default="cql-pensim-v1", help="our CQL policy (zoo name or run folder)")
+    ap.add_argument("--ours", default="cql-pensim-v1",
+                    help="our CQL policies, comma-separated (zoo names or run folders)")
     ap.add_argument("--out", default=str(REPO / "results" / "peers-v1"))
     args = ap.parse_args()
     try:
@@ -168,40 +174,61 @@ def main() -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)
     try:
         tr = transitions(args.dataset, split=args.split, obs="online", root=args.root)
-        ours = load_pretrained(args.ours)
+        ours = {name: load_pretrained(name) for name in args.ours.split(",")}
     except (TransitionsError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     log(tr.summary())
 
-    d3rlpy.seed(args.seed)
-    dataset = mdp_dataset(tr)
     cfg = d3rlpy.algos.CQLConfig(observation_scaler=d3rlpy.preprocessing.StandardObservationScaler())
-    algo = cfg.create(device="cpu:0")
-    rows = {"recipe": evaluation(RecipePolicy(), eval_seeds)}
-    ours_rec = ours.config.training          # its training config and record, as its checkpoint keeps them
-    rows["ours: " + args.ours] = {**evaluation(ours, eval_seeds), "steps": ours_rec["record"]["updates"],
-                                  "train_seconds": ours_rec["record"]["train_seconds"]}
-    done, spent = 0, 0.0
-    for n in budgets:
-        t0 = time.perf_counter()
-        algo.fit(dataset, n_steps=n - done, n_steps_per_epoch=n - done, show_progress=False, save_interval=10 ** 9,
-                 logger_adapter=d3rlpy.logging.NoopAdapterFactory())
-        spent += time.perf_counter() - t0
-        done = n
-        name = f"d3rlpy CQL, {n:,} steps"
-        rows[name] = {**evaluation(D3rlpyPolicy(algo, name), eval_seeds), "steps": n, "train_seconds": spent}
-        log(f"{name}: {np.mean(rows[name]['yield_kg']):.1f} kg after {spent:.0f} s of training")
-    ours_y = rows["ours: " + args.ours]["yield_kg"]
     fields = ("conservative_weight", "n_action_samples", "gamma", "batch_size", "n_critics", "actor_learning_rate",
               "critic_learning_rate", "tau")
+    # d3rlpy's rows are a function of this key: a rerun with the same one reads them back instead of training
+    key = {"dataset": tr.source.get("fingerprint"), "split": args.split, "steps": budgets, "seed": args.seed,
+           "threads": args.threads, "eval_seeds": eval_seeds, "d3rlpy": versions()["d3rlpy"],
+           "config": {k: getattr(cfg, k) for k in fields}}
+    previous = Path(args.out) / "results.json"
+    old = json.loads(previous.read_text()) if previous.is_file() else {}
+    rows = {"recipe": evaluation(RecipePolicy(), eval_seeds)}
+    labels = {}
+    for name, pol in ours.items():
+        rec = pol.config.training            # its training config and record, as its checkpoint keeps them
+        labels[name] = f"ours: {name}" if "/" not in name else f"ours: {rec['record']['updates']:,} updates"
+        rows[labels[name]] = {**evaluation(pol, eval_seeds), "steps": rec["record"]["updates"],
+                              "train_seconds": rec["record"]["train_seconds"]}
+    reused = None
+    if old.get("d3rlpy_key") == key:
+        reused = old.get("d3rlpy_reused") or old.get("command")
+        rows.update({n: r for n, r in old["rows"].items() if n.startswith("d3rlpy")})
+        log(f"d3rlpy rows read back from {previous} (the same config)")
+    else:
+        d3rlpy.seed(args.seed)
+        dataset = mdp_dataset(tr)
+        algo = cfg.create(device="cpu:0")
+        done, spent = 0, 0.0
+        for n in budgets:
+            t0 = time.perf_counter()
+            algo.fit(dataset, n_steps=n - done, n_steps_per_epoch=n - done, show_progress=False,
+                     save_interval=10 ** 9, logger_adapter=d3rlpy.logging.NoopAdapterFactory())
+            spent += time.perf_counter() - t0
+            done = n
+            name = f"d3rlpy CQL, {n:,} steps"
+            rows[name] = {**evaluation(D3rlpyPolicy(algo, name), eval_seeds), "steps": n, "train_seconds": spent}
+            log(f"{name}: {np.mean(rows[name]['yield_kg']):.1f} kg after {spent:.0f} s of training")
+
+    def ours_setup(pol) -> dict:
+        rec = pol.config.training
+        return {"updates": rec["record"]["updates"], "train_seconds": rec["record"]["train_seconds"],
+                "dataset": rec["record"]["offline_dataset"]["id"], "alpha": rec["cql"]["alpha"],
+                "samples": rec["cql"]["samples"], "penalty_batch": rec["cql"]["penalty_batch"],
+                "gamma": rec["td3"]["gamma"], "reward_scale": rec["td3"]["reward_scale"],
+                "batch_size": rec["td3"]["batch_size"]}
+
     res = {"dataset": tr.source, "transitions": len(tr), "episodes": len(tr.episode_ids), "eval_seeds": eval_seeds,
-           "seed": args.seed, "threads": args.threads, "rows": rows,
-           "versus_ours": {n: paired(r["yield_kg"], ours_y) for n, r in rows.items() if n.startswith("d3rlpy")},
-           "d3rlpy_config": {k: getattr(cfg, k) for k in fields},
-           "ours": {"updates": ours_rec["record"]["updates"], "train_seconds": ours_rec["record"]["train_seconds"],
-                    "alpha": ours_rec["cql"]["alpha"], "samples": ours_rec["cql"]["samples"],
-                    "gamma": ours_rec["td3"]["gamma"], "reward_scale": ours_rec["td3"]["reward_scale"]},
+           "seed": args.seed, "threads": args.threads, "rows": rows, "d3rlpy_key": key, "d3rlpy_reused": reused,
+           "versus_ours": {n: {labels[o]: paired(r["yield_kg"], rows[labels[o]]["yield_kg"]) for o in ours}
+                           for n, r in rows.items() if n.startswith("d3rlpy")},
+           "d3rlpy_config": key["config"], "ours": {labels[o]: ours_setup(p) for o, p in ours.items()},
            "versions": versions(), "command": "python scripts/peer_d3rlpy.py " + " ".join(sys.argv[1:]),
            "notes": ["d3rlpy went in with `pip install --no-deps d3rlpy==2.8.1` beside the `peers` extra: its "
                      "gymnasium==1.0.0 pin and our gymnasium>=1.1 do not resolve together (see the script's help).",
