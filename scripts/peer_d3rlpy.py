@@ -118,6 +118,29 @@ def write_readme(path: Path, res: dict) -> None:
     for name, per in res["versus_ours"].items():
         L.append(f"| {name} | " + " | ".join(f"{p['mean']:+.1f} [{p['ci95'][0]:+.1f}, {p['ci95'][1]:+.1f}], "
                                             f"{p['wins']}/{p['n']}" for p in per.values()) + " |")
+    L += ["", "## Verdict", ""]
+    for name, per in res["versus_ours"].items():
+        steps = rows[name]["steps"]
+        for o, p in per.items():
+            if rows[o]["steps"] != steps:
+                continue
+            lo, hi = p["ci95"]
+            word = ("d3rlpy's is better" if lo > 0 else "ours is better" if hi < 0 else "the two are not told apart")
+            L.append(f"- At {steps:,} gradient steps each, {word}: d3rlpy minus ours {p['mean']:+.1f} kg "
+                     f"[{lo:+.1f}, {hi:+.1f}].")
+    by_steps = sorted((r["steps"], n) for n, r in rows.items() if n.startswith("ours"))
+    if len(by_steps) > 1:
+        first, last = (rows[n] for _, n in (by_steps[0], by_steps[-1]))
+        L.append(f"- Ours from {by_steps[0][0]:,} to {by_steps[-1][0]:,} updates: "
+                 f"{np.mean(first['yield_kg']):.1f} -> {np.mean(last['yield_kg']):.1f} kg; d3rlpy's over its budgets: "
+                 + " -> ".join(f"{np.mean(r['yield_kg']):.1f}" for n, r in rows.items() if n.startswith("d3rlpy"))
+                 + " kg.")
+    L += ["- Where the two differ (what could explain a gap; not isolated by this run): d3rlpy's CQL is SAC-based "
+          "(a stochastic tanh-Gaussian actor with a learned entropy temperature, the penalty's logsumexp over "
+          "uniform and policy actions with importance weights) where ours is TD3's deterministic actor with the "
+          "penalty on its twin critics; its conservative weight is on raw rewards (ours: alpha 1 at reward scale "
+          "0.1, i.e. 10 on raw rewards, twice as conservative); gamma 0.99 against 0.995; actor learning rate 1e-4 "
+          "against 3e-4; the penalty on the whole mini-batch against 64 of its states."]
     L += ["", "## Setup", "",
           f"- d3rlpy: `CQLConfig()` defaults ({', '.join(f'{k} {v}' for k, v in res['d3rlpy_config'].items())}) plus "
           "`StandardObservationScaler` fitted on the dataset; seed " f"{res['seed']}; device CPU, "
@@ -233,7 +256,9 @@ def main() -> int:
            "notes": ["d3rlpy went in with `pip install --no-deps d3rlpy==2.8.1` beside the `peers` extra: its "
                      "gymnasium==1.0.0 pin and our gymnasium>=1.1 do not resolve together (see the script's help).",
                      "Each budget's row is one d3rlpy run continued (`fit` again on the same algorithm), evaluated "
-                     "after that many gradient steps; the wall time is training only, cumulative."]}
+                     "after that many gradient steps; the wall time is training only, cumulative.",
+                     "Train wall times are as each run recorded them on 2 CPU cores; a run that shared the machine "
+                     "with another job reads longer than it would alone."]}
     with atomic_folder(Path(args.out), replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(res, indent=1) + "\n")
         write_readme(tmp / "README.md", res)
