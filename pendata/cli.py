@@ -301,6 +301,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
 
     from . import store
     from .generate import ConfigError, GenerateConfig, generate
+    from .parallel import BackendError, check_backend
 
     root = _root(args)
     try:
@@ -313,8 +314,10 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     except (ConfigError, store.StoreError) as exc:
         raise UsageError(str(exc)) from None
     _check_workers(args.workers)
-    if args.address is not None and args.backend != "ray":
-        raise UsageError(f"--address {args.address}: a Ray cluster address needs --backend ray")
+    try:
+        check_backend(args.backend, args.address)
+    except BackendError as exc:
+        raise UsageError(str(exc)) from None
     t0 = time.perf_counter()
     out = _build("generate", args.quiet, config.batches,
                  lambda bar: generate(config, root, name=args.name, workers=args.workers, resume=args.resume,

@@ -117,6 +117,11 @@ def run(method: str, cfg: AgentConfig, work: Path, log) -> dict:
     return record
 
 
+def log(s: str) -> None:
+    """Progress on stderr (a Ray task's reaches the driver's)."""
+    print(s, file=sys.stderr, flush=True)
+
+
 def job(kind: str, *args):
     """``references_job(*args)`` or ``method_job(*args)``: what ``run_jobs`` runs, locally or as a Ray task."""
     return references_job(*args) if kind == "references" else method_job(*args)
@@ -133,7 +138,6 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -
 
     torch.set_num_threads(1)            # evaluation as the driver runs it (training sets cfg.threads)
     t0 = time.perf_counter()
-    log = lambda s: print(s, file=sys.stderr, flush=True)
     rec = run(name, cfg, work, log)
     folder = run_folder(work, name, cfg)
 
@@ -154,8 +158,7 @@ def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int]) ->
     """The reference rows (cached at ``path``) and the seconds this call took; a job like method_job."""
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    refs = _json_cached(path, lambda: references(eval_seeds, train_seeds,
-                                                 lambda s: print(s, file=sys.stderr, flush=True)))
+    refs = _json_cached(path, lambda: references(eval_seeds, train_seeds, log))
     return {**refs, "job_seconds": time.perf_counter() - t0}
 
 
@@ -467,7 +470,6 @@ def main() -> int:
     seeds = {n: own.get(n, main_seeds) for n in names}
     work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
-    log = lambda s: print(s, file=sys.stderr, flush=True)
     train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
     refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
     plan = []                      # (method, cfg), in the order of --methods and its seeds
