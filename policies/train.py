@@ -208,8 +208,12 @@ def _cql_init(cfg: AgentConfig):
 
 
 def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = print,
-                progress: bool = False, resume: bool = False) -> tuple[Path, dict]:
+                progress: bool = False, resume: bool = False,
+                on_offline_update: Callable[[int, ActorPolicy], None] | None = None) -> tuple[Path, dict]:
     """Train, evaluate against the recipe on ``eval_seeds``, write the checkpoint; return (folder, record).
+
+    ``on_offline_update(updates_done, policy)``, if given, is called after each offline update with the
+    live actor's policy (e.g. to evaluate snapshots, ``scripts/ablate_cql.py``); it must not train it.
 
     td3: online on the plant. cql: offline on a dataset only (no plant batch). cql-td3: the same
     offline stage, then online TD3 fine-tuning with the offline transitions kept in the buffer.
@@ -293,6 +297,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                     f"CQL penalty {agent.last_penalty:.4g}"
                     + (f", alpha {agent.last_alpha:.3g}" if getattr(agent, "lagrange", False) else ""))
             del prog.losses[:-200]
+            if on_offline_update is not None:
+                on_offline_update(i + 1, policy)
         prog.offline_updates = cfg.cql.updates
         offline_record = {"offline_updates": cfg.cql.updates, "offline_seconds": time.perf_counter() - t0,
                           "offline_transitions": int(len(data.rewards)), "offline_dataset": data.source,

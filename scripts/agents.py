@@ -414,7 +414,7 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log) -> li
     return rows
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
                                          "hybrid-fno-no-penalty")
@@ -440,7 +440,7 @@ def main() -> int:
                     help="run the independent (method, seed) runs one after another here, or as Ray tasks")
     ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --work must be on a "
                                       "filesystem every node sees)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     try:
         check_backend(args.backend, args.address)
     except BackendError as exc:

@@ -160,7 +160,7 @@ def _paired(a: np.ndarray, b: np.ndarray) -> dict:
             "fno_better": int(np.sum(d < 0)), "n": int(n), "p_wilcoxon": float(stats.wilcoxon(d).pvalue) if n > 5 else None}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--families", default="fno,mlp,lstm",
                     help="family specs: fno, mlp, lstm, or a variant such as fno:pad=zero:epochs=20 (training-config fields or model hyper-parameters)")
@@ -174,7 +174,7 @@ def main() -> int:
                     help="train and evaluate the (family, seed) runs one after another here, or as Ray tasks")
     ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --root must be on a "
                                       "filesystem every node sees)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     try:
         check_backend(args.backend, args.address)
     except BackendError as exc:

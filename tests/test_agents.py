@@ -12,6 +12,8 @@ from policies.networks import PolicyError, load_checkpoint, load_policy
 from policies.td3 import TD3, TD3Config
 from policies.train import AgentConfig, train_agent
 
+from .inprocess import run_main
+
 TINY = dict(steps=480, envs=2, start_steps=240, eval_seeds=(101,))
 
 
@@ -135,7 +137,7 @@ def test_policies_cli_refuses_bad_input(cli_agent, tmp_path, args, msg):
         (tmp_path / name / "model.safetensors").write_bytes(weights or (out / "model.safetensors").read_bytes())
     names = {"bad": tmp_path / "bad", "old": tmp_path / "old", "alien": tmp_path / "alien", "tmp": tmp_path,
              "out": out}
-    r = _cli(*[a.format(**names) for a in args])
+    r = run_main("policies.cli", *[a.format(**names) for a in args])
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     assert not (tmp_path / "x").exists() and not (tmp_path / "f.json").exists()
 

@@ -11,6 +11,8 @@ import pytest
 
 from pendata import schema
 
+from .inprocess import run_main
+
 REQUIRED = ("batch t_h dt_h S DO2 X P V Wt pH T Fs Foil Fg pressure discharge Fw Fpaa Fa Fb Fc Fh CO2outgas O2 "
             "PAA NH3 viscosity X_offline P_offline PAA_offline NH3_offline viscosity_offline yield_kg").split()
 
@@ -96,7 +98,7 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, args, message):
             args[i] = str(tmp_path / "r.json")
         elif a == "missing.json":
             args[i] = str(tmp_path / a)
-    r = pendata("simulate", "--out", str(out), *args)
+    r = run_main("pendata.cli", "simulate", "--out", str(out), *args)
     assert r.returncode == 2
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "Traceback" not in r.stderr
@@ -104,20 +106,20 @@ def test_bad_input_gets_one_line_and_exit_2(tmp_path, args, message):
 
 
 def test_bad_output_paths(tmp_path):
-    r = pendata("simulate", "--seeds", "1", "--out", str(tmp_path / "x.txt"))
+    r = run_main("pendata.cli", "simulate", "--seeds", "1", "--out", str(tmp_path / "x.txt"))
     assert r.returncode == 2 and ".parquet or .csv" in r.stderr
-    r = pendata("simulate", "--seeds", "1", "--out", str(tmp_path / "nowhere" / "x.parquet"))
+    r = run_main("pendata.cli", "simulate", "--seeds", "1", "--out", str(tmp_path / "nowhere" / "x.parquet"))
     assert r.returncode == 2 and "does not exist" in r.stderr
     # the spectra's file is checked before anything is simulated: no rows without their spectra
     (tmp_path / "r.raman.h5").mkdir()
-    r = pendata("simulate", "--seeds", "1", "--out", str(tmp_path / "r.parquet"), "--raman")
+    r = run_main("pendata.cli", "simulate", "--seeds", "1", "--out", str(tmp_path / "r.parquet"), "--raman")
     assert r.returncode == 2 and "r.raman.h5 is a folder" in r.stderr and "Traceback" not in r.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.raman.h5"]
 
 
 def test_help_works_for_every_command():
     for args in (["--help"], ["simulate", "--help"]):
-        r = pendata(*args)
+        r = run_main("pendata.cli", *args)
         assert r.returncode == 0 and "usage" in r.stdout
 
 

@@ -15,6 +15,8 @@ from operators.registry import FAMILIES, MODELS
 from operators.train import TrainConfig, train, train_ensemble
 from pendata.generate import GenerateConfig, generate
 
+from .inprocess import run_main
+
 FAMS = sorted(FAMILIES)
 
 
@@ -194,7 +196,7 @@ def test_cli_trains_an_ensemble_into_one_folder_and_benchmarks_it(data, tmp_path
 @pytest.mark.parametrize("args,msg", [(["--members", "0"], "--members"), (["--bootstrap"], "--bootstrap")])
 def test_cli_refuses_bad_ensemble_flags(data, tmp_path, args, msg):
     out = tmp_path / "bad"
-    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(out), *args)
+    r = run_main("operators.cli", "train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(out), *args)
     assert r.returncode == 2 and msg in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert not out.exists()
 

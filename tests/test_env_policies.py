@@ -16,6 +16,8 @@ from policies.baselines import LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePol
 from policies.evaluate import run_policy
 from policies.metrics import batch_metrics, summarize, tracking
 
+from .inprocess import run_main
+
 
 @pytest.mark.parametrize("obs", sorted(OBS_SETS))
 def test_check_env_passes(obs):
@@ -121,7 +123,7 @@ def test_policies_evaluate_cli(tmp_path):
     (["--policy", "mpc:mlp-pensim-v1", "--seeds", "1", "--obs", "oracle", "--mpc-minutes", "18"],
      "multiple of the plant's 12-min")])
 def test_policies_evaluate_refuses_bad_input(args, msg):
-    r = subprocess.run([sys.executable, "-m", "policies.cli", "evaluate", *args], capture_output=True, text=True)
+    r = run_main("policies.cli", "evaluate", *args)
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 

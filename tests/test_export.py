@@ -17,6 +17,8 @@ import pendata
 from pendata.export import minari_id, npz_name
 from pendata.generate import GenerateConfig, generate
 
+from .inprocess import run_main
+
 
 def run(*args, env=None, code=None):
     cmd = [sys.executable, "-c", code, *args] if code else [sys.executable, "-m", "pendata.cli", *args]
@@ -166,7 +168,7 @@ def test_an_estimated_export_needs_ukf_estimates(ds, tmp_path):
     (["--format", "npz", "--out", "/proc/pendata-export"], "cannot write"),
 ])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(ds, tmp_path, args, message):
-    r = run("export", str(ds.path), *args)
+    r = run_main("pendata.cli", "export", str(ds.path), *args)
     assert r.returncode == 2 and one_line(r) and message in r.stderr, r.stderr
 
 

@@ -15,6 +15,8 @@ import pendata
 from pendata import store
 from pendata.generate import ConfigError, GenerateConfig, GenerateSpec, generate
 
+from .inprocess import run_main
+
 
 def run(*args, env=None):
     return subprocess.run([sys.executable, "-m", "pendata.cli", *args], capture_output=True, text=True,
@@ -145,7 +147,7 @@ def test_versions_reuse_a_built_config_and_bump_for_a_new_one(tmp_path):
 ])
 def test_bad_input_gets_one_line_exit_2_and_writes_nothing(tmp_path, args, message):
     root = tmp_path / "root"
-    r = run("generate", "--out", str(root), *args)
+    r = run_main("pendata.cli", "generate", "--out", str(root), *args)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not root.exists()
@@ -155,16 +157,16 @@ def test_roots_that_cannot_hold_datasets_are_refused(tmp_path):
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
-    r = run("generate", "--batches", "2", "--out", str(foreign))
+    r = run_main("pendata.cli", "generate", "--batches", "2", "--out", str(foreign))
     assert r.returncode == 2 and "not a pendata dataset" in r.stderr
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
     a_file = tmp_path / "file"
     a_file.write_text("x")
-    r = run("generate", "--batches", "2", "--out", str(a_file))
+    r = run_main("pendata.cli", "generate", "--batches", "2", "--out", str(a_file))
     assert r.returncode == 2 and "is a file" in r.stderr
-    r = run("generate", "--batches", "2", "--out", str(a_file / "sub"))
+    r = run_main("pendata.cli", "generate", "--batches", "2", "--out", str(a_file / "sub"))
     assert r.returncode == 2 and "not writable" in r.stderr
-    r = run("generate", "--batches", "2", "--out", "/proc/pendata-root")
+    r = run_main("pendata.cli", "generate", "--batches", "2", "--out", "/proc/pendata-root")
     assert r.returncode == 2 and "/proc/pendata-root" in r.stderr and "Traceback" not in r.stderr
 
 

@@ -161,27 +161,31 @@ def test_the_zoo_resolves_each_kind_and_refuses_the_other(tmp_path):
         operators.load_pretrained(fake)
 
 
-RESUME = dict(envs=1, start_steps=200, eval_seeds=(101,), buffer=5000)
+#: a fractional update rate, so that the carried-over update debt is part of what must resume exactly;
+#: narrow networks keep the four runs cheap
+RESUME = dict(envs=1, start_steps=200, eval_seeds=(101,), buffer=5000, updates_per_step=0.25)
 
 
 def test_a_resumed_run_continues_bit_for_bit(tmp_path):
     """Stopped mid-episode and resumed across the episode's end; interrupted after one episode and resumed."""
+    from policies.td3 import TD3Config
     from policies.train import AgentConfig, resume_folder, train_agent
 
+    run = dict(RESUME, td3=TD3Config(hidden=64))
     quiet = lambda s: None
-    _, rb = train_agent(AgentConfig(steps=1600, **RESUME), tmp_path / "B", log=quiet)
-    train_agent(AgentConfig(steps=800, **RESUME), tmp_path / "A", log=quiet)
-    _, ra = train_agent(AgentConfig(steps=1600, **RESUME), tmp_path / "A", log=quiet, resume=True)
+    _, rb = train_agent(AgentConfig(steps=1600, **run), tmp_path / "B", log=quiet)
+    train_agent(AgentConfig(steps=800, **run), tmp_path / "A", log=quiet)
+    _, ra = train_agent(AgentConfig(steps=1600, **run), tmp_path / "A", log=quiet, resume=True)
 
     def stop(line):
         if line.startswith("episode 1"):
             raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
-        train_agent(AgentConfig(steps=1600, **RESUME), tmp_path / "C", log=stop)
+        train_agent(AgentConfig(steps=1600, **run), tmp_path / "C", log=stop)
     assert not (tmp_path / "C").exists() and (resume_folder(tmp_path / "C") / "state.json").is_file()
     with pytest.raises(ValueError, match="--resume"):
-        train_agent(AgentConfig(steps=1600, **RESUME), tmp_path / "C", log=quiet)
-    _, rc = train_agent(AgentConfig(steps=1600, **RESUME), tmp_path / "C", log=quiet, resume=True)
+        train_agent(AgentConfig(steps=1600, **run), tmp_path / "C", log=quiet)
+    _, rc = train_agent(AgentConfig(steps=1600, **run), tmp_path / "C", log=quiet, resume=True)
     assert not resume_folder(tmp_path / "C").exists()
     weights = {n: (tmp_path / n / "model.safetensors").read_bytes() for n in "ABC"}
     assert weights["A"] == weights["B"] == weights["C"]
@@ -189,7 +193,7 @@ def test_a_resumed_run_continues_bit_for_bit(tmp_path):
         assert r["updates"] == rb["updates"] and r["episode_mean_yield_kg"] == rb["episode_mean_yield_kg"]
         assert r["eval_yield_kg"] == rb["eval_yield_kg"]
     with pytest.raises(ValueError, match="other settings"):
-        train_agent(AgentConfig(steps=3000, **{**RESUME, "seed": 1}), tmp_path / "A", log=quiet, resume=True)
+        train_agent(AgentConfig(steps=3000, **{**run, "seed": 1}), tmp_path / "A", log=quiet, resume=True)
 
 
 def test_operators_train_with_no_flags_uses_the_default_dataset(tmp_path):

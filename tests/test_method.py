@@ -12,6 +12,8 @@ from policies.cql import CQL, CQLConfig
 from policies.hybrid import HybridConfig, HybridTD3, Imagination, ModelView
 from policies.td3 import TD3, TD3Config
 
+from .inprocess import run_main
+
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
@@ -199,6 +201,31 @@ def test_cql_trains_on_a_dataset_alone(world, tmp_path):
     assert rec["offline_transitions"] == 3 * 1150 and rec["offline_dataset"]["fingerprint"]
 
 
+def test_the_offline_hook_sees_every_update_of_the_live_actor_and_changes_nothing(world, tmp_path):
+    """``on_offline_update`` (scripts/ablate_cql.py's snapshots) is called after each offline update
+    with the actor being trained, and a run with it writes the weights of a run without it."""
+    from policies.train import AgentConfig, train_agent
+
+    cfg = AgentConfig(algo="cql", eval_seeds=(101,), td3=TD3Config(batch_size=64, hidden=32),
+                      cql=CQLConfig(dataset=str(world["dataset"]), updates=12))
+    obs = np.full((1, 21), 1.0, np.float32)
+    seen = []
+    train_agent(cfg, tmp_path / "hooked", log=lambda s: None,
+                on_offline_update=lambda n, pol: seen.append((n, pol.act(obs, None).copy())))
+    train_agent(cfg, tmp_path / "plain", log=lambda s: None)
+    assert [n for n, _ in seen] == list(range(1, 13))
+    assert not np.array_equal(seen[0][1], seen[-1][1])                  # the live actor, not a frozen copy
+    assert (tmp_path / "hooked" / "model.safetensors").read_bytes() == \
+        (tmp_path / "plain" / "model.safetensors").read_bytes()
+    assert np.array_equal(load_pretrained_actions(tmp_path / "hooked", obs), seen[-1][1])
+
+
+def load_pretrained_actions(folder, obs):
+    from policies import load_pretrained
+
+    return load_pretrained(folder).act(obs, None)
+
+
 @pytest.mark.parametrize("args,msg", [
     (["hybrid", "--lam", "1.5"], "lam must be in [0, 1]"),
     (["hybrid", "--horizon", "0"], "horizon must be a positive integer"),
@@ -210,7 +237,7 @@ def test_cql_trains_on_a_dataset_alone(world, tmp_path):
 ])
 def test_the_method_cli_refuses_bad_input(world, tmp_path, args, msg):
     args = [a.format(dataset=world["dataset"], tmp=tmp_path) for a in args]
-    r = _cli("train", *args, "--out", str(tmp_path / "x"))
+    r = run_main("policies.cli", "train", *args, "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "x").exists()
 

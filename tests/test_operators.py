@@ -16,6 +16,8 @@ from operators.surrogate import SurrogateEnv
 from operators.train import TrainConfig, _loss, train
 from pendata.generate import GenerateConfig, generate
 
+from .inprocess import run_main
+
 FAMS = sorted(FAMILIES)
 
 
@@ -231,7 +233,7 @@ def test_cli_train_refuses_bad_input(data, tmp_path, args, msg):
     args = [a.format(tmp=tmp_path) for a in args]
     extra = [] if "--dataset" in args else ["--dataset", str(data)]
     extra += [] if "--out" in args else ["--out", str(tmp_path / "h")]
-    r = run("train", *args, "--epochs", "1", *extra)
+    r = run_main("operators.cli", "train", *args, "--epochs", "1", *extra)
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "h").exists()
 
@@ -241,7 +243,7 @@ def test_cli_train_refuses_bad_input(data, tmp_path, args, msg):
 def test_cli_json_outputs_that_cannot_be_written_are_refused(data, tmp_path, cmd, where, msg):
     args = (["benchmark", "--dataset", str(data), "--models", "mlp-pensim-v1"] if cmd == "benchmark" else
             ["transfer", "--model", "mlp-pensim-v1", "--datasets", str(data)])
-    r = run(*args, "--json", str(tmp_path / where))
+    r = run_main("operators.cli", *args, "--json", str(tmp_path / where))
     assert r.returncode == 2 and msg in r.stderr and "|" not in r.stdout, r.stderr
 
 
@@ -261,7 +263,7 @@ def checkpoint(trained, tmp_path):
 def test_cli_refuses_a_checkpoint_with_a_bad_config(data, checkpoint, key, value, msg):
     cfg = json.loads((checkpoint / "config.json").read_text())
     (checkpoint / "config.json").write_text(json.dumps({**cfg, key: value}))
-    r = run("benchmark", "--dataset", str(data), "--models", str(checkpoint))
+    r = run_main("operators.cli", "benchmark", "--dataset", str(data), "--models", str(checkpoint))
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 

@@ -3,8 +3,6 @@
 Ray is in the test extra, so these run on every fresh install and in CI (not skipped)."""
 import importlib.util
 import json
-import subprocess
-import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,6 +10,8 @@ import pytest
 import ray
 
 from pendata.parallel import BackendError, check_backend, ray_map, run_jobs
+
+from .inprocess import run_main
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -88,7 +88,6 @@ def test_an_agents_run_as_a_ray_task_is_the_local_run(ray_instance, tmp_path):
 def test_the_scripts_refuse_a_bad_backend_in_one_line(script):
     for args, msg in ((["--backend", "dask"], "invalid choice: 'dask'"),
                       (["--address", "127.0.0.1:6379"], "needs --backend ray")):
-        r = subprocess.run([sys.executable, str(REPO / "scripts" / f"{script}.py"), *args],
-                           capture_output=True, text=True)
+        r = run_main(str(REPO / "scripts" / f"{script}.py"), *args)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
 

@@ -12,6 +12,8 @@ from pendata import store
 from pendata.generate import GenerateConfig, generate
 from pendata.variants import make_variant
 
+from .inprocess import run_main
+
 
 def run(*args):
     return subprocess.run([sys.executable, "-m", "pendata.cli", *args], capture_output=True, text=True)
@@ -159,16 +161,16 @@ def test_ekf_runs_and_beats_the_held_assay(root):
 ])
 def test_bad_variant_input_is_one_line_exit_2_and_writes_nothing(root, args, message):
     before = sorted(p.name for p in root.iterdir())
-    r = run("variant", "pensim/indpensim-v1", "--out", str(root), *args)
+    r = run_main("pendata.cli", "variant", "pensim/indpensim-v1", "--out", str(root), *args)
     assert r.returncode == 2 and message in r.stderr, r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert sorted(p.name for p in root.iterdir()) == before
 
 
 def test_sources_that_cannot_be_used(root, tmp_path):
-    r = run("variant", str(tmp_path), "--out", str(root), "--resample", "6min")
+    r = run_main("pendata.cli", "variant", str(tmp_path), "--out", str(root), "--resample", "6min")
     assert r.returncode == 2 and "not a dataset" in r.stderr
-    r = run("variant", "pensim/nothing-v1", "--out", str(root), "--resample", "6min")
+    r = run_main("pendata.cli", "variant", "pensim/nothing-v1", "--out", str(root), "--resample", "6min")
     assert r.returncode == 2 and "no dataset" in r.stderr
     # a dataset without the online measurements cannot be filtered
     fake = tmp_path / "fake-v1"
@@ -183,7 +185,7 @@ def test_sources_that_cannot_be_used(root, tmp_path):
     m["fingerprint"] = store.content_fingerprint(fake, m)
     store.write_manifest(fake, m)
     out = tmp_path / "out"
-    r = run("variant", str(fake), "--out", str(out), "--kalman", "ukf")
+    r = run_main("pendata.cli", "variant", str(fake), "--out", str(out), "--kalman", "ukf")
     assert r.returncode == 2 and "lacks the column(s) DO2, O2" in r.stderr
     assert not out.exists()
 
