@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pendata.cli import parse_seeds
+from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
@@ -349,7 +349,7 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                      f"refit every {h['refit_every'] or 'never'}")
         lines.append(f"- {name}: obs `{c['obs']}`, {c['updates_per_step']} updates per transition, "
                      f"{c['start_steps']:,} random-action steps" + extra)
-    lines += ["", f"Command: `python scripts/agents.py {' '.join(sys.argv[1:])}`; torch {torch.__version__}.", ""]
+    lines += ["", f"Command: `python scripts/agents.py {' '.join(args.argv)}`; torch {torch.__version__}.", ""]
     path.write_text("\n".join(lines))
 
 
@@ -441,6 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --work must be on a "
                                       "filesystem every node sees)")
     args = ap.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)     # the command the README records
     try:
         check_backend(args.backend, args.address)
     except BackendError as exc:
@@ -454,7 +455,10 @@ def main(argv: list[str] | None = None) -> int:
             own[method] = [int(s) for s in lst.split(",")]
     except ValueError:
         ap.error("--seeds takes comma-separated integers, --method-seeds METHOD=comma-separated integers")
-    eval_seeds = parse_seeds(args.eval_seeds)
+    try:
+        eval_seeds = parse_seeds(args.eval_seeds)
+    except UsageError as exc:
+        ap.error(f"--eval-seeds: {exc}")
     configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
                              args.world_fno, args.world_mlp, args.dataset,
                              str(Path(args.root).resolve()) if args.root else None,

@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from operators import load_pretrained
-from pendata.cli import parse_seeds
+from pendata.cli import UsageError, parse_seeds
 from pendata.store import atomic_folder
 from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy, plan_stride
 from policies.evaluate import figure, run_policy, versus
@@ -46,7 +46,10 @@ def main() -> int:
     ap.add_argument("--out", default=str(REPO / "results" / "control-v1"))
     args = ap.parse_args()
     torch.set_num_threads(2)
-    seeds = parse_seeds(args.seeds)
+    try:
+        seeds = parse_seeds(args.seeds)
+    except UsageError as exc:
+        ap.error(f"--seeds: {exc}")
     cfg = MPCConfig()
     runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle"), (MPCPolicy(cfg), "oracle")]
     for obs in args.obs.split(","):

@@ -186,13 +186,16 @@ def main() -> int:
                  "(in its own venv, see this script's help)")
     import torch
 
-    from pendata.cli import parse_seeds
+    from pendata.cli import UsageError, parse_seeds
     from pendata.store import atomic_folder
     from pendata.transitions import TransitionsError, transitions
     from policies import load_pretrained
     from policies.baselines import RecipePolicy
 
-    eval_seeds = parse_seeds(args.eval_seeds)
+    try:
+        eval_seeds = parse_seeds(args.eval_seeds)
+    except UsageError as exc:
+        ap.error(f"--eval-seeds: {exc}")
     torch.set_num_threads(args.threads)
     log = lambda s: print(s, file=sys.stderr, flush=True)
     try:

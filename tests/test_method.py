@@ -318,3 +318,18 @@ def test_imagined_gain_is_zero_for_the_recipe_and_moves_with_the_actions(world):
         agent.actor.net[-1].bias[0] = 3.0               # the sugar feed held near +10 %
     moved = imagined_gain(pol, model, [201, 202])
     assert moved["recipe_kg"] == r["recipe_kg"] and moved["gain_kg"] != 0.0 and np.isfinite(moved["gain_kg"])
+
+
+def test_the_cql_ablation_refuses_the_held_out_seeds_and_unknown_variants(tmp_path):
+    """scripts/ablate_cql.py chooses on development seeds: the held-out 101-120 are refused before anything runs."""
+    from pathlib import Path
+
+    script = str(Path(__file__).resolve().parent.parent / "scripts" / "ablate_cql.py")
+    for args, msg in ((["--dev-seeds", "95-105"], "must not include the held-out seeds"),
+                      (["--variants", "base,sac"], "unknown sac"),
+                      (["--every", "0"], "must be positive"),
+                      (["--dev-seeds", "x"], "malformed seed list"),
+                      (["--backend", "dask"], "invalid choice")):
+        r = run_main(script, *args, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "w").exists() and not (tmp_path / "o").exists()

@@ -1,0 +1,243 @@
+"""Which of our CQL's settings hold it back? An ablation toward d3rlpy's, on development seeds.
+
+results/peers-v1 found d3rlpy's CQL climbing from -57 to +182 kg over the
+recipe between 5,000 and 15,000 gradient steps where ours fell from -9.5 to
+-83 kg, and listed where the two differ. This script trains our ``cql``
+(offline, the dataset alone, one seed) once per variant, each variant the
+baseline with one or more of those settings moved to d3rlpy's, snapshots the
+actor every ``--every`` updates and runs it on the development seeds
+(default 201-210) beside the recipe on the same seeds. The held-out seeds
+101-120 are refused here: a variant chosen on them would be tuned on them.
+
+Writes ``results/cql-ablation-v1``: ``results.json``, ``README.md`` (written
+here), ``curves.png``. Each variant's run is cached under ``--work`` by a
+hash of its config, so an interrupted ablation continues where it stopped.
+``--backend ray`` runs the variants in parallel (one CPU each).
+
+    python scripts/ablate_cql.py [--variants base,gamma,alpha,...] [--updates 15000] [--every 2500]
+                                 [--dev-seeds 201-210] [--dataset pensim/indpensim-excite-env] [--root DIR]
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pendata.cli import UsageError, parse_seeds
+from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
+from pendata.store import atomic_folder, atomic_path
+from policies.cql import CQLConfig
+from policies.td3 import TD3Config
+from policies.train import AgentConfig, train_agent
+
+REPO = Path(__file__).resolve().parent.parent
+HELD_OUT = set(range(101, 121))
+
+#: each variant: (what it moves toward d3rlpy's CQLConfig defaults, TD3Config changes, CQLConfig changes).
+#: d3rlpy's conservative_weight 5 is on raw rewards; ours act on rewards x 0.1 (TD3's reward scale), so
+#: d3rlpy's balance of penalty and reward is alpha 0.5 here (our default 1.0 is twice as conservative)
+VARIANTS = {
+    "base": ("cql-pensim-v1's settings", {}, {}),
+    "gamma": ("gamma 0.99 (ours 0.995)", {"gamma": 0.99}, {}),
+    "alpha": ("alpha 0.5, d3rlpy's conservative weight at our reward scale (ours 1.0)", {}, {"alpha": 0.5}),
+    "lr-actor": ("actor learning rate 1e-4 (ours 3e-4)", {"lr_actor": 1e-4}, {}),
+    "full-penalty": ("the penalty on the whole mini-batch (ours: 64 of its 256 states)", {}, {"penalty_batch": 0}),
+    "all": ("gamma, alpha and actor learning rate together", {"gamma": 0.99, "lr_actor": 1e-4}, {"alpha": 0.5}),
+}
+#: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
+#: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
+DEFAULT_VARIANTS = ("base", "gamma", "alpha", "lr-actor", "all")
+
+
+def log(s: str) -> None:
+    print(s, file=sys.stderr, flush=True)
+
+
+def variant_config(base: AgentConfig, name: str) -> AgentConfig:
+    _, td3, cql = VARIANTS[name]
+    return replace(base, td3=replace(base.td3, **td3), cql=replace(base.cql, **cql))
+
+
+def _key(cfg: AgentConfig, every: int, seeds: list[int]) -> str:
+    blob = json.dumps({"cfg": asdict(cfg), "every": every, "seeds": seeds}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work: Path) -> dict:
+    """Train one variant, its actor run on ``seeds`` after every ``every`` updates; cached under ``work``."""
+    from policies.evaluate import run_policy
+
+    cache = work / f"{name}-{_key(cfg, every, seeds)}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    torch.set_num_threads(cfg.threads)
+    curve: list[dict] = []
+
+    def snapshot(updates: int, policy) -> None:
+        if updates % every == 0 or updates == cfg.cql.updates:
+            ev = run_policy(policy, seeds, obs=cfg.obs)
+            y = [b["yield_kg"] for b in ev["per_batch"]]
+            curve.append({"updates": updates, "yield_kg": y})
+            log(f"[{name}] {updates:,} updates: mean yield {np.mean(y):.1f} kg on seeds {seeds[0]}-{seeds[-1]}")
+
+    t0 = time.perf_counter()
+    _, record = train_agent(replace(cfg, eval_seeds=tuple(seeds)), work / f"{name}-{_key(cfg, every, seeds)}",
+                            log=lambda s: log(f"[{name}] {s}"), on_offline_update=snapshot)
+    out = {"name": name, "curve": curve, "seconds": time.perf_counter() - t0,
+           "offline_seconds": record["offline_seconds"], "config": asdict(cfg)}
+    with atomic_path(cache) as tmp:
+        tmp.write_text(json.dumps(out))
+    return out
+
+
+def recipe_job(seeds: list[int]) -> list[float]:
+    from policies.baselines import RecipePolicy
+    from policies.evaluate import run_policy
+
+    return [b["yield_kg"] for b in run_policy(RecipePolicy(), seeds, obs="online")["per_batch"]]
+
+
+def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
+    """Mean of a - b and its 95 % t-interval."""
+    from scipy import stats
+
+    d = np.asarray(a) - np.asarray(b)
+    h = stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
+    return float(d.mean()), float(d.mean() - h), float(d.mean() + h)
+
+
+def readme(res: dict, command: str) -> str:
+    rec = res["recipe_kg"]
+    seeds = res["dev_seeds"]
+    budgets = [p["updates"] for p in res["variants"][0]["curve"]]
+    lines = ["# CQL ablation toward d3rlpy's settings (written by `scripts/ablate_cql.py`)", "",
+             f"Our `cql` trained offline on `{res['dataset']['id']}` (fingerprint `{res['dataset']['fingerprint']}`,"
+             f" split train, {res['dataset']['transitions']:,} transitions), training seed 0, once per variant; each "
+             f"variant's actor run every {res['every']:,} updates on the development seeds {seeds[0]}-{seeds[-1]} "
+             f"({len(seeds)} batches; the held-out seeds 101-120 are not used). Recipe on the same seeds: "
+             f"{np.mean(rec):.1f} kg. Cells: mean yield minus the recipe's (kg), paired by seed.", "",
+             "| variant | what moves | " + " | ".join(f"{b:,}" for b in budgets) + " | train wall (s) |",
+             "|---|---|" + "---:|" * (len(budgets) + 1)]
+    for v in res["variants"]:
+        cells = [f"{np.mean(p['yield_kg']) - np.mean(rec):+.1f}" for p in v["curve"]]
+        lines.append(f"| {v['name']} | {VARIANTS[v['name']][0]} | " + " | ".join(cells)
+                     + f" | {v['offline_seconds']:,.0f} |")
+    last = {v["name"]: v["curve"][-1]["yield_kg"] for v in res["variants"]}
+    lines += ["", f"At {budgets[-1]:,} updates, paired by seed (mean kg, 95 % t-interval, seeds better):", "",
+              "| variant | vs recipe | vs base |", "|---|---|---|"]
+    for name, y in last.items():
+        m, lo, hi = paired(y, rec)
+        cell = f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}], {int(np.sum(np.subtract(y, rec) > 0))}/{len(y)}"
+        if name == "base" or "base" not in last:
+            lines.append(f"| {name} | {cell} | |")
+            continue
+        m2, lo2, hi2 = paired(y, last["base"])
+        lines.append(f"| {name} | {cell} | {m2:+.1f} [{lo2:+.1f}, {hi2:+.1f}], "
+                     f"{int(np.sum(np.subtract(y, last['base']) > 0))}/{len(y)} |")
+    drift = {v["name"]: np.mean(v["curve"][-1]["yield_kg"]) - max(np.mean(p["yield_kg"]) for p in v["curve"])
+             for v in res["variants"]}
+    lines += ["", "Fall from each variant's best snapshot to its last (kg): "
+              + ", ".join(f"{k} {d:+.1f}" for k, d in drift.items()) + ".", "",
+              "## Setup", "",
+              f"- Baseline: {res['base_summary']}.",
+              f"- Wall times are as each run recorded them ({res['backend']} backend, "
+              f"{res['threads']} torch thread(s) per run on this machine's {res['cpus']} CPUs).",
+              "", f"Command: `{command}`.", "", "![curves](curves.png)", ""]
+    return "\n".join(lines)
+
+
+def figure(path: Path, res: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rec = np.mean(res["recipe_kg"])
+    fig, ax = plt.subplots(figsize=(7, 4), constrained_layout=True)
+    for v in res["variants"]:
+        ax.plot([p["updates"] for p in v["curve"]], [np.mean(p["yield_kg"]) - rec for p in v["curve"]],
+                marker="o", label=v["name"])
+    ax.axhline(0, color="k", lw=0.8, ls="--", label="recipe")
+    ax.set_xlabel("offline gradient updates")
+    ax.set_ylabel("mean yield - recipe [kg]")
+    ax.legend(fontsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--variants", default=",".join(DEFAULT_VARIANTS),
+                     help=f"comma-separated, of {', '.join(VARIANTS)}")
+    ap.add_argument("--updates", type=int, default=15_000, help="offline gradient updates per variant")
+    ap.add_argument("--every", type=int, default=2_500, help="updates between evaluated snapshots")
+    ap.add_argument("--dev-seeds", default="201-210", help="development seeds (not 101-120)")
+    ap.add_argument("--dataset", default="pensim/indpensim-excite-env", help="offline dataset (cql-pensim-v1's)")
+    ap.add_argument("--root", default=None, help="dataset root")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    ap.add_argument("--work", default="cql-ablation-work", help="cache of the runs")
+    ap.add_argument("--out", default=str(REPO / "results" / "cql-ablation-v1"))
+    ap.add_argument("--backend", default="local", choices=BACKENDS)
+    ap.add_argument("--address", default=None, help="Ray cluster address (--backend ray)")
+    args = ap.parse_args(argv)
+    names = [v for v in args.variants.split(",") if v]
+    bad = [v for v in names if v not in VARIANTS]
+    if bad or not names:
+        ap.error(f"--variants: unknown {', '.join(bad) or '(none)'}; known: {', '.join(VARIANTS)}")
+    if args.updates < 1 or args.every < 1:
+        ap.error("--updates and --every must be positive")
+    try:
+        seeds = parse_seeds(args.dev_seeds)
+        check_backend(args.backend, args.address)
+    except (ValueError, UsageError, BackendError) as exc:
+        ap.error(str(exc))
+    if HELD_OUT & set(seeds):
+        ap.error("--dev-seeds must not include the held-out seeds 101-120")
+    sys.path.insert(0, str(REPO / "scripts"))
+    from agents import GAMMA  # the comparison's gamma, which cql-pensim-v1 trained with
+
+    base = AgentConfig(algo="cql", obs="online", threads=args.threads, td3=TD3Config(gamma=GAMMA),
+                       cql=CQLConfig(dataset=args.dataset, root=args.root, updates=args.updates, penalty_batch=64))
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    recipe, *runs = run_jobs(_job, [("recipe", seeds)] + [("variant", n, variant_config(base, n), args.every,
+                                                             seeds, work) for n in names],
+                             args.backend, args.address, num_cpus=args.threads)
+    log(f"all variants in {time.perf_counter() - t0:.0f} s")
+    import pendata
+
+    tr = pendata.transitions(args.dataset, split="train", obs="online",
+                             root=Path(args.root) if args.root else None)
+    res = {"dev_seeds": seeds, "every": args.every, "recipe_kg": recipe, "variants": runs,
+           "dataset": {**tr.source, "transitions": int(len(tr.rewards))}, "backend": args.backend,
+           "threads": args.threads, "cpus": os.cpu_count(),
+           "base_summary": (f"CQL(H) on TD3's twin critics, alpha {base.cql.alpha}, {base.cql.samples} sampled actions "
+                            f"per proposal (penalty on {base.cql.penalty_batch} states per mini-batch), gamma "
+                            f"{base.td3.gamma}, actor lr {base.td3.lr_actor}, critic lr {base.td3.lr_critic}, reward "
+                            f"scale {base.td3.reward_scale}, batch {base.td3.batch_size}, target noise "
+                            f"{base.cql.target_noise} offline")}
+    command = "python scripts/ablate_cql.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    with atomic_folder(Path(args.out), replace=True) as tmp:
+        (tmp / "results.json").write_text(json.dumps(res, indent=1))
+        figure(tmp / "curves.png", res)
+        (tmp / "README.md").write_text(readme(res, command.strip()))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _job(kind: str, *args):
+    return recipe_job(*args) if kind == "recipe" else variant_job(*args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
