@@ -156,7 +156,7 @@ def test_an_interrupted_export_never_looks_complete(ds, tmp_path, fmt):
 
 
 def test_an_estimated_export_needs_ukf_estimates(ds, tmp_path):
-    r = run("export", str(ds.path), "--format", "npz", "--obs", "estimated", "--out", str(tmp_path))
+    r = run_main("pendata.cli", "export", str(ds.path), "--format", "npz", "--obs", "estimated", "--out", str(tmp_path))
     assert r.returncode == 2 and one_line(r) and "no state estimates" in r.stderr and "--kalman ukf" in r.stderr
     assert list(tmp_path.iterdir()) == []
 
@@ -177,7 +177,7 @@ def test_outputs_that_would_damage_a_dataset_or_cannot_be_written_are_refused(ds
     a_file.write_text("x")
     for out, message in ((a_file, "is a file"), (ds.path.parent, "is a pendata dataset root"),
                          (ds.path / "exports", "is inside the dataset")):
-        r = run("export", str(ds.path), "--format", "npz", "--out", str(out))
+        r = run_main("pendata.cli", "export", str(ds.path), "--format", "npz", "--out", str(out))
         assert r.returncode == 2 and one_line(r) and message in r.stderr, (out, r.stderr)
     assert pendata.store.verify(ds.path)["id"] == ds.id
     ro = tmp_path / "ro"
@@ -185,7 +185,7 @@ def test_outputs_that_would_damage_a_dataset_or_cannot_be_written_are_refused(ds
     ro.chmod(0o500)
     try:
         if not os.access(ro, os.W_OK):          # root ignores permissions
-            r = run("export", str(ds.path), "--format", "npz", "--out", str(ro))
+            r = run_main("pendata.cli", "export", str(ds.path), "--format", "npz", "--out", str(ro))
             assert r.returncode == 2 and one_line(r) and "cannot write" in r.stderr
     finally:
         ro.chmod(0o700)
@@ -201,10 +201,10 @@ def test_a_dataset_that_fails_verify_is_refused(ds, tmp_path):
     data[len(data) // 2] ^= 0xFF
     f.write_bytes(bytes(data))
     out = tmp_path / "out"
-    r = run("export", str(copy), "--format", "npz", "--out", str(out))
+    r = run_main("pendata.cli", "export", str(copy), "--format", "npz", "--out", str(out))
     assert r.returncode == 2 and one_line(r) and "fails verify" in r.stderr and "steps-train.parquet" in r.stderr
     assert not out.exists()
-    r = run("export", "pensim/nothing", "--root", str(tmp_path / "copy"), "--format", "npz")
+    r = run_main("pendata.cli", "export", "pensim/nothing", "--root", str(tmp_path / "copy"), "--format", "npz")
     assert r.returncode == 2 and one_line(r) and "no dataset pensim/nothing" in r.stderr
 
 

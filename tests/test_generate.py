@@ -102,10 +102,10 @@ def test_a_flipped_byte_in_any_file_fails_verify_naming_it(small, tmp_path, targ
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01
     path.write_bytes(bytes(data))
-    r = run("verify", str(copy))
+    r = run_main("pendata.cli", "verify", str(copy))
     assert r.returncode == 1
     assert target.split("/")[-1] in r.stderr, r.stderr
-    assert run("verify", str(root / "indpensim-v1")).returncode == 0
+    assert run_main("pendata.cli", "verify", str(root / "indpensim-v1")).returncode == 0
 
 
 def test_one_config_one_fingerprint_and_another_seed_another(tmp_path):
@@ -126,9 +126,9 @@ def test_versions_reuse_a_built_config_and_bump_for_a_new_one(tmp_path):
     assert (first.id, again.id, other.id) == ("pensim/indpensim-v1", "pensim/indpensim-v1", "pensim/indpensim-v2")
     assert again.reused and not other.reused
     assert store.resolve("pensim/indpensim", tmp_path) == tmp_path / "indpensim-v2"
-    r = run("list", "--root", str(tmp_path))
+    r = run_main("pendata.cli", "list", "--root", str(tmp_path))
     assert r.returncode == 0 and "pensim/indpensim-v1" in r.stdout and "pensim/indpensim-v2" in r.stdout
-    r = run("info", "pensim/indpensim-v1", "--root", str(tmp_path))
+    r = run_main("pendata.cli", "info", "pensim/indpensim-v1", "--root", str(tmp_path))
     assert r.returncode == 0 and "strategy recipe" in r.stdout and "fingerprint:" in r.stdout
 
 

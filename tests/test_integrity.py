@@ -24,6 +24,8 @@ import pendata
 from pendata import store
 from pendata.generate import GenerateConfig, generate
 
+from .inprocess import run_main
+
 
 def run(*args, env=None, module="pendata.cli", timeout=600):
     return subprocess.run([sys.executable, "-m", module, *args], capture_output=True, text=True,
@@ -93,9 +95,9 @@ def test_2_verify_recomputes_the_fingerprint_and_a_variant_refuses_a_tampered_pa
     _reseal(folder, rel)                         # every sha256 matches; only the content fingerprint does not
     with pytest.raises(store.StoreError, match="fingerprint"):
         store.verify(folder)
-    r = run("verify", str(folder))
+    r = run_main("pendata.cli", "verify", str(folder))
     assert r.returncode == 1 and "fingerprint" in r.stderr and len(r.stderr.splitlines()) == 1, r.stderr
-    r = run("variant", str(folder), "--resample", "24min", "--out", str(root), "--quiet")
+    r = run_main("pendata.cli", "variant", str(folder), "--resample", "24min", "--out", str(root), "--quiet")
     assert r.returncode == 2 and "fingerprint" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert sorted(p.name for p in root.iterdir() if not p.name.endswith(".lock")) == ["indpensim-v1"]
 
@@ -314,16 +316,16 @@ def test_6_every_world_model_config_field_is_type_checked(tmp_path, key, value, 
 def test_6_a_checkpoint_without_the_hash_or_with_nan_is_refused_by_the_cli(tiny, tmp_path):
     _, folder = _world_model(tmp_path)
     _edit_config(folder, stats="x")
-    r = run("benchmark", "--dataset", str(tiny), "--models", str(folder), module="operators.cli")
+    r = run_main("operators.cli", "benchmark", "--dataset", str(tiny), "--models", str(folder))
     assert r.returncode == 2 and "stats" in r.stderr and "Traceback" not in r.stderr, r.stderr
     _, folder = _world_model(tmp_path / "b")
     _poison_weights(folder)
-    r = run("benchmark", "--dataset", str(tiny), "--models", str(folder), module="operators.cli")
+    r = run_main("operators.cli", "benchmark", "--dataset", str(tiny), "--models", str(folder))
     assert r.returncode == 2 and "not finite" in r.stderr and "Traceback" not in r.stderr, r.stderr
     cfg = json.loads((folder / "config.json").read_text())
     del cfg["weights_sha256"]
     (folder / "config.json").write_text(json.dumps(cfg))
-    r = run("benchmark", "--dataset", str(tiny), "--models", str(folder), module="operators.cli")
+    r = run_main("operators.cli", "benchmark", "--dataset", str(tiny), "--models", str(folder))
     assert r.returncode == 2 and "weights_sha256" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 

@@ -270,7 +270,7 @@ def test_cli_refuses_a_checkpoint_with_a_bad_config(data, checkpoint, key, value
 def test_cli_refuses_truncated_weights(data, checkpoint):
     blob = (checkpoint / "model.safetensors").read_bytes()
     (checkpoint / "model.safetensors").write_bytes(blob[: len(blob) // 2])
-    r = run("benchmark", "--dataset", str(data), "--models", str(checkpoint))
+    r = run_main("operators.cli", "benchmark", "--dataset", str(data), "--models", str(checkpoint))
     assert r.returncode == 2 and "corrupt" in r.stderr and "Traceback" not in r.stderr
 
 

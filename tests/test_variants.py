@@ -213,7 +213,7 @@ def test_a_damaged_parent_table_is_one_line(root, tmp_path):
         else:                                  # pyarrow: OSError with a two-line message
             blob[8:400] = bytes(392)
         steps.write_bytes(bytes(blob))
-        r = run("variant", str(parent), "--out", str(tmp_path / damage.replace(" ", "-") / "out"),
+        r = run_main("pendata.cli", "variant", str(parent), "--out", str(tmp_path / damage.replace(" ", "-") / "out"),
                 "--resample", "24min")
         # the parent is verified before it is read: its damaged table is named, nothing is derived
         assert r.returncode == 2 and "fails verification" in r.stderr and "steps-train.parquet" in r.stderr, \
