@@ -33,7 +33,9 @@ class CQLConfig:
         "help": "offline dataset: id (newest version without -v<N>) or folder; its train split"})
     root: str | None = field(default=None, metadata={"help": "dataset root (default $PENDATA_HOME, else ./datasets)"})
     #: CORL's 10 (d3rlpy's 5) is for rewards of about 1-10 per step; ours are 0.1 kg-units (TD3's reward
-    #: scale), ten times smaller, so the same balance of penalty and reward is alpha about 1 here
+    #: scale), ten times smaller, so the same balance of penalty and reward is alpha about 1 here. The
+    #: logsumexp is not scale-free: d3rlpy's objective exactly is alpha 0.5 at temperature 0.1 here
+    #: (scripts/ablate_cql.py's "scale" variant, results/cql-ablation-v1)
     alpha: float = field(default=1.0, metadata={
         "help": "weight of the conservative penalty (CORL's 10 and d3rlpy's 5, rescaled to our reward scale)"})
     samples: int = field(default=10, metadata={"help": "sampled actions per proposal in the logsumexp"})

@@ -42,19 +42,27 @@ REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = set(range(101, 121))
 
 #: each variant: (what it moves toward d3rlpy's CQLConfig defaults, TD3Config changes, CQLConfig changes).
-#: d3rlpy's conservative_weight 5 is on raw rewards; ours act on rewards x 0.1 (TD3's reward scale), so
-#: d3rlpy's balance of penalty and reward is alpha 0.5 here (our default 1.0 is twice as conservative)
+#: d3rlpy's conservative_weight 5 is on raw rewards; ours act on rewards x 0.1 (TD3's reward scale). Scaling
+#: the weight alone (alpha 0.5) leaves the logsumexp's temperature at 1 on Q values ten times smaller:
+#: "scale" moves both, which is d3rlpy's critic objective exactly
 VARIANTS = {
     "base": ("cql-pensim-v1's settings", {}, {}),
     "gamma": ("gamma 0.99 (ours 0.995)", {"gamma": 0.99}, {}),
-    "alpha": ("alpha 0.5, d3rlpy's conservative weight at our reward scale (ours 1.0)", {}, {"alpha": 0.5}),
+    "alpha": ("alpha 0.5 (ours 1.0), the temperature left at 1", {}, {"alpha": 0.5}),
     "lr-actor": ("actor learning rate 1e-4 (ours 3e-4)", {"lr_actor": 1e-4}, {}),
     "full-penalty": ("the penalty on the whole mini-batch (ours: 64 of its 256 states)", {}, {"penalty_batch": 0}),
     "all": ("gamma, alpha and actor learning rate together", {"gamma": 0.99, "lr_actor": 1e-4}, {"alpha": 0.5}),
+    # the logsumexp is not scale-free: on Q values ten times smaller (our reward scale) the same temperature
+    # makes it a softer maximum. With Q = Q_raw / 10, temperature 0.1 gives 0.1 * lse(Q_raw - log mu) - Q_raw / 10,
+    # d3rlpy's penalty / 10, and alpha 0.5 then weighs it against the TD error (/ 100) as d3rlpy's 5 does
+    "scale": ("d3rlpy's penalty exactly at our reward scale: alpha 0.5 at temperature 0.1 (ours 1.0 at 1.0)", {},
+              {"alpha": 0.5, "temperature": 0.1}),
+    "scale-all": ("the scaled penalty with gamma 0.99 and actor lr 1e-4", {"gamma": 0.99, "lr_actor": 1e-4},
+                  {"alpha": 0.5, "temperature": 0.1}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
-DEFAULT_VARIANTS = ("base", "gamma", "alpha", "lr-actor", "all")
+DEFAULT_VARIANTS = ("base", "gamma", "alpha", "lr-actor", "all", "scale", "scale-all")
 
 
 def log(s: str) -> None:
@@ -131,11 +139,15 @@ def readme(res: dict, command: str) -> str:
         lines.append(f"| {v['name']} | {VARIANTS[v['name']][0]} | " + " | ".join(cells)
                      + f" | {v['offline_seconds']:,.0f} |")
     last = {v["name"]: v["curve"][-1]["yield_kg"] for v in res["variants"]}
-    lines += ["", f"At {budgets[-1]:,} updates, paired by seed (mean kg, 95 % t-interval, seeds better):", "",
-              "| variant | vs recipe | vs base |", "|---|---|---|"]
+    lines += ["", f"At {budgets[-1]:,} updates, paired by seed (mean kg, 95 % t-interval, seeds better; the median "
+              "gain; the worst seed's gain and that seed's recipe yield):", "",
+              "| variant | vs recipe | median | worst seed | vs base |", "|---|---|---:|---|---|"]
     for name, y in last.items():
         m, lo, hi = paired(y, rec)
-        cell = f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}], {int(np.sum(np.subtract(y, rec) > 0))}/{len(y)}"
+        d = np.subtract(y, rec)
+        w = int(np.argmin(d))
+        cell = (f"{m:+.1f} [{lo:+.1f}, {hi:+.1f}], {int(np.sum(d > 0))}/{len(y)} | {np.median(d):+.1f} | "
+                f"{d[w]:+.1f} (seed {seeds[w]}, recipe {rec[w]:.0f} kg)")
         if name == "base" or "base" not in last:
             lines.append(f"| {name} | {cell} | |")
             continue
@@ -144,11 +156,23 @@ def readme(res: dict, command: str) -> str:
                      f"{int(np.sum(np.subtract(y, last['base']) > 0))}/{len(y)} |")
     drift = {v["name"]: np.mean(v["curve"][-1]["yield_kg"]) - max(np.mean(p["yield_kg"]) for p in v["curve"])
              for v in res["variants"]}
+    gains = {k: paired(y, rec) for k, y in last.items()}
+    best = max(gains, key=lambda k: gains[k][0])
+    above = [k for k, g in gains.items() if g[1] > 0]
+    worst = [seeds[int(np.argmin(np.subtract(y, rec)))] for y in last.values()]
+    common = max(set(worst), key=worst.count)
+    rank = 1 + int(np.sum(np.asarray(rec) > rec[seeds.index(common)]))
+    lines += ["", "## Reading", "",
+              f"- Highest mean at {budgets[-1]:,} updates: {best} ({gains[best][0]:+.1f} kg vs the recipe). "
+              f"Variants whose 95 % interval lies above the recipe: {', '.join(above) or 'none'}.",
+              f"- The worst seed is seed {common} for {worst.count(common)} of {len(worst)} variants; its recipe "
+              f"yield ({rec[seeds.index(common)]:.0f} kg) ranks {rank} of {len(seeds)}. Where mean and median part, a few "
+              "large losses set the mean."]
     lines += ["", "Fall from each variant's best snapshot to its last (kg): "
               + ", ".join(f"{k} {d:+.1f}" for k, d in drift.items()) + ".", "",
               "## Setup", "",
               f"- Baseline: {res['base_summary']}.",
-              f"- Wall times are as each run recorded them ({res['backend']} backend, "
+              f"- Train wall: the offline stage with its snapshot runs, as each run recorded it ({res['backend']} backend, "
               f"{res['threads']} torch thread(s) per run on this machine's {res['cpus']} CPUs).",
               "", f"Command: `{command}`.", "", "![curves](curves.png)", ""]
     return "\n".join(lines)
