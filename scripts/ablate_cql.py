@@ -79,11 +79,17 @@ def _key(cfg: AgentConfig, every: int, seeds: list[int]) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
+def run_folder(work: Path, name: str, cfg: AgentConfig, every: int, seeds: list[int]) -> Path:
+    """Where one variant's policy is trained (its curve is cached beside it, the same name + .json)."""
+    return work / f"{name}-{_key(cfg, every, seeds)}"
+
+
 def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work: Path) -> dict:
     """Train one variant, its actor run on ``seeds`` after every ``every`` updates; cached under ``work``."""
     from policies.evaluate import run_policy
 
-    cache = work / f"{name}-{_key(cfg, every, seeds)}.json"
+    folder = run_folder(work, name, cfg, every, seeds)
+    cache = folder.with_name(folder.name + ".json")
     if cache.is_file():
         return json.loads(cache.read_text())
     torch.set_num_threads(cfg.threads)
@@ -97,8 +103,7 @@ def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work:
             log(f"[{name}] {updates:,} updates: mean yield {np.mean(y):.1f} kg on seeds {seeds[0]}-{seeds[-1]}")
 
     t0 = time.perf_counter()
-    _, record = train_agent(replace(cfg, eval_seeds=tuple(seeds)), work / f"{name}-{_key(cfg, every, seeds)}",
-                            log=lambda s: log(f"[{name}] {s}"), on_offline_update=snapshot)
+    _, record = train_agent(replace(cfg, eval_seeds=tuple(seeds)), folder, log=lambda s: log(f"[{name}] {s}"), on_offline_update=snapshot)
     out = {"name": name, "curve": curve, "seconds": time.perf_counter() - t0,
            "offline_seconds": record["offline_seconds"], "config": asdict(cfg)}
     with atomic_path(cache) as tmp:
@@ -234,16 +239,16 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    recipe, *runs = run_jobs(_job, [("recipe", seeds)] + [("variant", n, variant_config(base, n), args.every,
-                                                             seeds, work) for n in names],
+    configs = {n: variant_config(base, n) for n in names}
+    recipe, *runs = run_jobs(_job, [("recipe", seeds)] + [("variant", n, c, args.every, seeds, work)
+                                                          for n, c in configs.items()],
                              args.backend, args.address, num_cpus=args.threads)
     log(f"all variants in {time.perf_counter() - t0:.0f} s")
-    import pendata
-
-    tr = pendata.transitions(args.dataset, split="train", obs="online",
-                             root=Path(args.root) if args.root else None)
+    # the dataset as the training runs read it (every variant reads the same one): from a run's record
+    first = run_folder(work, names[0], configs[names[0]], args.every, seeds)
+    record = json.loads((first / "config.json").read_text())["training"]["record"]
     res = {"dev_seeds": seeds, "every": args.every, "recipe_kg": recipe, "variants": runs,
-           "dataset": {**tr.source, "transitions": int(len(tr.rewards))}, "backend": args.backend,
+           "dataset": {**record["offline_dataset"], "transitions": record["offline_transitions"]}, "backend": args.backend,
            "threads": args.threads, "cpus": os.cpu_count(),
            "base_summary": (f"CQL(H) on TD3's twin critics, alpha {base.cql.alpha}, {base.cql.samples} sampled actions "
                             f"per proposal (penalty on {base.cql.penalty_batch} states per mini-batch), gamma "
