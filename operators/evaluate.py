@@ -226,13 +226,12 @@ REFERENCES = ("mean", "floor", "true")
 FLOOR_DRAWS = 16
 
 
-def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None, hidden: str = "mean",
-                          known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> dict | None:
-    """IndPenSim's own equations replaying each batch's logged manipulated inputs (its loops included).
+def mechanistic_replay(dataset, tr: Trajectories, names, split: str = "test", root=None, hidden: str = "mean",
+                       known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> np.ndarray | None:
+    """IndPenSim's own equations replaying each batch's logged manipulated inputs (its loops included):
+    whole-batch predictions (B, n, len(names)), float64, the first point each batch's true initial state.
 
-    Every batch starts from its true initial state; the errors are scored on the
-    points after a ``known_h`` window, as a model's rollout from that window is
-    (``rollout_metrics``). What the replay knows of
+    Every batch starts from its true initial state. What the replay knows of
     the batch's hidden random parameters (mu_p, mu_x, the kLa constant, the
     PAA and nitrogen feed concentrations) and of its disturbances sets the row:
 
@@ -287,7 +286,18 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
     with warnings.catch_warnings():                     # a batch whose every draw failed stays NaN
         warnings.simplefilter("ignore", RuntimeWarning)
         rec = np.nanmean(rec, axis=1)
-    pred = np.concatenate([tr.states[:, :1].astype(np.float64), rec], axis=1)
+    return np.concatenate([tr.states[:, :1].astype(np.float64), rec], axis=1)
+
+
+def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test", root=None, hidden: str = "mean",
+                          known_h: float = 8.0, draws: int = FLOOR_DRAWS, seed: int = 0) -> dict | None:
+    """The metrics of ``mechanistic_replay``, scored on the points after a ``known_h`` window, as a model's
+    rollout from that window is (``rollout_metrics``); None where the replay does not apply."""
+    pred = mechanistic_replay(dataset, tr, names, split=split, root=root, hidden=hidden, known_h=known_h,
+                              draws=draws, seed=seed)
+    if pred is None:
+        return None
+    n_hist = window_points(known_h, tr.dt_h)
     rng_ = channel_range(tr)
     label = {"mean": "mean parameters", "floor": f"true parameters, disturbances known to {known_h:g} h",
              "true": "true parameters"}[hidden]

@@ -10,7 +10,7 @@ import torch
 
 from operators import History, ModelConfig, ModelError, load, load_pretrained
 from operators.data import all_starts, load_trajectories, windows
-from operators.evaluate import benchmark, mechanistic_reference
+from operators.evaluate import benchmark, mechanistic_reference, mechanistic_replay
 from operators.registry import FAMILIES
 from operators.surrogate import SurrogateEnv
 from operators.train import TrainConfig, _loss, train
@@ -126,6 +126,43 @@ def test_mechanistic_reference_replays_the_plant(data):
     assert other["yield_error_pct"] != floor["yield_error_pct"]
     with pytest.raises(ModelError, match="unknown reference"):
         mechanistic_reference(data, te, list(STATES), hidden="oracle")
+    # the replay itself: whole batches from the true initial state, what the reference scores
+    pred = mechanistic_replay(data, te, list(STATES), hidden="floor", draws=4)
+    assert pred.shape == te.states.shape and pred.dtype == np.float64
+    assert np.array_equal(pred[:, 0], te.states[:, 0])
+    exact_pred = mechanistic_replay(data, te, list(STATES), hidden="true")
+    assert np.allclose(exact_pred, te.states, rtol=1e-5, atol=1e-4)
+
+
+def test_the_identification_script_scores_against_the_floor_and_refuses_bad_flags(tmp_path, monkeypatch):
+    """scripts/identify.py (issue 17, item 4): the share of the mean-parameter -> floor gap a model closes,
+    and one-line refusals before anything is generated or trained."""
+    from pathlib import Path
+
+    scripts = Path(__file__).resolve().parent.parent / "scripts"
+    monkeypatch.syspath_prepend(str(scripts))          # it imports compare_families, as `python scripts/...` does
+    script = str(scripts / "identify.py")
+    for args, msg in ((["--windows", "8,x"], "comma-separated hours"),
+                      (["--windows", "8,230"], "between 0 and 230"),
+                      (["--windows", "8,8"], "distinct"),
+                      (["--families", "fno:history_hours=24"], "set by --windows"),
+                      (["--families", "gru"], "unknown model family"),
+                      (["--seeds", "0,a"], "comma-separated integers"),
+                      (["--external-batches", "1"], "at least 2")):
+        r = run_main(script, *args, "--root", str(tmp_path / "r"), "--out", str(tmp_path / "o"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "r").exists() and not (tmp_path / "o").exists()
+
+    import identify
+
+    assert identify.gap_closed(0.10, mean=0.10, floor=0.05) == 0.0
+    assert identify.gap_closed(0.05, mean=0.10, floor=0.05) == 1.0
+    assert identify.gap_closed(0.075, mean=0.10, floor=0.05) == pytest.approx(0.5)
+    assert identify.gap_closed(0.2, mean=0.10, floor=0.05) < 0           # worse than knowing nothing
+    assert identify.gap_closed(0.1, mean=0.05, floor=0.05) is None        # no gap to close
+    d = identify.paired(np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 1.0]))
+    assert d["mean_diff"] == pytest.approx(4 / 3) and d["ci95"][0] < 4 / 3 < d["ci95"][1]
+    assert identify.window_spec("fno", 8.0) == "fno" and identify.window_spec("mlp", 24.0) == "mlp:history_hours=24"
 
 
 def trained_stats(tr):
