@@ -380,8 +380,41 @@ def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
                     ["yield"] if a["yield_error_pct_median"] > base["yield_error_pct_median"] else [])
                 row += f" {yes(not worse)}" + (f" (worse: {', '.join(worse)})" if worse else "") + " |"
             L.append(row)
-    L += ["| MPC over the ensemble in results/control-v1 | " + " | ".join("not measured" for _ in names) + " |", ""]
+    mpc = control_rows()
+    row = (f"| MPC over the model, oracle, 12 min, seeds {MPC_SEEDS} (>= the perfect-model MPC's gain - 25 %; "
+           f"{', '.join(f'`{p.parent.relative_to(REPO)}`' for p in CONTROL_RESULTS)}) |")
+    for n in names:
+        r = mpc.get(n)
+        row += (" not measured |" if r is None else
+                f" {yes(r['gain_kg'] >= 0.75 * r['perfect_gain_kg'])} ({r['gain_kg']:+.1f} kg, perfect-model MPC "
+                f"{r['perfect_gain_kg']:+.1f}) |")
+    L += [row, ""]
     return L
+
+
+#: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes
+CONTROL_RESULTS = (REPO / "results" / "control-v1" / "results.json",
+                   REPO / "results" / "control-ensemble-v1" / "results.json")
+MPC_SEEDS = "101–110"
+
+
+def control_rows() -> dict:
+    """Each zoo model's MPC gain over the recipe (oracle observations, 12-min planning, seeds 101-110) and the
+    perfect-model MPC's in the same run, from the committed control comparisons; {} where none has it."""
+    out = {}
+    for path in CONTROL_RESULTS:
+        if not path.exists():
+            continue
+        rows = json.loads(path.read_text())
+        if rows[0]["seeds"] != list(range(101, 111)):
+            continue
+        perfect = next((r for r in rows if r["policy"] == "mpc"), None)
+        for r in rows:
+            if (perfect and r["policy"].startswith("mpc:") and r["obs"] == "oracle"
+                    and float(r["plan_minutes"]) == 12.0):
+                out[r["policy"][4:]] = {"gain_kg": r["versus_recipe"]["gain_kg"],
+                                        "perfect_gain_kg": perfect["versus_recipe"]["gain_kg"]}
+    return out
 
 
 def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets) -> str:
