@@ -148,9 +148,11 @@ def main(argv: list[str] | None = None) -> int:
     for w in windows:
         n = window_points(w, ext.dt_h)
         refs[f"{w:g}"] = {}
-        for hidden in ("mean", "floor"):
-            pred = mechanistic_replay(ext_ds, ext, list(STATES), split=None, hidden=hidden, known_h=w)
-            refs[f"{w:g}"][hidden] = {"own": scores(pred, ext, n), "common": scores(pred, ext, n_common)}
+        # the floor once more under other draws of the future disturbances: how much of a difference between
+        # two floors is the finite draws' noise
+        for key, hidden, seed in (("mean", "mean", 0), ("floor", "floor", 0), ("floor_other_draws", "floor", 1)):
+            pred = mechanistic_replay(ext_ds, ext, list(STATES), split=None, hidden=hidden, known_h=w, seed=seed)
+            refs[f"{w:g}"][key] = {"own": scores(pred, ext, n), "common": scores(pred, ext, n_common)}
         log(f"references at {w:g} h: floor P {refs[f'{w:g}']['floor']['own']['full_nrmse']['P']:.4f}, "
             f"mean parameters P {refs[f'{w:g}']['mean']['own']['full_nrmse']['P']:.4f}")
 
@@ -248,24 +250,29 @@ def readme(args, families, windows, seeds, ext, ds, summary, refs, runs) -> str:
                          f"{c['yield']['mean']:.2f} | {c['P']['floor']:.4f} | {c['P']['mean_parameters']:.4f} | "
                          f"{_fmt_ci(c['P']['to_floor'])} | {_gc(c['P'])} | {c['yield']['floor']:.2f} | "
                          f"{_gc(c['yield'])} |")
-        L += ["", "The references at each window (X, P, V nRMSE; yield error %):", "",
-              "| window | floor X | P | V | yield | mean parameters X | P | V | yield |",
-              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        L += ["", "The references at each window (X, P, V nRMSE; yield error %). *Other draws*: the floor once more "
+              f"under another {FLOOR_DRAWS} futures of the disturbance process; the difference is the floor "
+              "estimate's own noise.", "",
+              "| window | floor X | P | V | yield | floor, other draws: P | yield | mean parameters X | P | V | yield |",
+              "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        fmt = lambda ref, m: f"{value(ref, m):.2f}" if m == "yield" else f"{value(ref, m):.4f}"  # noqa: E731
         for w in windows:
-            fl, mn = refs[f"{w:g}"]["floor"][scoring], refs[f"{w:g}"]["mean"][scoring]
-            L.append(f"| {w:g} h | " + " | ".join(f"{value(fl, m):.4f}" if m != "yield" else f"{value(fl, m):.2f}"
-                                                 for m in METRICS) + " | "
-                     + " | ".join(f"{value(mn, m):.4f}" if m != "yield" else f"{value(mn, m):.2f}" for m in METRICS)
-                     + " |")
+            r = refs[f"{w:g}"]
+            fl, alt, mn = r["floor"][scoring], r["floor_other_draws"][scoring], r["mean"][scoring]
+            L.append(f"| {w:g} h | " + " | ".join(fmt(fl, m) for m in METRICS) + f" | {fmt(alt, 'P')} | "
+                     f"{fmt(alt, 'yield')} | " + " | ".join(fmt(mn, m) for m in METRICS) + " |")
         L.append("")
     L += ["## What the windows change", ""]
+    noise = max(abs(value(refs[f"{w:g}"]["floor"]["common"], "P") - value(refs[f"{w:g}"]["floor_other_draws"]["common"], "P"))
+                for w in windows)
     for fam in families:
         first, last = (summary[f"{fam}@{w:g}"]["common"] for w in (windows[0], windows[-1]))
         d_model = last["P"]["mean"] - first["P"]["mean"]
         d_floor = last["P"]["floor"] - first["P"]["floor"]
         L.append(f"- {fam}: on the common points, P nRMSE {first['P']['mean']:.4f} with a {windows[0]:g}-h window, "
                  f"{last['P']['mean']:.4f} with {windows[-1]:g} h ({d_model:+.4f}); the floor moves "
-                 f"{first['P']['floor']:.4f} → {last['P']['floor']:.4f} ({d_floor:+.4f}). Gap closed (own points): "
+                 f"{first['P']['floor']:.4f} → {last['P']['floor']:.4f} ({d_floor:+.4f}; its draws' noise up to "
+                 f"{noise:.4f}). Gap closed (own points): "
                  + ", ".join(f"{w:g} h {_gc(summary[f'{fam}@{w:g}']['own']['P'])}" for w in windows) + ".")
     secs = ", ".join(f"{r['spec']} s{r['seed']} {r['train_seconds']:.0f} s" for r in runs)
     L += ["", f"Training times (2 threads): {secs}.", "",
