@@ -38,17 +38,41 @@ class Trajectories:
         return self.states.shape[0]
 
 
+#: the seeded parameters of a simulated batch (its ``ic_*`` batch columns) that a model can be handed
+#: as constant input channels (``TrainConfig.known_parameters``): privileged, for diagnosis only
+PARAMETERS = ("ic_mup", "ic_mux", "ic_alpha_kla", "ic_N_conc_paa", "ic_PAA_c")
+
+
 def load_trajectories(dataset: str | Path, split: str | None, states=STATES, actions=MODEL_INPUTS,
                       root: Path | None = None) -> Trajectories:
-    """The batches of a dataset split as uniform-grid trajectories."""
+    """The batches of a dataset split as uniform-grid trajectories.
+
+    Action names of ``PARAMETERS`` are the batch's seeded parameters, constant over the batch
+    (simulated datasets only: a ModelError where the dataset lacks them).
+    """
+    params = [c for c in actions if c in PARAMETERS]
     try:
         folder = store.resolve(dataset, root)
         manifest = store.read_manifest(folder)
-        arr = pendata.arrays(folder, split=split, channels=[*states, *actions], dtype=np.float64)
+        arr = pendata.arrays(folder, split=split, channels=[*states, *(c for c in actions if c not in params)],
+                             dtype=np.float64)
     except store.StoreError as exc:
         raise ModelError(str(exc)) from None
-    s = _first_flows(arr.values[:, :, :len(states)].copy())
-    u = arr.values[:, :, len(states):]
+    values = arr.values
+    if params:
+        missing = [c for c in params if c not in arr.batches]
+        if missing:
+            raise ModelError(f"{folder}: no batch column {', '.join(missing)} (not a simulated dataset?)")
+        n_t = arr.values.shape[1]
+        consts = np.stack([np.asarray(arr.batches[c], dtype=np.float64) for c in params], axis=1)
+        u = arr.values[:, :, len(states):]
+        full = np.empty(u.shape[:2] + (len(actions),))
+        plain = [j for j, c in enumerate(actions) if c not in params]
+        full[:, :, plain] = u
+        full[:, :, [actions.index(c) for c in params]] = np.repeat(consts[:, None], n_t, axis=1)
+        values = np.concatenate([arr.values[:, :, :len(states)], full], axis=2)
+    s = _first_flows(values[:, :, :len(states)].copy())
+    u = values[:, :, len(states):]
     t = arr.t_h
     lengths = arr.lengths
     dts = np.concatenate([np.diff(t[i, :lengths[i]]) for i in range(len(lengths))])

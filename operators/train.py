@@ -20,7 +20,7 @@ import torch
 from pendata.schema import window_points
 
 from .base import BATCH_HOURS, MODEL_INPUTS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
-from .data import all_starts, load_trajectories, windows
+from .data import PARAMETERS, all_starts, load_trajectories, windows
 from .registry import FAMILIES
 
 #: the stream tag of a member's bootstrap resample
@@ -48,6 +48,10 @@ class TrainConfig:
     #: and at every second point (24 min for 12-min data), so the interval inputs are
     #: learned rather than constant and a model meets other sampling rates prepared
     strides: tuple = (1, 2)
+    #: privileged information, for diagnosis only: the batch's true seeded parameters
+    #: (``operators.data.PARAMETERS``) as constant input channels. A plant does not reveal them, so
+    #: such a model cannot drive a controller; it bounds what inferring them from the window could give
+    known_parameters: bool = False
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -73,10 +77,22 @@ class TrainConfig:
             raise ModelError(f"input_noise must be a finite number >= 0 (got {self.input_noise})")
         if self.history_hours > BATCH_HOURS:
             raise ModelError(f"history_hours must be at most {BATCH_HOURS:g} (got {self.history_hours})")
+        if type(self.known_parameters) is int and self.known_parameters in (0, 1):    # KEY=1 on a command line
+            object.__setattr__(self, "known_parameters", bool(self.known_parameters))
+        if not isinstance(self.known_parameters, bool):
+            raise ModelError(f"known_parameters must be true or false (got {self.known_parameters!r})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
         if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
             raise ModelError(f"weight_decay must be a finite number >= 0 (got {self.weight_decay})")
+
+
+def same_training(training: dict, cfg: TrainConfig) -> bool:
+    """Whether a checkpoint's recorded training config is ``cfg`` (a field added since it was trained
+    took its default then)."""
+    want = json.loads(json.dumps(asdict(cfg)))
+    defaults = json.loads(json.dumps(asdict(TrainConfig(family=cfg.family))))
+    return {**defaults, **training} == want
 
 
 def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generator | None = None) -> torch.Tensor:
@@ -106,16 +122,17 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     rng = np.random.default_rng(cfg.seed)
-    tr = load_trajectories(dataset, "train", root=root)
-    va = load_trajectories(dataset, "validation", root=root)
+    actions = (*MODEL_INPUTS, *PARAMETERS) if cfg.known_parameters else MODEL_INPUTS
+    tr = load_trajectories(dataset, "train", actions=actions, root=root)
+    va = load_trajectories(dataset, "validation", actions=actions, root=root)
     n_hist = window_points(cfg.history_hours, tr.dt_h)
     if n_hist >= tr.t.shape[1] - cfg.rollout_steps:
         raise ModelError(f"history of {cfg.history_hours} h is longer than the batches")
     rates = np.diff(tr.states, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
-    stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(MODEL_INPUTS)),
+    stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(actions)),
                           rates.reshape(-1, rates.shape[2]))
     hyper = {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}      # every hyper-parameter, written out
-    config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=MODEL_INPUTS,
+    config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=actions,
                          history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
                          training=json.loads(json.dumps(asdict(cfg))))
     model = FAMILIES[cfg.family](config)

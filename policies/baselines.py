@@ -27,6 +27,7 @@ import numpy as np
 
 from pendata.env import DEVIATION, ENV_ACTIONS, INPUTS, deviation_inputs
 from pendata.schema import window_points
+from pendata.sim import control as ctl
 from pendata.sim.engine import RECORD
 
 from .base import BasePolicy
@@ -162,19 +163,65 @@ class _ShootingMPC(BasePolicy):
         self.plan = best_plan
 
 
-class MPCPolicy(_ShootingMPC):
-    """Receding-horizon CEM over clones of the plant (needs the environment's engine: a perfect model)."""
+#: what a mechanistic MPC knows of the batch (``MPCPolicy(knowledge=...)``)
+KNOWLEDGE = ("perfect", "floor", "nominal")
+#: IndPenSim's population means of the seeded parameters (``pendata.sim.disturbances.seeded``), in the
+#: engine's base-parameter order: mu_p, mu_x max, alpha_kla, N_conc_paa, PAA_c
+NOMINAL_BASE = (0.041, 0.41, 85.0, 150000.0, 530000.0)
+_STREAM_FUTURES = 0x4655  # "FU"
 
-    name = "mpc"
+
+class MPCPolicy(_ShootingMPC):
+    """Receding-horizon CEM over clones of the plant (needs the environment's engine).
+
+    ``knowledge`` is what the clones know of the batch, from its exact current state on:
+
+    - ``"perfect"``: everything, the batch's future disturbances included (the paper's gold standard; no
+      model that reads the batch's past can know its future disturbances);
+    - ``"floor"``: the batch's own parameters and its disturbances so far; a candidate's yield is its
+      mean over ``draws`` fresh futures of IndPenSim's disturbance process (the same futures for every
+      candidate of a re-plan). The most a model of the past can know: the bound on planning with one;
+    - ``"nominal"``: IndPenSim's equations at the population's mean parameters and without disturbances
+      (a right-structure model that does not know the batch), still from the exact current state.
+    """
+
+    def __init__(self, config: MPCConfig | None = None, knowledge: str = "perfect", draws: int = 4) -> None:
+        super().__init__(config)
+        if knowledge not in KNOWLEDGE:
+            raise ValueError(f"unknown MPC knowledge {knowledge!r} (choose {', '.join(KNOWLEDGE)})")
+        if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+            raise ValueError(f"draws must be a positive integer (got {draws!r})")
+        self.knowledge, self.draws = knowledge, draws if knowledge == "floor" else 1
+        self.name = "mpc" if knowledge == "perfect" else f"mpc-{knowledge}"
+
+    def _clone(self, env, copies: int, i: int, k: int):
+        """``copies`` candidates x ``self.draws`` futures of batch i's plant, as this MPC knows it."""
+        from pendata.sim.disturbances import redraw_disturbances
+
+        sim = env.clone_plant(copies * self.draws, batch=i)
+        if self.knowledge == "floor":
+            rng = np.random.default_rng([self.cfg.seed, int(env.seeds[i]), k, _STREAM_FUTURES])
+            futures = redraw_disturbances(np.repeat(sim.DIST[:1], self.draws, axis=0), k - 1, rng)
+            sim.DIST[:] = np.tile(futures, (copies, 1, 1))            # candidate-major, draws inner
+        elif self.knowledge == "nominal":
+            true_mux = sim.BASE[:, 1].copy()
+            sim.BASE[:] = NOMINAL_BASE
+            uncapped = sim.C[:, ctl.C_MUX] == true_mux                # IndPenSim's growth cap not yet acting
+            sim.C[uncapped, ctl.C_MUX] = NOMINAL_BASE[1]
+            sim.DIST[:] = 0.0
+        return sim
 
     def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:
         y = np.empty(plans.shape[:2])
+        c, d = plans.shape[1], self.draws
         for i in range(plans.shape[0]):
-            sim = env.clone_plant(plans.shape[1], batch=i)
-            rec = sim.run(plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h))
+            sim = self._clone(env, c, i, k)
+            u = plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h)
+            rec = sim.run(np.repeat(u, d, axis=0))
             self.model_steps += rec.shape[0] * rec.shape[1]
-            yi = np.nansum(rec[:, :, RECORD.index("yield_kg")], axis=1)
-            y[i] = np.where(np.isnan(rec[:, -1, RECORD.index("V")]), -np.inf, yi)
+            yi = np.nansum(rec[:, :, RECORD.index("yield_kg")], axis=1).reshape(c, d)
+            failed = np.isnan(rec[:, -1, RECORD.index("V")]).reshape(c, d).any(axis=1)
+            y[i] = np.where(failed, -np.inf, yi.mean(axis=1))
         return y
 
 

@@ -58,7 +58,7 @@ from operators.evaluate import (
     yield_errors,
 )
 from operators.registry import FAMILIES
-from operators.train import TrainConfig, train
+from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.store import atomic_folder
@@ -142,9 +142,9 @@ def family_job(fam: str, seed: int, ds: Path, models: Path, epochs: int | None, 
 
 def _same_run(model, cfg: TrainConfig) -> bool:
     """Whether a cached checkpoint was trained with cfg (hyper-parameters compared as resolved)."""
-    want = {k: v for k, v in json.loads(json.dumps(dataclasses.asdict(cfg))).items() if k != "hyper"}
-    have = {k: v for k, v in model.config.training.items() if k != "hyper"}
-    return have == want and model.hyper == {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}
+    training = {k: v for k, v in model.config.training.items() if k != "hyper"}
+    return (same_training({**training, "hyper": []}, dataclasses.replace(cfg, hyper=()))
+            and model.hyper == {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)})
 
 
 def _ms(vals) -> str:

@@ -27,7 +27,15 @@ import torch
 from operators import load_pretrained
 from pendata.cli import UsageError, parse_seeds
 from pendata.store import atomic_folder
-from policies.baselines import ConstantPolicy, LearnedMPCPolicy, MPCConfig, MPCPolicy, RecipePolicy, plan_stride
+from policies.baselines import (
+    KNOWLEDGE,
+    ConstantPolicy,
+    LearnedMPCPolicy,
+    MPCConfig,
+    MPCPolicy,
+    RecipePolicy,
+    plan_stride,
+)
 from policies.evaluate import figure, run_policy, versus
 from policies.networks import load_policy
 from policies.train import AgentConfig, train_agent
@@ -38,7 +46,11 @@ REPO = Path(__file__).resolve().parent.parent
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="101-110")
-    ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1")
+    ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1",
+                    help="zoo world models the learned MPCs plan over (none: no learned MPC)")
+    ap.add_argument("--mpc", default="perfect", help="what the mechanistic MPCs know of the batch, any of "
+                    f"{', '.join(KNOWLEDGE)} (policies.baselines.MPCPolicy)")
+    ap.add_argument("--draws", type=int, default=4, help="disturbance futures a floor MPC averages")
     ap.add_argument("--obs", default="oracle,estimated", help="observation sets for the learned-model MPCs")
     ap.add_argument("--plan-minutes", default="12,24", help="intervals the learned-model MPCs plan at")
     ap.add_argument("--td3-steps", type=int, default=AgentConfig().steps,
@@ -51,9 +63,16 @@ def main() -> int:
     except UsageError as exc:
         ap.error(f"--seeds: {exc}")
     cfg = MPCConfig()
-    runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle"), (MPCPolicy(cfg), "oracle")]
+    knowledge = args.mpc.split(",")
+    if not knowledge or any(k not in KNOWLEDGE for k in knowledge) or "perfect" not in knowledge:
+        ap.error(f"--mpc: a list of {', '.join(KNOWLEDGE)} with perfect in it (got {args.mpc!r})")
+    if args.draws < 1:
+        ap.error(f"--draws must be a positive integer (got {args.draws})")
+    runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
+    runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "oracle") for k in knowledge]
+    models = [] if args.models == "none" else args.models.split(",")
     for obs in args.obs.split(","):
-        for m in args.models.split(","):
+        for m in models:
             for minutes in args.plan_minutes.split(","):
                 try:
                     stride = plan_stride(float(minutes))
@@ -90,7 +109,7 @@ def main() -> int:
                     f"| {s['final_P_g_L']['mean']:.2f} | {s['X_MAE']['mean']:.2f} | {s['P_MAE']['mean']:.2f} "
                     f"| {s['P_ITAE']['mean']:.0f} | {r['seconds_per_batch']:.1f} | {r['model_steps_per_batch']:,.0f} |")
         records.append({**{k: v2 for k, v2 in r.items() if k not in ("traces",)}, "versus_recipe": v})
-    table = "\n".join(rows)
+    table = "\n".join(rows) + bounds_note(results)
     print(table)
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
@@ -105,7 +124,16 @@ def main() -> int:
             "1–100), the environment's default deviation actions (±10 % of the recipe). Mean ± std over seeds; the "
             "gain is paired by seed. MPC settings: " + json.dumps(cfg.__dict__) + ". Targets: X 25 g/L, P 30 g/L; "
             "MAE and ITAE as the method paper defines them (t in hours).\n\n"
-            "- `mpc`: CEM over clones of the plant itself (perfect model, the paper's gold-standard reference).\n"
+            "- `mpc`: CEM over clones of the plant itself (perfect model, the paper's gold-standard reference; "
+            "it knows the batch's future disturbances).\n"
+            + ("- `mpc-floor`: the same planner over clones that know the batch's parameters and its "
+               f"disturbances so far, each candidate scored by its mean yield over {args.draws} fresh futures of "
+               "IndPenSim's disturbance process: the most a model of the batch's past can know.\n"
+               if "floor" in knowledge else "")
+            + ("- `mpc-nominal`: the same planner over IndPenSim's equations at the population's mean "
+               "parameters without disturbances, from the plant's exact current state: a right-structure model "
+               "that does not know the batch.\n" if "nominal" in knowledge else "")
+            +
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
             "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
             "estimates of the unmeasured ones. At 24 min the model steps over two plant intervals (history every "
@@ -114,11 +142,29 @@ def main() -> int:
             + (f"- `td3-agent`: TD3 trained here on {args.td3_steps:,} plant batch-steps of fresh seeds, online "
                "observations ([card](td3-agent/README.md)), the paper's pure-RL baseline.\n" if args.td3_steps else "")
             + "\n" + table + "\n\n"
-            f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs} --plan-minutes {args.plan_minutes} --td3-steps {args.td3_steps}`; "
+            f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs} --plan-minutes {args.plan_minutes} --td3-steps {args.td3_steps}"
+            + (f" --mpc {args.mpc}" + (f" --draws {args.draws}" if "floor" in knowledge else "")
+               if args.mpc != "perfect" else "") + "`; "
             f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
     shutil.rmtree(stage, ignore_errors=True)
     print(f"wrote {out}")
     return 0
+
+
+def bounds_note(results: list[dict]) -> str:
+    """What the knowledge levels of the mechanistic MPC gain, against the perfect model's (empty without them)."""
+    by = {r["policy"]: versus(r, results[0]) for r in results[1:]}
+    if "mpc" not in by or not {"mpc-floor", "mpc-nominal"} & set(by):
+        return ""
+    perfect = by["mpc"]["gain_kg"]
+    lines = [f"\n\nThe perfect-model MPC gains {perfect:+.1f} kg; 75 % of it is {0.75 * perfect:+.1f} kg."]
+    for name, what in (("mpc-floor", "knowing the batch's past but not its future disturbances"),
+                       ("mpc-nominal", "knowing neither the batch's parameters nor its disturbances")):
+        if name in by:
+            g = by[name]["gain_kg"]
+            lines.append(f"The same planner {what} gains {g:+.1f} kg, {g / perfect * 100:.0f} % of the perfect "
+                         "model's.")
+    return " ".join(lines)
 
 
 if __name__ == "__main__":

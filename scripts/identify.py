@@ -45,7 +45,7 @@ import torch
 from compare_families import KEY, parse_spec, per_batch, trained
 from scipy import stats
 
-from operators.base import STATES, ModelError
+from operators.base import MODEL_INPUTS, STATES, ModelError
 from operators.data import load_trajectories
 from operators.evaluate import FLOOR_DRAWS, full_rollouts, mechanistic_replay
 from operators.train import TrainConfig
@@ -156,14 +156,17 @@ def main(argv: list[str] | None = None) -> int:
         log(f"references at {w:g} h: floor P {refs[f'{w:g}']['floor']['own']['full_nrmse']['P']:.4f}, "
             f"mean parameters P {refs[f'{w:g}']['mean']['own']['full_nrmse']['P']:.4f}")
 
-    runs = []
+    runs, ext_by_inputs = [], {tuple(MODEL_INPUTS): ext}
     for fam in families:
         for w in windows:
             for seed in seeds:
                 spec = window_spec(fam, w)
                 model, secs = trained(spec, seed, ds, root / "models", args.epochs)
+                actions = tuple(model.config.actions)       # a known-parameters model reads them as inputs
+                if actions not in ext_by_inputs:
+                    ext_by_inputs[actions] = load_trajectories(ext_ds, None, actions=actions)
                 with torch.no_grad():
-                    pred = full_rollouts(model, ext)
+                    pred = full_rollouts(model, ext_by_inputs[actions])
                 run = {"family": fam, "window_h": w, "seed": seed, "spec": spec, "params": model.n_params(),
                        "train_seconds": secs, "own": scores(pred, ext, window_points(w, ext.dt_h)),
                        "common": scores(pred, ext, n_common)}

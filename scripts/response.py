@@ -55,7 +55,7 @@ from operators.response import (
     plant_runs,
     response,
 )
-from operators.train import TrainConfig, train
+from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.store import atomic_folder
 
@@ -137,8 +137,6 @@ def _zoo_member(ds: Path, cfg: TrainConfig):
     Returns (model, its training record) or (None, None): the ensemble's members are the runs this
     script would train, so the ablation reuses them instead of training them again.
     """
-    import dataclasses
-
     from operators.data import load_trajectories as _lt
 
     folder = REPO / "cards" / f"{cfg.family}-pensim-v2"
@@ -150,7 +148,7 @@ def _zoo_member(ds: Path, cfg: TrainConfig):
     if not hasattr(ens, "members") or ens.config.dataset != _lt(ds, "validation").source:
         return None, None
     for k, m in enumerate(ens.members):
-        if m.config.training == json.loads(json.dumps(dataclasses.asdict(cfg))):
+        if same_training(m.config.training, cfg):
             return m, record["members"][k]
     return None, None
 

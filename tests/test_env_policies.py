@@ -217,3 +217,39 @@ def test_the_learned_mpc_at_a_coarser_interval_averages_inputs_and_keeps_the_win
     assert np.allclose(fut[0], [[1, 2], [5, 6], [8, 9]]) and np.allclose(dts, [0.4, 0.4, 0.2])
     with pytest.raises(ValueError, match="whole number"):
         LearnedMPCPolicy(pol.model, stride=0)
+
+
+def test_what_the_mechanistic_mpc_knows_sets_its_clones():
+    from policies.baselines import NOMINAL_BASE
+
+    env = PenSimVectorEnv(2, obs="oracle")
+    env.reset(seed=[121, 122])
+    for _ in range(100):
+        env.step(np.zeros((2, len(ENV_ACTIONS)), dtype=np.float32))
+    k = 100
+    perfect, floor, nominal = (MPCPolicy(knowledge=kn, draws=3) for kn in ("perfect", "floor", "nominal"))
+    assert (perfect.name, floor.name, nominal.name) == ("mpc", "mpc-floor", "mpc-nominal")
+    truth = env.clone_plant(1, batch=1)
+    f = floor._clone(env, 2, 1, k)
+    assert f.DIST.shape[0] == 6
+    np.testing.assert_array_equal(f.DIST[:, :k], np.repeat(truth.DIST[:, :k], 6, axis=0))   # the past as it was
+    assert not np.allclose(f.DIST[0, k:], truth.DIST[0, k:])                                # the future redrawn
+    assert not np.allclose(f.DIST[0, k:], f.DIST[1, k:])                                    # draws differ
+    np.testing.assert_array_equal(f.DIST[:3], f.DIST[3:])             # every candidate meets the same futures
+    np.testing.assert_array_equal(f.BASE, np.repeat(truth.BASE, 6, axis=0))
+    n = nominal._clone(env, 2, 1, k)
+    np.testing.assert_array_equal(n.BASE, np.tile(NOMINAL_BASE, (2, 1)))
+    assert not n.DIST.any()
+    np.testing.assert_array_equal(n.Y, np.repeat(truth.Y, 2, axis=0))      # from the plant's exact state
+    for p in (perfect, floor, nominal):
+        p.reset(env)
+    plans = np.zeros((2, 2, perfect.n_blocks, 1))
+    plans[:, 1] = 1.0
+    y = {p.name: p.evaluate(env, k, plans) for p in (perfect, floor, nominal)}
+    assert all(np.isfinite(v).all() for v in y.values())
+    assert not np.allclose(y["mpc"], y["mpc-nominal"]) and not np.allclose(y["mpc"], y["mpc-floor"])
+    assert (y["mpc"][:, 1] > y["mpc"][:, 0]).all()       # more sugar pays here, as the plant says
+    with pytest.raises(ValueError, match="knowledge"):
+        MPCPolicy(knowledge="psychic")
+    with pytest.raises(ValueError, match="draws"):
+        MPCPolicy(knowledge="floor", draws=0)

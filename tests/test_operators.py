@@ -483,3 +483,40 @@ def test_balances_add_the_volume_and_dilution_terms_to_the_network_rate(data, tr
     with pytest.raises(ModelError, match="needs the channels V"):
         FAMILIES[family](ModelConfig(family=family, hyper={"balances": 1},
                                      states=tuple(c for c in model.config.states if c != "V")))
+
+
+def test_known_parameters_are_constant_inputs_read_from_the_batch_table(data):
+    import pendata
+    from operators.base import MODEL_INPUTS
+    from operators.data import PARAMETERS
+    from operators.evaluate import full_rollouts
+
+    acts = (*MODEL_INPUTS, *PARAMETERS)
+    tr = load_trajectories(data, "test", actions=acts)
+    plain = load_trajectories(data, "test")
+    meta = pendata.arrays(data, split="test", channels=["Fs"]).batches
+    np.testing.assert_array_equal(tr.actions[:, :, :len(MODEL_INPUTS)], plain.actions)
+    for j, c in enumerate(PARAMETERS):
+        col = tr.actions[:, :, len(MODEL_INPUTS) + j]
+        np.testing.assert_allclose(col, np.asarray(meta[c], dtype=np.float32)[:, None].repeat(col.shape[1], 1))
+    assert np.ptp(np.asarray(meta["ic_mup"])) > 0          # they differ between batches
+    cfg = _small("mlp", known_parameters=1)                  # KEY=1 from a command line reads as true
+    assert cfg.known_parameters is True
+    model, _ = train(data, cfg, log=lambda s: None)
+    assert tuple(model.config.actions) == acts
+    with torch.no_grad():
+        pred = full_rollouts(model, tr)
+    assert pred.shape == tr.states.shape and np.isfinite(pred).all()
+    with pytest.raises(ModelError, match="known_parameters"):
+        TrainConfig(known_parameters="yes")
+
+
+def test_a_checkpoint_from_before_a_training_field_existed_still_matches_its_config():
+    from operators.train import same_training
+
+    cfg = TrainConfig(seed=3)
+    old = json.loads(json.dumps(dataclasses.asdict(cfg)))
+    del old["known_parameters"]                              # written before the field existed
+    assert same_training(old, cfg)
+    assert not same_training(old, dataclasses.replace(cfg, known_parameters=True))
+    assert not same_training({**old, "seed": 4}, cfg)
