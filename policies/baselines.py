@@ -185,14 +185,22 @@ class MPCPolicy(_ShootingMPC):
       (a right-structure model that does not know the batch), still from the exact current state.
     """
 
-    def __init__(self, config: MPCConfig | None = None, knowledge: str = "perfect", draws: int = 4) -> None:
+    def __init__(self, config: MPCConfig | None = None, knowledge: str = "perfect", draws: int = 4,
+                 start_h: float = 0.0) -> None:
         super().__init__(config)
         if knowledge not in KNOWLEDGE:
             raise ValueError(f"unknown MPC knowledge {knowledge!r} (choose {', '.join(KNOWLEDGE)})")
         if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
             raise ValueError(f"draws must be a positive integer (got {draws!r})")
-        self.knowledge, self.draws = knowledge, draws if knowledge == "floor" else 1
-        self.name = "mpc" if knowledge == "perfect" else f"mpc-{knowledge}"
+        if not (isinstance(start_h, (int, float)) and 0.0 <= start_h < 230.0):
+            raise ValueError(f"start_h must be hours in [0, 230) (got {start_h!r})")
+        self.knowledge, self.draws, self.start_h = knowledge, draws if knowledge == "floor" else 1, float(start_h)
+        self.name = ("mpc" if knowledge == "perfect" else f"mpc-{knowledge}") + (
+            f"-from-{start_h:g}h" if start_h else "")
+
+    def first_plan_h(self) -> float:
+        """The recipe until ``start_h`` (a learned MPC's first plan waits for its history window)."""
+        return self.start_h
 
     def _clone(self, env, copies: int, i: int, k: int):
         """``copies`` candidates x ``self.draws`` futures of batch i's plant, as this MPC knows it."""

@@ -51,6 +51,9 @@ def main() -> int:
     ap.add_argument("--mpc", default="perfect", help="what the mechanistic MPCs know of the batch, any of "
                     f"{', '.join(KNOWLEDGE)} (policies.baselines.MPCPolicy)")
     ap.add_argument("--draws", type=int, default=4, help="disturbance futures a floor MPC averages")
+    ap.add_argument("--mpc-start-h", type=float, default=0.0,
+                    help="also run the mechanistic MPCs that follow the recipe until this hour, as a learned MPC "
+                         "waits for its history window (0: only from the start)")
     ap.add_argument("--obs", default="oracle,estimated", help="observation sets for the learned-model MPCs")
     ap.add_argument("--plan-minutes", default="12,24", help="intervals the learned-model MPCs plan at")
     ap.add_argument("--td3-steps", type=int, default=AgentConfig().steps,
@@ -69,7 +72,12 @@ def main() -> int:
     if args.draws < 1:
         ap.error(f"--draws must be a positive integer (got {args.draws})")
     runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
+    if not 0.0 <= args.mpc_start_h < 230.0:
+        ap.error(f"--mpc-start-h must be hours in [0, 230) (got {args.mpc_start_h:g})")
     runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "oracle") for k in knowledge]
+    if args.mpc_start_h:
+        runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h), "oracle")
+                 for k in knowledge]
     models = [] if args.models == "none" else args.models.split(",")
     for obs in args.obs.split(","):
         for m in models:
@@ -130,6 +138,8 @@ def main() -> int:
                f"disturbances so far, each candidate scored by its mean yield over {args.draws} fresh futures of "
                "IndPenSim's disturbance process: the most a model of the batch's past can know.\n"
                if "floor" in knowledge else "")
+            + (f"- `...-from-{args.mpc_start_h:g}h`: the same MPC following the recipe until "
+               f"{args.mpc_start_h:g} h, as a learned MPC waits for its history window.\n" if args.mpc_start_h else "")
             + ("- `mpc-nominal`: the same planner over IndPenSim's equations at the population's mean "
                "parameters without disturbances, from the plant's exact current state: a right-structure model "
                "that does not know the batch.\n" if "nominal" in knowledge else "")
@@ -144,7 +154,8 @@ def main() -> int:
             + "\n" + table + "\n\n"
             f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs} --plan-minutes {args.plan_minutes} --td3-steps {args.td3_steps}"
             + (f" --mpc {args.mpc}" + (f" --draws {args.draws}" if "floor" in knowledge else "")
-               if args.mpc != "perfect" else "") + "`; "
+               if args.mpc != "perfect" else "")
+            + (f" --mpc-start-h {args.mpc_start_h:g}" if args.mpc_start_h else "") + "`; "
             f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
     shutil.rmtree(stage, ignore_errors=True)
     print(f"wrote {out}")
@@ -152,18 +163,17 @@ def main() -> int:
 
 
 def bounds_note(results: list[dict]) -> str:
-    """What the knowledge levels of the mechanistic MPC gain, against the perfect model's (empty without them)."""
+    """What each knowledge level of the mechanistic MPC gains against the perfect model's (empty without them)."""
     by = {r["policy"]: versus(r, results[0]) for r in results[1:]}
-    if "mpc" not in by or not {"mpc-floor", "mpc-nominal"} & set(by):
+    others = [n for n in by if n.startswith("mpc-")]
+    if "mpc" not in by or not others:
         return ""
     perfect = by["mpc"]["gain_kg"]
     lines = [f"\n\nThe perfect-model MPC gains {perfect:+.1f} kg; 75 % of it is {0.75 * perfect:+.1f} kg."]
-    for name, what in (("mpc-floor", "knowing the batch's past but not its future disturbances"),
-                       ("mpc-nominal", "knowing neither the batch's parameters nor its disturbances")):
-        if name in by:
-            g = by[name]["gain_kg"]
-            lines.append(f"The same planner {what} gains {g:+.1f} kg, {g / perfect * 100:.0f} % of the perfect "
-                         "model's.")
+    for name in others:
+        g = by[name]["gain_kg"]
+        lines.append(f"`{name}` gains {g:+.1f} kg ({g / perfect * 100:.0f} % of the perfect model's, better than the "
+                     f"recipe on {by[name]['wins']}/{by[name]['n']}).")
     return " ".join(lines)
 
 

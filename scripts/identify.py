@@ -222,6 +222,28 @@ def _fmt_ci(d: dict, digits: int = 4) -> str:
     return f"{d['mean_diff']:+.{digits}f} [{d['ci95'][0]:+.{digits}f}, {d['ci95'][1]:+.{digits}f}]"
 
 
+def known_parameters_section(families, windows, summary) -> list[str]:
+    """Each family beside its twin handed the batch's true parameters (``known_parameters=1``), if run."""
+    pairs = [(f, k) for f in families for k in families if k != f and "known_parameters=1" in k.split(":")
+             and [x for x in k.split(":") if x != "known_parameters=1"] == f.split(":")]
+    if not pairs:
+        return []
+    L = ["", "## What knowing the batch's parameters gives", "",
+         "A `known_parameters=1` model is handed the batch's true seeded parameters (mu_p, mu_x, the kLa constant, "
+         "the PAA and nitrogen feed concentrations; `operators.data.PARAMETERS`) as constant inputs, privileged "
+         "information no plant reveals (`TrainConfig.known_parameters`). What it gains over its twin bounds what "
+         "inferring them from the window (an estimation head, a longer window, an encoder of the past) could give "
+         "that family; what it still misses of the floor is not identification.", "",
+         "| family | window | P nRMSE | with the parameters | P gap closed | with the parameters | yield error % | "
+         "with the parameters |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for f, k in pairs:
+        for w in windows:
+            a, b = summary[f"{f}@{w:g}"]["own"], summary[f"{k}@{w:g}"]["own"]
+            L.append(f"| {f} | {w:g} h | {a['P']['mean']:.4f} | {b['P']['mean']:.4f} | {_gc(a['P'])} | "
+                     f"{_gc(b['P'])} | {a['yield']['mean']:.2f} | {b['yield']['mean']:.2f} |")
+    return L
+
+
 def readme(args, families, windows, seeds, ext, ds, summary, refs, runs) -> str:
     seed_txt = f"training seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
     L = ["# In-context identification: world models against the floor as the window grows "
@@ -277,6 +299,7 @@ def readme(args, families, windows, seeds, ext, ds, summary, refs, runs) -> str:
                  f"{first['P']['floor']:.4f} → {last['P']['floor']:.4f} ({d_floor:+.4f}; its draws' noise up to "
                  f"{noise:.4f}). Gap closed (own points): "
                  + ", ".join(f"{w:g} h {_gc(summary[f'{fam}@{w:g}']['own']['P'])}" for w in windows) + ".")
+    L += known_parameters_section(families, windows, summary)
     secs = ", ".join(f"{r['spec']} s{r['seed']} {r['train_seconds']:.0f} s" for r in runs)
     L += ["", f"Training times (2 threads): {secs}.", "",
           f"Command: `python scripts/identify.py --families {args.families} --windows {args.windows} "

@@ -18,8 +18,8 @@ computed here:
   several training seeds on different data (the default 100 batches; 1000
   batches of the same mix; 1000 batches of which half are ``excite`` plant
   trials, every agent input stepped at random within +-10 %; the same on the
-  control env's plant, ``--plant env``; ``excite1000-r128`` on request: training
-  rollouts of 128 steps instead of 32), scored on
+  control env's plant, ``--plant env``; ``excite1000-r128`` and ``excite1000env-r128`` on
+  request: training rollouts of 128 steps instead of 32), scored on
   separate development seeds (``--dev-seeds``), the only seeds any choice was
   made on.
 
@@ -69,7 +69,8 @@ DATA = {"default": GenerateConfig(batches=100),
 NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indpensim-excite",
          "excite1000env": "indpensim-excite-env"}
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
-TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128})}
+TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
+            "excite1000env-r128": ("excite1000env", {"rollout_steps": 128})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -387,7 +388,36 @@ def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
                 f" {yes(r['gain_kg'] >= 0.75 * r['perfect_gain_kg'])} ({r['gain_kg']:+.1f} kg, perfect-model MPC "
                 f"{r['perfect_gain_kg']:+.1f}) |")
     L += [row, ""]
+    bound = bounds_text()
+    if bound:
+        L += [bound, ""]
     return L
+
+
+#: the mechanistic MPC at each level of knowledge of the batch (scripts/experiment.py --mpc)
+BOUNDS_RESULTS = REPO / "results" / "control-bounds-v1" / "results.json"
+
+
+def bounds_text() -> str:
+    """What the MPC target asks against what a model could know: the same planner over IndPenSim's own
+    equations knowing the batch's past only, or nothing of the batch (``results/control-bounds-v1``)."""
+    if not BOUNDS_RESULTS.exists():
+        return ""
+    rows = {r["policy"]: r["versus_recipe"] for r in json.loads(BOUNDS_RESULTS.read_text())
+            if r["seeds"] == list(range(101, 111)) and "versus_recipe" in r}
+    if not {"mpc", "mpc-floor", "mpc-nominal"} <= set(rows):
+        return ""
+    g = {k: rows[k]["gain_kg"] for k in ("mpc", "mpc-floor", "mpc-nominal")}
+    return (f"The MPC target against what a model can know (`{BOUNDS_RESULTS.parent.relative_to(REPO)}`, the same "
+            f"planner over IndPenSim's own equations from the plant's exact state): knowing the batch's future "
+            f"disturbances (the perfect model) it gains {g['mpc']:+.1f} kg; knowing only its parameters and its "
+            f"disturbances so far (fresh futures averaged) {g['mpc-floor']:+.1f} kg; knowing nothing of the batch "
+            f"(population-mean parameters, no disturbances) {g['mpc-nominal']:+.1f} kg. The target "
+            f"({0.75 * g['mpc']:+.1f} kg) is "
+            + ("within" if 0.75 * g["mpc"] <= g["mpc-floor"] else "above") + " what a model of the batch's past "
+            f"can give; a world model whose "
+            f"MPC gains less than {g['mpc-nominal']:+.1f} kg plans worse than the right equations knowing nothing "
+            "of the batch, so what it lacks is the response, not information.")
 
 
 #: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes

@@ -163,6 +163,12 @@ def test_the_identification_script_scores_against_the_floor_and_refuses_bad_flag
     d = identify.paired(np.array([1.0, 2.0, 3.0]), np.array([0.0, 1.0, 1.0]))
     assert d["mean_diff"] == pytest.approx(4 / 3) and d["ci95"][0] < 4 / 3 < d["ci95"][1]
     assert identify.window_spec("fno", 8.0) == "fno" and identify.window_spec("mlp", 24.0) == "mlp:history_hours=24"
+    cell = lambda p, y: {"own": {"P": {"mean": p, "gap_closed": (0.10 - p) / 0.05}, "yield": {"mean": y}}}  # noqa: E731
+    summary = {"fno@8": cell(0.10, 9.0), "fno:known_parameters=1@8": cell(0.06, 5.0), "mlp@8": cell(0.12, 9.5)}
+    text = "\n".join(identify.known_parameters_section(["fno", "mlp", "fno:known_parameters=1"], [8.0], summary))
+    assert "| fno | 8 h | 0.1000 | 0.0600 | 0.00 | 0.80 | 9.00 | 5.00 |" in text
+    assert "| mlp |" not in text                                          # no twin, no row
+    assert identify.known_parameters_section(["fno", "mlp"], [8.0], summary) == []
 
 
 def trained_stats(tr):

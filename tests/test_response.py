@@ -185,3 +185,30 @@ def test_the_paa_loops_recent_offset_is_carried_into_the_models_future_feed():
     window[1, -1, 1] = 100.0                  # the slot after the window's end is not part of it
     np.testing.assert_allclose(paa_offset(window, tables, 20, actions), [0.0, 2.5])
     assert np.array_equal(paa_offset(window[..., :1], tables, 20, ("Fs",)), [0.0, 0.0])
+
+
+def test_the_acceptance_table_sets_the_mpc_target_against_what_a_model_can_know(tmp_path, monkeypatch):
+    """scripts/response.py quotes the mechanistic MPC at each level of knowledge (results/control-bounds-v1)."""
+    import json
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import response as script
+
+    seeds = list(range(101, 111))
+    path = tmp_path / "results.json"
+    monkeypatch.setattr(script, "BOUNDS_RESULTS", path)
+    assert script.bounds_text() == ""                                    # not run: nothing said
+    rows = [{"policy": "recipe", "seeds": seeds},
+            *({"policy": p, "seeds": seeds, "versus_recipe": {"gain_kg": g}}
+              for p, g in (("mpc", 200.0), ("mpc-floor", 180.0), ("mpc-nominal", 150.0)))]
+    path.write_text(json.dumps(rows))
+    monkeypatch.setattr(script, "REPO", tmp_path.parent)
+    text = script.bounds_text()
+    assert "+200.0 kg" in text and "+180.0 kg" in text and "+150.0 kg" in text
+    assert "(+150.0 kg) is within" in text
+    rows[2]["versus_recipe"]["gain_kg"] = 140.0                            # below 75 % of the perfect model's
+    path.write_text(json.dumps(rows))
+    assert "(+150.0 kg) is above" in script.bounds_text()
+    path.write_text(json.dumps([{**r, "seeds": [1]} for r in rows]))        # other seeds: not this target
+    assert script.bounds_text() == ""
