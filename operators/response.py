@@ -187,6 +187,51 @@ class PlantModel:
         return g.reshape(1, m, b, steps)
 
 
+#: what ``MechanisticModel`` knows of a batch
+MECHANISTIC = ("nominal", "floor")
+_STREAM_FUTURES = 0x4655  # "FU"
+
+
+class MechanisticModel:
+    """IndPenSim's own equations in the place of a model, from the plant's exact state at the switch, knowing
+    less of the batch than the plant: ``"nominal"``, the population's mean parameters and no disturbances (a
+    right-structure model that does not know the batch); ``"floor"``, the batch's own parameters and its
+    disturbances up to the switch, the gains averaged over ``draws`` fresh futures of the disturbance process
+    (the most a model of the batch's past can know). The bounds of the response measure: where even these
+    miss a cell, the acceptance asks more than a model of the batch's past can know."""
+
+    def __init__(self, runs: Runs, knowledge: str = "nominal", draws: int = 4, seed: int = 0) -> None:
+        if knowledge not in MECHANISTIC:
+            raise ModelError(f"unknown knowledge {knowledge!r} (choose {', '.join(MECHANISTIC)})")
+        self.runs, self.knowledge, self.seed = runs, knowledge, seed
+        self.draws = draws if knowledge == "floor" else 1
+        self.name = f"equations ({knowledge})"
+
+    def gains(self, tables: np.ndarray, k0: int, steps: int) -> np.ndarray:
+        """Per-step gains (1, M, B, steps) after row k0 under tables (M, B, n_steps, 7)."""
+        from pendata.sim.disturbances import redraw_disturbances
+
+        r, d = self.runs, self.draws
+        m, b = tables.shape[:2]
+        flat = np.repeat(tables.reshape((m * b,) + tables.shape[2:]), d, axis=0)     # (case, batch, draw)
+        eng = Engine(r.cfg.dt_minutes)
+        plans = r.plans * m
+        last = eng.reset(np.repeat([p.seed for p in plans], d), _settings(plans, r.cfg.plant, repeat=d))
+        for k in range(k0):                                      # the plant itself up to the switch
+            last = eng.step(flat[:, k])
+        if self.knowledge == "nominal":
+            eng.make_nominal()
+        else:                                                    # the same futures for every case of a batch
+            rng = np.random.default_rng([self.seed, k0, _STREAM_FUTURES])
+            fut = redraw_disturbances(eng.DIST.reshape(m, b, d, *eng.DIST.shape[1:])[0], k0 - 1, rng)
+            eng.DIST[:] = np.tile(fut, (m, 1, 1, 1)).reshape(eng.DIST.shape)
+        rec = eng.run(flat[:, k0:])[:, :steps]
+        seg = np.concatenate([last[:, None], rec], axis=1)
+        g = step_yield_kg(seg[:, :-1, _V], seg[:, :-1, _P], seg[:, 1:, _V], seg[:, 1:, _P], seg[:, 1:, _DIS], r.dt_h)
+        with np.errstate(all="ignore"):                          # a batch whose every draw failed stays NaN
+            return np.nanmean(g.reshape(m, b, d, steps), axis=2)[None]
+
+
 class ModelResponder:
     """A world model (or an ensemble: every member) rolled out from the plant's window under commanded inputs."""
 

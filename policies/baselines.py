@@ -27,7 +27,6 @@ import numpy as np
 
 from pendata.env import DEVIATION, ENV_ACTIONS, INPUTS, deviation_inputs
 from pendata.schema import window_points
-from pendata.sim import control as ctl
 from pendata.sim.engine import RECORD
 
 from .base import BasePolicy
@@ -165,9 +164,6 @@ class _ShootingMPC(BasePolicy):
 
 #: what a mechanistic MPC knows of the batch (``MPCPolicy(knowledge=...)``)
 KNOWLEDGE = ("perfect", "floor", "nominal")
-#: IndPenSim's population means of the seeded parameters (``pendata.sim.disturbances.seeded``), in the
-#: engine's base-parameter order: mu_p, mu_x max, alpha_kla, N_conc_paa, PAA_c
-NOMINAL_BASE = (0.041, 0.41, 85.0, 150000.0, 530000.0)
 _STREAM_FUTURES = 0x4655  # "FU"
 
 
@@ -212,11 +208,7 @@ class MPCPolicy(_ShootingMPC):
             futures = redraw_disturbances(np.repeat(sim.DIST[:1], self.draws, axis=0), k - 1, rng)
             sim.DIST[:] = np.tile(futures, (copies, 1, 1))            # candidate-major, draws inner
         elif self.knowledge == "nominal":
-            true_mux = sim.BASE[:, 1].copy()
-            sim.BASE[:] = NOMINAL_BASE
-            uncapped = sim.C[:, ctl.C_MUX] == true_mux                # IndPenSim's growth cap not yet acting
-            sim.C[uncapped, ctl.C_MUX] = NOMINAL_BASE[1]
-            sim.DIST[:] = 0.0
+            sim.make_nominal()
         return sim
 
     def evaluate(self, env, k: int, plans: np.ndarray) -> np.ndarray:

@@ -47,6 +47,8 @@ from operators.data import load_trajectories
 from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
 from operators.response import (
     INPUTS,
+    MECHANISTIC,
+    MechanisticModel,
     ModelResponder,
     PlantModel,
     ResponseConfig,
@@ -234,6 +236,13 @@ def main() -> int:
     # ---- the models, on held-out seeds
     runs = plant_runs(held_out_plans(seeds), cfg)
     plant_rec = response(PlantModel(runs), runs)
+    # the bounds of the response criterion: IndPenSim's equations knowing less of the batch than the plant
+    equations = {k: _cached(root, "equations", {"seeds": seeds, "cfg": cfg.to_dict(), "knowledge": k,
+                                                "draws": EQUATION_DRAWS},
+                            lambda k=k: response(MechanisticModel(runs, k, draws=EQUATION_DRAWS), runs))
+                 for k in MECHANISTIC}
+    passed = ", ".join(f"{k} {_summary(r['cells'])['pass']}/{len(r['cells'])}" for k, r in equations.items())
+    print(f"equations: {passed} cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     models, records = {}, {}
     for name in args.models.split(","):
         try:
@@ -265,12 +274,14 @@ def main() -> int:
                                                   for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
                                        "steps": GRAD_STEPS},
                     lambda: gradient_check(models, gplans, GRAD_SWITCH_H, GRAD_STEPS))
-    text = _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets)
+    text = _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets,
+                   equations)
     print(text)
     with atomic_folder(Path(args.out), replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(
             {"config": cfg.to_dict(), "seeds": seeds, "dev_seeds": dev, "grad_seeds": gseeds,
              "plant_as_model": {"summary": _summary(plant_rec["cells"])},
+             "equations": {k: {"summary": _summary(r["cells"]), "cells": r["cells"]} for k, r in equations.items()},
              "models": {n: {"summary": _summary(r["cells"]), "cells": r["cells"]} for n, r in records.items()},
              "gradient": grads,
              "accuracy": {k: {"dataset": v["tr"].source, "models": v["accuracy"], "references": v["references"]}
@@ -330,6 +341,29 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
         L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | "
                  f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} |")
     return L + [""]
+
+
+def _equation_lines(cfg, equations: dict) -> list[str]:
+    """The response criterion met by IndPenSim's own equations knowing less of the batch than the plant."""
+    L = ["## The response criterion against what a model can know", "",
+         "IndPenSim's own equations in the place of a model (`operators.response.MechanisticModel`), from the "
+         "plant's exact state at the switch: *nominal*, the population's mean parameters and no disturbances (a "
+         "right-structure model that does not know the batch); *floor*, the batch's own parameters and its "
+         f"disturbances up to the switch, averaged over {EQUATION_DRAWS} fresh futures of the disturbance process "
+         "(the most a model of the batch's past can know). A cell these miss asks more than that knowledge gives. "
+         "Switch at 8 h, to the end of the batch:", "",
+         "| input | factor | plant kg | nominal kg (sign, ratio) | pass | floor kg (sign, ratio) | pass |",
+         "|---|---:|---:|---|---|---|---|"]
+    for name in INPUTS:
+        for f in cfg.factors:
+            cs = {k: _cell(r, name, f, cfg.switch_h[0], None) for k, r in equations.items()}
+            c0 = next(iter(cs.values()))
+            L.append(f"| {name} | x{f:g} | {_fmt(c0['plant_mean_kg'])} | " + " | ".join(
+                f"{_fmt(c['model_mean_kg'])} ({_fmt(100 * c['sign_agreement'], '.0f')} %, "
+                f"{_fmt(c['ratio_median'], '.2f')}) | {'**pass**' if c['pass'] else 'fail'}" for c in cs.values())
+                + " |")
+    L.append("")
+    return L
 
 
 def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
@@ -394,6 +428,8 @@ def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
     return L
 
 
+#: disturbance futures the floor equations average in the response measure
+EQUATION_DRAWS = 4
 #: the mechanistic MPC at each level of knowledge of the batch (scripts/experiment.py --mpc)
 BOUNDS_RESULTS = REPO / "results" / "control-bounds-v1" / "results.json"
 
@@ -445,7 +481,8 @@ def control_rows() -> dict:
     return out
 
 
-def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets) -> str:
+def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets,
+            equations) -> str:
     names = list(records)
     n_b = len(runs.plans)
     L = ["# Response to every input, and the action gradient (written by `scripts/response.py`)", "",
@@ -487,11 +524,13 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
     L += ["## Cells passing, by switch time and horizon", "",
           "| model | all | " + " | ".join(_summary(plant_rec["cells"])["by_window"]) + " |",
           "|---|---:|" + "---:|" * len(_summary(plant_rec["cells"])["by_window"])]
-    for n in ["plant", *names]:
-        s = _summary((plant_rec if n == "plant" else records[n])["cells"])
+    every = {"plant": plant_rec, **{f"equations ({k})": r for k, r in equations.items()}, **records}
+    for n, rec in every.items():
+        s = _summary(rec["cells"])
         L.append(f"| {n} | {s['pass']}/{s['cells']} | " + " | ".join(f"{a}/{b}" for a, b in s["by_window"].values())
                  + " |")
     L.append("")
+    L += _equation_lines(cfg, equations)
     # gradients
     L += ["## The action gradient of imagined yield", "",
           f"d(sum_(k<H) r_k)/d a over an H-step rollout from the plant's state at the switch (actions: deviations "

@@ -220,7 +220,7 @@ def test_the_learned_mpc_at_a_coarser_interval_averages_inputs_and_keeps_the_win
 
 
 def test_what_the_mechanistic_mpc_knows_sets_its_clones():
-    from policies.baselines import NOMINAL_BASE
+    from pendata.sim.disturbances import NOMINAL_BASE
 
     env = PenSimVectorEnv(2, obs="oracle")
     env.reset(seed=[121, 122])

@@ -7,6 +7,7 @@ import torch
 
 from operators.ensemble import Ensemble
 from operators.response import (
+    MechanisticModel,
     ModelResponder,
     PlantModel,
     ResponseConfig,
@@ -212,3 +213,25 @@ def test_the_acceptance_table_sets_the_mpc_target_against_what_a_model_can_know(
     assert "(+150.0 kg) is above" in script.bounds_text()
     path.write_text(json.dumps([{**r, "seeds": [1]} for r in rows]))        # other seeds: not this target
     assert script.bounds_text() == ""
+
+
+def test_the_equations_knowing_less_of_the_batch_start_from_the_plants_state(runs):
+    """MechanisticModel: the plant's own run up to the switch, then nominal parameters or fresh futures."""
+    k0 = runs.switch_step(8.0)
+    tables = np.stack([runs.base_tables, runs.table(0)])
+    plant = PlantModel(runs).gains(tables, k0, 50)
+    nominal = MechanisticModel(runs, "nominal").gains(tables, k0, 50)
+    floor = MechanisticModel(runs, "floor", draws=3).gains(tables, k0, 50)
+    assert plant.shape == nominal.shape == floor.shape == (1, 2, len(runs.plans), 50)
+    # the first step after the switch starts from the same state: the floor, with the batch's parameters and
+    # disturbances that change slowly, is close to the plant there, closer than the nominal equations
+    np.testing.assert_allclose(floor[..., 0], plant[..., 0], rtol=0.05)
+    assert np.abs(nominal[..., 0] - plant[..., 0]).mean() > np.abs(floor[..., 0] - plant[..., 0]).mean()
+    again = MechanisticModel(runs, "floor", draws=3).gains(tables, k0, 50)
+    np.testing.assert_array_equal(floor, again)                 # seeded futures
+    rec = response(MechanisticModel(runs, "nominal"), runs)
+    fs = next(c for c in rec["cells"] if (c["input"], c["factor"], c["switch_h"], c["horizon_h"]) == ("Fs", 1.1, 8.0, None))
+    # more sugar pays on average as the plant says, though not on every batch: its sign depends on the batch
+    assert rec["model"] == "equations (nominal)" and fs["model_mean_kg"] > 0 and fs["sign_agreement"] >= 0.5
+    with pytest.raises(ValueError, match="knowledge"):
+        MechanisticModel(runs, "oracle")

@@ -27,6 +27,8 @@ DIST_POLE, DIST_GAIN = 0.995, 0.005
 
 #: seeded parameters, in the order of the engine's base-parameter array
 BASE_NAMES = ("mu_p", "mu_x", "alpha_kla", "N_conc_paa", "PAA_c")
+#: their population means (the centres of ``seeded``'s draws)
+NOMINAL_BASE = (0.041, 0.41, 85.0, 150000.0, 530000.0)
 
 
 def _draw(rs: np.random.RandomState, b: int) -> float:

@@ -21,7 +21,7 @@ import numpy as np
 from ..schema import BATCH_HOURS, BATCH_SECONDS  # noqa: F401  (re-exported for the simulator's users)
 from . import control as ctl
 from . import model as m
-from .disturbances import seeded
+from .disturbances import NOMINAL_BASE, seeded
 from .recipes import BOUNDS
 
 # ------------------------------------------------------------ recorded channels
@@ -540,6 +540,15 @@ class Engine:
         rows[:, _R_OUR] = np.nan
         rows[:, _R_CER] = np.nan
         return rows
+
+    def make_nominal(self) -> None:
+        """Forget what the seeds fixed beyond the current state: every batch's parameters at the population's
+        means (``NOMINAL_BASE``) and no disturbances from here on; IndPenSim's growth cap, once it has acted,
+        stays (it is the culture's measured growth rate, not a parameter)."""
+        uncapped = self.C[:, ctl.C_MUX] == self.BASE[:, 1]
+        self.BASE[:] = NOMINAL_BASE
+        self.C[uncapped, ctl.C_MUX] = NOMINAL_BASE[1]
+        self.DIST[:] = 0.0
 
     def clone(self, copies: int, batch: int = 0) -> Engine:
         """An engine of `copies` identical copies of one batch's current plant (a perfect model of it)."""
