@@ -56,7 +56,10 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
             "diluted": ("S", "X", "P", "PAA", "NH3")}
 #: hyper-parameters every family takes: a checkpoint that does not name one was trained with this
 #: value (written before the option existed), so a family changes its default in its own defaults
-COMMON = {"balances": 0}
+#: ``clock``: whether a model reads the culture time (h / 230) as an input; without it the dynamics must
+#: come from the states and inputs alone (the plant's equations do not read the clock: its schedule is
+#: in the inputs), and a rate cannot be learned as a function of time that holds only along the recipe
+COMMON = {"balances": 0, "clock": 1}
 
 
 def _finite(v) -> bool:
@@ -202,6 +205,9 @@ class WorldModel(nn.Module):
             raise ModelError(f"balances must be 0 or 1 (got {self.balances!r})")
         if self.balances:
             self._balance_index(config)
+        self.clock = self.hyper["clock"]
+        if self.clock not in (0, 1):
+            raise ModelError(f"clock must be 0 or 1 (got {self.clock!r})")
 
     @classmethod
     def check_hyper(cls, hyper: dict) -> None:
@@ -270,7 +276,7 @@ class WorldModel(nn.Module):
         dt = torch.diff(h.t, dim=1, prepend=h.t[:, :1] - self.config.train_dt_h)
         rate = torch.diff(h.states, dim=1) / dt[:, 1:, None].clamp_min(1e-6) / self.rate_std
         zr = torch.cat([rate[:, :1], rate], dim=1) if rate.shape[1] else torch.zeros_like(zs)
-        time = torch.stack([h.t / BATCH_HOURS, dt / 0.2], dim=-1)
+        time = torch.stack([h.t / BATCH_HOURS * self.clock, dt / 0.2], dim=-1)
         return torch.cat([zs, zr, za, time], dim=-1)
 
     def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:

@@ -164,7 +164,7 @@ class Ensemble(WorldModel):
         dt = torch.diff(t, dim=1, prepend=t[:, :1] - self.config.train_dt_h)
         rate = torch.diff(states, dim=2) / dt[None, :, 1:, None].clamp_min(1e-6) / m.rate_std
         zr = torch.cat([rate[:, :, :1], rate], dim=2) if rate.shape[2] else torch.zeros_like(zs)
-        time = torch.stack([t / BATCH_HOURS, dt / 0.2], dim=-1)
+        time = torch.stack([t / BATCH_HOURS * m.clock, dt / 0.2], dim=-1)
         k = states.shape[0]
         return torch.cat([zs, zr, za.expand((k,) + za.shape), time.expand((k,) + time.shape)], dim=-1)
 

@@ -72,7 +72,8 @@ NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indp
          "excite1000env": "indpensim-excite-env"}
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
 TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
-            "excite1000env-r128": ("excite1000env", {"rollout_steps": 128})}
+            "excite1000env-r128": ("excite1000env", {"rollout_steps": 128}),
+            "excite1000env-noclock": ("excite1000env", {"hyper": (("clock", 0),)})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -366,34 +367,45 @@ def _equation_lines(cfg, equations: dict) -> list[str]:
     return L
 
 
-def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
-    """Issue 17's acceptance figures, per model, computed from the sections above."""
+def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[str]:
+    """Issue 17's acceptance figures, per model, computed from the sections above; the response rows also for
+    the equations knowing less of the batch (``equations``), the bound of what a model of its past can meet."""
     def yes(ok):
         return "met" if ok else "not met"
+
+    eq = {f"equations ({k})": r for k, r in (equations or {}).items()}
+    records = {**records, **eq}
 
     L = ["## Acceptance figures (issue 17), per model", "",
          "Response: the cells of the switch at 8 h to the end of the batch, both factors, per input (the criterion "
          "of the first section). Gradient: the median cosine at H = 10 (>= 0.8 asked). Coverage: full-rollout P points "
          "inside +-2 spreads on the 50 held-out batches of each plant (>= 80 % asked). Accuracy: full-rollout X, P, V "
-         "nRMSE and median yield error on them no worse than fno-pensim-v1's.", "",
-         "| criterion | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+         "nRMSE and median yield error on them no worse than fno-pensim-v1's. The last columns are IndPenSim's "
+         "equations knowing less of the batch than the plant (the section above): what they do not meet asks more "
+         "than a model of the batch's past can know.", "",
+         "| criterion | " + " | ".join([*names, *eq]) + " |", "|---|" + "---|" * (len(names) + len(eq))]
     for name in INPUTS:
         row = f"| response {name} (8 h -> end) |"
-        for n in names:
+        for n in [*names, *eq]:
             cs = [_cell(records[n], name, f, cfg.switch_h[0], None) for f in cfg.factors]
             row += f" {yes(all(c['pass'] for c in cs))} ({', '.join(_fmt(c['model_mean_kg']) for c in cs)} kg) |"
         L.append(row)
     row = "| response, every switch, to the end |"
-    for n in names:
+    for n in [*names, *eq]:
         cs = [c for c in records[n]["cells"] if c["horizon_h"] is None]
         row += f" {sum(c['pass'] for c in cs)}/{len(cs)} cells |"
     L.append(row)
+    row = "| response, every cell |"
+    for n in [*names, *eq]:
+        row += f" {sum(c['pass'] for c in records[n]['cells'])}/{len(records[n]['cells'])} cells |"
+    L.append(row)
+    rest = " – |" * len(eq)       # the equations: not world models, no gradient, coverage or MPC here
     for c in (c for c in grads["cells"] if c["steps"] == 10):
         row = f"| gradient H = 10 at {c['switch_h']:g} h: median cosine |"
         for n in names:
             v = c["models"][n]["cosine_median"]
             row += f" {yes(v >= 0.8)} ({v:.2f}) |"
-        L.append(row)
+        L.append(row + rest)
     for key, st in sets.items():
         accuracy, label = st["accuracy"], "env plant" if key == "env" else "default plant"
         row = f"| coverage of full-rollout P ({label}) |"
@@ -401,7 +413,7 @@ def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
             e = accuracy[n].get("ensemble")
             row += (" – |" if e is None else
                     f" {yes(e['coverage']['full']['P'] >= 0.8)} ({e['coverage']['full']['P']:.2f}) |")
-        L.append(row)
+        L.append(row + rest)
         base = accuracy.get("fno-pensim-v1")
         if base:
             row = f"| open loop no worse than fno-pensim-v1 ({label}; X, P, V, yield) |"
@@ -412,7 +424,7 @@ def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
                 worse = [c for c in ("X", "P", "V") if f[c] > b[c]] + (
                     ["yield"] if a["yield_error_pct_median"] > base["yield_error_pct_median"] else [])
                 row += f" {yes(not worse)}" + (f" (worse: {', '.join(worse)})" if worse else "") + " |"
-            L.append(row)
+            L.append(row + rest)
     mpc = control_rows()
     row = (f"| MPC over the model, oracle, 12 min, seeds {MPC_SEEDS} (>= the perfect-model MPC's gain - 25 %; "
            f"{', '.join(f'`{p.parent.relative_to(REPO)}`' for p in CONTROL_RESULTS)}) |")
@@ -421,6 +433,11 @@ def _acceptance_lines(cfg, names, records, grads, sets) -> list[str]:
         row += (" not measured |" if r is None else
                 f" {yes(r['gain_kg'] >= 0.75 * r['perfect_gain_kg'])} ({r['gain_kg']:+.1f} kg, perfect-model MPC "
                 f"{r['perfect_gain_kg']:+.1f}) |")
+    g = bound_gains()
+    for k in eq:
+        name = "mpc-" + k[len("equations ("):-1]
+        row += (" not measured |" if name not in g else
+                f" {yes(g[name] >= 0.75 * g['mpc'])} ({g[name]:+.1f} kg, perfect-model MPC {g['mpc']:+.1f}) |")
     L += [row, ""]
     bound = bounds_text()
     if bound:
@@ -434,16 +451,20 @@ EQUATION_DRAWS = 4
 BOUNDS_RESULTS = REPO / "results" / "control-bounds-v1" / "results.json"
 
 
+def bound_gains() -> dict:
+    """The mechanistic MPCs' gains over the recipe on seeds 101-110 by policy name ({} where not run)."""
+    if not BOUNDS_RESULTS.exists():
+        return {}
+    return {r["policy"]: r["versus_recipe"]["gain_kg"] for r in json.loads(BOUNDS_RESULTS.read_text())
+            if r["seeds"] == list(range(101, 111)) and "versus_recipe" in r}
+
+
 def bounds_text() -> str:
     """What the MPC target asks against what a model could know: the same planner over IndPenSim's own
     equations knowing the batch's past only, or nothing of the batch (``results/control-bounds-v1``)."""
-    if not BOUNDS_RESULTS.exists():
+    g = bound_gains()
+    if not {"mpc", "mpc-floor", "mpc-nominal"} <= set(g):
         return ""
-    rows = {r["policy"]: r["versus_recipe"] for r in json.loads(BOUNDS_RESULTS.read_text())
-            if r["seeds"] == list(range(101, 111)) and "versus_recipe" in r}
-    if not {"mpc", "mpc-floor", "mpc-nominal"} <= set(rows):
-        return ""
-    g = {k: rows[k]["gain_kg"] for k in ("mpc", "mpc-floor", "mpc-nominal")}
     return (f"The MPC target against what a model can know (`{BOUNDS_RESULTS.parent.relative_to(REPO)}`, the same "
             f"planner over IndPenSim's own equations from the plant's exact state): knowing the batch's future "
             f"disturbances (the perfect model) it gains {g['mpc']:+.1f} kg; knowing only its parameters and its "
@@ -582,7 +603,7 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
         L.append("")
     L += [REFERENCE_NOTE, ""]
     L += _ablation_lines(ablation, variants, dev)
-    L += _acceptance_lines(cfg, names, records, grads, sets)
+    L += _acceptance_lines(cfg, names, records, grads, sets, equations)
     L += [f"Command: `python scripts/response.py --models {args.models} --seeds {args.seeds} --grad-seeds "
           f"{args.grad_seeds} --dev-seeds {args.dev_seeds} --ablation {args.ablation} --ablation-seeds "
           f"{args.ablation_seeds}`; torch {torch.__version__}.", ""]

@@ -526,3 +526,22 @@ def test_a_checkpoint_from_before_a_training_field_existed_still_matches_its_con
     assert same_training(old, cfg)
     assert not same_training(old, dataclasses.replace(cfg, known_parameters=True))
     assert not same_training({**old, "seed": 4}, cfg)
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_a_model_without_the_clock_reads_no_culture_time(data, trained, family):
+    from operators.ensemble import Ensemble
+
+    model, _ = train(data, _small(family, hyper=(("clock", 0),)), log=lambda s: None)
+    assert model.hyper["clock"] == 0 and trained[family][0].hyper["clock"] == 1
+    h = _history(model)
+    later = History(h.states, h.actions, h.t + 50.0)
+    dt = torch.full((3,), 0.2)
+    with torch.no_grad():
+        assert not model.encode(later)[..., -2].any()                         # the culture-time channel
+        torch.testing.assert_close(trained[family][0].encode(later)[..., -2], later.t / 230.0)
+        torch.testing.assert_close(model(h, dt), model(later, dt), rtol=5e-3, atol=1e-3)  # float32 dt only
+        ens = Ensemble.from_members([model, model])              # the members' batched path reads it too
+        torch.testing.assert_close(ens(later, dt), model(later, dt), rtol=1e-4, atol=1e-4)
+    with pytest.raises(ModelError, match="clock"):
+        train(data, _small(family, hyper=(("clock", 2),)), log=lambda s: None)
