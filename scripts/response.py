@@ -446,7 +446,7 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
 
 
 #: disturbance futures the floor equations average in the response measure
-EQUATION_DRAWS = 4
+EQUATION_DRAWS = 16
 #: the mechanistic MPC at each level of knowledge of the batch (scripts/experiment.py --mpc)
 BOUNDS_RESULTS = REPO / "results" / "control-bounds-v1" / "results.json"
 
