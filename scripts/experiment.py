@@ -43,7 +43,7 @@ from policies.train import AgentConfig, train_agent
 REPO = Path(__file__).resolve().parent.parent
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="101-110")
     ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1",
@@ -59,7 +59,7 @@ def main() -> int:
     ap.add_argument("--td3-steps", type=int, default=AgentConfig().steps,
                     help="train a TD3 agent on this many plant batch-steps and compare it too (0: none)")
     ap.add_argument("--out", default=str(REPO / "results" / "control-v1"))
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(2)
     try:
         seeds = parse_seeds(args.seeds)

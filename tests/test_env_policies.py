@@ -253,3 +253,14 @@ def test_what_the_mechanistic_mpc_knows_sets_its_clones():
         MPCPolicy(knowledge="psychic")
     with pytest.raises(ValueError, match="draws"):
         MPCPolicy(knowledge="floor", draws=0)
+
+
+@pytest.mark.parametrize("args, msg", [(["--mpc", "psychic"], "--mpc"), (["--mpc", "floor"], "perfect in it"),
+                                       (["--draws", "0"], "--draws"), (["--mpc-start-h", "300"], "--mpc-start-h")])
+def test_the_control_comparison_refuses_bad_mpc_flags(tmp_path, args, msg):
+    from pathlib import Path
+
+    script = str(Path(__file__).resolve().parent.parent / "scripts" / "experiment.py")
+    r = run_main(script, "--models", "none", "--td3-steps", "0", "--out", str(tmp_path / "o"), *args)
+    assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "o").exists()
