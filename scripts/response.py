@@ -19,7 +19,7 @@ computed here:
   batches of the same mix; 1000 batches of which half are ``excite`` plant
   trials, every agent input stepped at random within +-10 %; the same on the
   control env's plant, ``--plant env``; ``excite1000-r128`` and ``excite1000env-r128`` on
-  request: training rollouts of 128 steps instead of 32), scored on
+  request: training rollouts of 128 steps instead of 32; ``excite1000env-noclock``: no culture-time input), scored on
   separate development seeds (``--dev-seeds``), the only seeds any choice was
   made on.
 
