@@ -239,7 +239,7 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
             "--quiet", "--hyper", "hidden=8", "--weight-decay", "0.05")
     assert r.returncode == 0, r.stderr
     written = json.loads((out / "config.json").read_text())
-    assert written["hyper"] == {"balances": 0, "hidden": 8, "layers": 2}
+    assert written["hyper"] == {"balances": 0, "clock": 1, "hidden": 8, "layers": 2}
     assert written["training"]["weight_decay"] == 0.05
     assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
     card = (out / "README.md").read_text()
