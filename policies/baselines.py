@@ -9,7 +9,9 @@ candidates. They differ only in the model a candidate is scored by:
 
 - ``MPCPolicy`` (the paper's "gold standard" reference) simulates clones of the
   plant itself: the simulator's exact current state and disturbances, so it is
-  never worse than the recipe;
+  never worse than the recipe; ``knowledge="floor"`` or ``"nominal"`` makes the
+  clones forget the batch's future disturbances or everything the seed fixed,
+  the bounds of what a model could plan with;
 - ``LearnedMPCPolicy`` reads nothing but the observations: it keeps the history
   of the world model's state channels (true values under ``obs="oracle"``,
   UKF estimates of the unmeasured ones under ``obs="estimated"``) and scores
