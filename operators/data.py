@@ -58,21 +58,16 @@ def load_trajectories(dataset: str | Path, split: str | None, states=STATES, act
                              dtype=np.float64)
     except store.StoreError as exc:
         raise ModelError(str(exc)) from None
-    values = arr.values
+    s = _first_flows(arr.values[:, :, :len(states)].copy())
+    u = arr.values[:, :, len(states):]
     if params:
         missing = [c for c in params if c not in arr.batches]
         if missing:
             raise ModelError(f"{folder}: no batch column {', '.join(missing)} (not a simulated dataset?)")
-        n_t = arr.values.shape[1]
         consts = np.stack([np.asarray(arr.batches[c], dtype=np.float64) for c in params], axis=1)
-        u = arr.values[:, :, len(states):]
-        full = np.empty(u.shape[:2] + (len(actions),))
-        plain = [j for j, c in enumerate(actions) if c not in params]
-        full[:, :, plain] = u
-        full[:, :, [actions.index(c) for c in params]] = np.repeat(consts[:, None], n_t, axis=1)
-        values = np.concatenate([arr.values[:, :, :len(states)], full], axis=2)
-    s = _first_flows(values[:, :, :len(states)].copy())
-    u = values[:, :, len(states):]
+        u = np.concatenate([u, np.repeat(consts[:, None], u.shape[1], axis=1)], axis=2)
+        loaded = [c for c in actions if c not in params] + params          # u's columns now
+        u = u[:, :, [loaded.index(c) for c in actions]]
     t = arr.t_h
     lengths = arr.lengths
     dts = np.concatenate([np.diff(t[i, :lengths[i]]) for i in range(len(lengths))])

@@ -142,8 +142,7 @@ def family_job(fam: str, seed: int, ds: Path, models: Path, epochs: int | None, 
 
 def _same_run(model, cfg: TrainConfig) -> bool:
     """Whether a cached checkpoint was trained with cfg (hyper-parameters compared as resolved)."""
-    training = {k: v for k, v in model.config.training.items() if k != "hyper"}
-    return (same_training({**training, "hyper": []}, dataclasses.replace(cfg, hyper=()))
+    return (same_training({**model.config.training, "hyper": []}, dataclasses.replace(cfg, hyper=()))
             and model.hyper == {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)})
 
 

@@ -71,9 +71,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--mpc: a list of {', '.join(KNOWLEDGE)} with perfect in it (got {args.mpc!r})")
     if args.draws < 1:
         ap.error(f"--draws must be a positive integer (got {args.draws})")
-    runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
     if not 0.0 <= args.mpc_start_h < 230.0:
         ap.error(f"--mpc-start-h must be hours in [0, 230) (got {args.mpc_start_h:g})")
+    runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
     runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "oracle") for k in knowledge]
     if args.mpc_start_h:
         runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h), "oracle")

@@ -373,7 +373,8 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
     def yes(ok):
         return "met" if ok else "not met"
 
-    eq = {f"equations ({k})": r for k, r in (equations or {}).items()}
+    equations = equations or {}
+    eq = {r["model"]: r for r in equations.values()}           # "equations (nominal)", ...
     records = {**records, **eq}
 
     L = ["## Acceptance figures (issue 17), per model", "",
@@ -434,8 +435,8 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
                 f" {yes(r['gain_kg'] >= 0.75 * r['perfect_gain_kg'])} ({r['gain_kg']:+.1f} kg, perfect-model MPC "
                 f"{r['perfect_gain_kg']:+.1f}) |")
     g = bound_gains()
-    for k in eq:
-        name = "mpc-" + k[len("equations ("):-1]
+    for k in equations:
+        name = f"mpc-{k}"
         row += (" not measured |" if name not in g else
                 f" {yes(g[name] >= 0.75 * g['mpc'])} ({g[name]:+.1f} kg, perfect-model MPC {g['mpc']:+.1f}) |")
     L += [row, ""]
@@ -545,7 +546,7 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
     L += ["## Cells passing, by switch time and horizon", "",
           "| model | all | " + " | ".join(_summary(plant_rec["cells"])["by_window"]) + " |",
           "|---|---:|" + "---:|" * len(_summary(plant_rec["cells"])["by_window"])]
-    every = {"plant": plant_rec, **{f"equations ({k})": r for k, r in equations.items()}, **records}
+    every = {"plant": plant_rec, **{r["model"]: r for r in equations.values()}, **records}
     for n, rec in every.items():
         s = _summary(rec["cells"])
         L.append(f"| {n} | {s['pass']}/{s['cells']} | " + " | ".join(f"{a}/{b}" for a, b in s["by_window"].values())
