@@ -40,6 +40,7 @@ import torch
 from pendata.env import ENV_ACTIONS, deviation_inputs
 from pendata.schema import window_points
 from pendata.sim import control as ctl
+from pendata.sim import model as mdl
 from pendata.sim.engine import RECORD, Engine, Settings
 from pendata.sim.recipes import BOUNDS
 from pendata.strategies import Plan, plan_batches
@@ -188,7 +189,7 @@ class PlantModel:
 
 
 #: what ``MechanisticModel`` knows of a batch
-MECHANISTIC = ("nominal", "floor")
+MECHANISTIC = ("nominal", "floor", "estimated")
 _STREAM_FUTURES = 0x4655  # "FU"
 
 
@@ -198,7 +199,10 @@ class MechanisticModel:
     right-structure model that does not know the batch); ``"floor"``, the batch's own parameters and its
     disturbances up to the switch, the gains averaged over ``draws`` fresh futures of the disturbance process
     (the most a model of the batch's past can know). The bounds of the response measure: where even these
-    miss a cell, the acceptance asks more than a model of the batch's past can know."""
+    miss a cell, the acceptance asks more than a model of the batch's past can know. ``"estimated"`` reads no
+    hidden state: the state and four seeded parameters as the control environment's UKF estimates them from
+    the plant's measurements up to the switch (``pendata.env.filter_rows``), the rest nominal, no
+    disturbances: a right-structure model identified in context, as an industrial NMPC would have it."""
 
     def __init__(self, runs: Runs, knowledge: str = "nominal", draws: int = 4, seed: int = 0) -> None:
         if knowledge not in MECHANISTIC:
@@ -206,6 +210,16 @@ class MechanisticModel:
         self.runs, self.knowledge, self.seed = runs, knowledge, seed
         self.draws = draws if knowledge == "floor" else 1
         self.name = f"equations ({knowledge})"
+        self._estimates: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def estimates(self, k0: int) -> tuple[np.ndarray, np.ndarray]:
+        """The filter's model states (B, N_STATES) and base parameters (B, 5) at row k0 (computed once)."""
+        from pendata.env import filter_rows
+
+        if k0 not in self._estimates:
+            est = [filter_rows(rows, self.runs.dt_h, [k0])[0] for rows in self.runs.base_rows]
+            self._estimates[k0] = (np.stack([y for y, _ in est]), np.stack([b for _, b in est]))
+        return self._estimates[k0]
 
     def gains(self, tables: np.ndarray, k0: int, steps: int) -> np.ndarray:
         """Per-step gains (1, M, B, steps) after row k0 under tables (M, B, n_steps, 7)."""
@@ -221,6 +235,12 @@ class MechanisticModel:
             last = eng.step(flat[:, k])
         if self.knowledge == "nominal":
             eng.make_nominal()
+        elif self.knowledge == "estimated":                      # d = 1: case-major, as tables
+            y, base = self.estimates(k0)
+            eng.make_nominal(np.tile(base, (m, 1)))
+            eng.Y[:] = np.tile(y, (m, 1))
+            last = last.copy()
+            last[:, _P] = eng.Y[:, mdl.P]                        # the yield's bookkeeping starts from the estimate
         else:                                                    # the same futures for every case of a batch
             rng = np.random.default_rng([self.seed, k0, _STREAM_FUTURES])
             fut = redraw_disturbances(eng.DIST.reshape(m, b, d, *eng.DIST.shape[1:])[0], k0 - 1, rng)

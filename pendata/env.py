@@ -68,6 +68,48 @@ _EST_COL = {f"{c}_{k}": j * len(_EST_CHANNELS) + i for i, c in enumerate(_EST_CH
             for j, k in enumerate(("hat", "std"))}
 OBS_SETS = {"online": ONLINE, "estimated": ONLINE + ESTIMATED, "oracle": ONLINE + HIDDEN}
 _YIELD, _FAILED = RECORD.index("yield_kg"), RECORD.index("failed")
+# what the filter reads of a recorded row (pendata.estimation.Estimator.add_row's arguments)
+_F_ONLINE = [RECORD.index(c) for c in ("DO2", "O2", "CO2outgas")]
+_F_MEASURED = [RECORD.index(c) for c in ("V", "pH", "T", "Wt")]
+_F_APPLIED = [RECORD.index(c) for c in ctl.APPLIED]
+_F_ASSAYED = ("X", "P", "PAA", "NH3", "viscosity")
+_V = RECORD.index("V")
+
+
+def _assay_schedule(n_rows: int, dt_h: float) -> dict[int, int]:
+    """Row at which each assay is reported -> row it was sampled at (IndPenSim's schedule, as `pendata simulate`)."""
+    from .sim.assays import assay_rows
+
+    report, sample = assay_rows(np.arange(n_rows) * dt_h)
+    return dict(zip(report.tolist(), sample.tolist()))
+
+
+def _assay(row: np.ndarray, sample: int, dt_h: float) -> tuple[float, dict]:
+    return sample * dt_h, {c: float(row[RECORD.index(c)]) for c in _F_ASSAYED}
+
+
+def filter_rows(rows: np.ndarray, dt_h: float, at) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The environment's UKF run over one batch's recorded rows (rows x ``RECORD``, t = 0 first) as the
+    environment runs it online (the same measurements, the assays as they are reported); the filter's
+    ``Estimator.plant_state()`` (model state, base parameters) at each row in ``at``. A batch that failed
+    keeps its last estimate."""
+    from .estimation import Estimator
+
+    at = [int(k) for k in at]
+    if not at or min(at) < 0 or max(at) >= rows.shape[0]:
+        raise ValueError(f"rows to estimate at must lie in [0, {rows.shape[0] - 1}] (got {at})")
+    due = _assay_schedule(rows.shape[0], dt_h)
+    e = Estimator("ukf")
+    e.begin(0.0, rows[0, _F_ONLINE], rows[0, _F_MEASURED])
+    out = {0: e.plant_state()}
+    for k in range(1, max(at) + 1):
+        if np.isfinite(rows[k, _V]):
+            sample = due.get(k)
+            e.add_row(k * dt_h, rows[k, _F_APPLIED], rows[k, _F_ONLINE], rows[k, _F_MEASURED],
+                      [] if sample is None else [_assay(rows[sample], sample, dt_h)])
+        if k in at:
+            out[k] = e.plant_state()
+    return [out[k] for k in at]
 
 
 def check_seed(seed) -> int:
@@ -151,22 +193,19 @@ class _Batches:
         assert len(self._obs_t) + len(self._obs_rec) + len(self._obs_est) == len(names)
 
     def reset(self, seeds) -> np.ndarray:
-        from .sim.assays import assay_rows
-
         seeds = [check_seed(s) for s in seeds]
         rows = self.engine.reset(seeds)
         self.violations = np.zeros(self.n, dtype=np.int64)
         self.last_rows = rows
-        report, sample = assay_rows(np.arange(self.engine.n_steps + 1) * self.engine.dt_h)
-        self._report = dict(zip(report.tolist(), sample.tolist()))
+        self._report = _assay_schedule(self.engine.n_steps + 1, self.engine.dt_h)
         self._rows_seen = [rows]
         if "X_hat" in self.obs_names:
             from .estimation import OUTPUTS, Estimator
 
             assert OUTPUTS == _EST_CHANNELS, "the estimator's outputs changed: update pendata.env"
             self.estimators = [Estimator("ukf") for _ in range(self.n)]
-            self.est = np.array([np.concatenate(e.begin(0.0, *self._est_inputs(rows[i])[1:])) for i, e
-                                 in enumerate(self.estimators)])
+            self.est = np.array([np.concatenate(e.begin(0.0, rows[i, _F_ONLINE], rows[i, _F_MEASURED]))
+                                 for i, e in enumerate(self.estimators)])
         return self._obs(rows)
 
     def inputs(self, action: np.ndarray) -> np.ndarray:
@@ -194,9 +233,10 @@ class _Batches:
         self._rows_seen.append(rows)
         if self.estimators is not None:
             for i, e in enumerate(self.estimators):
-                if np.isfinite(rows[i, RECORD.index("V")]):
-                    t, online, measured, u = self._est_inputs(rows[i], with_u=True)
-                    self.est[i] = np.concatenate(e.add_row(t, u, online, measured, self._assays(i)))
+                if np.isfinite(rows[i, _V]):
+                    r = rows[i]
+                    self.est[i] = np.concatenate(e.add_row(self.engine.k * self.engine.dt_h, r[_F_APPLIED],
+                                                           r[_F_ONLINE], r[_F_MEASURED], self._assays(i)))
         reward = rows[:, _YIELD].copy()
         reward[np.isnan(reward)] = 0.0            # a failed batch gains nothing
         return self._obs(rows), reward
@@ -212,23 +252,10 @@ class _Batches:
         obs[np.isnan(obs)] = 0.0
         return obs
 
-    def _est_inputs(self, row, with_u=False):
-        t = self.engine.k * self.engine.dt_h
-        online = row[[RECORD.index(c) for c in ("DO2", "O2", "CO2outgas")]]
-        measured = row[[RECORD.index(c) for c in ("V", "pH", "T", "Wt")]]
-        if with_u:
-            u = row[[RECORD.index(c) for c in ctl.APPLIED]]
-            return t, online, measured, u
-        return t, online, measured
-
     def _assays(self, i: int) -> list:
         """The plant's assays reported at this row: IndPenSim's schedule, as in `pendata simulate`."""
         sample = self._report.get(self.engine.k)
-        if sample is None:
-            return []
-        row = self._rows_seen[sample][i]
-        return [(sample * self.engine.dt_h, {c: float(row[RECORD.index(c)]) for c in ("X", "P", "PAA", "NH3",
-                                                                                     "viscosity")})]
+        return [] if sample is None else [_assay(self._rows_seen[sample][i], sample, self.engine.dt_h)]
 
     @property
     def done(self) -> bool:
@@ -296,6 +323,18 @@ class PlantView:
     def clone_plant(self, copies: int, batch: int = 0) -> Engine:
         """An engine of ``copies`` copies of one batch's current plant (exact state and disturbances)."""
         return self._b.engine.clone(copies, batch=batch)
+
+    def estimated_plant(self, copies: int, batch: int = 0) -> Engine:
+        """An engine of ``copies`` copies of one batch's plant as its measurements know it: the state and the
+        four seeded parameters the environment's UKF estimates (``Estimator.plant_state``; observation set
+        ``estimated``), the other parameters nominal, no disturbances; the plant's own controllers as they are."""
+        if self._b.estimators is None:
+            raise ValueError("the estimated plant needs the environment's filter: make it with obs='estimated'")
+        y, base = self._b.estimators[batch].plant_state()
+        sim = self._b.engine.clone(copies, batch=batch)
+        sim.make_nominal(base)
+        sim.Y[:] = y
+        return sim
 
 
 def _spaces(obs: str, action_mode: str):

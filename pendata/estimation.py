@@ -380,6 +380,18 @@ class Estimator:
         self._advance(self._hist, self._rows, k, *view, self._applied)
         return self._moments(self.f.x, self.f.P)
 
+    def plant_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """What a mechanistic model knows of this batch from its measurements so far: the filter mean as
+        IndPenSim's model state (``N_STATES``; the filtered states from the mean, the measured V, pH, T, Wt,
+        the rest carried along with the mean) and the engine's base parameters (5: the estimated mu_p,
+        mu_x,max, kLa constant and PAA_c; N_conc_paa, which the filter does not estimate, at its nominal
+        value; ``pendata.sim.disturbances.BASE_NAMES``)."""
+        vals, prm = to_model(self.f.x[None, :])
+        y = self.process.full.copy()
+        y[_IDX] = vals[0]
+        y[m.MUP_INT] = y[m.MUX_INT] = 0.0
+        return y, np.array([prm[0, 1], prm[0, 0], prm[0, 2], self.process.n_conc_paa, prm[0, 3]])
+
     def smoothed(self) -> tuple[np.ndarray, np.ndarray]:
         """RTS-smoothed (estimates, stds) of every row added so far."""
         return self._rts(self._hist, self._rows, self._n)

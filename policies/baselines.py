@@ -165,7 +165,7 @@ class _ShootingMPC(BasePolicy):
 
 
 #: what a mechanistic MPC knows of the batch (``MPCPolicy(knowledge=...)``)
-KNOWLEDGE = ("perfect", "floor", "nominal")
+KNOWLEDGE = ("perfect", "floor", "nominal", "estimated")
 _STREAM_FUTURES = 0x4655  # "FU"
 
 
@@ -180,7 +180,12 @@ class MPCPolicy(_ShootingMPC):
       mean over ``draws`` fresh futures of IndPenSim's disturbance process (the same futures for every
       candidate of a re-plan). The most a model of the past can know: the bound on planning with one;
     - ``"nominal"``: IndPenSim's equations at the population's mean parameters and without disturbances
-      (a right-structure model that does not know the batch), still from the exact current state.
+      (a right-structure model that does not know the batch), still from the exact current state;
+    - ``"estimated"``: what the plant's measurements tell: the state and the four seeded parameters
+      (mu_p, mu_x,max, kLa, PAA_c) as the environment's UKF estimates them now, the other parameters
+      nominal, no disturbances (``PlantView.estimated_plant``; needs ``obs="estimated"``). The only level
+      that reads no hidden state: an IndPenSim-structured model with a state and parameter estimator, as
+      industrial NMPC is built.
     """
 
     def __init__(self, config: MPCConfig | None = None, knowledge: str = "perfect", draws: int = 4,
@@ -200,10 +205,18 @@ class MPCPolicy(_ShootingMPC):
         """The recipe until ``start_h`` (a learned MPC's first plan waits for its history window)."""
         return self.start_h
 
+    def reset(self, env) -> None:
+        if self.knowledge == "estimated" and "X_hat" not in env.obs_names:
+            raise ValueError("the estimated-knowledge MPC reads the environment's filter: make it with "
+                             "obs='estimated'")
+        super().reset(env)
+
     def _clone(self, env, copies: int, i: int, k: int):
         """``copies`` candidates x ``self.draws`` futures of batch i's plant, as this MPC knows it."""
         from pendata.sim.disturbances import redraw_disturbances
 
+        if self.knowledge == "estimated":
+            return env.estimated_plant(copies, batch=i)
         sim = env.clone_plant(copies * self.draws, batch=i)
         if self.knowledge == "floor":
             rng = np.random.default_rng([self.cfg.seed, int(env.seeds[i]), k, _STREAM_FUTURES])

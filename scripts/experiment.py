@@ -74,10 +74,12 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.0 <= args.mpc_start_h < 230.0:
         ap.error(f"--mpc-start-h must be hours in [0, 230) (got {args.mpc_start_h:g})")
     runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
-    runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "oracle") for k in knowledge]
+    # the estimated level reads the environment's filter; the others clone the plant
+    runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "estimated" if k == "estimated" else "oracle")
+             for k in knowledge]
     if args.mpc_start_h:
-        runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h), "oracle")
-                 for k in knowledge]
+        runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h),
+                  "estimated" if k == "estimated" else "oracle") for k in knowledge]
     models = [] if args.models == "none" else args.models.split(",")
     for obs in args.obs.split(","):
         for m in models:
@@ -143,6 +145,12 @@ def main(argv: list[str] | None = None) -> int:
             + ("- `mpc-nominal`: the same planner over IndPenSim's equations at the population's mean "
                "parameters without disturbances, from the plant's exact current state: a right-structure model "
                "that does not know the batch.\n" if "nominal" in knowledge else "")
+            + ("- `mpc-estimated`: the same planner over IndPenSim's equations from the state and the four "
+               "seeded parameters (mu_p, mu_x,max, kLa, PAA_c) as the environment's UKF estimates them from the "
+               "plant's measurements (online DO2 and off-gas, the assays of X, P, PAA, NH3 and viscosity as they "
+               "are reported), the other parameters nominal, no disturbances: the only MPC here that reads no "
+               "hidden state, as an industrial NMPC with a state and parameter estimator would.\n"
+               if "estimated" in knowledge else "")
             +
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
             "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "

@@ -352,9 +352,14 @@ def _equation_lines(cfg, equations: dict) -> list[str]:
          "right-structure model that does not know the batch); *floor*, the batch's own parameters and its "
          f"disturbances up to the switch, averaged over {EQUATION_DRAWS} fresh futures of the disturbance process "
          "(the most a model of the batch's past can know). A cell these miss asks more than that knowledge gives. "
-         "Switch at 8 h, to the end of the batch:", "",
-         "| input | factor | plant kg | nominal kg (sign, ratio) | pass | floor kg (sign, ratio) | pass |",
-         "|---|---:|---:|---|---|---|---|"]
+         + ("*estimated* reads no hidden state: the state and the four seeded parameters (mu_p, mu_x,max, kLa, "
+            "PAA_c) as the control environment's UKF estimates them from the plant's measurements up to the switch "
+            "(`pendata.env.filter_rows`), the rest nominal, no disturbances: a right-structure model identified in "
+            "context, what a world model with IndPenSim's structure could reach from the data. "
+            if "estimated" in equations else "")
+         + "Switch at 8 h, to the end of the batch:", "",
+         "| input | factor | plant kg | " + " | ".join(f"{k} kg (sign, ratio) | pass" for k in equations) + " |",
+         "|---|---:|---:|" + "---|---|" * len(equations)]
     for name in INPUTS:
         for f in cfg.factors:
             cs = {k: _cell(r, name, f, cfg.switch_h[0], None) for k, r in equations.items()}
@@ -448,25 +453,31 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
 
 #: disturbance futures the floor equations average in the response measure
 EQUATION_DRAWS = 16
-#: the mechanistic MPC at each level of knowledge of the batch (scripts/experiment.py --mpc)
-BOUNDS_RESULTS = REPO / "results" / "control-bounds-v1" / "results.json"
+#: the mechanistic MPC at each level of knowledge of the batch (scripts/experiment.py --mpc); every file has the
+#: perfect-model MPC's row, the same on the same seeds
+BOUNDS_RESULTS = (REPO / "results" / "control-bounds-v1" / "results.json",
+                  REPO / "results" / "control-estimated-v1" / "results.json")
 
 
 def bound_gains() -> dict:
     """The mechanistic MPCs' gains over the recipe on seeds 101-110 by policy name ({} where not run)."""
-    if not BOUNDS_RESULTS.exists():
-        return {}
-    return {r["policy"]: r["versus_recipe"]["gain_kg"] for r in json.loads(BOUNDS_RESULTS.read_text())
-            if r["seeds"] == list(range(101, 111)) and "versus_recipe" in r}
+    out = {}
+    for path in BOUNDS_RESULTS:
+        if path.exists():
+            out.update({r["policy"]: r["versus_recipe"]["gain_kg"] for r in json.loads(path.read_text())
+                        if r["seeds"] == list(range(101, 111)) and "versus_recipe" in r})
+    return out
 
 
 def bounds_text() -> str:
     """What the MPC target asks against what a model could know: the same planner over IndPenSim's own
-    equations knowing the batch's past only, or nothing of the batch (``results/control-bounds-v1``)."""
+    equations knowing the batch's past only, or nothing of the batch, or what its measurements tell
+    (``BOUNDS_RESULTS``)."""
     g = bound_gains()
     if not {"mpc", "mpc-floor", "mpc-nominal"} <= set(g):
         return ""
-    return (f"The MPC target against what a model can know (`{BOUNDS_RESULTS.parent.relative_to(REPO)}`, the same "
+    where = ", ".join(f"`{p.parent.relative_to(REPO)}`" for p in BOUNDS_RESULTS if p.exists())
+    return (f"The MPC target against what a model can know ({where}, the same "
             f"planner over IndPenSim's own equations from the plant's exact state): knowing the batch's future "
             f"disturbances (the perfect model) it gains {g['mpc']:+.1f} kg; knowing only its parameters and its "
             f"disturbances so far (fresh futures averaged) {g['mpc-floor']:+.1f} kg; knowing nothing of the batch "
@@ -475,7 +486,11 @@ def bounds_text() -> str:
             + ("within" if 0.75 * g["mpc"] <= g["mpc-floor"] else "above") + " what a model of the batch's past "
             f"can give; a world model whose "
             f"MPC gains less than {g['mpc-nominal']:+.1f} kg plans worse than the right equations knowing nothing "
-            "of the batch, so what it lacks is the response, not information.")
+            "of the batch, so what it lacks is the response, not information."
+            + (f" From the measurements alone (the state and parameters as the UKF estimates them, no hidden state "
+               f"read) the same equations gain {g['mpc-estimated']:+.1f} kg: the target is "
+               + ("within" if 0.75 * g["mpc"] <= g["mpc-estimated"] else "above")
+               + " what a right-structure model identified from the data gives." if "mpc-estimated" in g else ""))
 
 
 #: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes

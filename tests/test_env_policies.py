@@ -199,6 +199,58 @@ def test_the_estimated_observations_track_the_hidden_states():
     assert abs(o[0, names.index("S_hat")] - row[RECORD.index("S")]) < 0.5     # g/L; S sits near zero when fed
 
 
+def test_the_estimated_plant_is_the_filters_state_and_parameters_and_replays_offline():
+    """PlantView.estimated_plant: the UKF's state and four parameters, nominal otherwise, no disturbances;
+    filter_rows replays the same filter over recorded rows; the estimated MPC plans on it."""
+    from pendata.env import filter_rows
+    from pendata.sim import model as m
+    from pendata.sim.disturbances import NOMINAL_BASE
+
+    env = PenSimVectorEnv(2, obs="estimated")
+    env.reset(seed=[121, 122])
+    rows = [env.rows]
+    for _ in range(300):                                          # 60 h: several assays reported
+        env.step(np.zeros((2, len(ENV_ACTIONS)), np.float32))
+        rows.append(env.rows)
+    rows = np.stack(rows, axis=1)
+    truth = env.clone_plant(1, batch=1)
+    est = env.estimated_plant(3, batch=1)
+    y, base = env._b.estimators[1].plant_state()
+    np.testing.assert_array_equal(est.Y, np.tile(y, (3, 1)))
+    np.testing.assert_array_equal(est.BASE, np.tile(base, (3, 1)))
+    assert not est.DIST.any() and base[3] == NOMINAL_BASE[3]
+    from pendata.sim import control as ctl
+
+    loops = [i for i in range(ctl.N_CTRL) if i != ctl.C_MUX]
+    np.testing.assert_array_equal(est.C[:, loops], np.repeat(truth.C[:, loops], 3, axis=0))  # the plant's loops
+    assert truth.C[0, ctl.C_MUX] == truth.BASE[0, 1] and (est.C[:, ctl.C_MUX] == base[1]).all()  # growth uncapped
+    # measured states exact; the filtered ones and the identified parameters near the batch's, not the truth
+    assert est.Y[0, m.V] == truth.Y[0, m.V] and est.Y[0, m.P] != truth.Y[0, m.P]
+    assert abs(est.Y[0, m.P] / truth.Y[0, m.P] - 1) < 0.1
+    # mu_p, mu_x,max, kLa, PAA_c identified to within 5 % by 60 h (IndPenSim seeds them with 6-12 % spreads)
+    np.testing.assert_allclose(base[[0, 1, 2, 4]], truth.BASE[0, [0, 1, 2, 4]], rtol=0.05)
+    (y2, base2), (y0, _) = filter_rows(rows[1], env.dt_h, [300, 0])
+    np.testing.assert_allclose(y2, y, rtol=1e-12)                 # the same filter, offline
+    np.testing.assert_allclose(base2, base, rtol=1e-12)
+    assert y0[m.P] == 0.0 or y0[m.P] < y[m.P]
+    with pytest.raises(ValueError, match="rows to estimate"):
+        filter_rows(rows[1], env.dt_h, [301])
+
+    pol = MPCPolicy(knowledge="estimated")
+    assert pol.name == "mpc-estimated"
+    pol.reset(env)
+    plans = np.zeros((2, 2, pol.n_blocks, 1))
+    plans[:, 1] = 1.0
+    y_est = pol.evaluate(env, 300, plans)
+    assert np.isfinite(y_est).all() and (y_est[:, 1] > y_est[:, 0]).all()      # more sugar pays here, as the plant says
+    oracle = PenSimVectorEnv(1, obs="oracle")
+    oracle.reset(seed=[121])
+    with pytest.raises(ValueError, match="obs='estimated'"):
+        pol.reset(oracle)
+    with pytest.raises(ValueError, match="obs='estimated'"):
+        oracle.estimated_plant(1)
+
+
 def test_the_learned_mpc_at_a_coarser_interval_averages_inputs_and_keeps_the_window():
     pol = LearnedMPCPolicy(load_pretrained("mlp-pensim-v1"), stride=2)
     env = PenSimVectorEnv(1, obs="oracle")

@@ -23,6 +23,8 @@ from operators.train import TrainConfig, train
 from pendata.env import deviation_inputs
 from pendata.generate import GenerateConfig, generate
 from pendata.sim import control as ctl
+from pendata.sim import model as mdl
+from pendata.sim.engine import RECORD
 from pendata.sim.recipes import BOUNDS
 
 CFG = ResponseConfig(inputs=("Fs", "Fg", "discharge"), switch_h=(8.0, 120.0), horizons_h=(10.0, None))
@@ -198,7 +200,7 @@ def test_the_acceptance_table_sets_the_mpc_target_against_what_a_model_can_know(
 
     seeds = list(range(101, 111))
     path = tmp_path / "results.json"
-    monkeypatch.setattr(script, "BOUNDS_RESULTS", path)
+    monkeypatch.setattr(script, "BOUNDS_RESULTS", (path,))
     assert script.bounds_text() == ""                                    # not run: nothing said
     rows = [{"policy": "recipe", "seeds": seeds},
             *({"policy": p, "seeds": seeds, "versus_recipe": {"gain_kg": g}}
@@ -211,6 +213,10 @@ def test_the_acceptance_table_sets_the_mpc_target_against_what_a_model_can_know(
     rows[2]["versus_recipe"]["gain_kg"] = 140.0                            # below 75 % of the perfect model's
     path.write_text(json.dumps(rows))
     assert "(+150.0 kg) is above" in script.bounds_text()
+    assert "measurements alone" not in script.bounds_text()
+    rows.append({"policy": "mpc-estimated", "seeds": seeds, "versus_recipe": {"gain_kg": 139.0}})
+    path.write_text(json.dumps(rows))
+    assert "the same equations gain +139.0 kg: the target is above" in script.bounds_text()
     path.write_text(json.dumps([{**r, "seeds": [1]} for r in rows]))        # other seeds: not this target
     assert script.bounds_text() == ""
 
@@ -233,5 +239,16 @@ def test_the_equations_knowing_less_of_the_batch_start_from_the_plants_state(run
     fs = next(c for c in rec["cells"] if (c["input"], c["factor"], c["switch_h"], c["horizon_h"]) == ("Fs", 1.1, 8.0, None))
     # more sugar pays on average as the plant says, though not on every batch: its sign depends on the batch
     assert rec["model"] == "equations (nominal)" and fs["model_mean_kg"] > 0 and fs["sign_agreement"] >= 0.5
+    # from the measurements alone: the filter's state at the switch (120 h, where penicillin is made), near the
+    # plant's but not on it; the 10 h that follow under the batch's own inputs within 20 % of the plant's gain
+    k1 = runs.switch_step(120.0)
+    est_model = MechanisticModel(runs, "estimated")
+    est = est_model.gains(tables, k1, 50)
+    assert est.shape == plant.shape and np.isfinite(est).all()
+    y, base = est_model.estimates(k1)
+    true_p = runs.base_rows[:, k1, RECORD.index("P")]
+    assert y.shape[0] == base.shape[0] == len(runs.plans) and not np.array_equal(y[:, mdl.P], true_p)
+    np.testing.assert_allclose(y[:, mdl.P], true_p, rtol=0.15)
+    np.testing.assert_allclose(est[0, 0].sum(-1), PlantModel(runs).gains(tables, k1, 50)[0, 0].sum(-1), rtol=0.2)
     with pytest.raises(ValueError, match="knowledge"):
         MechanisticModel(runs, "oracle")

@@ -541,13 +541,14 @@ class Engine:
         rows[:, _R_CER] = np.nan
         return rows
 
-    def make_nominal(self) -> None:
-        """Forget what the seeds fixed beyond the current state: every batch's parameters at the population's
-        means (``NOMINAL_BASE``) and no disturbances from here on; IndPenSim's growth cap, once it has acted,
-        stays (it is the culture's measured growth rate, not a parameter)."""
+    def make_nominal(self, base=NOMINAL_BASE) -> None:
+        """Forget what the seeds fixed beyond the current state: every batch's parameters at ``base`` (the
+        population's means ``NOMINAL_BASE`` unless given, e.g. a filter's estimates; 5 or batches x 5) and no
+        disturbances from here on; IndPenSim's growth cap, once it has acted, stays (it is the culture's
+        measured growth rate, not a parameter)."""
         uncapped = self.C[:, ctl.C_MUX] == self.BASE[:, 1]
-        self.BASE[:] = NOMINAL_BASE
-        self.C[uncapped, ctl.C_MUX] = NOMINAL_BASE[1]
+        self.BASE[:] = base
+        self.C[uncapped, ctl.C_MUX] = self.BASE[uncapped, 1]
         self.DIST[:] = 0.0
 
     def clone(self, copies: int, batch: int = 0) -> Engine:
