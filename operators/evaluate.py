@@ -221,9 +221,28 @@ def transfer(model: WorldModel, datasets, root=None) -> list[dict]:
     return records
 
 
-REFERENCES = ("mean", "floor", "true")
+REFERENCES = ("mean", "floor", "true", "estimated")
 #: futures of the disturbance process the floor averages
 FLOOR_DRAWS = 16
+
+
+def _estimated_replay(eng, folder, split, inputs: np.ndarray, n_hist: int, dt_h: float) -> np.ndarray:
+    """Rows (B, n - 1, RECORD) after t = 0: the plant to the window's last point, then the UKF's estimate on."""
+    import pendata
+    from pendata.env import filter_rows
+    from pendata.schema import BY_NAME
+    from pendata.sim.engine import RECORD
+
+    recorded = [c for c in RECORD if c in BY_NAME]
+    data = pendata.arrays(folder, split=split, channels=recorded, dtype=np.float64).values
+    rows = np.full(data.shape[:2] + (len(RECORD),), np.nan)
+    rows[:, :, [RECORD.index(c) for c in recorded]] = data
+    k0 = n_hist - 1
+    est = [filter_rows(r, dt_h, [k0])[0] for r in rows]
+    head = np.stack([eng.step(inputs[:, j]) for j in range(1, k0 + 1)], axis=1)
+    eng.make_nominal(np.stack([b for _, b in est]))
+    eng.Y[:] = np.stack([y for y, _ in est])
+    return np.concatenate([head, eng.run(inputs[:, k0 + 1:])], axis=1)
 
 
 def mechanistic_replay(dataset, tr: Trajectories, names, split: str = "test", root=None, hidden: str = "mean",
@@ -247,6 +266,10 @@ def mechanistic_replay(dataset, tr: Trajectories, names, split: str = "test", ro
       inputs of feedback-controlled batches (IndPenSim's PAA loop) carry some
       information about the future disturbances.
     - ``"true"``: true parameters and disturbances: the replay reproduces the data.
+    - ``"estimated"``: the batch's own run up to the end of the ``known_h`` window, then the state and the
+      four seeded parameters as the control environment's UKF estimates them from the batch's measurements
+      in that window (``pendata.env.filter_rows``: online DO2 and off-gas, the assays as reported), the other
+      parameters nominal, no disturbances: a right-structure model identified in context from the data.
 
     None for datasets that are not plain ``pendata generate`` output (variants, foreign data).
     """
@@ -281,7 +304,10 @@ def mechanistic_replay(dataset, tr: Trajectories, names, split: str = "test", ro
         end_h = (n_hist - 1) * tr.dt_h
         eng.DIST[:] = redraw_disturbances(eng.DIST, int(np.ceil(end_h / DIST_STEP_H - 1e-9)) - 1,
                                           np.random.default_rng(seed))
-    rec = eng.run(np.repeat(arr.values[:, 1:], k, axis=0))
+    if hidden == "estimated":
+        rec = _estimated_replay(eng, folder, split, arr.values, n_hist, tr.dt_h)
+    else:
+        rec = eng.run(np.repeat(arr.values[:, 1:], k, axis=0))
     rec = rec[:, :, [RECORD.index(c) for c in names]].reshape(tr.n_batches, k, rec.shape[1], len(names))
     with warnings.catch_warnings():                     # a batch whose every draw failed stays NaN
         warnings.simplefilter("ignore", RuntimeWarning)

@@ -150,7 +150,9 @@ def main(argv: list[str] | None = None) -> int:
         refs[f"{w:g}"] = {}
         # the floor once more under other draws of the future disturbances: how much of a difference between
         # two floors is the finite draws' noise
-        for key, hidden, seed in (("mean", "mean", 0), ("floor", "floor", 0), ("floor_other_draws", "floor", 1)):
+        # and the same equations from the state and parameters a UKF identifies from the window's measurements
+        for key, hidden, seed in (("mean", "mean", 0), ("floor", "floor", 0), ("floor_other_draws", "floor", 1),
+                                  ("estimated", "estimated", 0)):
             pred = mechanistic_replay(ext_ds, ext, list(STATES), split=None, hidden=hidden, known_h=w, seed=seed)
             refs[f"{w:g}"][key] = {"own": scores(pred, ext, n), "common": scores(pred, ext, n_common)}
         log(f"references at {w:g} h: floor P {refs[f'{w:g}']['floor']['own']['full_nrmse']['P']:.4f}, "
@@ -244,6 +246,33 @@ def known_parameters_section(families, windows, summary) -> list[str]:
     return L
 
 
+def filter_section(families, windows, summary, refs) -> list[str]:
+    """The equations identified in context by the control environment's UKF, beside the families (if run)."""
+    if not all("estimated" in refs[f"{w:g}"] for w in windows):
+        return []
+    L = ["", "## Identified in context by a filter", "",
+         "IndPenSim's equations from the state and the four seeded parameters (mu_p, mu_x,max, the kLa constant, "
+         "PAA_c) as the control environment's UKF estimates them from the window's measurements alone (online DO2 "
+         "and off-gas, the assays of X, P, PAA, NH3 and viscosity as they are reported; `pendata.env.filter_rows`), "
+         "the other parameters nominal, no disturbances (`mechanistic_replay(hidden=\"estimated\")`): what "
+         "identification reaches when the model has the right structure. Gap closed and the distance to the floor "
+         "as above; the families' P gap closed beside it.", "",
+         "| window | scoring | X nRMSE | P nRMSE | V nRMSE | yield error % | P to the floor | P gap closed | "
+         "yield gap closed | " + " | ".join(f"{f}: P gap closed" for f in families) + " |",
+         "|---:|---|---:|---:|---:|---:|---|---:|---:|" + "---:|" * len(families)]
+    for w in windows:
+        r = refs[f"{w:g}"]
+        for scoring in ("own", "common"):
+            e, fl, mn = r["estimated"][scoring], r["floor"][scoring], r["mean"][scoring]
+            gc = {m: gap_closed(value(e, m), value(mn, m), value(fl, m)) for m in ("P", "yield")}
+            L.append(f"| {w:g} h | {scoring} | " + " | ".join(f"{value(e, m):.4f}" for m in KEY)
+                     + f" | {value(e, 'yield'):.2f} | "
+                     + _fmt_ci(paired(batch_values(e, "P"), batch_values(fl, "P"))) + " | "
+                     + " | ".join("–" if gc[m] is None else f"{gc[m]:.2f}" for m in ("P", "yield")) + " | "
+                     + " | ".join(_gc(summary[f"{f}@{w:g}"][scoring]["P"]) for f in families) + " |")
+    return L
+
+
 def readme(args, families, windows, seeds, ext, ds, summary, refs, runs) -> str:
     seed_txt = f"training seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
     L = ["# In-context identification: world models against the floor as the window grows "
@@ -300,6 +329,7 @@ def readme(args, families, windows, seeds, ext, ds, summary, refs, runs) -> str:
                  f"{noise:.4f}). Gap closed (own points): "
                  + ", ".join(f"{w:g} h {_gc(summary[f'{fam}@{w:g}']['own']['P'])}" for w in windows) + ".")
     L += known_parameters_section(families, windows, summary)
+    L += filter_section(families, windows, summary, refs)
     secs = ", ".join(f"{r['spec']} s{r['seed']} {r['train_seconds']:.0f} s" for r in runs)
     L += ["", f"Training times (2 threads): {secs}.", "",
           f"Command: `python scripts/identify.py --families {args.families} --windows {args.windows} "

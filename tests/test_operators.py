@@ -132,6 +132,16 @@ def test_mechanistic_reference_replays_the_plant(data):
     assert np.array_equal(pred[:, 0], te.states[:, 0])
     exact_pred = mechanistic_replay(data, te, list(STATES), hidden="true")
     assert np.allclose(exact_pred, te.states, rtol=1e-5, atol=1e-4)
+    # identified in context: the batch's own run to the window's end, then the filter's state and parameters
+    from pendata.schema import window_points
+
+    n = window_points(24.0, te.dt_h)
+    est_pred = mechanistic_replay(data, te, list(STATES), hidden="estimated", known_h=24.0)
+    assert est_pred.shape == te.states.shape and np.isfinite(est_pred).all()
+    assert np.allclose(est_pred[:, :n], te.states[:, :n], rtol=1e-5, atol=1e-4)
+    assert not np.allclose(est_pred[:, n:], te.states[:, n:], rtol=1e-3)
+    p_end = STATES.index("P")
+    np.testing.assert_allclose(est_pred[:, -1, p_end], te.states[:, -1, p_end], rtol=0.3)
 
 
 def test_the_identification_script_scores_against_the_floor_and_refuses_bad_flags(tmp_path, monkeypatch):
