@@ -478,7 +478,7 @@ def bounds_text() -> str:
         return ""
     where = ", ".join(f"`{p.parent.relative_to(REPO)}`" for p in BOUNDS_RESULTS if p.exists())
     return (f"The MPC target against what a model can know ({where}, the same "
-            f"planner over IndPenSim's own equations from the plant's exact state): knowing the batch's future "
+            f"planner over IndPenSim's own equations): from the plant's exact state, knowing the batch's future "
             f"disturbances (the perfect model) it gains {g['mpc']:+.1f} kg; knowing only its parameters and its "
             f"disturbances so far (fresh futures averaged) {g['mpc-floor']:+.1f} kg; knowing nothing of the batch "
             f"(population-mean parameters, no disturbances) {g['mpc-nominal']:+.1f} kg. The target "
@@ -487,10 +487,11 @@ def bounds_text() -> str:
             f"can give; a world model whose "
             f"MPC gains less than {g['mpc-nominal']:+.1f} kg plans worse than the right equations knowing nothing "
             "of the batch, so what it lacks is the response, not information."
-            + (f" From the measurements alone (the state and parameters as the UKF estimates them, no hidden state "
-               f"read) the same equations gain {g['mpc-estimated']:+.1f} kg: the target is "
-               + ("within" if 0.75 * g["mpc"] <= g["mpc-estimated"] else "above")
-               + " what a right-structure model identified from the data gives." if "mpc-estimated" in g else ""))
+            + (f" From the measurements alone (`mpc-estimated`: the state and four parameters as the environment's "
+               f"UKF estimates them, no hidden state read) the same equations gain {g['mpc-estimated']:+.1f} kg: "
+               "the target is " + ("within" if 0.75 * g["mpc"] <= g["mpc-estimated"] else "above")
+               + " what the right structure identified in context by this filter gives." if "mpc-estimated" in g
+               else ""))
 
 
 #: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes
