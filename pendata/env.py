@@ -42,7 +42,7 @@ except ImportError as exc:  # pragma: no cover
     raise ImportError("pendata.env needs gymnasium>=1.1 (pip install 'gymnasium>=1.1'): " + str(exc)) from exc
 
 from .sim import control as ctl
-from .sim.disturbances import MAX_SEED
+from .sim.disturbances import MAX_SEED, NOMINAL_BASE
 from .sim.engine import RECORD, Engine
 from .sim.recipes import Recipe
 
@@ -324,15 +324,16 @@ class PlantView:
         """An engine of ``copies`` copies of one batch's current plant (exact state and disturbances)."""
         return self._b.engine.clone(copies, batch=batch)
 
-    def estimated_plant(self, copies: int, batch: int = 0) -> Engine:
+    def estimated_plant(self, copies: int, batch: int = 0, parameters: bool = True) -> Engine:
         """An engine of ``copies`` copies of one batch's plant as its measurements know it: the state and the
         four seeded parameters the environment's UKF estimates (``Estimator.plant_state``; observation set
-        ``estimated``), the other parameters nominal, no disturbances; the plant's own controllers as they are."""
+        ``estimated``; without ``parameters``, every parameter at the population's mean), the other parameters
+        nominal, no disturbances; the plant's own controllers as they are."""
         if self._b.estimators is None:
             raise ValueError("the estimated plant needs the environment's filter: make it with obs='estimated'")
         y, base = self._b.estimators[batch].plant_state()
         sim = self._b.engine.clone(copies, batch=batch)
-        sim.make_nominal(base)
+        sim.make_nominal(base if parameters else NOMINAL_BASE)
         sim.Y[:] = y
         return sim
 

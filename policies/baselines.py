@@ -165,7 +165,7 @@ class _ShootingMPC(BasePolicy):
 
 
 #: what a mechanistic MPC knows of the batch (``MPCPolicy(knowledge=...)``)
-KNOWLEDGE = ("perfect", "floor", "nominal", "estimated")
+KNOWLEDGE = ("perfect", "floor", "nominal", "estimated", "estimated-state")
 _STREAM_FUTURES = 0x4655  # "FU"
 
 
@@ -185,7 +185,10 @@ class MPCPolicy(_ShootingMPC):
       (mu_p, mu_x,max, kLa, PAA_c) as the environment's UKF estimates them now, the other parameters
       nominal, no disturbances (``PlantView.estimated_plant``; needs ``obs="estimated"``). The only level
       that reads no hidden state: an IndPenSim-structured model with a state and parameter estimator, as
-      industrial NMPC is built.
+      industrial NMPC is built;
+    - ``"estimated-state"``: the UKF's state, every parameter at the population's mean (the filter's
+      parameters are the current ones, disturbances included; held for the rest of the batch they forecast
+      worse than the mean on the development seeds).
     """
 
     def __init__(self, config: MPCConfig | None = None, knowledge: str = "perfect", draws: int = 4,
@@ -206,7 +209,7 @@ class MPCPolicy(_ShootingMPC):
         return self.start_h
 
     def reset(self, env) -> None:
-        if self.knowledge == "estimated" and "X_hat" not in env.obs_names:
+        if self.knowledge.startswith("estimated") and "X_hat" not in env.obs_names:
             raise ValueError("the estimated-knowledge MPC reads the environment's filter: make it with "
                              "obs='estimated'")
         super().reset(env)
@@ -215,8 +218,8 @@ class MPCPolicy(_ShootingMPC):
         """``copies`` candidates x ``self.draws`` futures of batch i's plant, as this MPC knows it."""
         from pendata.sim.disturbances import redraw_disturbances
 
-        if self.knowledge == "estimated":
-            return env.estimated_plant(copies, batch=i)
+        if self.knowledge.startswith("estimated"):
+            return env.estimated_plant(copies, batch=i, parameters=self.knowledge == "estimated")
         sim = env.clone_plant(copies * self.draws, batch=i)
         if self.knowledge == "floor":
             rng = np.random.default_rng([self.cfg.seed, int(env.seeds[i]), k, _STREAM_FUTURES])

@@ -75,11 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--mpc-start-h must be hours in [0, 230) (got {args.mpc_start_h:g})")
     runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
     # the estimated level reads the environment's filter; the others clone the plant
-    runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "estimated" if k == "estimated" else "oracle")
+    runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "estimated" if k.startswith("estimated") else "oracle")
              for k in knowledge]
     if args.mpc_start_h:
         runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h),
-                  "estimated" if k == "estimated" else "oracle") for k in knowledge]
+                  "estimated" if k.startswith("estimated") else "oracle") for k in knowledge]
     models = [] if args.models == "none" else args.models.split(",")
     for obs in args.obs.split(","):
         for m in models:
@@ -151,6 +151,8 @@ def main(argv: list[str] | None = None) -> int:
                "are reported), the other parameters nominal, no disturbances: the only MPC here that reads no "
                "hidden state, as an industrial NMPC with a state and parameter estimator would.\n"
                if "estimated" in knowledge else "")
+            + ("- `mpc-estimated-state`: the same from the UKF's state alone, every parameter at the population's "
+               "mean.\n" if "estimated-state" in knowledge else "")
             +
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
             "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "

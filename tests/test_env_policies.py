@@ -229,6 +229,9 @@ def test_the_estimated_plant_is_the_filters_state_and_parameters_and_replays_off
     assert abs(est.Y[0, m.P] / truth.Y[0, m.P] - 1) < 0.1
     # mu_p, mu_x,max, kLa, PAA_c identified to within 5 % by 60 h (IndPenSim seeds them with 6-12 % spreads)
     np.testing.assert_allclose(base[[0, 1, 2, 4]], truth.BASE[0, [0, 1, 2, 4]], rtol=0.05)
+    state_only = env.estimated_plant(2, batch=1, parameters=False)
+    np.testing.assert_array_equal(state_only.Y, np.tile(y, (2, 1)))
+    np.testing.assert_array_equal(state_only.BASE, np.tile(NOMINAL_BASE, (2, 1)))
     (y2, base2), (y0, _) = filter_rows(rows[1], env.dt_h, [300, 0])
     np.testing.assert_allclose(y2, y, rtol=1e-12)                 # the same filter, offline
     np.testing.assert_allclose(base2, base, rtol=1e-12)
@@ -236,6 +239,7 @@ def test_the_estimated_plant_is_the_filters_state_and_parameters_and_replays_off
     with pytest.raises(ValueError, match="rows to estimate"):
         filter_rows(rows[1], env.dt_h, [301])
 
+    assert MPCPolicy(knowledge="estimated-state")._clone(env, 2, 1, 300).BASE[0, 0] == NOMINAL_BASE[0]
     pol = MPCPolicy(knowledge="estimated")
     assert pol.name == "mpc-estimated"
     pol.reset(env)
