@@ -203,6 +203,8 @@ class MPCPolicy(_ShootingMPC):
         self.knowledge, self.draws, self.start_h = knowledge, draws if knowledge == "floor" else 1, float(start_h)
         self.name = ("mpc" if knowledge == "perfect" else f"mpc-{knowledge}") + (
             f"-from-{start_h:g}h" if start_h else "")
+        if knowledge.startswith("estimated"):
+            self.obs = "estimated"              # it plans on the environment's filter
 
     def first_plan_h(self) -> float:
         """The recipe until ``start_h`` (a learned MPC's first plan waits for its history window)."""

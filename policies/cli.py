@@ -20,19 +20,23 @@ from pendata.cli import (
     run_cli,
 )
 
-POLICIES = ("recipe", "mpc", "mpc:MODEL", "NAME (a zoo policy)", "PATH (a trained agent's checkpoint folder)")
+POLICIES = ("recipe", "mpc", "mpc-floor", "mpc-nominal", "mpc-estimated", "mpc-estimated-state", "mpc:MODEL",
+            "NAME (a zoo policy)", "PATH (a trained agent's checkpoint folder)")
 
 
 def _make_policy(name: str, cfg, obs: str, stride: int = 1):
-    """A policy by its name: recipe, mpc (perfect model) or mpc:MODEL (a zoo world model or checkpoint folder)."""
+    """A policy by its name: recipe, mpc (perfect model), mpc-KNOWLEDGE (the mechanistic MPC knowing less of the
+    batch, ``baselines.KNOWLEDGE``) or mpc:MODEL (a zoo world model or checkpoint folder)."""
     from pendata.env import OBS_SETS
 
-    from .baselines import LearnedMPCPolicy, MPCPolicy, RecipePolicy
+    from .baselines import KNOWLEDGE, LearnedMPCPolicy, MPCPolicy, RecipePolicy
 
     if name == "recipe":
         return RecipePolicy()
     if name == "mpc":
         return MPCPolicy(cfg)
+    if name.startswith("mpc-") and name[4:] in KNOWLEDGE[1:]:
+        return MPCPolicy(cfg, knowledge=name[4:])
     if name.startswith("mpc:") and len(name) > 4:
         from operators import load_pretrained
         from operators.base import ModelError
@@ -181,7 +185,10 @@ def build_parser():
                                    "(mean and std over seeds of yield, final P and tracking metrics), write JSON and "
                                    "a figure of trajectories against the recipe's.")
     e.add_argument("--policy", required=True,
-                   help="comma-separated: recipe, mpc (perfect-model MPC), mpc:MODEL (MPC over a world model: a zoo "
+                   help="comma-separated: recipe, mpc (perfect-model MPC), mpc-floor, mpc-nominal, mpc-estimated, "
+                        "mpc-estimated-state (the MPC over IndPenSim's equations knowing less of the batch; the "
+                        "estimated ones plan on the UKF's estimates from the measurements alone), "
+                        "mpc:MODEL (MPC over a world model: a zoo "
                         "name such as fno-pensim-v1 or a checkpoint folder; needs --obs estimated or oracle), NAME (a zoo policy) or PATH (a "
                         "trained agent's checkpoint folder from `policies train`; it reads its own observation set)")
     e.add_argument("--seeds", required=True, help="seeds, e.g. 100-119")

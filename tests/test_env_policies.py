@@ -115,6 +115,7 @@ def test_policies_evaluate_cli(tmp_path):
 
 @pytest.mark.parametrize("args,msg", [
     (["--policy", "td3", "--seeds", "1"], "choose from"),
+    (["--policy", "mpc-psychic", "--seeds", "1"], "choose from"),
     (["--policy", "recipe", "--seeds", "1,x"], "malformed seed list"),
     (["--policy", "recipe", "--seeds", "1", "--obs", "x"], "--obs"),
     (["--policy", "recipe", "--seeds", "1", "--track", "P=thirty"], "channel=target"),
@@ -125,6 +126,17 @@ def test_policies_evaluate_cli(tmp_path):
 def test_policies_evaluate_refuses_bad_input(args, msg):
     r = run_main("policies.cli", "evaluate", *args)
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_policies_evaluate_names_the_mechanistic_mpc_by_what_it_knows():
+    from policies.baselines import KNOWLEDGE, MPCConfig
+    from policies.cli import _make_policy
+
+    for kn in KNOWLEDGE[1:]:
+        p = _make_policy(f"mpc-{kn}", MPCConfig(), "online")
+        assert isinstance(p, MPCPolicy) and p.knowledge == kn and p.name == f"mpc-{kn}"
+        # the estimated levels read the environment's filter whatever --obs says; the others clone the plant
+        assert p.obs == ("estimated" if kn.startswith("estimated") else None)
 
 
 def _recipe_run_with_learned_mpc_history(model, seed, until):
