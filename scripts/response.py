@@ -491,7 +491,11 @@ def bounds_text() -> str:
                f"UKF estimates them, no hidden state read) the same equations gain {g['mpc-estimated']:+.1f} kg: "
                "the target is " + ("within" if 0.75 * g["mpc"] <= g["mpc-estimated"] else "above")
                + " what the right structure identified in context by this filter gives." if "mpc-estimated" in g
-               else ""))
+               else "")
+            + (f" From the filter's state with the population's mean parameters (`mpc-estimated-state`) they gain "
+               f"{g['mpc-estimated-state']:+.1f} kg, which " + ("meets" if 0.75 * g["mpc"] <= g["mpc-estimated-state"]
+                                                              else "falls short of") + " the target."
+               if "mpc-estimated-state" in g else ""))
 
 
 #: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes
