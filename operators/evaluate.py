@@ -240,8 +240,7 @@ def _estimated_replay(eng, folder, split, inputs: np.ndarray, n_hist: int, dt_h:
     k0 = n_hist - 1
     est = [filter_rows(r, dt_h, [k0])[0] for r in rows]
     head = np.stack([eng.step(inputs[:, j]) for j in range(1, k0 + 1)], axis=1)
-    eng.make_nominal(np.stack([b for _, b in est]))
-    eng.Y[:] = np.stack([y for y, _ in est])
+    eng.make_estimated(np.stack([y for y, _ in est]), np.stack([b for _, b in est]))
     return np.concatenate([head, eng.run(inputs[:, k0 + 1:])], axis=1)
 
 

@@ -237,8 +237,7 @@ class MechanisticModel:
             eng.make_nominal()
         elif self.knowledge == "estimated":                      # d = 1: case-major, as tables
             y, base = self.estimates(k0)
-            eng.make_nominal(np.tile(base, (m, 1)))
-            eng.Y[:] = np.tile(y, (m, 1))
+            eng.make_estimated(np.tile(y, (m, 1)), np.tile(base, (m, 1)))
             last = last.copy()
             last[:, _P] = eng.Y[:, mdl.P]                        # the yield's bookkeeping starts from the estimate
         else:                                                    # the same futures for every case of a batch

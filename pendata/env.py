@@ -333,8 +333,7 @@ class PlantView:
             raise ValueError("the estimated plant needs the environment's filter: make it with obs='estimated'")
         y, base = self._b.estimators[batch].plant_state()
         sim = self._b.engine.clone(copies, batch=batch)
-        sim.make_nominal(base if parameters else NOMINAL_BASE)
-        sim.Y[:] = y
+        sim.make_estimated(y, base if parameters else NOMINAL_BASE)
         return sim
 
 

@@ -551,6 +551,12 @@ class Engine:
         self.C[uncapped, ctl.C_MUX] = self.BASE[uncapped, 1]
         self.DIST[:] = 0.0
 
+    def make_estimated(self, y, base) -> None:
+        """Every batch's state replaced by an estimate ``y`` (``N_STATES`` or batches x ``N_STATES``, e.g. a
+        filter's) and its parameters by ``base``, no disturbances from here on (as ``make_nominal``)."""
+        self.make_nominal(base)
+        self.Y[:] = y
+
     def clone(self, copies: int, batch: int = 0) -> Engine:
         """An engine of `copies` identical copies of one batch's current plant (a perfect model of it)."""
         c = Engine.__new__(Engine)
