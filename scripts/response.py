@@ -494,7 +494,11 @@ def bounds_text() -> str:
                else "")
             + (f" From the filter's state with the population's mean parameters (`mpc-estimated-state`) they gain "
                f"{g['mpc-estimated-state']:+.1f} kg, which " + ("meets" if 0.75 * g["mpc"] <= g["mpc-estimated-state"]
-                                                              else "falls short of") + " the target."
+                                                              else "falls short of") + " the target"
+               + (f"; following the recipe until 8 h, as an MPC over a world model waits for its window, "
+                  f"{g['mpc-estimated-state-from-8h']:+.1f} kg, which "
+                  + ("meets" if 0.75 * g["mpc"] <= g["mpc-estimated-state-from-8h"] else "falls short of")
+                  + " it" if "mpc-estimated-state-from-8h" in g else "") + "."
                if "mpc-estimated-state" in g else ""))
 
 

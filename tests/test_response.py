@@ -219,7 +219,10 @@ def test_the_acceptance_table_sets_the_mpc_target_against_what_a_model_can_know(
     assert "the same equations gain +139.0 kg: the target is above" in script.bounds_text()
     rows.append({"policy": "mpc-estimated-state", "seeds": seeds, "versus_recipe": {"gain_kg": 160.0}})
     path.write_text(json.dumps(rows))
-    assert "(`mpc-estimated-state`) they gain +160.0 kg, which meets the target" in script.bounds_text()
+    assert "(`mpc-estimated-state`) they gain +160.0 kg, which meets the target." in script.bounds_text()
+    rows.append({"policy": "mpc-estimated-state-from-8h", "seeds": seeds, "versus_recipe": {"gain_kg": 149.0}})
+    path.write_text(json.dumps(rows))
+    assert "waits for its window, +149.0 kg, which falls short of it." in script.bounds_text()
     path.write_text(json.dumps([{**r, "seeds": [1]} for r in rows]))        # other seeds: not this target
     assert script.bounds_text() == ""
 
