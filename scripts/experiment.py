@@ -148,11 +148,11 @@ def main(argv: list[str] | None = None) -> int:
             + ("- `mpc-estimated`: the same planner over IndPenSim's equations from the state and the four "
                "seeded parameters (mu_p, mu_x,max, kLa, PAA_c) as the environment's UKF estimates them from the "
                "plant's measurements (online DO2 and off-gas, the assays of X, P, PAA, NH3 and viscosity as they "
-               "are reported), the other parameters nominal, no disturbances: the only MPC here that reads no "
-               "hidden state, as an industrial NMPC with a state and parameter estimator would.\n"
+               "are reported), the other parameters nominal, no disturbances: it reads no hidden state, as an "
+               "industrial NMPC with a state and parameter estimator would.\n"
                if "estimated" in knowledge else "")
             + ("- `mpc-estimated-state`: the same from the UKF's state alone, every parameter at the population's "
-               "mean.\n" if "estimated-state" in knowledge else "")
+               "mean (no hidden state read either).\n" if "estimated-state" in knowledge else "")
             +
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
             "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
