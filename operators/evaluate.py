@@ -325,13 +325,16 @@ def mechanistic_reference(dataset, tr: Trajectories, names, split: str = "test",
     n_hist = window_points(known_h, tr.dt_h)
     rng_ = channel_range(tr)
     label = {"mean": "mean parameters", "floor": f"true parameters, disturbances known to {known_h:g} h",
-             "true": "true parameters"}[hidden]
+             "true": "true parameters",
+             "estimated": f"state and parameters a UKF identifies from the first {known_h:g} h"}[hidden]
     out = {"model": f"mechanistic ({label})", "family": "reference", "params": 0, "dataset": tr.source["id"],
            "reference": hidden, "rollout_nrmse": {"full": dict(zip(names, _nrmse(
                pred[:, n_hist:].reshape(-1, len(names)), tr.states[:, n_hist:].reshape(-1, len(names)),
                rng_).tolist()))}}
     if hidden == "floor":
         out.update(known_h=known_h, draws=draws)
+    elif hidden == "estimated":
+        out.update(known_h=known_h)
     out.update(yield_errors(pred, tr, names))
     return out
 

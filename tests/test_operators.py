@@ -142,6 +142,8 @@ def test_mechanistic_reference_replays_the_plant(data):
     assert not np.allclose(est_pred[:, n:], te.states[:, n:], rtol=1e-3)
     p_end = STATES.index("P")
     np.testing.assert_allclose(est_pred[:, -1, p_end], te.states[:, -1, p_end], rtol=0.3)
+    ref = mechanistic_reference(data, te, list(STATES), hidden="estimated", known_h=24.0)
+    assert ref["reference"] == "estimated" and "UKF" in ref["model"]
 
 
 def test_the_identification_script_scores_against_the_floor_and_refuses_bad_flags(tmp_path, monkeypatch):
