@@ -332,3 +332,39 @@ def test_the_control_comparison_refuses_bad_mpc_flags(tmp_path, args, msg):
     r = run_main(script, "--models", "none", "--td3-steps", "0", "--out", str(tmp_path / "o"), *args)
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_the_estimated_mpc_probe_mixes_what_its_clones_know_and_refuses_the_held_out_seeds():
+    """scripts/probe_estimated_mpc.py: each variant's clones hold the state, parameters and disturbances it names;
+    the held-out seeds 101-120 are refused before anything runs."""
+    from pathlib import Path
+
+    from pendata.sim.disturbances import NOMINAL_BASE
+
+    script = Path(__file__).resolve().parent.parent / "scripts" / "probe_estimated_mpc.py"
+    for args, msg in ((["--seeds", "100-102"], "held-out seeds 101-120"), (["--variants", "psychic"], "unknown psychic"),
+                      (["--seeds", "x"], "malformed seed list")):
+        r = run_main(str(script), *args)
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("probe_estimated_mpc", script)
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    env = PenSimVectorEnv(1, obs="estimated")
+    env.reset(seed=[201])
+    for _ in range(60):
+        env.step(np.zeros((1, len(ENV_ACTIONS)), np.float32))
+    truth = env.clone_plant(1)
+    y, base = env._b.estimators[0].plant_state()
+    c = probe._clone(env, 2, 0, 60, "ukf", "true", "decaying")
+    np.testing.assert_array_equal(c.Y[0], y)
+    np.testing.assert_array_equal(c.BASE[1], truth.BASE[0])
+    np.testing.assert_array_equal(c.DIST[:, :59], np.repeat(truth.DIST[:, :59], 2, axis=0))     # the past as it was
+    np.testing.assert_allclose(c.DIST[0, 70], truth.DIST[0, 59] * probe.DIST_POLE ** 11)        # the mean future
+    c = probe._clone(env, 2, 0, 60, "exact", "ukf", "futures")
+    assert c.Y.shape[0] == 2 * probe.FUTURES and (c.Y == truth.Y[0]).all() and (c.BASE == base).all()
+    np.testing.assert_array_equal(c.DIST[:probe.FUTURES], c.DIST[probe.FUTURES:])   # every candidate, the same futures
+    assert not np.allclose(c.DIST[0, 100:], c.DIST[1, 100:]) and not c.DIST[:, :59].any()
+    c = probe._clone(env, 1, 0, 60, "ukf", "mean", "none")
+    assert (c.BASE == NOMINAL_BASE).all() and not c.DIST.any()
