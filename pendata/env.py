@@ -324,14 +324,19 @@ class PlantView:
         """An engine of ``copies`` copies of one batch's current plant (exact state and disturbances)."""
         return self._b.engine.clone(copies, batch=batch)
 
+    def filter_state(self, batch: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """The environment's UKF estimate of one batch now (observation set ``estimated``): IndPenSim's model
+        state and the engine's base parameters (``Estimator.plant_state``)."""
+        if self._b.estimators is None:
+            raise ValueError("the estimated plant needs the environment's filter: make it with obs='estimated'")
+        return self._b.estimators[batch].plant_state()
+
     def estimated_plant(self, copies: int, batch: int = 0, parameters: bool = True) -> Engine:
         """An engine of ``copies`` copies of one batch's plant as its measurements know it: the state and the
         four seeded parameters the environment's UKF estimates (``Estimator.plant_state``; observation set
         ``estimated``; without ``parameters``, every parameter at the population's mean), the other parameters
         nominal, no disturbances; the plant's own controllers as they are."""
-        if self._b.estimators is None:
-            raise ValueError("the estimated plant needs the environment's filter: make it with obs='estimated'")
-        y, base = self._b.estimators[batch].plant_state()
+        y, base = self.filter_state(batch)
         sim = self._b.engine.clone(copies, batch=batch)
         sim.make_estimated(y, base if parameters else NOMINAL_BASE)
         return sim

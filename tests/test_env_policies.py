@@ -227,7 +227,7 @@ def test_the_estimated_plant_is_the_filters_state_and_parameters_and_replays_off
     rows = np.stack(rows, axis=1)
     truth = env.clone_plant(1, batch=1)
     est = env.estimated_plant(3, batch=1)
-    y, base = env._b.estimators[1].plant_state()
+    y, base = env.filter_state(1)
     np.testing.assert_array_equal(est.Y, np.tile(y, (3, 1)))
     np.testing.assert_array_equal(est.BASE, np.tile(base, (3, 1)))
     assert not est.DIST.any() and base[3] == NOMINAL_BASE[3]
@@ -356,7 +356,7 @@ def test_the_estimated_mpc_probe_mixes_what_its_clones_know_and_refuses_the_held
     for _ in range(60):
         env.step(np.zeros((1, len(ENV_ACTIONS)), np.float32))
     truth = env.clone_plant(1)
-    y, base = env._b.estimators[0].plant_state()
+    y, base = env.filter_state(0)
     c = probe._clone(env, 2, 0, 60, "ukf", "true", "decaying")
     np.testing.assert_array_equal(c.Y[0], y)
     np.testing.assert_array_equal(c.BASE[1], truth.BASE[0])
