@@ -213,12 +213,15 @@ class MechanisticModel:
         self._estimates: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
     def estimates(self, k0: int) -> tuple[np.ndarray, np.ndarray]:
-        """The filter's model states (B, N_STATES) and base parameters (B, 5) at row k0 (computed once)."""
+        """The filter's model states (B, N_STATES) and base parameters (B, 5) at row k0 (one filter pass per
+        batch gives every switch of the config at once)."""
         from pendata.env import filter_rows
 
         if k0 not in self._estimates:
-            est = [filter_rows(rows, self.runs.dt_h, [k0])[0] for rows in self.runs.base_rows]
-            self._estimates[k0] = (np.stack([y for y, _ in est]), np.stack([b for _, b in est]))
+            at = sorted({self.runs.switch_step(s) for s in self.runs.cfg.switch_h} | {k0})
+            est = [filter_rows(rows, self.runs.dt_h, at) for rows in self.runs.base_rows]
+            for j, k in enumerate(at):
+                self._estimates[k] = (np.stack([e[j][0] for e in est]), np.stack([e[j][1] for e in est]))
         return self._estimates[k0]
 
     def gains(self, tables: np.ndarray, k0: int, steps: int) -> np.ndarray:

@@ -74,12 +74,10 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.0 <= args.mpc_start_h < 230.0:
         ap.error(f"--mpc-start-h must be hours in [0, 230) (got {args.mpc_start_h:g})")
     runs = [(RecipePolicy(), "oracle"), (ConstantPolicy({"Fs": 1.0}), "oracle")]
-    # the estimated level reads the environment's filter; the others clone the plant
-    runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws), "estimated" if k.startswith("estimated") else "oracle")
-             for k in knowledge]
+    mpcs = [MPCPolicy(cfg, knowledge=k, draws=args.draws) for k in knowledge]
     if args.mpc_start_h:
-        runs += [(MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h),
-                  "estimated" if k.startswith("estimated") else "oracle") for k in knowledge]
+        mpcs += [MPCPolicy(cfg, knowledge=k, draws=args.draws, start_h=args.mpc_start_h) for k in knowledge]
+    runs += [(p, p.obs or "oracle") for p in mpcs]          # the estimated levels read the env's filter
     models = [] if args.models == "none" else args.models.split(",")
     for obs in args.obs.split(","):
         for m in models:

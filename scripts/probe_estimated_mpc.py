@@ -32,7 +32,7 @@ _STREAM = 0x4655
 def _clone(env, copies: int, i: int, k: int, state: str, params: str, dist: str):
     """``copies`` (x FUTURES for dist="futures") clones of batch i's plant knowing what the variant says."""
     draws = FUTURES if dist == "futures" else 1
-    truth = env.clone_plant(copies * draws, batch=i)
+    truth = env.clone_plant(1, batch=i)
     y, ukf_base = env.filter_state(i)
     base = {"mean": NOMINAL_BASE, "ukf": ukf_base, "true": truth.BASE[0].copy()}[params]
     sim = env.clone_plant(copies * draws, batch=i)
