@@ -393,17 +393,34 @@ def input_response(model: WorldModel, seeds, cfg: ResponseConfig = ResponseConfi
 
 
 # ------------------------------------------------------------------------------------------ the gradient
-def _cosine(a: np.ndarray, b: np.ndarray) -> float:
+def cosine(a: np.ndarray, b: np.ndarray) -> float:
     na, nb = np.linalg.norm(a), np.linalg.norm(b)
     return float(a @ b / (na * nb)) if na > 0 and nb > 0 else float("nan")
 
 
 def plant_gradients(plans: list[Plan], switch_h, steps: int, eps: float = 0.1, plant: str = "env",
-                    dt_minutes: float = 12.0) -> dict:
+                    dt_minutes: float = 12.0, knowledge: str | None = None, draws: int = 4, seed: int = 0,
+                    autograd: bool = False) -> dict:
     """Central finite differences d(sum of the next ``steps`` gains)/d a (B, steps, 6) on engine clones.
 
+    ``knowledge`` None: the plant's own (clones of its exact state). Else IndPenSim's equations knowing less
+    of the batch, as ``MechanisticModel``: ``"nominal"`` (mean parameters, no disturbances), ``"estimated"``
+    (the state and parameters as the env's UKF estimates them from the rows up to the switch) or ``"floor"``
+    (the batch's own parameters, its disturbances to the switch, the gradient averaged over ``draws`` fresh
+    futures, the same future for the + and - clone of a pair). ``autograd``: the gradient instead by autograd
+    through ``operators.mechanistic.TorchPlant`` from the same state (nominal or estimated; no disturbance).
     Also returns the plant's base rows up to the last switch (the models' windows) and the base tables.
     """
+    from pendata.env import filter_rows
+    from pendata.sim.disturbances import redraw_disturbances
+
+    from .mechanistic import TorchPlant
+
+    if knowledge is not None and knowledge not in MECHANISTIC:
+        raise ModelError(f"unknown knowledge {knowledge!r} (choose {', '.join(MECHANISTIC)})")
+    if autograd and knowledge not in ("nominal", "estimated"):
+        raise ModelError("autograd gradients are of the equations without disturbances: nominal or estimated")
+    d = draws if knowledge == "floor" else 1
     eng = Engine(dt_minutes)
     tables = np.stack([p.inputs(eng.dt_h, eng.n_steps) for p in plans])
     rows = [eng.reset([p.seed for p in plans], _settings(plans, plant))]
@@ -415,6 +432,7 @@ def plant_gradients(plans: list[Plan], switch_h, steps: int, eps: float = 0.1, p
             rows.append(eng.step(tables[:, eng.k]))
         k_end = min(k0 + steps, eng.n_steps)
         grads = np.empty((len(plans), k_end - k0, n_act))
+        plants = []
         for b in range(len(plans)):
             base = tables[b, k0:k_end]
             n = (k_end - k0) * n_act
@@ -422,11 +440,33 @@ def plant_gradients(plans: list[Plan], switch_h, steps: int, eps: float = 0.1, p
             idx = np.arange(n)
             a[idx, idx // n_act, idx % n_act] = eps
             a[n + idx, idx // n_act, idx % n_act] = -eps
-            clone = eng.clone(2 * n, batch=b)
-            total = np.zeros(2 * n)
+            a = np.tile(a, (d, 1, 1))                            # (draw, +/-, element)
+            clone = eng.clone(1 if autograd else 2 * n * d, batch=b)
+            if knowledge == "nominal":
+                clone.make_nominal()
+            elif knowledge == "estimated":
+                ((y, pb),) = filter_rows(np.stack(rows, axis=1)[b], eng.dt_h, [k0])
+                clone.make_estimated(y, pb)
+            elif knowledge == "floor":
+                rng = np.random.default_rng([seed, k0, b, _STREAM_FUTURES])
+                fut = redraw_disturbances(clone.DIST[::2 * n], k0 - 1, rng)
+                clone.DIST[:] = np.repeat(fut, 2 * n, axis=0)
+            if autograd:
+                plants.append(TorchPlant.from_engine(clone))
+                continue
+            total = np.zeros(2 * n * d)
             for j in range(k_end - k0):
                 total += clone.step(deviation_inputs(base[j], a[:, j]))[:, _Y]
-            grads[b] = ((total[:n] - total[n:]) / (2 * eps)).reshape(k_end - k0, n_act)
+            total = total.reshape(d, 2, n)
+            with np.errstate(all="ignore"):                     # a draw that failed is left out
+                fd = np.nanmean((total[:, 0] - total[:, 1]) / (2 * eps), axis=0)
+            grads[b] = fd.reshape(k_end - k0, n_act)
+        if autograd:                                             # every batch in one differentiable rollout
+            tp = TorchPlant.cat(plants)
+            act = torch.zeros(len(plans), k_end - k0, n_act, dtype=torch.float64, requires_grad=True)
+            u = deviation_inputs(torch.tensor(tables[:, k0:k_end]), act)
+            total = sum(tp.step(u[:, j]).sum() for j in range(k_end - k0))
+            grads = torch.autograd.grad(total, act)[0].numpy()
         out[s] = grads
     return {"grads": out, "rows": np.stack(rows, axis=1), "tables": tables, "dt_h": eng.dt_h, "plant": plant}
 
@@ -457,6 +497,38 @@ def model_gradients(model: WorldModel, plant: dict, switch_h: float, steps: int)
     return g.numpy().astype(np.float64)
 
 
+def _compare(gm: np.ndarray, g: np.ndarray) -> dict:
+    """A model's gradients (B, steps, 6) against the plant's: cosine and norm ratio per batch, their medians."""
+    cos = [cosine(gm[b].ravel(), g[b].ravel()) for b in range(len(g))]
+    mag = [float(np.linalg.norm(gm[b]) / np.linalg.norm(g[b])) if np.linalg.norm(g[b]) > 0 else float("nan")
+           for b in range(len(g))]
+    return {"cosine": cos, "magnitude_ratio": mag, "cosine_median": float(np.nanmedian(cos)),
+            "magnitude_ratio_median": float(np.nanmedian(mag)), "per_input": gm.sum(axis=1).tolist()}
+
+
+#: the key of the torch plant's autograd gradient from the UKF's estimate in ``equation_gradient_check``
+TORCH_ESTIMATED = "estimated, torch autograd"
+
+
+def equation_gradient_check(plans: list[Plan], switch_h=SWITCH_H, horizons=(10, 50), eps: float = 0.1,
+                            plant: str = "env", knowledge=MECHANISTIC, draws: int = 4) -> dict:
+    """The bounds of the gradient measure: IndPenSim's equations knowing less of the batch than the plant
+    (``plant_gradients`` with ``knowledge``), each against the plant's gradient, as ``gradient_check`` scores
+    a model; with ``"estimated"`` also the autograd gradient of ``operators.mechanistic.TorchPlant`` from the
+    same estimate (key ``TORCH_ESTIMATED``), a differentiable world model of that knowledge."""
+    out = {"eps": eps, "plant": plant, "draws": draws, "seeds": [p.seed for p in plans], "cells": []}
+    for H in horizons:
+        ref = plant_gradients(plans, switch_h, H, eps, plant)
+        eq = {k: plant_gradients(plans, switch_h, H, eps, plant, knowledge=k, draws=draws) for k in knowledge}
+        if "estimated" in knowledge:                             # the differentiable twin of the same equations
+            eq[TORCH_ESTIMATED] = plant_gradients(plans, switch_h, H, eps, plant, knowledge="estimated",
+                                                  autograd=True)
+        for s in switch_h:
+            out["cells"].append({"steps": H, "switch_h": s,
+                                 "equations": {k: _compare(e["grads"][s], ref["grads"][s]) for k, e in eq.items()}})
+    return out
+
+
 def gradient_check(models: dict, plans: list[Plan], switch_h=SWITCH_H, horizons=(10, 50), eps: float = 0.1,
                    plant: str = "env") -> dict:
     """Cosine similarity and magnitude ratio of each model's action gradient against the plant's, per batch.
@@ -471,18 +543,11 @@ def gradient_check(models: dict, plans: list[Plan], switch_h=SWITCH_H, horizons=
         for s in switch_h:
             g, g2 = ref["grads"][s], ref2["grads"][s]
             cell = {"steps": H, "switch_h": s,
-                    "plant_repro_cosine": [_cosine(g[b].ravel(), g2[b].ravel()) for b in range(len(plans))],
+                    "plant_repro_cosine": [cosine(g[b].ravel(), g2[b].ravel()) for b in range(len(plans))],
                     "plant_norm": [float(np.linalg.norm(g[b])) for b in range(len(plans))],
                     "plant_per_input": g.sum(axis=1).tolist(), "models": {}}
             for name, model in models.items():
-                gm = model_gradients(model, ref, s, H)
-                cos = [_cosine(gm[b].ravel(), g[b].ravel()) for b in range(len(plans))]
-                mag = [float(np.linalg.norm(gm[b]) / np.linalg.norm(g[b])) if np.linalg.norm(g[b]) > 0 else float("nan")
-                       for b in range(len(plans))]
-                cell["models"][name] = {"cosine": cos, "magnitude_ratio": mag,
-                                        "cosine_median": float(np.nanmedian(cos)),
-                                        "magnitude_ratio_median": float(np.nanmedian(mag)),
-                                        "per_input": gm.sum(axis=1).tolist()}
+                cell["models"][name] = _compare(model_gradients(model, ref, s, H), g)
             cell["plant_repro_cosine_median"] = float(np.nanmedian(cell["plant_repro_cosine"]))
             out["cells"].append(cell)
     return out

@@ -48,10 +48,13 @@ from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rol
 from operators.response import (
     INPUTS,
     MECHANISTIC,
+    TORCH_ESTIMATED,
     MechanisticModel,
     ModelResponder,
     PlantModel,
     ResponseConfig,
+    cosine,
+    equation_gradient_check,
     gradient_check,
     held_out_plans,
     plant_runs,
@@ -275,6 +278,14 @@ def main() -> int:
                                                   for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
                                        "steps": GRAD_STEPS},
                     lambda: gradient_check(models, gplans, GRAD_SWITCH_H, GRAD_STEPS))
+    # the bounds of the gradient measure: the equations knowing less of the batch, by the plant's finite differences
+    eq_grads = _cached(root, "gradient-equations", {"seeds": gseeds, "switch": GRAD_SWITCH_H, "steps": GRAD_STEPS,
+                                                    "draws": GRAD_DRAWS, "levels": [*MECHANISTIC, TORCH_ESTIMATED]},
+                       lambda: equation_gradient_check(gplans, GRAD_SWITCH_H, GRAD_STEPS, draws=GRAD_DRAWS))
+    for c, e in zip(grads["cells"], eq_grads["cells"]):
+        assert (c["steps"], c["switch_h"]) == (e["steps"], e["switch_h"])
+        c["equations"] = e["equations"]
+    print(f"gradient bounds ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     text = _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets,
                    equations)
     print(text)
@@ -405,13 +416,13 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
     for n in [*names, *eq]:
         row += f" {sum(c['pass'] for c in records[n]['cells'])}/{len(records[n]['cells'])} cells |"
     L.append(row)
-    rest = " – |" * len(eq)       # the equations: not world models, no gradient, coverage or MPC here
+    rest = " – |" * len(eq)       # the equations: not world models, no coverage or open-loop row here
     for c in (c for c in grads["cells"] if c["steps"] == 10):
         row = f"| gradient H = 10 at {c['switch_h']:g} h: median cosine |"
-        for n in names:
-            v = c["models"][n]["cosine_median"]
-            row += f" {yes(v >= 0.8)} ({v:.2f}) |"
-        L.append(row + rest)
+        for v in [c["models"][n]["cosine_median"] for n in names] + [
+                c.get("equations", {}).get(k, {}).get("cosine_median", float("nan")) for k in equations]:
+            row += " – |" if np.isnan(v) else f" {yes(v >= 0.8)} ({v:.2f}) |"
+        L.append(row)
     for key, st in sets.items():
         accuracy, label = st["accuracy"], "env plant" if key == "env" else "default plant"
         row = f"| coverage of full-rollout P ({label}) |"
@@ -451,8 +462,41 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
     return L
 
 
-#: disturbance futures the floor equations average in the response measure
+#: disturbance futures the floor equations average in the response measure, and in the gradient measure
 EQUATION_DRAWS = 16
+GRAD_DRAWS = 4
+
+
+def _gradient_bound_lines(grads, eqn) -> list[str]:
+    """What the equations' columns of the gradient table say, from its cells."""
+    if not eqn:
+        return []
+    lo = {k: min(c["equations"][k]["cosine_median"] for c in grads["cells"] if c["steps"] == 10) for k in eqn}
+    agree, apart = 0, []                     # per batch and cell: the twin's per-input gradient against the FD's
+    for c in grads["cells"]:
+        for b, (gt, ge) in enumerate(zip(c["equations"][TORCH_ESTIMATED]["per_input"],
+                                         c["equations"]["estimated"]["per_input"])):
+            if cosine(np.asarray(gt), np.asarray(ge)) >= 0.99:
+                agree += 1
+                continue
+            j = int(np.argmax(np.abs(np.subtract(gt, ge))))
+            apart.append(f"seed {grads['seeds'][b]} {grads['strategies'][b]}, {c['switch_h']:g} h, H = {c['steps']}: "
+                         f"{INPUTS[j]} {ge[j]:+.1f} by differences, {gt[j]:+.1f} by autograd")
+    L = ["The *equations* columns are IndPenSim's equations in the place of a model, knowing what the response "
+         "section's levels know, their gradients by the same central differences on clones of the equations "
+         f"(*floor*: the mean gradient over {GRAD_DRAWS} fresh futures of the disturbances, the same future for the "
+         "+ and - clone): the gradient a world model of that knowledge could give. The *torch autograd* column is "
+         "`operators.mechanistic.TorchPlant`, the same equations, loops and guards written in torch, from the same "
+         "UKF estimate, its gradient by autograd: a differentiable world model that reads only the plant's "
+         "measurements.", "",
+         "- The lowest median cosine at H = 10 over the switches: " + ", ".join(f"{k} {v:.2f}" for k, v in lo.items())
+         + " (>= 0.8 asked).",
+         f"- The torch plant's per-input gradients (summed over the horizon) against the estimated equations' "
+         f"differences from the same estimate: cosine >= 0.99 on {agree} of {agree + len(apart)} batch-cells"
+         + (f"; apart: {'; '.join(apart)} (kg per unit deviation). There a step of eps crosses a threshold of "
+            "the plant that the derivative at the batch's own inputs does not see: the difference is the plant's, "
+            "not the twin's (the twin's rollout follows the engine's)" if apart else "") + ".", ""]
+    return L
 #: the mechanistic MPC at each level of knowledge of the batch (scripts/experiment.py --mpc); every file has the
 #: perfect-model MPC's row, the same on the same seeds
 BOUNDS_RESULTS = (REPO / "results" / "control-bounds-v1" / "results.json",
@@ -578,6 +622,7 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
     L.append("")
     L += _equation_lines(cfg, equations)
     # gradients
+    eqn = list(grads["cells"][0].get("equations", {}))
     L += ["## The action gradient of imagined yield", "",
           f"d(sum_(k<H) r_k)/d a over an H-step rollout from the plant's state at the switch (actions: deviations "
           f"in [-1, 1], `pendata.env.deviation_inputs`; zero is the batch's own inputs), seeds {gseeds[0]}–"
@@ -587,15 +632,16 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
           "plant's eps gradient against its 2 eps gradient (how well a finite difference of the plant is defined). "
           "Before about 30 h no penicillin is made, so the gradient is zero for plant and models; the switches "
           "start at 50 h.", "",
-          "| H (steps) | switch | plant repro. | " + " | ".join(f"{n} cos / ratio" for n in names) + " |",
-          "|---:|---:|---:|" + "---:|" * len(names)]
+          "| H (steps) | switch | plant repro. | " + " | ".join(
+              f"{n} cos / ratio" for n in [*names, *(k if k == TORCH_ESTIMATED else f"equations ({k})" for k in eqn)])
+          + " |",
+          "|---:|---:|---:|" + "---:|" * (len(names) + len(eqn))]
     for c in grads["cells"]:
         row = f"| {c['steps']} | {c['switch_h']:g} h | {c['plant_repro_cosine_median']:.3f} |"
-        for n in names:
-            m = c["models"][n]
+        for m in [c["models"][n] for n in names] + [c["equations"][k] for k in eqn]:
             row += f" {m['cosine_median']:.2f} / {m['magnitude_ratio_median']:.2f} |"
         L.append(row)
-    L.append("")
+    L += ["", *_gradient_bound_lines(grads, eqn)]
     for key, st in sets.items():
         ext, accuracy, refs = st["tr"], st["accuracy"], st["references"]
         where = ("on the control env's plant (`--plant env`, the PAA loop on)" if key == "env" else

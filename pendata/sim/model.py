@@ -13,6 +13,7 @@ m3/min; the right-hand side converts it to m3/s), pressure in bar gauge.
 from __future__ import annotations
 
 import math
+import types
 
 import numba as nb
 import numpy as np
@@ -164,6 +165,11 @@ _T0 = 273.0
 _GAS_O2 = 85714.28571428572
 _GAS_CO2 = 117857.14285714287
 _GAS_HOLDUP = 1293.3035714285716
+
+#: the model constants above, by name without the underscore (``CONSTANTS.R_VESSEL``): the read-only view other
+#: forms of these equations use (``operators.mechanistic``, the torch form), so that both read one set of values
+CONSTANTS = types.SimpleNamespace(**{k[1:]: v for k, v in dict(globals()).items()
+                                     if k.startswith("_") and k[1:2].isupper() and isinstance(v, float)})
 
 
 #: magnitudes that local integration errors are measured against (tolerance x
