@@ -44,8 +44,9 @@ def _tanh_switch(x: _T) -> _T:
     return 0.5 * (1.0 + torch.tanh(x))
 
 
-def rhs(t: float, y: _T, p: _T) -> tuple[_T, _T]:
-    """dy/dt (B, 33) of IndPenSim's states and the stiff states' diagonal Jacobian (B, 5) at time t (h).
+def rhs(t, y: _T, p: _T) -> tuple[_T, _T]:
+    """dy/dt (B, 33) of IndPenSim's states and the stiff states' diagonal Jacobian (B, 5) at time t (h; a
+    number or one per batch).
 
     The same equations as ``pendata.sim.model.rhs_k`` term by term (see there for the physics), on batches
     of states y (B, 33) and parameter rows p (B, N_PARAMS), with its branches as ``torch.where``.
@@ -187,8 +188,9 @@ def rhs(t: float, y: _T, p: _T) -> tuple[_T, _T]:
           - q_cool - q_heat - K.U_JACKET * K.A_C * (temp - K.TAIR))
     dy[m.T] = dq / ((vol / 1000.0) * K.C_PW * rho_b)
     dy[m.Q] = dq
-    dy[m.VISC] = (3.0 * a_0 ** (1.0 / 3.0) * (1.0 / (1.0 + math.exp(-K.K1_VIS * (t - K.T1_VIS))))
-                  * (1.0 / (1.0 + math.exp(-K.K2_VIS * (t - K.T2_VIS)))) - K.K3 * fw)
+    t = torch.as_tensor(t, dtype=y.dtype)
+    dy[m.VISC] = (3.0 * a_0 ** (1.0 / 3.0) * (1.0 / (1.0 + torch.exp(-K.K1_VIS * (t - K.T1_VIS))))
+                  * (1.0 / (1.0 + torch.exp(-K.K2_VIS * (t - K.T2_VIS)))) - K.K3 * fw)
     dy[m.AGE] = total_x
     dy[m.A0], dy[m.A1], dy[m.A3], dy[m.A4] = da0, da1, da3, da4
 
@@ -258,10 +260,11 @@ def _with_stiff(full: _T, stiff: _T) -> _T:
     return out
 
 
-def etdrk4(t0: float, t1: float, y: _T, p: _T, substeps: int = SUBSTEPS) -> _T:
-    """ETDRK4 (Cox & Matthews) over (t0, t1] in ``substeps`` equal steps: the engine's scheme at a fixed
-    step (the stiff states' diagonal Jacobian as the linear part, every other state classic RK4)."""
-    h = (t1 - t0) / substeps
+def etdrk4(t0, h_total: float, y: _T, p: _T, substeps: int = SUBSTEPS) -> _T:
+    """ETDRK4 (Cox & Matthews) over (t0, t0 + h_total] in ``substeps`` equal steps (t0: a number or one per
+    batch): the engine's scheme at a fixed step (the stiff states' diagonal Jacobian as the linear part, every
+    other state classic RK4)."""
+    h = h_total / substeps
     t = t0
     for _ in range(substeps):
         f0, dg = rhs(t, y, p)
@@ -294,15 +297,18 @@ class TorchPlant:
     """Batches of IndPenSim's plant without disturbances, stepped in torch (float64) at 12-min steps.
 
     State: the model states Y (B, 33), the loops' memory C (B, N_CTRL), the growth-cap ring MU (B, 65), the
-    base parameters BASE (B, 5), the settings ST (B, N_SETTINGS) and the step k. ``step(u)`` takes the
+    base parameters BASE (B, 5), the settings ST (B, N_SETTINGS) and each batch's step k (B,; batches at
+    different steps of their batch step together, e.g. start points drawn from a replay buffer). ``step(u)``
+    takes the
     manipulated inputs (B, 7, ``control.MANIPULATED``), clipped to their bounds as the env clips them, and
     returns the penicillin gained in the step (kg, the engine's ``yield_kg``) and the new states; every
     operation is differentiable in u and in the state (the loops' branches and guards piecewise).
     """
 
-    def __init__(self, Y, C, MU, BASE, ST, k: int, substeps: int = SUBSTEPS) -> None:
+    def __init__(self, Y, C, MU, BASE, ST, k, substeps: int = SUBSTEPS) -> None:
         self.Y, self.C, self.MU, self.BASE, self.ST = Y, C, MU, BASE, ST
-        self.k, self.substeps = int(k), int(substeps)
+        self.k = torch.as_tensor(k, dtype=torch.int64).expand(Y.shape[0]).clone()
+        self.substeps = int(substeps)
 
     @classmethod
     def from_engine(cls, eng: Engine, substeps: int = SUBSTEPS) -> TorchPlant:
@@ -317,24 +323,41 @@ class TorchPlant:
         t = lambda a: torch.tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
         return cls(t(eng.Y), t(eng.C), t(eng.MU), t(eng.BASE), t(eng.settings), eng.k, substeps)
 
+    #: the columns of ``pack``: the model states, the loops' memory, the growth-cap ring, the base parameters
+    #: and the settings
+    PACKED = m.N_STATES + ctl.N_CTRL + ctl.GROWTH_CAP_WINDOW + 5 + ctl.N_SETTINGS
+
+    @staticmethod
+    def pack(eng: Engine) -> np.ndarray:
+        """The engine's plants as rows (B, ``PACKED``), e.g. to keep in a replay buffer (``unpack``)."""
+        return np.concatenate([eng.Y, eng.C, eng.MU, eng.BASE, eng.settings], axis=1)
+
+    @classmethod
+    def unpack(cls, rows, k, substeps: int = SUBSTEPS) -> TorchPlant:
+        """Plants from ``pack``'s rows (B, ``PACKED``) at steps k (B,)."""
+        rows = torch.as_tensor(rows, dtype=torch.float64)
+        cut = np.cumsum([0, m.N_STATES, ctl.N_CTRL, ctl.GROWTH_CAP_WINDOW, 5, ctl.N_SETTINGS])
+        return cls(*(rows[:, a:b] for a, b in zip(cut[:-1], cut[1:])), k, substeps)
+
     def clone(self) -> TorchPlant:
         """An independent plant at the same state (stepping one leaves the other; tensors are not copied,
         every step makes new ones)."""
-        return TorchPlant(self.Y, self.C, self.MU, self.BASE, self.ST, self.k, self.substeps)
+        return TorchPlant(self.Y, self.C, self.MU, self.BASE, self.ST, self.k.clone(), self.substeps)
 
     @classmethod
     def cat(cls, plants: list[TorchPlant]) -> TorchPlant:
-        """One plant of every batch of ``plants`` (at the same step), stepped together."""
-        if len({(p.k, p.substeps) for p in plants}) != 1:
-            raise ModelError("plants to join must be at the same step, with the same sub-steps")
-        return cls(*(torch.cat([getattr(p, n) for p in plants]) for n in ("Y", "C", "MU", "BASE", "ST")),
-                   plants[0].k, plants[0].substeps)
+        """One plant of every batch of ``plants``, stepped together."""
+        if len({p.substeps for p in plants}) != 1:
+            raise ModelError("plants to join must have the same sub-steps")
+        return cls(*(torch.cat([getattr(p, n) for p in plants]) for n in ("Y", "C", "MU", "BASE", "ST", "k")),
+                   plants[0].substeps)
 
-    def _loops(self, k12: int) -> None:
-        """``control.loop_outputs`` without faults, at the start of loop step k12."""
+    def _loops(self, k12: _T) -> None:
+        """``control.loop_outputs`` without faults, at the start of loop step k12 (B,)."""
         c, st, h = self.C.unbind(-1), self.ST.unbind(-1), ctl.IND_STEP_H
+        early = k12 <= 2
         ph_err = st[ctl.K_PH_SP] - c[ctl.C_PH0]
-        ph_err1 = ph_err if k12 <= 2 else -c[ctl.C_PH1]          # IndPenSim's missing set-point, as the engine
+        ph_err1 = torch.where(early, ph_err, -c[ctl.C_PH1])     # IndPenSim's missing set-point, as the engine
         base_on = ph_err >= -0.05
         fb = torch.where(base_on, _pid(c[ctl.C_FB], ph_err, ph_err1, c[ctl.C_PH0], c[ctl.C_PH1], c[ctl.C_PH2],
                                        225.0, 8e-2, 4.0e-5, 8.0, h), c[ctl.C_FB] * 0.5)
@@ -342,32 +365,33 @@ class TorchPlant:
                          _pid(c[ctl.C_FA], ph_err, ph_err1, c[ctl.C_PH0], c[ctl.C_PH1], c[ctl.C_PH2],
                               225.0, 8e-2, 12.5, 0.125, h))
         t_err = st[ctl.K_T_SP] - c[ctl.C_T0]
-        t_err1 = t_err if k12 <= 2 else st[ctl.K_T_SP] - c[ctl.C_T1]
+        t_err1 = torch.where(early, t_err, st[ctl.K_T_SP] - c[ctl.C_T1])
         cool = t_err <= 0.05
         fc = torch.where(cool, _pid(c[ctl.C_FC], t_err, t_err1, c[ctl.C_T0], c[ctl.C_T1], c[ctl.C_T2],
                                     1.5e3, -300.0, 1.6, 0.005, h), c[ctl.C_FC] * 0.3).clamp(min=1e-4)
         fh = torch.where(cool, c[ctl.C_FH] * 0.1,
                          _pid(c[ctl.C_FC], t_err, t_err1, c[ctl.C_T0], c[ctl.C_T1], c[ctl.C_T2],
                               1.5e3, 50.0, 0.050, 1.0, h)).clamp(min=1e-4)
-        cmd = torch.full_like(fa, float("nan"))
-        if k12 * h >= ctl.PAA_LOOP_START_H - 1e-9:
-            e = st[ctl.K_PAA_SP] - c[ctl.C_PAA0]
-            e1 = e if k12 <= 2 else st[ctl.K_PAA_SP] - c[ctl.C_PAA1]
-            on = st[ctl.K_PAA_CTRL] > 0.5
-            cmd = torch.where(on, _pid(c[ctl.C_FPAA], e, e1, 0.0, 0.0, 0.0, 150.0, 0.1, 0.50, 0.0, h), cmd)
+        e = st[ctl.K_PAA_SP] - c[ctl.C_PAA0]
+        e1 = torch.where(early, e, st[ctl.K_PAA_SP] - c[ctl.C_PAA1])
+        on = (st[ctl.K_PAA_CTRL] > 0.5) & (k12 * h >= ctl.PAA_LOOP_START_H - 1e-9)
+        cmd = torch.where(on, _pid(c[ctl.C_FPAA], e, e1, 0.0, 0.0, 0.0, 150.0, 0.1, 0.50, 0.0, h),
+                          torch.full_like(fa, float("nan")))
         cols = list(c)
         cols[ctl.C_FA], cols[ctl.C_FB], cols[ctl.C_FC], cols[ctl.C_FH], cols[ctl.C_FPAA_CMD] = fa, fb, fc, fh, cmd
         self.C = torch.stack(cols, dim=-1)
 
-    def _growth_cap(self, k: int) -> None:
-        """``control.growth_cap``: mu_x,max set to the latest step-mean growth rate after a long decline."""
+    def _growth_cap(self, k: _T) -> None:
+        """``control.growth_cap``: mu_x,max set to the latest step-mean growth rate after a long decline
+        (at loop step k (B,))."""
         w = ctl.GROWTH_CAP_WINDOW
-        if k <= w:
+        if not bool((k > w).any()):
             return
-        j = torch.arange(k - w, k - 1)
-        falls = ((self.MU[:, j % w] - self.MU[:, (j - 1) % w]) < 0.0).sum(dim=1)
+        j = k[:, None] - w + torch.arange(w - 1)[None]          # (B, w - 1): steps k - w .. k - 2
+        falls = ((self.MU.gather(1, j % w) - self.MU.gather(1, (j - 1) % w)) < 0.0).sum(dim=1)
+        latest = self.MU.gather(1, ((k - 2) % w)[:, None])[:, 0]
         cols = list(self.C.unbind(-1))
-        cols[ctl.C_MUX] = torch.where(falls >= w - 2, self.MU[:, (k - 2) % w], cols[ctl.C_MUX])
+        cols[ctl.C_MUX] = torch.where((k > w) & (falls >= w - 2), latest, cols[ctl.C_MUX])
         self.C = torch.stack(cols, dim=-1)
 
     def params(self, u: _T) -> _T:
@@ -390,7 +414,7 @@ class TorchPlant:
     def step(self, u: _T) -> _T:
         """Advance every batch one 12-min step under manipulated inputs u (B, 7); return the step's yield (B,)
         in kg: V P gained plus what the discharge carried out, the engine's bookkeeping."""
-        if self.k >= Engine(12.0).n_steps:
+        if bool((self.k >= Engine(12.0).n_steps).any()):
             raise ModelError("the batch is over")
         if u.shape != (self.Y.shape[0], len(ctl.MANIPULATED)):
             raise ModelError(f"inputs have shape {tuple(u.shape)}, expected ({self.Y.shape[0]}, "
@@ -409,25 +433,80 @@ class TorchPlant:
         applied = torch.stack([*u[:, :ctl.U_FPAA].unbind(-1), fpaa, c[ctl.C_FA], c[ctl.C_FB], c[ctl.C_FC],
                                c[ctl.C_FH]], dim=-1)
         vp_prev = self.Y[:, m.V] * self.Y[:, m.P]
-        y = etdrk4(j * ctl.IND_STEP_H, (j + 1) * ctl.IND_STEP_H, y, self.params(applied), self.substeps)
+        y = etdrk4(j.to(torch.float64) * ctl.IND_STEP_H, ctl.IND_STEP_H, y, self.params(applied), self.substeps)
         # the guards at the end of the loop step, and the loops' memory
         floored = y[:, :m.N_FLOORED]
         y = torch.cat([torch.where(floored <= 0.0, torch.full_like(floored, 0.001), floored),
                        y[:, m.N_FLOORED:]], dim=1)
         y[:, m.DO2] = torch.where(y[:, m.DO2] < 2.0, torch.ones_like(y[:, m.DO2]), y[:, m.DO2])
-        mu = self.MU.clone()
-        mu[:, j % mu.shape[1]] = y[:, m.MUX_INT] / ctl.IND_STEP_H
+        mu = self.MU.scatter(1, (j % self.MU.shape[1])[:, None], (y[:, m.MUX_INT] / ctl.IND_STEP_H)[:, None])
         cols = list(c)
         ph, temp, paa = -torch.log10(y[:, m.H]), y[:, m.T], y[:, m.PAA]
-        if j == 0:
-            for i, v in ((ctl.C_PH0, ph), (ctl.C_PH1, ph), (ctl.C_PH2, ph), (ctl.C_T0, temp), (ctl.C_T1, temp),
-                         (ctl.C_T2, temp), (ctl.C_PAA0, paa), (ctl.C_PAA1, paa)):
-                cols[i] = v
-        else:
-            cols[ctl.C_PH2], cols[ctl.C_PH1], cols[ctl.C_PH0] = cols[ctl.C_PH1], cols[ctl.C_PH0], ph
-            cols[ctl.C_T2], cols[ctl.C_T1], cols[ctl.C_T0] = cols[ctl.C_T1], cols[ctl.C_T0], temp
-            cols[ctl.C_PAA1], cols[ctl.C_PAA0] = cols[ctl.C_PAA0], paa
+        first = j == 0                                         # the histories start from the first step
+        cols[ctl.C_PH2] = torch.where(first, ph, cols[ctl.C_PH1])
+        cols[ctl.C_PH1] = torch.where(first, ph, cols[ctl.C_PH0])
+        cols[ctl.C_PH0] = ph
+        cols[ctl.C_T2] = torch.where(first, temp, cols[ctl.C_T1])
+        cols[ctl.C_T1] = torch.where(first, temp, cols[ctl.C_T0])
+        cols[ctl.C_T0] = temp
+        cols[ctl.C_PAA1] = torch.where(first, paa, cols[ctl.C_PAA0])
+        cols[ctl.C_PAA0] = paa
         cols[ctl.C_FPAA] = fpaa
         self.C, self.MU, self.Y, self.k = torch.stack(cols, dim=-1), mu, y, k
         dt_h = ctl.IND_STEP_H
         return (y[:, m.V] * y[:, m.P] - vp_prev + u[:, ctl.U_DISCHARGE] * y[:, m.P] * dt_h) / 1000.0
+
+
+#: the reserved world-model name of IndPenSim's own equations (a hybrid agent's ``--model``)
+EQUATIONS = "pensim-equations"
+
+
+def view_states(plant: TorchPlant, states=None) -> _T:
+    """A plant's channels (B, S) as a world model's state channels (``operators.base.STATES`` unless given):
+    the model states themselves, X the sum of the four hyphal fractions, pH from the ion concentration, and
+    the loops' acid and base flows of the step just taken."""
+    from .base import STATES
+
+    y, c = plant.Y, plant.C
+    have = {"S": y[:, m.S], "DO2": y[:, m.DO2], "X": y[:, m.A0] + y[:, m.A1] + y[:, m.A3] + y[:, m.A4],
+            "P": y[:, m.P], "V": y[:, m.V], "pH": -torch.log10(y[:, m.H]), "T": y[:, m.T], "PAA": y[:, m.PAA],
+            "NH3": y[:, m.NH3], "viscosity": y[:, m.VISC], "CO2outgas": y[:, m.CO2OUT], "O2": y[:, m.O2],
+            "Fa": c[:, ctl.C_FA], "Fb": c[:, ctl.C_FB]}
+    names = tuple(states or STATES)
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise ModelError(f"the plant has no channel {', '.join(missing)}")
+    return torch.stack([have[n] for n in names], dim=-1)
+
+
+class EquationsWorld:
+    """IndPenSim's equations as a hybrid agent's world model: what ``policies.hybrid`` reads of a world model
+    (``config.states``, ``config.actions``, ``config.stats`` for the actor's normalisation), and a
+    differentiable step through ``TorchPlant`` from a plant state (an engine's, ``TorchPlant.pack``; on the
+    plant, the UKF's estimate). Not a history-window model: it starts from a state, not from a window.
+
+    The statistics normalising the actor's view are those of ``batches`` recipe batches of the population's
+    mean plant (seeds 0.., mean parameters, no disturbances), computed once.
+    """
+
+    name = EQUATIONS
+
+    def __init__(self, batches: int = 2) -> None:
+        from types import SimpleNamespace
+
+        from pendata.sim.recipes import Recipe
+
+        from .base import MODEL_INPUTS, STATES
+
+        eng = Engine(12.0)
+        eng.reset(list(range(batches)))
+        eng.make_nominal()
+        table = Recipe().table(eng.dt_h, eng.n_steps)
+        rows = eng.run(np.repeat(table[None], batches, axis=0))
+        from pendata.sim.engine import RECORD
+
+        x = rows[..., [RECORD.index(n) for n in STATES]].reshape(-1, len(STATES))
+        self.config = SimpleNamespace(family="equations", states=STATES, actions=MODEL_INPUTS,
+                                      stats={"state_mean": x.mean(0).tolist(), "state_std": x.std(0).tolist()},
+                                      dataset={"id": EQUATIONS, "note": "IndPenSim's equations, no data"},
+                                      history_hours=0.0)

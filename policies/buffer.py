@@ -70,13 +70,17 @@ class EpisodeBuffer:
     rows before ``first`` are history only (an imagined batch starts from a
     logged window). Episodes are written step by step (``begin``, ``write``), so
     a batch in progress is already sampled from. A ring of ``capacity`` episodes;
-    sampling is uniform over the stored transitions.
+    sampling is uniform over the stored transitions. With ``n_plant`` > 0, also a plant state at every row
+    (T + 1 x n_plant, float64; e.g. ``operators.mechanistic.TorchPlant.pack`` of the UKF's estimate), for a
+    world model that starts from a state rather than a window.
     """
 
     FIELDS = ("z", "act", "rew", "done", "states", "inputs", "t", "first", "length", "imagined")
 
-    def __init__(self, n_in: int, n_act: int, n_states: int, n_inputs: int, steps: int, capacity: int) -> None:
+    def __init__(self, n_in: int, n_act: int, n_states: int, n_inputs: int, steps: int, capacity: int,
+                 n_plant: int = 0) -> None:
         T = steps
+        self.plant = np.zeros((capacity, T + 1, n_plant)) if n_plant else None
         self.z = np.zeros((capacity, T + 1, n_in), dtype=np.float32)
         self.act = np.zeros((capacity, T, n_act), dtype=np.float32)
         self.rew = np.zeros((capacity, T), dtype=np.float32)
@@ -99,13 +103,18 @@ class EpisodeBuffer:
             getattr(self, name)[slots] = 0.0
         for name in ("z", "states", "t", "inputs"):
             getattr(self, name)[slots, :first + 1] = rows0[name]
+        if self.plant is not None:
+            self.plant[slots] = 0.0
+            self.plant[slots, :first + 1] = rows0["plant"]
         self.first[slots], self.length[slots], self.imagined[slots] = first, first, imagined
         return slots
 
     def write(self, slots: np.ndarray, k: int, live: np.ndarray, z_next, act, rew, done, states_next, inputs,
-              t_next) -> None:
+              t_next, plant_next=None) -> None:
         """Step k of the live episodes: the action and inputs over (t_k, t_k+1], the reward, the next row."""
         s = slots[live]
+        if self.plant is not None:
+            self.plant[s, k + 1] = plant_next[live]
         self.act[s, k], self.rew[s, k], self.done[s, k] = act[live], rew[live], done[live]
         self.inputs[s, k] = inputs[live]
         self.z[s, k + 1], self.states[s, k + 1], self.t[s, k + 1] = z_next[live], states_next[live], t_next[live]

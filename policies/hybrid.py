@@ -24,6 +24,12 @@ same channels, so one actor reads both: an actor trained on the plant's full
 observation could not be evaluated inside an imagined rollout, where only
 the model's state exists.
 
+``--model pensim-equations`` (``EquationsImagination``) puts IndPenSim's own equations in the world model's
+place: ``operators.mechanistic.TorchPlant`` from the UKF's estimate of each buffered plant state (kept in
+the buffer as the batch runs), differentiable in the actions; the method with a world model whose response
+and gradient are right (``results/response-v1``), the ablation that separates the method from its models'
+errors. It takes no warm-up and no refit.
+
 Stages (``train_hybrid``): a warm-up of imagined batches stepped by the frozen
 model (or ensemble) from logged 8-h windows of its training data (no plant
 batch), the imagined reward penalised by the members' disagreement on it
@@ -55,7 +61,8 @@ class HybridConfig:
     """The hybrid agent's own settings (on top of TD3's and the training run's)."""
 
     model: str = field(default="fno-pensim-v1", metadata={
-        "help": "world model (a zoo name or a checkpoint folder; an ensemble gives the warm-up its uncertainty)"})
+        "help": "world model (a zoo name or a checkpoint folder; an ensemble gives the warm-up its uncertainty; "
+                "pensim-equations: IndPenSim's own equations, differentiable, from the UKF's estimate, no warm-up)"})
     root: str | None = field(default=None, metadata={
         "help": "root of the world model's training dataset, where the warm-up takes its logged windows from "
                 "(default $PENDATA_HOME, else ./datasets)"})
@@ -276,6 +283,58 @@ class Imagination:
         return past - rec
 
 
+class EquationsImagination(Imagination):
+    """The model-based actor loss through IndPenSim's own equations (``operators.mechanistic``): imagined
+    rollouts of ``TorchPlant`` from the plant states the buffer keeps (on the plant, the UKF's estimate of the
+    state with the population's mean parameters; the equations' loops set the PAA feed), differentiable in
+    the actions. The actor sees the plant's channels (``view_states``), as it sees the UKF's on the plant.
+    Start points are drawn over the stored steps; one less than H steps before the batch's end starts H
+    steps before it."""
+
+    def __init__(self, model, view: ModelView, recipe: np.ndarray, dt_h: float, gamma: float, reward_scale: float,
+                 horizon: int, batch: int) -> None:
+        self.model, self.view, self.dt_h = model, view, dt_h
+        self.recipe = torch.from_numpy(recipe.astype(np.float32))
+        self.T = recipe.shape[0]
+        self.gamma, self.reward_scale, self.H, self.batch = gamma, reward_scale, horizon, batch
+        self.n_hist = 1
+        self.model_steps = 0
+
+    def loss(self, buf, rng: np.random.Generator, actor, critics) -> tuple[torch.Tensor, torch.Tensor]:
+        from operators.mechanistic import TorchPlant, view_states
+
+        v = self.view
+        e, k = buf.sample_steps(self.batch, rng)
+        k = np.minimum(k, self.T - self.H)
+        plant = TorchPlant.unpack(buf.plant[e, k], k)
+        kk = torch.from_numpy(k)
+        tk = torch.from_numpy(buf.t[e, k])
+        s = view_states(plant, v.states).float()
+        for c in critics:
+            c.requires_grad_(False)
+        try:
+            G, disc = torch.zeros(len(k)), 1.0
+            for j in range(self.H):
+                a = actor(v.encode(s, tk))
+                u = deviation_inputs(self.recipe[kk + j], a)
+                G = G + disc * plant.step(u).float() * self.reward_scale
+                disc *= self.gamma
+                tk = tk + self.dt_h
+                s = view_states(plant, v.states).float()
+            z = v.encode(s, tk)
+            a = actor(z)
+            G = G + disc * torch.min(critics[0](z, a), critics[1](z, a))
+        finally:
+            for c in critics:
+                c.requires_grad_(True)
+        self.model_steps += self.H * len(k)
+        return -G.mean(), G.detach().abs().mean()
+
+    def episodes(self, *args, **kwargs):
+        raise NotImplementedError("the equations take no warm-up here: their imagined batches would need a plant "
+                                  "state to start from, not a logged window")
+
+
 class HybridTD3(TD3):
     """TD3 whose actor loss blends in the model-based term; lam = 1 is TD3 update for update."""
 
@@ -352,6 +411,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
 
     from operators import load_pretrained
     from operators.base import ModelError
+    from operators.mechanistic import EQUATIONS, EquationsWorld, TorchPlant
     from pendata.env import OBS_SETS, PenSimVectorEnv
 
     from .baselines import RecipePolicy
@@ -373,10 +433,19 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     except store.StoreError as exc:
         raise PolicyError(f"--out {exc}") from None
     hyb = cfg.hybrid
-    try:
-        model = load_pretrained(hyb.model)
-    except ModelError as exc:
-        raise PolicyError(f"--model {exc}") from None
+    equations = hyb.model == EQUATIONS
+    if equations:
+        if hyb.warmup_batches or hyb.refit_every:
+            raise PolicyError(f"--model {EQUATIONS}: the equations take no warm-up and no refit "
+                              "(--warmup-batches 0 --refit-every 0)")
+        if cfg.obs != "estimated":
+            raise PolicyError(f"--model {EQUATIONS} starts from the UKF's estimate: use --obs estimated")
+        model = EquationsWorld()
+    else:
+        try:
+            model = load_pretrained(hyb.model)
+        except ModelError as exc:
+            raise PolicyError(f"--model {exc}") from None
     view = ModelView(model)
     try:
         view.columns(OBS_SETS[cfg.obs])
@@ -391,9 +460,18 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     agent = agent_spec("hybrid").make(len(view.names), n_act, cfg, cfg.seed)
     n_eps = hyb.warmup_batches + -(-cfg.steps // T)          # imagined and plant batches
     buf = EpisodeBuffer(len(view.names), n_act, len(view.states), len(INPUTS), T,
-                        capacity=max(1, min(n_eps + cfg.envs, -(-cfg.buffer // T) + cfg.envs)))
-    imag = Imagination(model, view, env.recipe, env.dt_h, cfg.td3.gamma, cfg.td3.reward_scale, hyb.horizon,
-                       hyb.wm_batch)
+                        capacity=max(1, min(n_eps + cfg.envs, -(-cfg.buffer // T) + cfg.envs)),
+                        n_plant=TorchPlant.PACKED if equations else 0)
+    imag = (EquationsImagination if equations else Imagination)(
+        model, view, env.recipe, env.dt_h, cfg.td3.gamma, cfg.td3.reward_scale, hyb.horizon, hyb.wm_batch)
+
+    def estimates() -> np.ndarray | None:
+        """The UKF's estimate of every plant now, packed (mean parameters: on development seeds they planned
+        better than the filter's, scripts/probe_estimated_mpc.py)."""
+        if not equations:
+            return None
+        return np.concatenate([TorchPlant.pack(env.estimated_plant(1, b, parameters=False))
+                               for b in range(cfg.envs)])
     agent.attach(imag, buf, rng)
     pcfg = PolicyConfig(algo="hybrid", obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
                         hidden=cfg.td3.hidden, obs_mean=tuple(map(float, view.mean)),
@@ -470,8 +548,10 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         o, _ = env.reset(seed=seeds)
         rows = [env.rows]
         x = o[:, cols]
+        p0 = estimates()
         slots = buf.begin(cfg.envs, {"z": policy.normalise(o).numpy()[:, None], "states": x[:, None, 1:],
-                                     "t": x[:, None, 0], "inputs": np.zeros((cfg.envs, 1, len(INPUTS)))}, first=0)
+                                     "t": x[:, None, 0], "inputs": np.zeros((cfg.envs, 1, len(INPUTS))),
+                                     "plant": None if p0 is None else p0[:, None]}, first=0)
         ep_ret = np.zeros(cfg.envs)
         alive = np.ones(cfg.envs, dtype=bool)
         while not env.done and done_steps < cfg.steps:
@@ -486,7 +566,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             rows.append(env.rows)
             x2 = o2[:, cols]
             buf.write(slots, k, alive, policy.normalise(o2).numpy(), a, r.astype(np.float32),
-                      term.astype(np.float32), x2[:, 1:], o2[:, input_cols], x2[:, 0])
+                      term.astype(np.float32), x2[:, 1:], o2[:, input_cols], x2[:, 0], estimates())
             ep_ret += r * alive
             n_live = int(alive.sum())
             alive &= ~term

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from operators.mechanistic import EQUATIONS
 from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.schema import batch_steps
@@ -83,6 +84,11 @@ def method_configs(online_batches: int, envs: int, updates_per_step: float, eval
                                             hybrid=replace(hyb, warmup_batches=0), **common),
         "hybrid-fno-no-penalty": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
                                              hybrid=replace(hyb, penalty=0.0, cut=0.0), **common),
+        # the hybrid through IndPenSim's own equations from the UKF's estimate (operators.mechanistic): the
+        # method with a world model whose response and gradient are right; no warm-up, as hybrid-fno-no-warmup
+        "hybrid-equations": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
+                                        hybrid=replace(hyb, model=EQUATIONS, warmup_batches=0, refit_every=0),
+                                        **common),
     }
 
 
@@ -147,7 +153,7 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -
         return ev
 
     ev = _json_cached(folder.with_suffix(".eval.json"), evaluate)
-    if cfg.algo == "hybrid":         # what its world model believes the final policy gains
+    if cfg.algo == "hybrid" and cfg.hybrid.model != EQUATIONS:   # what its world model believes it gains
         rec = {**rec, "imagined": _json_cached(
             folder.with_suffix(".imagined.json"),
             lambda: imagined_gain(load_pretrained(folder), load_world_model(cfg.hybrid.model), eval_seeds))}

@@ -52,7 +52,7 @@ def test_torch_plant_steps_as_the_engine(k0, plant):
     np.testing.assert_allclose(got.sum(0), ref.sum(0), rtol=5e-4)
     # finer sub-steps come closer: the difference is the fixed step's
     assert np.abs(got_fine - ref).max() < np.abs(got - ref).max()
-    assert tp.k == eng.k
+    assert tp.k.tolist() == [eng.k] * 2
     y = tp.Y.detach().numpy()
     keep = [i for i in range(mdl.N_STATES) if i not in (mdl.Q, mdl.MUP_INT, mdl.MUX_INT)]
     np.testing.assert_allclose(y[:, keep], eng.Y[:, keep], rtol=1e-3, atol=1e-9)
@@ -106,12 +106,30 @@ def test_torch_plant_refuses_what_it_does_not_model():
         other.reset([404])
         other.make_nominal()
         TorchPlant.from_engine(other)
-    a, b = TorchPlant.from_engine(eng), TorchPlant.from_engine(eng)
     with pytest.raises(ModelError, match="shape"):
-        b.step(torch.zeros(3, len(ctl.MANIPULATED)))
-    b.step(torch.tensor([[BOUNDS[n][0] for n in ctl.MANIPULATED]] * 2, dtype=torch.float64))
-    with pytest.raises(ModelError, match="same step"):
-        TorchPlant.cat([a, b])
+        TorchPlant.from_engine(eng).step(torch.zeros(3, len(ctl.MANIPULATED)))
+    with pytest.raises(ModelError, match="sub-steps"):
+        TorchPlant.cat([TorchPlant.from_engine(eng), TorchPlant.from_engine(eng, substeps=3)])
+
+
+def test_plants_at_different_steps_step_together_as_alone():
+    """Batches at different steps of their batch (a replay buffer's start points: before and after the PAA
+    loop starts and the growth cap's window fills) step together as each steps alone, and a packed plant
+    unpacks to the same plant."""
+    plants, inputs = [], []
+    for seed, k0 in ((407, 1), (408, 45), (409, 300)):
+        eng, tables = _engine_at([seed], k0)
+        eng.make_nominal()
+        packed = TorchPlant.pack(eng)
+        assert packed.shape == (2, TorchPlant.PACKED)
+        plants.append(TorchPlant.unpack(packed, eng.k))
+        inputs.append(torch.tensor(tables[:, k0:k0 + 8]))
+    joint = TorchPlant.cat(plants)
+    assert joint.k.tolist() == [1, 1, 45, 45, 300, 300]
+    got = torch.stack([joint.step(torch.cat([u[:, j] for u in inputs])) for j in range(8)])
+    alone = torch.cat([torch.stack([p.step(u[:, j]) for j in range(8)]) for p, u in zip(plants, inputs)], dim=1)
+    torch.testing.assert_close(got, alone, rtol=1e-12, atol=1e-12)
+    assert joint.k.tolist() == [9, 9, 53, 53, 308, 308]
 
 
 def test_torch_plant_clips_inputs_to_their_bounds():

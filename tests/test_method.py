@@ -231,6 +231,8 @@ def load_pretrained_actions(folder, obs):
     (["hybrid", "--horizon", "0"], "horizon must be a positive integer"),
     (["hybrid", "--obs", "online", "--model", "mlp-pensim-v1"], "is not observed: use obs 'estimated'"),
     (["hybrid", "--model", "td3-nope"], "neither a checkpoint folder nor a zoo world-model"),
+    (["hybrid", "--model", "pensim-equations"], "the equations take no warm-up"),
+    (["hybrid", "--model", "pensim-equations", "--warmup-batches", "0", "--obs", "online"], "use --obs estimated"),
     (["cql", "--obs", "estimated", "--dataset", "{dataset}"], "_hat"),
     (["cql", "--dataset", "{tmp}/nothing"], "neither a dataset folder"),
     (["ppo"], "invalid choice"),
@@ -333,3 +335,74 @@ def test_the_cql_ablation_refuses_the_held_out_seeds_and_unknown_variants(tmp_pa
         r = run_main(script, *args, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o"))
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
     assert not (tmp_path / "w").exists() and not (tmp_path / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def equations_buffer():
+    """One env batch (observation set ``estimated``) under the recipe for 40 steps, with the UKF's estimate
+    packed at every row, as train_hybrid collects it for the equations' imagination; the engines of those
+    estimates beside it (to check the imagination against)."""
+    from operators.mechanistic import EquationsWorld, TorchPlant
+    from pendata.env import INPUTS, PenSimVectorEnv
+
+    env = PenSimVectorEnv(1, obs="estimated")
+    o, _ = env.reset(seed=[203])
+    view = ModelView(EquationsWorld())
+    cols = view.columns(env.obs_names)
+    buf = EpisodeBuffer(len(view.names), 6, len(view.states), len(INPUTS), env.n_steps, capacity=1,
+                        n_plant=TorchPlant.PACKED)
+    x = o[:, cols]
+    engines = [env.estimated_plant(1, 0, parameters=False)]
+    slots = buf.begin(1, {"z": view.encode(torch.from_numpy(x[:, 1:]), torch.from_numpy(x[:, 0])).numpy()[:, None],
+                          "states": x[:, None, 1:], "t": x[:, None, 0], "inputs": np.zeros((1, 1, len(INPUTS))),
+                          "plant": TorchPlant.pack(engines[0])[:, None]}, first=0)
+    for k in range(40):
+        o, r, term, _, _ = env.step(np.zeros((1, 6), np.float32))
+        x = o[:, cols]
+        engines.append(env.estimated_plant(1, 0, parameters=False))
+        buf.write(slots, k, np.ones(1, bool), view.encode(torch.from_numpy(x[:, 1:]), torch.from_numpy(x[:, 0])).numpy(),
+                  np.zeros((1, 6), np.float32), r.astype(np.float32), term.astype(np.float32), x[:, 1:],
+                  np.zeros((1, len(INPUTS)), np.float32), x[:, 0], TorchPlant.pack(engines[-1]))
+    return {"buf": buf, "view": view, "engines": engines, "recipe": env.recipe}
+
+
+def test_the_equations_imagination_steps_the_plant_from_its_estimate_and_reaches_the_actor(equations_buffer):
+    """Through IndPenSim's equations (``pensim-equations``): with zero actions and no critic term the imagined
+    return is the yield the engine gives from the same UKF estimates under the recipe (to 0.5 %); the
+    gradient reaches the actor, not the critics, and matches central differences of the same rollouts."""
+    from pendata.sim.engine import RECORD
+    from policies.hybrid import EquationsImagination
+
+    eb = equations_buffer
+    H, n = 3, 6
+    imag = EquationsImagination(None, eb["view"], eb["recipe"], 0.2, 1.0, 1.0, H, n)
+    agent = HybridTD3(len(eb["view"].names), 6, TD3Config(hidden=16), HybridConfig(zero_init=True), seed=0)
+    class ZeroQ(torch.nn.Module):
+        def forward(self, z, a):
+            return torch.zeros(len(z))
+
+    zero_q = (ZeroQ(), ZeroQ())
+    loss, _ = imag.loss(eb["buf"], np.random.default_rng(3), agent.actor, zero_q)
+    _, k = eb["buf"].sample_steps(n, np.random.default_rng(3))
+    want = []
+    for kk in np.minimum(k, imag.T - H):
+        eng = eb["engines"][kk].clone(1)
+        want.append(sum(eng.step(eb["recipe"][kk + j][None])[0, RECORD.index("yield_kg")] for j in range(H)))
+    assert float(-loss.detach()) == pytest.approx(float(np.mean(want)), rel=5e-3)
+
+    critics = (agent.critic1, agent.critic2)
+    loss, g = imag.loss(eb["buf"], np.random.default_rng(1), agent.actor, critics)
+    loss.backward()
+    assert all(p.grad is None for p in agent.critic1.parameters())
+    bias = agent.actor.net[-1].bias
+    grad = bias.grad.clone()
+    assert grad[0].abs() > 0 and float(g) > 0                  # Fs moves the imagined yield
+    eps = 1e-2
+    vals = []
+    for sgn in (1, -1):
+        with torch.no_grad():
+            bias[0] += sgn * eps
+        vals.append(float(imag.loss(eb["buf"], np.random.default_rng(1), agent.actor, critics)[0].detach()))
+        with torch.no_grad():
+            bias[0] -= sgn * eps
+    assert (vals[0] - vals[1]) / (2 * eps) == pytest.approx(float(grad[0]), rel=0.05, abs=1e-4)
