@@ -100,10 +100,7 @@ def rhs(t, y: _T, p: _T) -> tuple[_T, _T]:
     r_d1 = K.MU_DIFF * a_0 / (k_diff + s)
     r_m0 = K.M_S * a_0 / (k_diff + s)
 
-    v_2 = col[m.PHI0]
-    for k in range(9):
-        rk = K.R_0 + k * K.DELTA_R
-        v_2 = v_2 + 4.1887902047863905 * rk * rk * rk * col[m.N0 + 1 + k] * K.DELTA_R
+    v_2 = col[m.PHI0] + y[:, m.N0 + 1:m.N0 + 10] @ _VAC_WEIGHTS
     rho_a1 = a_1 / (a_1 / K.RHO_A0 + v_2)
     v_a1 = a_1 / (2.0 * rho_a1) - v_2
 
@@ -115,10 +112,10 @@ def rhs(t, y: _T, p: _T) -> tuple[_T, _T]:
     dy = [None] * m.N_STATES
     dy[m.N0] = ((K.MU_V * v_a1 / (K.K_V + s)) * (1.909859317102744 * (K.R_0 + K.DELTA_0) ** -3)
                 - K.K_VAC * col[m.N0])
-    for j in range(1, 10):
-        i = m.N0 + j
-        dy[i] = (-K.K_VAC * (col[i + 1] - col[i - 1]) / (2.0 * K.DELTA_R)
-                 + K.D_VAC * (col[i + 1] - 2.0 * col[i] + col[i - 1]) / (K.DELTA_R * K.DELTA_R))
+    lo, mid, hi = y[:, m.N0:m.N0 + 9], y[:, m.N0 + 1:m.N0 + 10], y[:, m.N0 + 2:m.N0 + 11]
+    dn = (-K.K_VAC * (hi - lo) / (2.0 * K.DELTA_R) + K.D_VAC * (hi - 2.0 * mid + lo) / (K.DELTA_R * K.DELTA_R))
+    for j, d in enumerate(dn.unbind(-1), start=1):
+        dy[m.N0 + j] = d
     r_k = K.R_0 + 8.0 * K.DELTA_R
     r_m = K.R_0 + 10.0 * K.DELTA_R
     dy[m.NM] = K.K_VAC * dy[m.N9] / (r_m - r_k) - K.MU_A * col[m.NM]
@@ -224,20 +221,21 @@ def rhs(t, y: _T, p: _T) -> tuple[_T, _T]:
 
 
 def _etd_coeffs(h: float, dg: _T) -> tuple[_T, ...]:
-    """e^{z/2}, (h/2) phi1(z/2), e^z and the ETDRK4 weights per stiff state, z = h lambda <= 0 (as the
-    engine: a Taylor series for |z| < 1, closed forms beyond; each branch evaluated where it is finite)."""
+    """e^{z/2}, (h/2) phi1(z/2), e^z and the ETDRK4 weights per stiff state, z = h lambda <= 0: the engine's
+    coefficients, from a Taylor series for |z| < 0.1 (8 terms: truncation below 1e-12) and closed forms beyond
+    (cancellation below 1e-12 there); each branch evaluated only where it is finite."""
     z = h * dg
-    small = z > -1.0
+    small = z > -0.1
     zs = torch.where(small, z, torch.zeros_like(z))              # series branch
     zh = 0.5 * zs
     p1h = torch.zeros_like(z)
     p1, p2, p3 = torch.zeros_like(z), torch.zeros_like(z), torch.zeros_like(z)
-    for i in range(12, -1, -1):
+    for i in range(7, -1, -1):
         p1h = p1h * zh + _INV_FACT[i + 1]
         p1 = p1 * zs + _INV_FACT[i + 1]
         p2 = p2 * zs + _INV_FACT[i + 2]
         p3 = p3 * zs + _INV_FACT[i + 3]
-    zl = torch.where(small, torch.full_like(z, -2.0), z)          # closed-form branch
+    zl = torch.where(small, torch.full_like(z, -1.0), z)          # closed-form branch
     ez2l = torch.exp(0.5 * zl)
     ezl = ez2l * ez2l
     ez2 = torch.where(small, 1.0 + zh * p1h, ez2l)
@@ -251,6 +249,9 @@ def _etd_coeffs(h: float, dg: _T) -> tuple[_T, ...]:
 
 
 _STIFF = list(m.STIFF)
+#: the vacuole volume's weights of the nine size classes n1..n9 (the engine's loop, as one product)
+_VAC_WEIGHTS = torch.tensor([4.1887902047863905 * (K.R_0 + k * K.DELTA_R) ** 3 * K.DELTA_R for k in range(9)],
+                            dtype=torch.float64)
 
 
 def _with_stiff(full: _T, stiff: _T) -> _T:

@@ -289,7 +289,11 @@ class EquationsImagination(Imagination):
     state with the population's mean parameters; the equations' loops set the PAA feed), differentiable in
     the actions. The actor sees the plant's channels (``view_states``), as it sees the UKF's on the plant.
     Start points are drawn over the stored steps; one less than H steps before the batch's end starts H
-    steps before it."""
+    steps before it. The torch plant integrates at ``SUBSTEPS`` = 3 ETDRK4 sub-steps per 12-min step (half
+    the cost of its default 6; the step's yield within about 1 % of the engine's on the first step from an
+    estimate, 0.1 % after it; ``tests/test_mechanistic.py``)."""
+
+    SUBSTEPS = 3
 
     def __init__(self, model, view: ModelView, recipe: np.ndarray, dt_h: float, gamma: float, reward_scale: float,
                  horizon: int, batch: int) -> None:
@@ -306,7 +310,7 @@ class EquationsImagination(Imagination):
         v = self.view
         e, k = buf.sample_steps(self.batch, rng)
         k = np.minimum(k, self.T - self.H)
-        plant = TorchPlant.unpack(buf.plant[e, k], k)
+        plant = TorchPlant.unpack(buf.plant[e, k], k, self.SUBSTEPS)
         kk = torch.from_numpy(k)
         tk = torch.from_numpy(buf.t[e, k])
         s = view_states(plant, v.states).float()

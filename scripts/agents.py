@@ -246,7 +246,15 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
             d = np.array(out[base]["final_yield_per_seed"]) - np.array(out[name]["final_yield_per_seed"])
             m, lo, hi = _t_interval(d)
             paired[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size)}
-    return {"methods": out, "paired_vs_hybrid_fno": paired,
+    # the method with a right world model against the same method with the FNO (neither warmed up)
+    right = {}
+    for name in ("hybrid-fno-no-warmup", "td3"):
+        if "hybrid-equations" in out and name in out:
+            d = (np.array(out["hybrid-equations"]["final_yield_per_seed"])
+                 - np.array(out[name]["final_yield_per_seed"]))
+            m, lo, hi = _t_interval(d)
+            right[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size)}
+    return {"methods": out, "paired_vs_hybrid_fno": paired, "paired_hybrid_equations": right,
             "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
 
@@ -318,6 +326,11 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             lines.append("Does the FNO matter? " + ("yes, for the better" if p["lo_kg"] > 0 else
                                                      "yes, for the worse: the MLP world model does better"
                                                      if p["hi_kg"] < 0 else "not resolved at these seeds") + ".")
+    for name, p in res["analysis"].get("paired_hybrid_equations", {}).items():
+        how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
+        lines.append(f"With IndPenSim's own equations as its world model (from the UKF's estimate), the hybrid "
+                     f"{how} {name}: {p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}], better on "
+                     f"{p['wins']}/{p['n']} held-out seeds.")
     hyb = {n: r for n, r in m.items() if r.get("imagined_gain_kg")}
     if hyb:
         lines += ["", "## What the world model promised", "",
@@ -423,7 +436,7 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log) -> li
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
-                                         "hybrid-fno-no-penalty")
+                                         "hybrid-fno-no-penalty,hybrid-equations")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--method-seeds", action="append", default=[], metavar="METHOD=SEEDS",
                     help="one method's training seeds instead of --seeds, e.g. hybrid-fno-no-warmup=0 (repeatable)")

@@ -31,6 +31,23 @@ def _engine_at(seeds, k0, plant="env"):
     return eng, tables
 
 
+def test_three_substeps_keep_the_yield_within_a_per_cent_of_the_engine():
+    """The hybrid's imagination integrates at 3 sub-steps: over 20 steps from a nominal state at 120 h the
+    step yields stay within 1.5 % of the engine's (the first step, the transient, is the worst) and their sum
+    within 0.1 %."""
+    eng, tables = _engine_at([401], 600, "dataset")
+    eng.make_nominal()
+    tp = TorchPlant.from_engine(eng, substeps=3)
+    got, ref = [], []
+    for j in range(20):
+        ref.append(eng.step(tables[:, 600 + j])[:, _YIELD])
+        got.append(tp.step(torch.tensor(tables[:, 600 + j])).numpy())
+    got, ref = np.array(got), np.array(ref)
+    np.testing.assert_allclose(got, ref, rtol=1.5e-2)
+    np.testing.assert_allclose(got[1:], ref[1:], rtol=1e-3)
+    np.testing.assert_allclose(got.sum(0), ref.sum(0), rtol=1e-3)
+
+
 @pytest.mark.parametrize("k0, plant", [(40, "env"), (600, "dataset")])
 def test_torch_plant_steps_as_the_engine(k0, plant):
     """From the same state, without disturbances, 20 steps of both agree: the yield of each step to 0.5 %
