@@ -24,6 +24,7 @@ import math
 import numpy as np
 import torch
 
+from pendata.schema import BATCH_SECONDS
 from pendata.sim import control as ctl
 from pendata.sim import model as m
 from pendata.sim.engine import Engine
@@ -36,6 +37,8 @@ _T = torch.Tensor
 #: ETDRK4 sub-steps per 12-min step; the tests measure the error against the engine's adaptive steps
 SUBSTEPS = 6
 _INV_FACT = [1.0 / math.factorial(j) for j in range(20)]
+#: 12-min steps in a batch
+N_STEPS = BATCH_SECONDS // ctl.IND_STEP_S
 _U_LO = torch.tensor([BOUNDS[n][0] for n in ctl.MANIPULATED], dtype=torch.float64)
 _U_HI = torch.tensor([BOUNDS[n][1] for n in ctl.MANIPULATED], dtype=torch.float64)
 
@@ -415,7 +418,7 @@ class TorchPlant:
     def step(self, u: _T) -> _T:
         """Advance every batch one 12-min step under manipulated inputs u (B, 7); return the step's yield (B,)
         in kg: V P gained plus what the discharge carried out, the engine's bookkeeping."""
-        if bool((self.k >= Engine(12.0).n_steps).any()):
+        if bool((self.k >= N_STEPS).any()):
             raise ModelError("the batch is over")
         if u.shape != (self.Y.shape[0], len(ctl.MANIPULATED)):
             raise ModelError(f"inputs have shape {tuple(u.shape)}, expected ({self.Y.shape[0]}, "
@@ -509,5 +512,4 @@ class EquationsWorld:
         x = rows[..., [RECORD.index(n) for n in STATES]].reshape(-1, len(STATES))
         self.config = SimpleNamespace(family="equations", states=STATES, actions=MODEL_INPUTS,
                                       stats={"state_mean": x.mean(0).tolist(), "state_std": x.std(0).tolist()},
-                                      dataset={"id": EQUATIONS, "note": "IndPenSim's equations, no data"},
-                                      history_hours=0.0)
+                                      dataset={"id": EQUATIONS, "note": "IndPenSim's equations, no data"})

@@ -41,6 +41,7 @@ batches, as a new checkpoint.
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -142,17 +143,36 @@ class ModelView:
         return (torch.cat([t[:, None], s], dim=-1) - self._mean_t) / self._std_t
 
 
+@contextmanager
+def _frozen(critics):
+    """The critics take no gradient from the model-based term (their weights' requires_grad off inside)."""
+    for c in critics:
+        c.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for c in critics:
+            c.requires_grad_(True)
+
+
 class Imagination:
     """Rollouts of a frozen world model under the actor: the model-based actor loss and imagined batches."""
 
     def __init__(self, model, view: ModelView, recipe: np.ndarray, dt_h: float, gamma: float, reward_scale: float,
                  horizon: int, batch: int) -> None:
-        self.model, self.view, self.dt_h = model.eval().requires_grad_(False), view, dt_h     # frozen
+        if isinstance(model, torch.nn.Module):                              # frozen (the equations have no weights)
+            model = model.eval().requires_grad_(False)
+        self.model, self.view, self.dt_h = model, view, dt_h
         self.recipe = torch.from_numpy(recipe.astype(np.float32))           # (T, 7) INPUTS order
         self.T = recipe.shape[0]
         self.gamma, self.reward_scale, self.H, self.batch = gamma, reward_scale, horizon, batch
-        self.n_hist = window_points(model.config.history_hours, dt_h)
+        self.n_hist = self._history_points(model, dt_h)
         self.model_steps = 0
+
+    @staticmethod
+    def _history_points(model, dt_h: float) -> int:
+        """Rows of history a rollout starts from: the world model's window."""
+        return window_points(model.config.history_hours, dt_h)
 
     def members(self, h, dt: torch.Tensor) -> torch.Tensor:
         """Next states of every member (K, B, S): an ensemble's members, or the one model."""
@@ -180,9 +200,7 @@ class Imagination:
         kk = torch.from_numpy(k)
         paa_offset = paa - self.recipe[(kk[:, None] + torch.arange(-self.n_hist + 1, 0)).clamp(min=0), _FPAA].mean(1)
         dt = torch.full((len(k),), self.dt_h)
-        for c in critics:
-            c.requires_grad_(False)
-        try:
+        with _frozen(critics):
             s, tk, G = states[:, -1], t[:, -1], torch.zeros(len(k))
             alive, disc = torch.ones(len(k)), 1.0
             for j in range(self.H):
@@ -204,9 +222,6 @@ class Imagination:
             a = actor(z)
             q = torch.min(critics[0](z, a), critics[1](z, a))
             G = G + disc * alive * q
-        finally:
-            for c in critics:
-                c.requires_grad_(True)
         self.model_steps += self.H * len(k)
         return -G.mean(), G.detach().abs().mean()
 
@@ -295,14 +310,9 @@ class EquationsImagination(Imagination):
 
     SUBSTEPS = 3
 
-    def __init__(self, model, view: ModelView, recipe: np.ndarray, dt_h: float, gamma: float, reward_scale: float,
-                 horizon: int, batch: int) -> None:
-        self.model, self.view, self.dt_h = model, view, dt_h
-        self.recipe = torch.from_numpy(recipe.astype(np.float32))
-        self.T = recipe.shape[0]
-        self.gamma, self.reward_scale, self.H, self.batch = gamma, reward_scale, horizon, batch
-        self.n_hist = 1
-        self.model_steps = 0
+    @staticmethod
+    def _history_points(model, dt_h: float) -> int:
+        return 1                                                # a plant state, not a window
 
     def loss(self, buf, rng: np.random.Generator, actor, critics) -> tuple[torch.Tensor, torch.Tensor]:
         from operators.mechanistic import TorchPlant, view_states
@@ -314,9 +324,7 @@ class EquationsImagination(Imagination):
         kk = torch.from_numpy(k)
         tk = torch.from_numpy(buf.t[e, k])
         s = view_states(plant, v.states).float()
-        for c in critics:
-            c.requires_grad_(False)
-        try:
+        with _frozen(critics):
             G, disc = torch.zeros(len(k)), 1.0
             for j in range(self.H):
                 a = actor(v.encode(s, tk))
@@ -328,9 +336,6 @@ class EquationsImagination(Imagination):
             z = v.encode(s, tk)
             a = actor(z)
             G = G + disc * torch.min(critics[0](z, a), critics[1](z, a))
-        finally:
-            for c in critics:
-                c.requires_grad_(True)
         self.model_steps += self.H * len(k)
         return -G.mean(), G.detach().abs().mean()
 
