@@ -28,7 +28,8 @@ the model's state exists.
 place: ``operators.mechanistic.TorchPlant`` from the UKF's estimate of each buffered plant state (kept in
 the buffer as the batch runs), differentiable in the actions; the method with a world model whose response
 and gradient are right (``results/response-v1``), the ablation that separates the method from its models'
-errors. It takes no warm-up and no refit.
+errors. Its warm-up batches are the equations' own (``_equations_warmup``: the population's mean plant,
+stepped by the engine from t = 0); it has no weights to refit.
 
 Stages (``train_hybrid``): a warm-up of imagined batches stepped by the frozen
 model (or ensemble) from logged 8-h windows of its training data (no plant
@@ -63,7 +64,8 @@ class HybridConfig:
 
     model: str = field(default="fno-pensim-v1", metadata={
         "help": "world model (a zoo name or a checkpoint folder; an ensemble gives the warm-up its uncertainty; "
-                "pensim-equations: IndPenSim's own equations, differentiable, from the UKF's estimate, no warm-up)"})
+                "pensim-equations: IndPenSim's own equations, differentiable, from the UKF's estimate; its warm-up "
+                "batches are the population's mean plant)"})
     root: str | None = field(default=None, metadata={
         "help": "root of the world model's training dataset, where the warm-up takes its logged windows from "
                 "(default $PENDATA_HOME, else ./datasets)"})
@@ -340,8 +342,8 @@ class EquationsImagination(Imagination):
         return -G.mean(), G.detach().abs().mean()
 
     def episodes(self, *args, **kwargs):
-        raise NotImplementedError("the equations take no warm-up here: their imagined batches would need a plant "
-                                  "state to start from, not a logged window")
+        raise NotImplementedError("the equations' imagined batches start from a plant state, not a logged window: "
+                                  "policies.hybrid._equations_warmup")
 
 
 class HybridTD3(TD3):
@@ -413,6 +415,71 @@ def _warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):
     return hist, n_hist - 1, tr.source
 
 
+#: the equations' imagined batches start from the initial states of these seeds (not plant or evaluation seeds)
+WARMUP_SEED0 = 3_000_000
+
+
+def _equations_warmup(model, view: ModelView, buf, recipe: np.ndarray, hyb: HybridConfig, seed: int, act,
+                      updates, log) -> dict:
+    """The warm-up in IndPenSim's equations: imagined batches of the population's mean plant (its mean
+    parameters, no disturbances: the equations' knowledge of a batch before it starts; the initial states of
+    seeds from ``WARMUP_SEED0``), stepped by the engine itself under the actor, from t = 0 to the batch's end.
+    The buffer keeps their exact plant states, so the model-based actor loss starts from them as it starts
+    from the UKF's estimates on the plant. One model, so no disagreement: no penalty and no cut.
+
+    ``act(z)`` gives the exploring actions (B, 6); ``updates(n)`` does the updates n new transitions earn."""
+    from operators.mechanistic import TorchPlant
+    from pendata.sim.engine import RECORD, Engine
+
+    from .buffer import EpisodeBuffer
+
+    assert isinstance(buf, EpisodeBuffer) and buf.plant is not None
+    s_cols = [RECORD.index(c) for c in view.states]
+    u_cols = [RECORD.index(c) for c in INPUTS]
+    i_yield = RECORD.index("yield_kg")
+    seeds_all = [WARMUP_SEED0 + 10_000 * seed + i for i in range(hyb.warmup_batches)]
+    out = {"batches": 0, "imagined_steps": 0, "cut": 0, "mean_yield_kg": [], "disagreement": [], "seeds": seeds_all}
+    for c0 in range(0, hyb.warmup_batches, hyb.warmup_envs):
+        seeds = seeds_all[c0:c0 + hyb.warmup_envs]
+        n = len(seeds)
+        eng = Engine(12.0)
+        rows = eng.reset(seeds)
+        eng.make_nominal()
+
+        def row0(rows, k):                  # the loops' flows are NaN before the first step: 0, as the env's
+            s = np.nan_to_num(rows[:, s_cols].astype(np.float32))
+            t = np.full(n, k * eng.dt_h, dtype=np.float32)
+            return s, t, view.encode(torch.from_numpy(s), torch.from_numpy(t)).numpy()
+
+        s, t, z = row0(rows, 0)
+        slots = buf.begin(n, {"z": z[:, None], "states": s[:, None], "t": t[:, None],
+                              "inputs": np.zeros((n, 1, len(INPUTS))), "plant": TorchPlant.pack(eng)[:, None]},
+                          first=0, imagined=True)
+        live = np.ones(n, dtype=bool)
+        gained = np.zeros(n)
+        for k in range(eng.n_steps):
+            with torch.no_grad():
+                a = act(torch.from_numpy(z))
+            rows = eng.step(deviation_inputs(recipe[k], a))
+            r = np.nan_to_num(rows[:, i_yield])
+            done = np.full(n, k == eng.n_steps - 1) | ~np.isfinite(rows[:, s_cols]).all(1)
+            s, t, z = row0(rows, k + 1)
+            buf.write(slots, k, live, z, a, r.astype(np.float32), done.astype(np.float32), s,
+                      rows[:, u_cols], t, TorchPlant.pack(eng))
+            gained[live] += r[live]
+            updates(int(live.sum()))
+            live &= ~done
+            if not live.any():
+                break
+        out["batches"] += n
+        out["mean_yield_kg"].append(float(gained.mean()))
+        out["disagreement"].append(0.0)
+        log(f"warm-up batches {c0 + n}/{hyb.warmup_batches} in the equations: mean imagined yield "
+            f"{gained.mean():.0f} kg")
+    out["imagined_steps"] = int(buf.transitions)
+    return out
+
+
 def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = False) -> tuple:
     """Warm up in the frozen world model, then train on the plant; evaluate, write the policy folder."""
     import time
@@ -444,9 +511,8 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     hyb = cfg.hybrid
     equations = hyb.model == EQUATIONS
     if equations:
-        if hyb.warmup_batches or hyb.refit_every:
-            raise PolicyError(f"--model {EQUATIONS}: the equations take no warm-up and no refit "
-                              "(--warmup-batches 0 --refit-every 0)")
+        if hyb.refit_every:
+            raise PolicyError(f"--model {EQUATIONS}: the equations have no weights to refit (--refit-every 0)")
         if cfg.obs != "estimated":
             raise PolicyError(f"--model {EQUATIONS} starts from the UKF's estimate: use --obs estimated")
         model = EquationsWorld()
@@ -505,7 +571,13 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
                                     "dataset": dict(model.config.dataset)}}
     # -- the warm-up: imagined batches only, from logged windows of the model's training data
     warm = {"batches": 0, "imagined_steps": 0, "cut": 0, "mean_yield_kg": [], "disagreement": []}
-    if hyb.warmup_batches:
+    if hyb.warmup_batches and equations:
+        warm.update(_equations_warmup(model, view, buf, env.recipe, hyb, cfg.seed,
+                                      lambda z: noisy(agent.actor(z).numpy()),
+                                      lambda n: updates(n, hyb.warmup_updates_per_step), log))
+        record["warmup_windows"] = {"id": EQUATIONS, "seeds": warm.pop("seeds")}
+        warm["seconds"] = time.perf_counter() - t0
+    elif hyb.warmup_batches:
         hist, k0, source = _warmup_windows(model, hyb.warmup_batches, imag.n_hist, rng,
                                            Path(hyb.root) if hyb.root else None)
         record["warmup_windows"] = source

@@ -89,7 +89,18 @@ def method_configs(online_batches: int, envs: int, updates_per_step: float, eval
         "hybrid-equations": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
                                         hybrid=replace(hyb, model=EQUATIONS, warmup_batches=0, refit_every=0),
                                         **common),
+        # the same with as many warm-up batches as hybrid-fno, the equations' mean plant
+        # (policies.hybrid._equations_warmup)
+        "hybrid-equations-warmup": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
+                                               hybrid=replace(hyb, model=EQUATIONS, refit_every=0), **common),
     }
+
+#: the comparisons of the hybrid through the equations (minuend, subtrahend): the warm-up's effect with a
+#: right world model, the method against TD3, and the world model's effect at equal settings
+EQUATION_PAIRS = (("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3"),
+                  ("hybrid-equations", "hybrid-fno-no-warmup"), ("hybrid-equations-warmup", "hybrid-fno"))
+#: the hybrids whose targets (issue 16's acceptance) the README checks
+TARGETED = ("hybrid-fno", "hybrid-equations", "hybrid-equations-warmup")
 
 
 def _key(cfg: AgentConfig) -> str:
@@ -204,7 +215,7 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
     """Per method: curves, dip, batches to the recipe and the MPC, regret, final metrics; paired differences."""
     rec_train = np.array(refs["train"]["recipe"])
     mpc_train = np.array(refs["train"]["mpc"])
-    out = {}
+    out, gains = {}, {}
     for name, runs in methods.items():
         curves = [np.concatenate([np.asarray(ep) for ep in r.get("batch_yields_kg", [])]) if r.get("batch_yields_kg")
                   else np.zeros(0) for r in runs]
@@ -221,6 +232,7 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
                 hits.append(float((j + 1) * envs) if j is not None else float("nan"))
             return hits
 
+        gains[name] = reach
         mpc_gain = float((mpc_train[:n] - rec_train[:n]).mean()) if n else float("nan")
         per_seed = np.array([[b["yield_kg"] for b in r["eval"]["per_batch"]] for r in runs])
         summ = {k: float(np.mean([r["eval"]["summary"][k]["mean"] for r in runs]))
@@ -246,15 +258,33 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
             d = np.array(out[base]["final_yield_per_seed"]) - np.array(out[name]["final_yield_per_seed"])
             m, lo, hi = _t_interval(d)
             paired[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size)}
-    # the method with a right world model against the same method with the FNO (neither warmed up)
-    right = {}
-    for name in ("hybrid-fno-no-warmup", "td3"):
-        if "hybrid-equations" in out and name in out:
-            d = (np.array(out["hybrid-equations"]["final_yield_per_seed"])
-                 - np.array(out[name]["final_yield_per_seed"]))
+    # the method with a right world model
+    right = []
+    for a, b in EQUATION_PAIRS:
+        if a in out and b in out:
+            d = np.array(out[a]["final_yield_per_seed"]) - np.array(out[b]["final_yield_per_seed"])
             m, lo, hi = _t_interval(d)
-            right[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size)}
-    return {"methods": out, "paired_vs_hybrid_fno": paired, "paired_hybrid_equations": right,
+            right.append({"a": a, "b": b, "mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()),
+                          "n": int(d.size)})
+    # issue 16's targets: the first plant batch at least the recipe; the final policy at least the perfect-model
+    # MPC's gain on the held-out seeds; TD3's final gain reached in at most half of TD3's plant batches
+    targets = {}
+    rec_eval = refs["eval"]["recipe"]["summary"]["yield_kg"]["mean"]
+    mpc_eval = refs["eval"]["mpc"]["summary"]["yield_kg"]["mean"] - rec_eval
+    td3 = out.get("td3")
+    for name in TARGETED:
+        if name not in out:
+            continue
+        r = out[name]
+        t = {"first_gain_kg": float(np.mean(r["first_gain_kg"])) if r["first_gain_kg"] else float("nan"),
+             "final_gain_kg": float(np.mean(r["final_yield_kg"])) - rec_eval, "mpc_gain_kg": mpc_eval,
+             "plant_batches": r["plant_batches"]}
+        if td3 is not None:
+            t["td3_final_gain_kg"] = float(np.mean(td3["final_yield_kg"])) - rec_eval
+            t["td3_plant_batches"] = td3["plant_batches"]
+            t["batches_to_td3_final"] = gains[name](t["td3_final_gain_kg"])
+        targets[name] = t
+    return {"methods": out, "paired_vs_hybrid_fno": paired, "paired_hybrid_equations": right, "targets": targets,
             "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
 
@@ -326,11 +356,50 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             lines.append("Does the FNO matter? " + ("yes, for the better" if p["lo_kg"] > 0 else
                                                      "yes, for the worse: the MLP world model does better"
                                                      if p["hi_kg"] < 0 else "not resolved at these seeds") + ".")
-    for name, p in res["analysis"].get("paired_hybrid_equations", {}).items():
-        how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
-        lines.append(f"With IndPenSim's own equations as its world model (from the UKF's estimate), the hybrid "
-                     f"{how} {name}: {p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}], better on "
-                     f"{p['wins']}/{p['n']} held-out seeds.")
+    eq = res["analysis"].get("paired_hybrid_equations", [])
+    if eq:
+        lines += ["", "## The hybrid through IndPenSim's own equations", "",
+                  "`hybrid-equations`: the world model is IndPenSim's equations (`operators.mechanistic.TorchPlant`) "
+                  "from the UKF's estimate of each plant state, without warm-up; `hybrid-equations-warmup` adds as many "
+                  "warm-up batches as hybrid-fno's, the equations' own: the population's mean plant stepped from "
+                  "t = 0 (`policies.hybrid._equations_warmup`). Paired by held-out seed as above:", "",
+                  "| difference | kg | 95 % interval | first better on |", "|---|---:|---|---:|"]
+        for p in eq:
+            lines.append(f"| {p['a']} minus {p['b']} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] "
+                         f"| {p['wins']}/{p['n']} |")
+        for p in eq:
+            how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
+            lines.append(f"{p['a']} {how} {p['b']} ({p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, "
+                         f"{p['hi_kg']:+.1f}]).")
+    tg = res["analysis"].get("targets", {})
+    if tg:
+        lines += ["", "## The hybrid's targets", "",
+                  "Mean over training seeds. First batch: the first online plant batch against the recipe on the same "
+                  "seed (the warm-up should remove the dip). Final: the final policy's gain on the held-out seeds "
+                  "against the perfect-model MPC's there. TD3's final gain in half its batches: the first episode "
+                  "whose mean gain on the training seeds reaches TD3's final held-out gain, at most half of TD3's "
+                  "plant batches.", "",
+                  "| method | first batch >= recipe | final >= perfect-model MPC | TD3's final gain within half "
+                  "TD3's batches |", "|---|---|---|---|"]
+
+        def ok(flag: bool) -> str:
+            return "**met**" if flag else "not met"
+
+        for name, t in tg.items():
+            cells = [f"{ok(t['first_gain_kg'] >= 0)} ({t['first_gain_kg']:+.1f} kg)",
+                     f"{ok(t['final_gain_kg'] >= t['mpc_gain_kg'])} ({t['final_gain_kg']:+.1f} against "
+                     f"{t['mpc_gain_kg']:+.1f} kg, {t['plant_batches']} batches)"]
+            if "batches_to_td3_final" in t:
+                b = np.asarray(t["batches_to_td3_final"], dtype=float)
+                half = t["td3_plant_batches"] / 2
+                hit = np.isfinite(b).all() and float(b.mean()) <= half
+                where = (f"{b.mean():.0f} batches" if np.isfinite(b).all() else
+                         f"{int(np.isfinite(b).sum())}/{b.size} seeds within the budget")
+                cells.append(f"{ok(hit)} ({where}; TD3 {t['td3_final_gain_kg']:+.1f} kg in "
+                             f"{t['td3_plant_batches']}, half {half:g})")
+            else:
+                cells.append("–")
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
     hyb = {n: r for n, r in m.items() if r.get("imagined_gain_kg")}
     if hyb:
         lines += ["", "## What the world model promised", "",
@@ -436,7 +505,7 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log) -> li
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
-                                         "hybrid-fno-no-penalty,hybrid-equations")
+                                         "hybrid-fno-no-penalty,hybrid-equations,hybrid-equations-warmup")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--method-seeds", action="append", default=[], metavar="METHOD=SEEDS",
                     help="one method's training seeds instead of --seeds, e.g. hybrid-fno-no-warmup=0 (repeatable)")

@@ -231,7 +231,7 @@ def load_pretrained_actions(folder, obs):
     (["hybrid", "--horizon", "0"], "horizon must be a positive integer"),
     (["hybrid", "--obs", "online", "--model", "mlp-pensim-v1"], "is not observed: use obs 'estimated'"),
     (["hybrid", "--model", "td3-nope"], "neither a checkpoint folder nor a zoo world-model"),
-    (["hybrid", "--model", "pensim-equations"], "the equations take no warm-up"),
+    (["hybrid", "--model", "pensim-equations", "--refit-every", "2"], "no weights to refit"),
     (["hybrid", "--model", "pensim-equations", "--warmup-batches", "0", "--obs", "online"], "use --obs estimated"),
     (["cql", "--obs", "estimated", "--dataset", "{dataset}"], "_hat"),
     (["cql", "--dataset", "{tmp}/nothing"], "neither a dataset folder"),
@@ -406,3 +406,46 @@ def test_the_equations_imagination_steps_the_plant_from_its_estimate_and_reaches
         with torch.no_grad():
             bias[0] -= sgn * eps
     assert (vals[0] - vals[1]) / (2 * eps) == pytest.approx(float(grad[0]), rel=0.05, abs=1e-4)
+
+
+def test_the_equations_warm_up_is_the_mean_plant_under_the_actor_and_keeps_its_states():
+    """The warm-up of ``pensim-equations``: imagined batches of the population's mean plant stepped by the
+    engine from t = 0; the buffer's rewards are that plant's yields under the actor's actions, its rows the
+    engine's channels, and its packed states are the engine's (a TorchPlant from one steps as the engine)."""
+    from operators.mechanistic import EquationsWorld, TorchPlant
+    from pendata.env import INPUTS, deviation_inputs
+    from pendata.sim import Engine, Recipe
+    from pendata.sim.engine import RECORD
+    from policies.hybrid import WARMUP_SEED0, _equations_warmup
+
+    view = ModelView(EquationsWorld())
+    eng = Engine()
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
+    T = eng.n_steps
+    buf = EpisodeBuffer(len(view.names), 6, len(view.states), len(INPUTS), T, capacity=3,
+                        n_plant=TorchPlant.PACKED)
+    hyb = HybridConfig(model="pensim-equations", warmup_batches=3, warmup_envs=2)
+    a_fix = np.array([0.5, 0.0, -0.3, 0.0, 0.0, 0.2], np.float32)
+    new = []
+    out = _equations_warmup(None, view, buf, tab, hyb, 4, lambda z: np.repeat(a_fix[None], len(z), 0),
+                            new.append, lambda s: None)
+    seeds = [WARMUP_SEED0 + 40_000 + i for i in range(3)]
+    assert out["batches"] == 3 and out["seeds"] == seeds and sum(new) == 3 * T == buf.transitions
+    assert buf.imagined[:3].all() and (buf.length[:3] == T).all()
+    # the same plant by hand: the seeds' initial states, mean parameters, no disturbances, the fixed action
+    ref = Engine()
+    ref.reset(seeds)
+    ref.make_nominal()
+    u = deviation_inputs(tab, a_fix)
+    rows = ref.run(np.repeat(u[None], 3, axis=0))
+    got = buf.rew[:3].sum(1)                       # slots in the seeds' order (2 stepped together, then 1)
+    assert got == pytest.approx(rows[..., RECORD.index("yield_kg")].sum(1), rel=1e-5)
+    assert got.min() > 1000
+    s_cols = [RECORD.index(c) for c in view.states]
+    assert np.allclose(buf.states[2, 1:], rows[2][:, s_cols], rtol=1e-5, atol=1e-5)
+    assert np.allclose(buf.act[0], a_fix) and np.allclose(buf.t[0, -1], T * eng.dt_h)
+    # the stored state at step 500 is the plant's: the torch plant from it gives the engine's next yields
+    k = 500
+    plant = TorchPlant.unpack(buf.plant[:1, k], np.array([k]), 6)
+    y = [float(plant.step(torch.as_tensor(u[k + j][None]))[0]) for j in range(3)]
+    assert y == pytest.approx(rows[0, k:k + 3, RECORD.index("yield_kg")], rel=5e-3)

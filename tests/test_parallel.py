@@ -91,3 +91,60 @@ def test_the_scripts_refuse_a_bad_backend_in_one_line(script):
         r = run_main(str(REPO / "scripts" / f"{script}.py"), *args)
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
 
+
+
+def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs(tmp_path):
+    """scripts/agents.py's analysis on synthetic runs: the targets (first batch against the recipe, final gain
+    against the perfect-model MPC, TD3's final gain within half its batches) and the equations' paired
+    differences come out of the records, and the README states them."""
+    agents = _script("agents")
+    envs, n = 2, 4
+    rec_train, mpc_train = [3500.0] * n, [3700.0] * n
+
+    def record(curve, final):
+        per = [{"yield_kg": y} for y in final]
+        return {"batch_yields_kg": [curve[i:i + envs] for i in range(0, n, envs)], "train_seconds": 1.0,
+                "updates": 10, "eval": {"per_batch": per,
+                                        "summary": {"yield_kg": {"mean": float(sum(final) / len(final))}}}}
+
+    recipe_eval = [3500.0, 3520.0, 3540.0]
+    refs = {"train": {"recipe": rec_train, "mpc": mpc_train},
+            "eval": {"recipe": {"summary": {"yield_kg": {"mean": 3520.0}}},
+                     "mpc": {"summary": {"yield_kg": {"mean": 3720.0}}}}}
+    methods = {
+        # TD3: below the recipe first, +100 kg final on held-out seeds, in 4 plant batches
+        "td3": [record([3450, 3450, 3600, 3600], [y + 100 for y in recipe_eval])] * 2,
+        # the warmed-up equations: TD3's final gain in its first episode (2 plant batches); +210 kg final
+        "hybrid-equations-warmup": [record([3620, 3600, 3700, 3700], [y + 210 for y in recipe_eval])] * 2,
+        "hybrid-equations": [record([3400, 3400, 3500, 3500], [y + 190 for y in recipe_eval])] * 2,
+    }
+    res = agents.analyse(methods, refs, envs)
+    t = res["targets"]
+    w = t["hybrid-equations-warmup"]
+    assert w["first_gain_kg"] == 120.0 and w["final_gain_kg"] == 210.0 and w["mpc_gain_kg"] == 200.0
+    assert w["batches_to_td3_final"] == [2.0, 2.0] and w["td3_plant_batches"] == 4
+    assert all(b != b for b in t["hybrid-equations"]["batches_to_td3_final"])   # never within the budget
+    pairs = {(p["a"], p["b"]): p for p in res["paired_hybrid_equations"]}
+    assert set(pairs) == {("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3")}
+    assert abs(pairs[("hybrid-equations-warmup", "hybrid-equations")]["mean_kg"] - 20.0) < 1e-9
+    assert pairs[("hybrid-equations", "td3")]["wins"] == 3
+    # the README states the targets and the verdicts
+    import types
+
+    full = {"final_P_g_L": 27.0, "X_MAE": 6.0, "P_MAE": 15.0, "P_ITAE": 1000.0, "constraint_violations": 0.0}
+    for r in refs["eval"].values():
+        r["summary"].update({k: {"mean": v} for k, v in full.items()})
+    for r in res["methods"].values():
+        r["summary"].update(full)
+    cfg = agents.method_configs(2, envs, 0.25, (101, 102, 103), "fno-pensim-v1", "mlp-pensim-v1",
+                                "pensim/indpensim", None)
+    names = list(methods)
+    out = {"analysis": res, "references": refs, "configs": {k: agents.asdict(cfg[k]) for k in names},
+           "runs": {k: [{"train_seconds": 1.0}] * 2 for k in names}}
+    args = types.SimpleNamespace(online_batches=n, envs=envs, argv=["--methods", ",".join(names)])
+    agents.write_readme(tmp_path / "README.md", out, args, {k: [0, 1] for k in names}, [101, 102, 103], {})
+    text = (tmp_path / "README.md").read_text()
+    assert ("| hybrid-equations-warmup | **met** (+120.0 kg) | **met** (+210.0 against +200.0 kg, 4 batches) | "
+            "**met** (2 batches; TD3 +100.0 kg in 4, half 2) |") in text
+    assert "| hybrid-equations | not met (-100.0 kg) | not met (+190.0 against +200.0 kg" in text
+    assert "hybrid-equations-warmup beats hybrid-equations (+20.0 kg" in text
