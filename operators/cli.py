@@ -45,7 +45,8 @@ def _cmd_train(args) -> int:
     cfg = TrainConfig(family=args.family, history_hours=args.history_hours, epochs=args.epochs, seed=args.seed,
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
                       samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper,
-                      threads=args.threads)
+                      threads=args.threads, response_pairs=args.response_pairs, pair_moves=args.pair_moves,
+                      pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -193,6 +194,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even); "
                         "default: the family's own")
     t.add_argument("--threads", type=int, default=TrainConfig.threads, help="torch threads for training")
+    t.add_argument("--response-pairs", type=int, default=TrainConfig.response_pairs, metavar="N",
+                   help="also train on the plant's response: N base batches simulated on the dataset's plant, each "
+                        "run again with one input moved (operators.pairs); 0: off")
+    t.add_argument("--pair-moves", type=int, default=TrainConfig.pair_moves,
+                   help="moved copies of each base batch (with --response-pairs)")
+    t.add_argument("--pair-weight", type=float, default=TrainConfig.pair_weight,
+                   help="the pairs' loss against the rollout loss (with --response-pairs)")
+    t.add_argument("--pair-yield-weight", type=float, default=TrainConfig.pair_yield_weight,
+                   help="within the pairs' loss, the difference in penicillin gained against the states' (weight 1)")
     t.add_argument("--members", type=int, default=1,
                    help="train an ensemble of this many members (seeds --seed, --seed + 1, ...) into one folder")
     t.add_argument("--bootstrap", action="store_true",

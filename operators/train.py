@@ -52,6 +52,15 @@ class TrainConfig:
     #: (``operators.data.PARAMETERS``) as constant input channels. A plant does not reveal them, so
     #: such a model cannot drive a controller; it bounds what inferring them from the window could give
     known_parameters: bool = False
+    #: interventional pairs (``operators.pairs``): this many base batches simulated on the dataset's plant, each
+    #: with ``pair_moves`` copies of one input moved from a switch step on; the model is also trained on the
+    #: difference between each pair's rollouts, weighted ``pair_weight`` against the rollout loss. 0: none
+    response_pairs: int = 0
+    pair_moves: int = 4
+    pair_weight: float = 1.0
+    #: within the pairs' loss, the weight of the difference in penicillin gained over the rollout (the response
+    #: a planner or an agent reads) beside the states' (weight 1)
+    pair_yield_weight: float = 0.0
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -81,6 +90,18 @@ class TrainConfig:
             object.__setattr__(self, "known_parameters", bool(self.known_parameters))
         if not isinstance(self.known_parameters, bool):
             raise ModelError(f"known_parameters must be true or false (got {self.known_parameters!r})")
+        if isinstance(self.response_pairs, bool) or not isinstance(self.response_pairs, int) \
+                or self.response_pairs < 0:
+            raise ModelError(f"response_pairs must be an integer >= 0 (got {self.response_pairs!r})")
+        if isinstance(self.pair_moves, bool) or not isinstance(self.pair_moves, int) or self.pair_moves < 1:
+            raise ModelError(f"pair_moves must be a positive integer (got {self.pair_moves!r})")
+        if not (self.pair_weight >= 0 and math.isfinite(self.pair_weight)):
+            raise ModelError(f"pair_weight must be a finite number >= 0 (got {self.pair_weight})")
+        if not (self.pair_yield_weight >= 0 and math.isfinite(self.pair_yield_weight)):
+            raise ModelError(f"pair_yield_weight must be a finite number >= 0 (got {self.pair_yield_weight})")
+        if self.response_pairs and self.known_parameters:
+            raise ModelError("response_pairs: simulated pairs carry no seeded-parameter channels "
+                             "(known_parameters must be false)")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
         if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
@@ -150,30 +171,61 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     vsel = rng.choice(vb.size, size=min(cfg.val_samples, vb.size), replace=False)
     val = windows(va, n_hist, vk[vsel], vb[vsel], cfg.rollout_steps)
 
-    best, best_state, bad, history = math.inf, None, 0, []
     t0 = time.perf_counter()
+    pairs = None
+    if cfg.response_pairs:
+        from . import pairs as pr
+
+        sim = {"n_hist": n_hist, "steps": cfg.rollout_steps, "seed": cfg.seed, "plant": _plant_of(dataset, root),
+               "dt_minutes": tr.dt_h * 60.0, "actions": actions}
+        pairs = pr.simulate_pairs(cfg.response_pairs, cfg.pair_moves, **sim)
+        floor = 0.01 * model.rate_std.detach() * float(tr.dt_h)
+        pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, cfg.rollout_steps, floor, seed=cfg.seed)
+        pair_args = (pairs.scale, pairs.yield_scale, cfg.pair_yield_weight)
+        pair_batch = max(1, cfg.batch_size // 4)
+        # validation pairs on their own base batches; the best epoch is the best of both losses together
+        vpairs = pr.simulate_pairs(max(2, cfg.response_pairs // 8), cfg.pair_moves, part=1, **sim)
+        vrng = np.random.default_rng([cfg.seed, 1])
+        vidx = vrng.integers(0, vpairs.of.size, min(cfg.val_samples // 4, 1024))
+        vpair = pr.pair_windows(vpairs, n_hist, cfg.rollout_steps, vidx, vrng)
+        log(f"{pairs.of.size} + {vpairs.of.size} response pairs on {cfg.response_pairs} + {vpairs.base.n_batches} "
+            f"base batches ({time.perf_counter() - t0:.0f} s)")
+
+    best, best_state, bad, history = math.inf, None, 0, []
     for epoch in range(cfg.epochs):
         model.train()
-        losses = []
+        losses, pair_losses = [], []
         for i in range(steps_per_epoch):
             k = cfg.strides[i % len(cfg.strides)]
             tb, tk = starts[k]
             idx = rng.choice(tb.size, size=min(cfg.batch_size, tb.size), replace=False)
             batch = windows(tr, hists[k], tk[idx], tb[idx], cfg.rollout_steps, k)
             loss = _loss(model, batch, cfg.input_noise, gen)
+            losses.append(loss.item())
+            if pairs is not None:
+                pb, pm = pr.pair_windows(pairs, n_hist, cfg.rollout_steps,
+                                         rng.integers(0, pairs.of.size, pair_batch), rng)
+                lp = pr.pair_loss(model, pb, pm, *pair_args)
+                pair_losses.append(lp.item())
+                loss = loss + cfg.pair_weight * lp
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             sched.step()
-            losses.append(loss.item())
         model.eval()
         with torch.no_grad():
             v = float(np.mean([_loss(model, {k: x[i:i + 1024] for k, x in val.items()}).item()
                                for i in range(0, len(val["states"]), 1024)]))
+            vp = pr.pair_loss(model, *vpair, *pair_args).item() if pairs is not None else None
         history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_loss": v,
-                        "seconds": time.perf_counter() - t0})
-        log(f"epoch {epoch + 1:>3}  train {np.mean(losses):.5f}  val {v:.5f}  ({time.perf_counter() - t0:.0f} s)")
+                        "seconds": time.perf_counter() - t0}
+                       | ({"pair_loss": float(np.mean(pair_losses)), "val_pair_loss": vp} if pairs is not None else {}))
+        log(f"epoch {epoch + 1:>3}  train {np.mean(losses):.5f}  val {v:.5f}"
+            + (f"  pairs {np.mean(pair_losses):.4f} val {vp:.4f}" if pairs is not None else "")
+            + f"  ({time.perf_counter() - t0:.0f} s)")
+        if pairs is not None:
+            v = v + cfg.pair_weight * vp
         if v < best - 1e-6:
             best, bad = v, 0
             best_state = {k: x.detach().clone() for k, x in model.state_dict().items()}
@@ -186,6 +238,14 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     record = {"epochs_run": len(history), "best_val_loss": best, "history": history,
               "train_seconds": time.perf_counter() - t0, "n_params": model.n_params()}
     return model.eval(), record
+
+
+def _plant_of(dataset, root) -> str:
+    """The plant a generated dataset ran on (``pendata.strategies.PLANTS``; the manifest leaves out the default)."""
+    from pendata import store
+
+    manifest = store.read_manifest(store.resolve(dataset, root))
+    return (manifest.get("config") or {}).get("plant", "indpensim")
 
 
 def _subset(tr, idx: np.ndarray):

@@ -76,7 +76,12 @@ NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indp
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
 TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-r128": ("excite1000env", {"rollout_steps": 128}),
-            "excite1000env-noclock": ("excite1000env", {"hyper": (("clock", 0),)})}
+            "excite1000env-noclock": ("excite1000env", {"hyper": (("clock", 0),)}),
+            # interventional pairs (operators.pairs): 400 base batches x 8 moved copies on the env's plant
+            "excite1000env-pairs": ("excite1000env", {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0}),
+            # the same with the pairs' difference in penicillin gained weighted as much as the states' together
+            "excite1000env-pairs-yield": ("excite1000env", {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0,
+                                                            "pair_yield_weight": 1.0})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -85,6 +90,8 @@ EXTERNAL_ENV = GenerateConfig(batches=50, seed=1, plant="env")
 #: the ablation's own accuracy check on the env's plant (development data, disjoint from the held-out sets)
 DEV_ENV = GenerateConfig(batches=20, seed=7, plant="env")
 GRAD_STEPS = (10, 50)
+#: the ablation's gradient check: the first this many development seeds, each as a recipe and an operator batch
+DEV_GRAD_SEEDS = 5
 
 
 def seed_list(text: str) -> list[int]:
@@ -189,7 +196,10 @@ def main() -> int:
     ap.add_argument("--ablation-family", default="fno", help="the family the ablation trains (default config)")
     ap.add_argument("--root", default=str(Path("/tmp") / "response-root"))
     ap.add_argument("--out", default=str(REPO / "results" / "response-v1"))
-    ap.add_argument("--ablation-only", action="store_true", help="only the ablation (no zoo models, no output)")
+    ap.add_argument("--ablation-only", action="store_true",
+                    help="only the ablation (no zoo models): printed, and written to --ablation-out if given")
+    ap.add_argument("--ablation-out", help="with --ablation-only: a folder for the ablation's README.md and "
+                                           "results.json (e.g. results/response-ablation-v1)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     root = Path(args.root)
@@ -202,6 +212,8 @@ def main() -> int:
     bad = [v for v in variants if v not in DATA and v not in TRAINING]
     if bad:
         ap.error(f"--ablation: unknown variant(s) {', '.join(bad)} (choose {', '.join([*DATA, *TRAINING])})")
+    if args.ablation_out and not args.ablation_only:
+        ap.error("--ablation-out goes with --ablation-only")
     if set(seeds) & set(dev):
         ap.error("--seeds and --dev-seeds must be disjoint")
     cfg = ResponseConfig()
@@ -225,16 +237,35 @@ def main() -> int:
                               lambda m=model: rollout_metrics(m, default_test))
                 acc_env = _cached(root, "rollout", {"model": fp, "data": dev_env.source},
                                   lambda m=model: rollout_metrics(m, dev_env))
+                # the H = 10 action gradient on the first development seeds (both strategies)
+                gdev = _cached(root, "gradient-dev", {"model": fp, "seeds": dev[:DEV_GRAD_SEEDS],
+                                                      "switch": GRAD_SWITCH_H, "steps": [10]},
+                               lambda m=model: gradient_check({"m": m}, held_out_plans(dev[:DEV_GRAD_SEEDS]),
+                                                              GRAD_SWITCH_H, (10,)))
                 ablation.append({"variant": v, "family": args.ablation_family, "seed": s, "train_seconds": secs,
                                  "dev_env_full_nrmse": acc_env["rollout_nrmse"]["full"],
                                  "dev_env_yield_error_pct_median": acc_env["yield_error_pct_median"],
                                  "response": rec,
+                                 "gradient_cosine_h10": {str(c["switch_h"]): c["models"]["m"]["cosine_median"]
+                                                         for c in gdev["cells"]},
                                  "summary": _summary(rec["cells"]), "test_full_nrmse": acc["rollout_nrmse"]["full"],
                                  "test_yield_error_pct_median": acc["yield_error_pct_median"]})
                 print(f"ablation {v} s{s}: {ablation[-1]['summary']['pass']}/{ablation[-1]['summary']['cells']} "
                       f"cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     if args.ablation_only:
-        print("\n".join(_ablation_lines(ablation, variants, dev)))
+        text = "\n".join(_ablation_lines(ablation, variants, dev))
+        print(text)
+        if args.ablation_out:
+            cmd = " ".join(sys.argv[1:])
+            head = ["# What the response error comes from (written by `scripts/response.py --ablation-only`)", "",
+                    f"Command: `python scripts/response.py {cmd}`; torch {torch.__version__}.", ""]
+            with atomic_folder(Path(args.ablation_out), replace=True) as tmp:
+                (tmp / "README.md").write_text("\n".join(head) + text + "\n")
+                (tmp / "results.json").write_text(json.dumps(
+                    {"config": cfg.to_dict(), "dev_seeds": dev,
+                     "ablation": [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]}
+                                  for a in ablation]}, indent=1) + "\n")
+            print(f"wrote {args.ablation_out}", file=sys.stderr)
         return 0
 
     # ---- the models, on held-out seeds
@@ -327,14 +358,16 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
          + "; ".join(_variant_text(v) for v in variants)
          + f". Scored on development seeds {dev[0]}–{dev[-1]} (a recipe and an operator batch each), which no "
          "other section uses. Cells pass as in the acceptance: within +-25 kg where the plant's mean effect is "
-         "below 25 kg, else sign right on >= 90 % of batches and the mean within +-25 % of the plant's. Open-loop "
+         "below 25 kg, else sign right on >= 90 % of batches and the mean within +-25 % of the plant's. The gradient: "
+         f"as the section on it, on development seeds {dev[0]}–{dev[min(DEV_GRAD_SEEDS, len(dev)) - 1]}. Open-loop "
          "accuracy (mean over the seeds) on the default dataset's 10 test batches and on 20 development batches of "
          f"the env's plant (`pendata generate --batches {DEV_ENV.batches} --seed {DEV_ENV.seed} --plant env`) "
          "beside it.", "",
          "| data | cells passing (of 108), per training seed | mean abs. error of the cells' mean change, 10 h / "
          "end of batch (kg) | Fs x1.1 8 h->end: model kg (plant) | Fg x1.1 8 h->end | pressure x1.1 8 h->end | "
-         "Foil x1.1 8 h->end | default test split: full nRMSE P, median yield error % | env plant (20 development "
-         "batches): full nRMSE P, median yield error % |", "|---|---|---|---|---|---|---|---|---|"]
+         "Foil x1.1 8 h->end | gradient H = 10: median cosine at 50 / 120 / 180 h | default test split: full nRMSE P, "
+         "median yield error % | env plant (20 development batches): full nRMSE P, median yield error % |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
     for v in variants:
         rs = [a for a in ablation if a["variant"] == v]
         passes = ", ".join(str(a["summary"]["pass"]) for a in rs)
@@ -350,7 +383,8 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
             return [np.mean([abs(c["model_mean_kg"] - c["plant_mean_kg"]) for c in a["response"]["cells"]
                              if c["horizon_h"] == h]) for a in rs]
         err = ", ".join(f"{x:.1f} / {y:.0f}" for x, y in zip(mae(10.0), mae(None)))
-        L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | "
+        grad = ", ".join(" / ".join(f"{a['gradient_cosine_h10'][str(s)]:.2f}" for s in GRAD_SWITCH_H) for a in rs)
+        L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | {grad} | "
                  f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} |")
     return L + [""]
 

@@ -278,7 +278,9 @@ BAD_TRAIN += [([family, "--hyper", hyper], msg) for family, hyper, msg in (
 BAD_TRAIN += [(["fno", flag, value], msg) for flag, value, msg in (
     ("--weight-decay", "-0.1", "weight_decay must be"), ("--weight-decay", "nan", "weight_decay must be"),
     ("--input-noise", "inf", "input_noise must be"), ("--input-noise", "-1", "input_noise"),
-    ("--history-hours", "1e9", "history_hours must be at most 230"))]
+    ("--history-hours", "1e9", "history_hours must be at most 230"),
+    ("--response-pairs", "-2", "response_pairs must be"), ("--pair-moves", "0", "pair_moves must be"),
+    ("--pair-weight", "nan", "pair_weight must be"), ("--pair-yield-weight", "-1", "pair_yield_weight must be"))]
 BAD_TRAIN += [(["mlp", "--out", "{tmp}/afile/m"], "is not a folder")]    # refused before any work
 
 

@@ -258,3 +258,85 @@ def test_the_equations_knowing_less_of_the_batch_start_from_the_plants_state(run
     np.testing.assert_allclose(est[0, 0].sum(-1), PlantModel(runs).gains(tables, k1, 50)[0, 0].sum(-1), rtol=0.2)
     with pytest.raises(ValueError, match="knowledge"):
         MechanisticModel(runs, "oracle")
+
+
+def test_a_response_pair_is_one_batch_run_twice_with_one_input_moved_from_its_switch():
+    """operators.pairs: each moved run is its base batch (same seed, same disturbances) up to the switch, its
+    moved input factor x the base's from the switch on, and the pair windows start together at or after it."""
+    from operators.base import MODEL_INPUTS, STATES
+    from operators.pairs import MOVE_RANGE, pair_scale, pair_windows, simulate_pairs
+
+    n_hist, steps = 40, 4
+    p = simulate_pairs(3, 4, n_hist, steps, seed=0, plant="env")
+    again = simulate_pairs(3, 4, n_hist, steps, seed=0, plant="env")
+    assert np.array_equal(p.moved.states, again.moved.states) and p.inputs == again.inputs
+    other = simulate_pairs(3, 4, n_hist, steps, seed=0, plant="env", part=1)
+    assert not set(other.base.batch_ids.tolist()) & set(p.base.batch_ids.tolist())
+    assert p.moved.n_batches == 12 and np.array_equal(p.of, np.repeat(np.arange(3), 4))
+    assert np.all((np.abs(p.factors - 1) >= MOVE_RANGE[0] - 1e-12) & (np.abs(p.factors - 1) <= MOVE_RANGE[1]))
+    for m in range(12):
+        b, k0, j = p.of[m], p.switch[m], MODEL_INPUTS.index(p.inputs[m])
+        base, moved = p.base, p.moved
+        assert moved.batch_ids[m] == base.batch_ids[b]
+        # states identical through the switch (the same seed's disturbances), the move's inputs after it
+        assert np.array_equal(moved.states[m, :k0 + 1], base.states[b, :k0 + 1])
+        # the other agent inputs as the base's (Fpaa, last, is the PAA loop's: it reacts to the move)
+        others = [i for i in range(6) if i != j]
+        assert np.array_equal(moved.actions[m, k0:-1, others], base.actions[b, k0:-1, others])
+        lo, hi = BOUNDS[p.inputs[m]]
+        want = np.clip(base.actions[b, k0:-1, j].astype(np.float64) * p.factors[m], lo, hi)
+        assert np.allclose(moved.actions[m, k0:-1, j], want, rtol=1e-6, atol=1e-6)
+        assert np.array_equal(moved.actions[m, :k0], base.actions[b, :k0])
+    v = STATES.index("V")
+    fs = [m for m in range(12) if p.inputs[m] == "Fs"]
+    assert all(abs(p.moved.states[m, -1, v] - p.base.states[p.of[m], -1, v]) > 1.0 for m in fs)
+    rng = np.random.default_rng(0)
+    wb, wm = pair_windows(p, n_hist, steps, np.arange(12), rng)
+    assert torch.equal(wb["t"], wm["t"])
+    assert bool((wb["t"][:, -1] >= torch.from_numpy(p.switch * p.base.dt_h).float() - 1e-4).all())
+    # at the switch itself: one history, two futures
+    wb, wm = pair_windows(p, n_hist, steps, np.arange(12), rng, start_after=0)
+    assert torch.equal(wb["states"], wm["states"]) and torch.allclose(wb["t"][:, -1],
+                                                                      torch.from_numpy(p.switch * p.base.dt_h).float())
+    moved_at = [m for m in range(12) if p.factors[m] * p.base.actions[p.of[m], p.switch[m],
+                                                                     MODEL_INPUTS.index(p.inputs[m])] != 0]
+    assert all(not torch.equal(wb["future_actions"][m], wm["future_actions"][m]) for m in moved_at)
+    scale, yscale = pair_scale(p, n_hist, steps, torch.full((len(STATES),), 1e-3), samples=64)
+    assert scale.shape == (steps, len(STATES)) and bool((scale >= 1e-3 - 1e-9).all())
+    assert yscale.shape == (steps,) and bool((yscale >= 1e-3 - 1e-9).all())
+    # the penicillin gained along the plant's own states is the engine's yield bookkeeping
+    from operators.pairs import gained_kg
+    from operators.surrogate import step_yield_kg
+
+    w = wb
+    g = gained_kg(w["targets"], w)
+    st, fa, dts = w["targets"], w["future_actions"], w["dts"]
+    v, pp = STATES.index("V"), STATES.index("P")
+    first = step_yield_kg(w["states"][:, -1, v], w["states"][:, -1, pp], st[:, 0, v], st[:, 0, pp],
+                          fa[:, 0, MODEL_INPUTS.index("discharge")], dts[:, 0])
+    assert torch.allclose(g[:, 0], first) and g.shape == (12, steps)
+
+
+def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
+    """TrainConfig(response_pairs=N): the pairs come from the dataset's plant, their loss is recorded on
+    training and validation pairs, weighting it in makes the model's predicted differences closer to the
+    plant's on the validation pairs (same seed, same pairs), and bad values are refused."""
+    from operators.base import ModelError
+
+    ds = generate(GenerateConfig(batches=10, split=(0.6, 0.2, 0.2), plant="env"), tmp_path).path
+    recs = {}
+    for w in (0.0, 20.0):
+        cfg = TrainConfig(family="mlp", epochs=3, samples_per_epoch=512, val_samples=256, rollout_steps=4,
+                          batch_size=128, threads=1, response_pairs=8, pair_moves=2, pair_weight=w,
+                          pair_yield_weight=1.0)
+        lines = []
+        model, recs[w] = train(ds, cfg, log=lines.append)
+        assert any("16 + 4 response pairs on 8 + 2 base batches" in s for s in lines)
+        assert all("pair_loss" in e and "val_pair_loss" in e for e in recs[w]["history"])
+        assert model.config.training["response_pairs"] == 8
+    assert recs[20.0]["history"][-1]["val_pair_loss"] < 0.97 * recs[0.0]["history"][-1]["val_pair_loss"]
+    for bad, msg in (({"response_pairs": -1}, "response_pairs"), ({"pair_moves": 0}, "pair_moves"),
+                     ({"pair_weight": float("nan")}, "pair_weight"), ({"pair_yield_weight": -1}, "pair_yield"),
+                     ({"response_pairs": 4, "known_parameters": True}, "known_parameters")):
+        with pytest.raises(ModelError, match=msg):
+            TrainConfig(family="mlp", **bad)

@@ -1,0 +1,160 @@
+"""Interventional pairs: the plant's response to one moved input, as training data for a world model.
+
+Logged batches show how a batch evolved under the inputs it got, never how the
+same batch would have evolved under other inputs: a model can fit them and
+still answer "what if Fs were 10 % higher from here" with the wrong sign
+(``results/response-v1``). A simulator can answer it: a pair is one batch run
+twice from t = 0, the second time with one manipulated input (Fs, Foil, Fg,
+pressure, discharge or Fw, ``pendata.env.ENV_ACTIONS``) scaled by a factor
+from a switch step on, within the input's bounds. The simulator's disturbances
+are a per-seed table, so both runs see the same disturbances and differ only
+by the move and what the plant's loops do about it.
+
+``simulate_pairs`` runs ``batches`` base batches (``pendata.strategies``'
+``mix-excite`` plans on the dataset's plant) and ``moves`` moved copies of
+each; ``pair_windows`` cuts paired training windows from them, both runs'
+windows at the same start, at or after the switch. ``pair_loss`` is the error
+of the model's predicted difference between the two rollouts against the
+plant's, each (step, channel) in units of the plant's differences' spread
+over all pairs of the difference accrued in the window (``pair_scale``): what
+the model is asked is the response, not the level, which the ordinary rollout
+loss already trains.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pendata.env import ENV_ACTIONS
+from pendata.sim.engine import Engine, Settings
+from pendata.strategies import assign, on_plant, plan_batches
+
+from .base import MODEL_INPUTS, STATES, History, ModelError, WorldModel
+from .data import Trajectories, simulated_trajectories, windows
+from .response import moved_table
+from .surrogate import step_yield_kg
+
+#: simulator seeds of the pairs' base batches (far from every dataset's: ``pendata generate --seed S`` uses
+#: 1 + S * 10^6 ..), per training seed
+PAIR_SEED0 = 900_000_000
+#: the relative size of a move: |factor - 1| uniform in this range, either sign
+MOVE_RANGE = (0.05, 0.10)
+#: how far after the switch a pair's windows may start (steps): at the switch the rollout's first step sees the
+#: move; a few steps later it continues a response already under way (farther on, the difference the window
+#: already holds dominates, and continuing it asks the rollout's accuracy, not the response)
+START_AFTER = 10
+_STREAM_PAIRS = 0x50414952  # "PAIR"
+
+
+@dataclass
+class PairData:
+    """Base and moved runs as trajectories; per moved run its base batch, input, factor and switch step."""
+
+    base: Trajectories
+    moved: Trajectories
+    of: np.ndarray          # (M,) the base batch of each moved run
+    switch: np.ndarray      # (M,) the switch step (row index of the last unmoved state)
+    inputs: list            # (M,) the moved input's name
+    factors: np.ndarray     # (M,)
+    scale: torch.Tensor | None = None   # (steps, states) the plant's difference spread, set by pair_scale
+    yield_scale: torch.Tensor | None = None   # (steps,) the spread of the pairs' yield differences, likewise
+
+
+def simulate_pairs(batches: int, moves: int, n_hist: int, steps: int, seed: int = 0, plant: str = "env",
+                   dt_minutes: float = 12.0, states=None, actions=None, part: int = 0) -> PairData:
+    """``batches`` base batches and ``moves`` moved copies of each (one input scaled from a random switch step
+    after the model's first history window to ``steps`` before the end), simulated from t = 0. ``part`` picks
+    disjoint base seeds and draws (e.g. 0 for training, 1 for validation)."""
+    if batches < 1 or moves < 1:
+        raise ModelError(f"pairs need at least one base batch and one move (got {batches}, {moves})")
+    if seed < 0:
+        raise ModelError(f"pairs: seed must be >= 0 (got {seed})")
+    states = STATES if states is None else states
+    actions = MODEL_INPUTS if actions is None else actions
+    if not 0 <= part < 10 or batches > 1000:
+        raise ModelError(f"pairs: part in 0 .. 9 and at most 1000 base batches (got part {part}, {batches})")
+    rng = np.random.default_rng([seed, _STREAM_PAIRS, part])
+    seeds = [PAIR_SEED0 + 10_000 * seed + 1000 * part + i for i in range(batches)]
+    plans = on_plant(plan_batches(seeds, assign(batches, "mix-excite"), PAIR_SEED0 + seed), plant)
+    eng = Engine(dt_minutes)
+    if n_hist >= eng.n_steps - steps:
+        raise ModelError(f"a {n_hist}-point history and {steps} targets do not fit in a batch")
+    tables = np.stack([p.inputs(eng.dt_h, eng.n_steps) for p in plans])
+    of = np.repeat(np.arange(batches), moves)
+    names = [ENV_ACTIONS[j] for j in rng.integers(0, len(ENV_ACTIONS), of.size)]
+    factors = 1.0 + rng.choice([-1.0, 1.0], of.size) * rng.uniform(*MOVE_RANGE, of.size)
+    # the switch: row k0 is the last state before the move (table row k0 is the input over (k0, k0 + 1])
+    switch = rng.integers(n_hist - 1, eng.n_steps - steps, of.size)
+    moved_tabs = np.stack([moved_table(tables[b], n, f, k) for b, n, f, k in zip(of, names, factors, switch)])
+
+    def run(pl, tabs):
+        e = Engine(dt_minutes)
+        rows0 = e.reset([p.seed for p in pl], Settings(fault=np.array([p.fault for p in pl]),
+                                                        paa_control=np.array([p.paa_control for p in pl])))
+        return np.concatenate([rows0[:, None], e.run(tabs)], axis=1)
+
+    base = simulated_trajectories(run(plans, tables), eng.dt_h, seeds, states, actions)
+    moved = simulated_trajectories(run([plans[b] for b in of], moved_tabs), eng.dt_h, [seeds[b] for b in of],
+                                   states, actions)
+    return PairData(base, moved, of, switch, names, factors)
+
+
+def pair_windows(pairs: PairData, n_hist: int, steps: int, idx: np.ndarray, rng: np.random.Generator,
+                 start_after: int = START_AFTER) -> tuple[dict, dict]:
+    """Windows of the moved runs ``idx`` and of their base batches, both starting at the switch plus a uniform
+    0 .. ``start_after`` steps (within the batch)."""
+    n = pairs.base.t.shape[1]
+    k0 = pairs.switch[idx]
+    last = n - 1 - steps
+    k = k0 + np.minimum(rng.integers(0, start_after + 1, idx.size), last - k0)
+    return (windows(pairs.base, n_hist, k, pairs.of[idx], steps), windows(pairs.moved, n_hist, k, idx, steps))
+
+
+def pair_scale(pairs: PairData, n_hist: int, steps: int, floor: torch.Tensor, samples: int = 4096,
+               seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """The spread (steps, states) of the difference the plant's pairs accrue over a window's rollout (the
+    difference after k steps minus the one at the window's last state), at least ``floor`` (states,): the
+    unit of ``pair_loss``. (The difference itself, carried over from before the window, would swamp the
+    response to the move.) Also the spread (steps,) of the pairs' difference in penicillin gained since the
+    window's last state (kg, IndPenSim's bookkeeping), at least 1 g."""
+    rng = np.random.default_rng([seed, _STREAM_PAIRS, 100])
+    idx = rng.integers(0, pairs.of.size, samples)
+    b, m = pair_windows(pairs, n_hist, steps, idx, rng)
+    d = ((m["targets"] - b["targets"]) - (m["states"][:, -1:] - b["states"][:, -1:])).double()
+    dy = (gained_kg(m["targets"], m) - gained_kg(b["targets"], b)).double()
+    return (torch.maximum(d.pow(2).mean(0).sqrt(), floor.double()[None]).float(),
+            dy.pow(2).mean(0).sqrt().clamp_min(1e-3).float())
+
+
+_V, _P, _DISCHARGE = STATES.index("V"), STATES.index("P"), MODEL_INPUTS.index("discharge")
+
+
+def gained_kg(states: torch.Tensor, window: dict) -> torch.Tensor:
+    """Penicillin gained (B, steps) since a window's last state along predicted or true ``states`` (B, steps, S)
+    under the window's future inputs (``operators.surrogate.step_yield_kg``, summed)."""
+    last = window["states"][:, -1:]
+    v = torch.cat([last[..., _V], states[..., _V]], dim=1)
+    p = torch.cat([last[..., _P], states[..., _P]], dim=1)
+    g = step_yield_kg(v[:, :-1], p[:, :-1], v[:, 1:], p[:, 1:], window["future_actions"][..., _DISCHARGE],
+                      window["dts"])
+    return g.cumsum(1)
+
+
+def pair_loss(model: WorldModel, base: dict, moved: dict, scale: torch.Tensor, yield_scale: torch.Tensor | None = None,
+              yield_weight: float = 0.0) -> torch.Tensor:
+    """Mean squared error of the model's predicted pair difference against the plant's, in units of ``scale``;
+    plus ``yield_weight`` times that of the difference in penicillin gained (``gained_kg``, in units of
+    ``yield_scale``); both rollouts in one batch."""
+    cat = {k: torch.cat([base[k], moved[k]]) for k in base}
+    pred = model.rollout(History(cat["states"], cat["actions"], cat["t"]), cat["future_actions"], cat["dts"])
+    nb = base["states"].shape[0]
+    d_pred = pred[nb:] - pred[:nb]
+    d_true = moved["targets"] - base["targets"]
+    loss = (((d_pred - d_true) / scale) ** 2).mean()
+    if yield_weight:
+        dy_pred = gained_kg(pred[nb:], moved) - gained_kg(pred[:nb], base)
+        dy_true = gained_kg(moved["targets"], moved) - gained_kg(base["targets"], base)
+        loss = loss + yield_weight * (((dy_pred - dy_true) / yield_scale) ** 2).mean()
+    return loss
