@@ -259,8 +259,14 @@ def main() -> int:
             cmd = " ".join(sys.argv[1:])
             head = ["# What the response error comes from (written by `scripts/response.py --ablation-only`)", "",
                     f"Command: `python scripts/response.py {cmd}`; torch {torch.__version__}.", ""]
+            summary = ["", "Mean over the training seeds (and, for the gradient, over the three switch times):", ""]
+            for v in variants:
+                rs = [a for a in ablation if a["variant"] == v]
+                cos = [c for a in rs for c in a["gradient_cosine_h10"].values()]
+                summary.append(f"- {v}: {np.mean([a['summary']['pass'] for a in rs]):.1f} cells of 108 pass; "
+                               f"H = 10 gradient median cosine {np.mean(cos):.2f} (0.8 asked)")
             with atomic_folder(Path(args.ablation_out), replace=True) as tmp:
-                (tmp / "README.md").write_text("\n".join(head) + text + "\n")
+                (tmp / "README.md").write_text("\n".join(head) + "\n" + text + "\n".join(summary) + "\n")
                 (tmp / "results.json").write_text(json.dumps(
                     {"config": cfg.to_dict(), "dev_seeds": dev,
                      "ablation": [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]}

@@ -340,3 +340,18 @@ def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
                      ({"response_pairs": 4, "known_parameters": True}, "known_parameters")):
         with pytest.raises(ModelError, match=msg):
             TrainConfig(family="mlp", **bad)
+
+
+@pytest.mark.parametrize("argv,msg", [(["--ablation-out", "x"], "--ablation-out goes with --ablation-only"),
+                                      (["--ablation", "excite1000env-pairz"], "unknown variant(s) excite1000env-pairz")])
+def test_the_response_script_refuses_bad_flags_before_any_work(tmp_path, monkeypatch, capsys, argv, msg):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import response as script
+
+    monkeypatch.setattr("sys.argv", ["response.py", "--root", str(tmp_path / "root"), *argv])
+    with pytest.raises(SystemExit) as exc:
+        script.main()
+    assert exc.value.code == 2 and msg in capsys.readouterr().err
+    assert not (tmp_path / "root").exists()
