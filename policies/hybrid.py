@@ -446,9 +446,9 @@ def _equations_warmup(model, view: ModelView, buf, recipe: np.ndarray, hyb: Hybr
         rows = eng.reset(seeds)
         eng.make_nominal()
 
-        def row0(rows, k):                  # the loops' flows are NaN before the first step: 0, as the env's
+        def row0(rows, k, dt_h=eng.dt_h):   # the loops' flows are NaN before the first step: 0, as the env's
             s = np.nan_to_num(rows[:, s_cols].astype(np.float32))
-            t = np.full(n, k * eng.dt_h, dtype=np.float32)
+            t = np.full(rows.shape[0], k * dt_h, dtype=np.float32)
             return s, t, view.encode(torch.from_numpy(s), torch.from_numpy(t)).numpy()
 
         s, t, z = row0(rows, 0)
