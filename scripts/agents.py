@@ -98,7 +98,8 @@ def method_configs(online_batches: int, envs: int, updates_per_step: float, eval
 #: the comparisons of the hybrid through the equations (minuend, subtrahend): the warm-up's effect with a
 #: right world model, the method against TD3, and the world model's effect at equal settings
 EQUATION_PAIRS = (("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3"),
-                  ("hybrid-equations", "hybrid-fno-no-warmup"), ("hybrid-equations-warmup", "hybrid-fno"))
+                  ("hybrid-equations-warmup", "td3"), ("hybrid-equations", "hybrid-fno-no-warmup"),
+                  ("hybrid-equations-warmup", "hybrid-fno"))
 #: the hybrids whose targets (issue 16's acceptance) the README checks
 TARGETED = ("hybrid-fno", "hybrid-equations", "hybrid-equations-warmup")
 
@@ -334,11 +335,13 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         lines.append(f"| {name} | {_ms(r['first_gain_kg'], '+.1f')} | {_ms(r['dip_kg'], '+.1f')} | "
                      f"{_ms(r['batches_to_recipe'], '.0f')} | {_ms(r['batches_to_mpc'], '.0f')} | "
                      f"{_ms(r['regret_kg'], ',.0f')} |")
-    lines += ["", "![learning curves](learning_curves.png)", "", "## hybrid-fno against each method", "",
-              "Paired by held-out seed (each method's yield averaged over its training seeds), mean difference "
-              "with a 95 % t-interval over the seeds:", "", "| hybrid-fno minus | kg | 95 % interval | hybrid better on |",
-              "|---|---:|---|---:|"]
+    lines += ["", "![learning curves](learning_curves.png)"]
     paired = res["analysis"]["paired_vs_hybrid_fno"]
+    if paired:
+        lines += ["", "## hybrid-fno against each method", "",
+                  "Paired by held-out seed (each method's yield averaged over its training seeds), mean difference "
+                  "with a 95 % t-interval over the seeds:", "",
+                  "| hybrid-fno minus | kg | 95 % interval | hybrid better on |", "|---|---:|---|---:|"]
     for name, p in paired.items():
         lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} |")
 

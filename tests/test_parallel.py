@@ -125,7 +125,8 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert w["batches_to_td3_final"] == [2.0, 2.0] and w["td3_plant_batches"] == 4
     assert all(b != b for b in t["hybrid-equations"]["batches_to_td3_final"])   # never within the budget
     pairs = {(p["a"], p["b"]): p for p in res["paired_hybrid_equations"]}
-    assert set(pairs) == {("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3")}
+    assert set(pairs) == {("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3"),
+                          ("hybrid-equations-warmup", "td3")}
     assert abs(pairs[("hybrid-equations-warmup", "hybrid-equations")]["mean_kg"] - 20.0) < 1e-9
     assert pairs[("hybrid-equations", "td3")]["wins"] == 3
     # the README states the targets and the verdicts
@@ -148,3 +149,4 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
             "**met** (2 batches; TD3 +100.0 kg in 4, half 2) |") in text
     assert "| hybrid-equations | not met (-100.0 kg) | not met (+190.0 against +200.0 kg" in text
     assert "hybrid-equations-warmup beats hybrid-equations (+20.0 kg" in text
+    assert "## hybrid-fno against each method" not in text          # no hybrid-fno among the runs
