@@ -365,7 +365,8 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                   "`hybrid-equations`: the world model is IndPenSim's equations (`operators.mechanistic.TorchPlant`) "
                   "from the UKF's estimate of each plant state, without warm-up; `hybrid-equations-warmup` adds as many "
                   "warm-up batches as hybrid-fno's, the equations' own: the population's mean plant stepped from "
-                  "t = 0 (`policies.hybrid._equations_warmup`). Paired by held-out seed as above:", "",
+                  "t = 0 (`policies.hybrid._equations_warmup`). Paired by held-out seed (each method's yield averaged "
+                  "over its training seeds), mean difference with a 95 % t-interval over the seeds:", "",
                   "| difference | kg | 95 % interval | first better on |", "|---|---:|---|---:|"]
         for p in eq:
             lines.append(f"| {p['a']} minus {p['b']} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] "
