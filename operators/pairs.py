@@ -15,10 +15,10 @@ by the move and what the plant's loops do about it.
 each; ``pair_windows`` cuts paired training windows from them, both runs'
 windows at the same start, at or after the switch. ``pair_loss`` is the error
 of the model's predicted difference between the two rollouts against the
-plant's, each (step, channel) in units of the plant's differences' spread
-over all pairs of the difference accrued in the window (``pair_scale``): what
-the model is asked is the response, not the level, which the ordinary rollout
-loss already trains.
+plant's, each (step, channel) in units of the spread, over all pairs, of the
+difference the plant accrues within a window (``pair_scale``): what the model
+is asked is the response, not the level, which the ordinary rollout loss
+already trains. ``results/response-ablation-v1`` measures what it does.
 """
 from __future__ import annotations
 
@@ -36,8 +36,8 @@ from .data import Trajectories, simulated_trajectories, windows
 from .response import moved_table
 from .surrogate import step_yield_kg
 
-#: simulator seeds of the pairs' base batches (far from every dataset's: ``pendata generate --seed S`` uses
-#: 1 + S * 10^6 ..), per training seed
+#: simulator seeds of the pairs' base batches, per training seed: ``pendata generate --seed S`` uses
+#: 1 + S * 10^6 .., so these are dataset seed 900's, which no shipped dataset, script or test uses
 PAIR_SEED0 = 900_000_000
 #: the relative size of a move: |factor - 1| uniform in this range, either sign
 MOVE_RANGE = (0.05, 0.10)
