@@ -28,12 +28,12 @@ import numpy as np
 import torch
 
 from pendata.env import ENV_ACTIONS
-from pendata.sim.engine import Engine, Settings
+from pendata.sim.engine import Engine
 from pendata.strategies import assign, on_plant, plan_batches
 
 from .base import MODEL_INPUTS, STATES, History, ModelError, WorldModel
 from .data import Trajectories, simulated_trajectories, windows
-from .response import moved_table
+from .response import _simulate, moved_table
 from .surrogate import step_yield_kg
 
 #: simulator seeds of the pairs' base batches, per training seed: ``pendata generate --seed S`` uses
@@ -88,16 +88,10 @@ def simulate_pairs(batches: int, moves: int, n_hist: int, steps: int, seed: int 
     # the switch: row k0 is the last state before the move (table row k0 is the input over (k0, k0 + 1])
     switch = rng.integers(n_hist - 1, eng.n_steps - steps, of.size)
     moved_tabs = np.stack([moved_table(tables[b], n, f, k) for b, n, f, k in zip(of, names, factors, switch)])
-
-    def run(pl, tabs):
-        e = Engine(dt_minutes)
-        rows0 = e.reset([p.seed for p in pl], Settings(fault=np.array([p.fault for p in pl]),
-                                                        paa_control=np.array([p.paa_control for p in pl])))
-        return np.concatenate([rows0[:, None], e.run(tabs)], axis=1)
-
-    base = simulated_trajectories(run(plans, tables), eng.dt_h, seeds, states, actions)
-    moved = simulated_trajectories(run([plans[b] for b in of], moved_tabs), eng.dt_h, [seeds[b] for b in of],
-                                   states, actions)
+    # "dataset": each plan under its own settings, which on_plant set to the dataset's plant
+    base = simulated_trajectories(_simulate(plans, tables, "dataset", dt_minutes), eng.dt_h, seeds, states, actions)
+    moved = simulated_trajectories(_simulate([plans[b] for b in of], moved_tabs, "dataset", dt_minutes), eng.dt_h,
+                                   [seeds[b] for b in of], states, actions)
     return PairData(base, moved, of, switch, names, factors)
 
 

@@ -82,8 +82,10 @@ class TrainConfig:
             raise ModelError(f"unknown {self.family} hyper-parameter(s) {', '.join(unknown)} "
                              f"(choose {', '.join(known)})")
         FAMILIES[self.family].check_hyper(dict(self.hyper))
-        if not (self.input_noise >= 0 and math.isfinite(self.input_noise)):
-            raise ModelError(f"input_noise must be a finite number >= 0 (got {self.input_noise})")
+        for name in ("input_noise", "weight_decay", "pair_weight", "pair_yield_weight"):
+            v = getattr(self, name)
+            if not (v >= 0 and math.isfinite(v)):
+                raise ModelError(f"{name} must be a finite number >= 0 (got {v})")
         if self.history_hours > BATCH_HOURS:
             raise ModelError(f"history_hours must be at most {BATCH_HOURS:g} (got {self.history_hours})")
         if type(self.known_parameters) is int and self.known_parameters in (0, 1):    # KEY=1 on a command line
@@ -95,17 +97,11 @@ class TrainConfig:
             raise ModelError(f"response_pairs must be an integer >= 0 (got {self.response_pairs!r})")
         if isinstance(self.pair_moves, bool) or not isinstance(self.pair_moves, int) or self.pair_moves < 1:
             raise ModelError(f"pair_moves must be a positive integer (got {self.pair_moves!r})")
-        if not (self.pair_weight >= 0 and math.isfinite(self.pair_weight)):
-            raise ModelError(f"pair_weight must be a finite number >= 0 (got {self.pair_weight})")
-        if not (self.pair_yield_weight >= 0 and math.isfinite(self.pair_yield_weight)):
-            raise ModelError(f"pair_yield_weight must be a finite number >= 0 (got {self.pair_yield_weight})")
         if self.response_pairs and self.known_parameters:
             raise ModelError("response_pairs: simulated pairs carry no seeded-parameter channels "
                              "(known_parameters must be false)")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
-        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
-            raise ModelError(f"weight_decay must be a finite number >= 0 (got {self.weight_decay})")
 
 
 def same_training(training: dict, cfg: TrainConfig) -> bool:

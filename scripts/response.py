@@ -269,8 +269,7 @@ def main() -> int:
                 (tmp / "README.md").write_text("\n".join(head) + "\n" + text + "\n".join(summary) + "\n")
                 (tmp / "results.json").write_text(json.dumps(
                     {"config": cfg.to_dict(), "dev_seeds": dev,
-                     "ablation": [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]}
-                                  for a in ablation]}, indent=1) + "\n")
+                     "ablation": _ablation_records(ablation)}, indent=1) + "\n")
             print(f"wrote {args.ablation_out}", file=sys.stderr)
         return 0
 
@@ -335,11 +334,15 @@ def main() -> int:
              "gradient": grads,
              "accuracy": {k: {"dataset": v["tr"].source, "models": v["accuracy"], "references": v["references"]}
                           for k, v in sets.items()},
-             "ablation": [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]}
-                          for a in ablation]}, indent=1) + "\n")
+             "ablation": _ablation_records(ablation)}, indent=1) + "\n")
         (tmp / "README.md").write_text(text)
     print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
     return 0
+
+
+def _ablation_records(ablation: list[dict]) -> list[dict]:
+    """The ablation's rows as results.json keeps them: the response record replaced by its cells."""
+    return [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]} for a in ablation]
 
 
 def _fmt(v: float, spec: str = "+.0f") -> str:
