@@ -1,7 +1,9 @@
 """One protocol for every policy: the same held-out seeds, the same environment, the same metrics."""
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -92,3 +94,24 @@ def figure(path, results: list[dict]) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=80)
     plt.close(fig)
+
+
+#: the file in a trained policy's folder that holds its final evaluation (``run_policy``'s record without the
+#: traces), written by training so that a comparison on the same seeds need not run it again
+EVALUATION = "evaluation.json"
+
+
+def write_evaluation(folder: str | Path, ev: dict) -> None:
+    """``run_policy``'s record ``ev`` without its traces into ``folder`` (being written)."""
+    (Path(folder) / EVALUATION).write_text(json.dumps({k: v for k, v in ev.items() if k != "traces"}, indent=1))
+
+
+def saved_evaluation(folder: str | Path, seeds, obs: str) -> dict | None:
+    """The evaluation training wrote into a policy folder if it is of ``seeds`` under ``obs``; else None
+    (none written, unreadable, or of other seeds)."""
+    try:
+        ev = json.loads((Path(folder) / EVALUATION).read_text())
+    except (OSError, ValueError):
+        return None
+    ok = isinstance(ev, dict) and ev.get("seeds") == [int(s) for s in seeds] and ev.get("obs") == obs
+    return ev if ok else None

@@ -492,7 +492,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
 
     from .baselines import RecipePolicy
     from .buffer import EpisodeBuffer
-    from .evaluate import run_policy, versus
+    from .evaluate import run_policy, versus, write_evaluation
     from .networks import ActorPolicy, PolicyConfig, PolicyError, save_policy
     from .registry import agent_spec
     from .train import TRAIN_SEED0, policy_card
@@ -690,6 +690,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     def save_refits(tmp):
         for i, m in enumerate(refits):        # each refit world model, a checkpoint naming what it was refit on
             m.save(tmp / "world-models" / f"refit-{i + 1}")
+        write_evaluation(tmp, ev)
 
     folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record), extra=save_refits)
     return folder, record

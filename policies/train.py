@@ -34,6 +34,7 @@ from pendata.env import ENV_ACTIONS, OBS_SETS, PenSimVectorEnv
 from .buffer import ReplayBuffer
 from .checkpoint import has_state, read_state, rng_state, set_rng_state, write_state
 from .cql import CQLConfig
+from .evaluate import write_evaluation
 from .hybrid import HybridConfig
 from .networks import ActorPolicy, PolicyConfig, PolicyError, normaliser, save_policy
 from .registry import AGENTS, agent_spec
@@ -387,8 +388,12 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
               "eval_summary": ev["summary"], "constraint_violations": ev["summary"]["constraint_violations"]["mean"],
               "batch_yields_kg": prog.batch_yields, **offline_record}
     pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
-    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record),
-                         extra=lambda tmp: _save_state(tmp, cfg, pcfg, agent, buf, rng, prog), replace=resume)
+    def extra(tmp: Path) -> None:
+        _save_state(tmp, cfg, pcfg, agent, buf, rng, prog)
+        write_evaluation(tmp, ev)
+
+    folder = save_policy(out, pcfg, agent.modules(), policy_card(out.name, pcfg, record), extra=extra,
+                         replace=resume)
     shutil.rmtree(partial, ignore_errors=True)
     return folder, record
 

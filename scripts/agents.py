@@ -151,7 +151,7 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -
     ``imagined``) and the seconds this call took. A job of ``pendata.parallel.run_jobs``: local or a Ray task."""
     from operators import load_pretrained as load_world_model
     from policies import load_pretrained
-    from policies.evaluate import run_policy
+    from policies.evaluate import run_policy, saved_evaluation
     from policies.hybrid import imagined_gain
 
     torch.set_num_threads(1)            # evaluation as the driver runs it (training sets cfg.threads)
@@ -160,8 +160,10 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -
     folder = run_folder(work, name, cfg)
 
     def evaluate():
-        ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
-        ev.pop("traces")
+        ev = saved_evaluation(folder, eval_seeds, cfg.obs)       # training evaluated it on the same seeds
+        if ev is None:
+            ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
+            ev.pop("traces")
         return ev
 
     ev = _json_cached(folder.with_suffix(".eval.json"), evaluate)

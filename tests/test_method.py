@@ -184,6 +184,17 @@ def test_the_hybrid_trains_warms_up_and_its_folder_loads_to_the_same_actions(wor
     obs = np.random.default_rng(0).uniform(0, 1, (5, len(OBS_SETS["estimated"]))).astype(np.float32) * 100
     again = load_pretrained(folder)
     assert np.array_equal(pol.act(obs), again.act(obs)) and pol.act(obs).shape == (5, 6)
+    # the evaluation training wrote is the loaded policy's under the same protocol (the comparison reuses it)
+    from policies.evaluate import run_policy, saved_evaluation
+
+    saved = saved_evaluation(folder, [101], "estimated")
+    fresh = run_policy(again, [101], obs="estimated")
+    fresh.pop("traces")
+    same = ("seeds", "obs", "per_batch", "summary", "model_steps_per_batch")          # not its name or wall time
+    assert saved is not None and json.dumps({k: saved[k] for k in same}) == json.dumps({k: fresh[k] for k in same})
+    assert saved["summary"]["yield_kg"]["mean"] == rec["eval_yield_kg"]
+    assert saved_evaluation(folder, [102], "estimated") is None and saved_evaluation(folder, [101], "oracle") is None
+    assert saved_evaluation(tmp_path, [101], "estimated") is None
     with pytest.raises(PolicyError, match="reads 'S'"):
         pol.config.__class__(**{**pol.config.__dict__, "obs_names": OBS_SETS["online"]}).input_columns()
 
@@ -198,6 +209,8 @@ def test_cql_trains_on_a_dataset_alone(world, tmp_path):
     assert r.returncode == 0, r.stderr
     rec = json.loads((tmp_path / "c" / "config.json").read_text())["training"]["record"]
     assert rec["plant_steps"] == 0 and rec["offline_updates"] == 40 and rec["updates"] == 40
+    ev = json.loads((tmp_path / "c" / "evaluation.json").read_text())       # the final evaluation, kept
+    assert ev["seeds"] == [101] and ev["summary"]["yield_kg"]["mean"] == rec["eval_yield_kg"]
     assert rec["offline_transitions"] == 3 * 1150 and rec["offline_dataset"]["fingerprint"]
 
 
