@@ -59,7 +59,36 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 #: ``clock``: whether a model reads the culture time (h / 230) as an input; without it the dynamics must
 #: come from the states and inputs alone (the plant's equations do not read the clock: its schedule is
 #: in the inputs), and a rate cannot be learned as a function of time that holds only along the recipe
-COMMON = {"balances": 0, "clock": 1}
+#: ``sugar_scale`` (g/L): when positive, the model reads, predicts and is scored on the sugar S as
+#: w = asinh(S / sugar_scale), linear below the scale and logarithmic above it. In the production phase S
+#: sits at 0.0005-0.0025 g/L, where IndPenSim's production rate is a Gaussian of S (mean 0.002, sd 0.0015
+#: g/L) and the feed moves yield through it; in units of S's spread over a batch (0.5 g/L, the early
+#: phase's sugar) that range is a few thousandths, too fine for a network to read or a loss to score
+#: (results/response-ablation-v2). 0: S as it is
+COMMON = {"balances": 0, "clock": 1, "sugar_scale": 0.0}
+#: the channel ``sugar_scale`` warps
+WARPED = "S"
+
+
+def warp_index(hyper: dict, states) -> tuple[int | None, float]:
+    """(index of the warped channel in ``states``, its scale) under resolved ``hyper``; (None, 0) if none."""
+    c = hyper.get("sugar_scale", 0.0)
+    if isinstance(c, bool) or not isinstance(c, (int, float)) or not (0.0 <= c < float("inf")):
+        raise ModelError(f"sugar_scale must be a number of g/L >= 0 (got {c!r})")
+    if not c:
+        return None, 0.0
+    if WARPED not in states:
+        raise ModelError(f"sugar_scale needs the state {WARPED}")
+    return list(states).index(WARPED), float(c)
+
+
+def warp_array(x: np.ndarray, index: int | None, scale: float) -> np.ndarray:
+    """``WorldModel.warp`` on a numpy array (..., S) of physical states."""
+    if index is None:
+        return x
+    x = np.array(x, dtype=np.float64, copy=True)
+    x[..., index] = np.arcsinh(x[..., index] / scale)
+    return x
 
 
 def _finite(v) -> bool:
@@ -208,6 +237,24 @@ class WorldModel(nn.Module):
         self.clock = self.hyper["clock"]
         if self.clock not in (0, 1):
             raise ModelError(f"clock must be 0 or 1 (got {self.clock!r})")
+        self._warp_i, self.sugar_scale = warp_index(self.hyper, config.states)
+        if self._warp_i is not None and self.balances:
+            self._dil_w = self._dil.index(self._warp_i) if self._warp_i in self._dil else None
+
+    def warp(self, states: torch.Tensor) -> torch.Tensor:
+        """Physical states (..., S) in the model's own units: S as asinh(S / sugar_scale) (``COMMON``)."""
+        i = self._warp_i
+        if i is None:
+            return states
+        return torch.cat([states[..., :i], torch.asinh(states[..., i:i + 1] / self.sugar_scale),
+                          states[..., i + 1:]], dim=-1)
+
+    def unwarp(self, w: torch.Tensor) -> torch.Tensor:
+        """The inverse of ``warp``."""
+        i = self._warp_i
+        if i is None:
+            return w
+        return torch.cat([w[..., :i], self.sugar_scale * torch.sinh(w[..., i:i + 1]), w[..., i + 1:]], dim=-1)
 
     @classmethod
     def check_hyper(cls, hyper: dict) -> None:
@@ -241,7 +288,8 @@ class WorldModel(nn.Module):
         self._dil = [states.index(c) for c in BALANCES["diluted"]]
 
     def _balanced(self, h: History, rate: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
-        """The network's rate (B, S) plus the material balances: volume by the flows, dilution."""
+        """The network's rate (B, S) plus the material balances: volume by the flows, dilution; ``h`` in
+        physical units, the rate in the model's (``warp``: a warped channel's dilution by the chain rule)."""
         last, a = h.states[:, -1], h.actions[:, -1]
         fs = self._flow_s                                                    # state flows over the interval
         flows = (last[:, fs] + dt * rate[:, fs]).clamp_min(0.0)
@@ -250,7 +298,13 @@ class WorldModel(nn.Module):
         outflow = a[:, self._out_a].sum(-1) + flows[:, n_in:].sum(-1)
         add = torch.zeros_like(rate)
         add[:, self._v] = inflow - outflow
-        add[:, self._dil] = -last[:, self._dil] * (inflow / last[:, self._v].clamp_min(1.0))[:, None]
+        dil = -last[:, self._dil] * (inflow / last[:, self._v].clamp_min(1.0))[:, None]
+        if self._warp_i is not None and self._dil_w is not None:     # d asinh(S/c)/dS = 1/sqrt(S^2 + c^2)
+            j = self._dil_w
+            s = last[:, self._warp_i:self._warp_i + 1]
+            dil = torch.cat([dil[:, :j], dil[:, j:j + 1] / torch.sqrt(s * s + self.sugar_scale ** 2),
+                             dil[:, j + 1:]], dim=1)
+        add[:, self._dil] = dil
         return rate + add
 
     # -- to override
@@ -282,11 +336,12 @@ class WorldModel(nn.Module):
     def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """The state (B, S) at t_k + dt_next after the history's last point."""
         dt = dt_next.reshape(-1, 1).to(h.states.dtype)
-        z = self.encode(h)
+        hw = h if self._warp_i is None else History(self.warp(h.states), h.actions, h.t)
+        z = self.encode(hw)
         rate = (self.core(z, dt / 0.2) + self.skip(z[:, -1])) * self.rate_std
         if self.balances:
             rate = self._balanced(h, rate, dt)
-        return torch.maximum(h.states[:, -1] + dt * rate, self.lower)
+        return self.unwarp(torch.maximum(hw.states[:, -1] + dt * rate, self.lower))
 
     def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
         """Open-loop predictions (B, T, S) under future_actions (B, T, A) over intervals dts (B, T).

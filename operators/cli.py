@@ -46,7 +46,8 @@ def _cmd_train(args) -> int:
                       rollout_steps=args.rollout_steps, input_noise=args.input_noise,
                       samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper,
                       threads=args.threads, response_pairs=args.response_pairs, pair_moves=args.pair_moves,
-                      pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight)
+                      pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight,
+                      pair_pulse=args.pair_pulse)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -203,6 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the pairs' loss against the rollout loss (with --response-pairs)")
     t.add_argument("--pair-yield-weight", type=float, default=TrainConfig.pair_yield_weight,
                    help="within the pairs' loss, the difference in penicillin gained against the states' (weight 1)")
+    t.add_argument("--pair-pulse", type=int, default=TrainConfig.pair_pulse, metavar="STEPS",
+                   help="the pairs' moves last STEPS steps, their windows from the move on (with --response-pairs); "
+                        "0: to the end of the batch")
     t.add_argument("--members", type=int, default=1,
                    help="train an ensemble of this many members (seeds --seed, --seed + 1, ...) into one folder")
     t.add_argument("--bootstrap", action="store_true",

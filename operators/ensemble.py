@@ -231,6 +231,7 @@ class Ensemble(WorldModel):
                               for i in range(0, b, self.chunk)], dim=1)
         m0 = self.members[0]
         dt = dt_next.reshape(-1, 1).to(states.dtype)
+        physical, states = states, m0.warp(states)          # the members' own units (``WorldModel.warp``)
         z = self._encode(states, actions, t)
         P = self._stacked()
         dtk = (dt / 0.2).expand(kk, -1, -1)
@@ -241,11 +242,11 @@ class Ensemble(WorldModel):
         else:                                    # a recurrence: one member at a time
             core = torch.stack([m.core(z[i], dt / 0.2) for i, m in enumerate(self.members)])
         rate = (core + _lin(P, "skip", z[:, :, -1])) * m0.rate_std
-        last = states[:, :, -1]
         if m0.balances:
-            flat = History(last.reshape(kk * b, 1, -1), actions[:, -1:].repeat(kk, 1, 1), t[:, -1:].repeat(kk, 1))
+            flat = History(physical[:, :, -1].reshape(kk * b, 1, -1), actions[:, -1:].repeat(kk, 1, 1),
+                           t[:, -1:].repeat(kk, 1))
             rate = m0._balanced(flat, rate.reshape(kk * b, -1), dt.repeat(kk, 1)).reshape(kk, b, -1)
-        return torch.maximum(last + dt * rate, m0.lower)
+        return m0.unwarp(torch.maximum(states[:, :, -1] + dt * rate, m0.lower))
 
     def member_forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """Every member's state (K, B, S) at t_k + dt_next after the history's last point."""
@@ -283,7 +284,8 @@ class Ensemble(WorldModel):
     def disagreement(self, preds: torch.Tensor, dt_h: float | None = None) -> torch.Tensor:
         """One number per sample (...): the norm over channels of the members' std in per-step units."""
         dt_h = dt_h or self.config.train_dt_h
-        return (preds.std(dim=0, unbiased=preds.shape[0] > 1) / (self.rate_std * dt_h)).norm(dim=-1)
+        w = self.members[0].warp(preds)
+        return (w.std(dim=0, unbiased=preds.shape[0] > 1) / (self.rate_std * dt_h)).norm(dim=-1)
 
     def predict(self, h: History, dt_next: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(mean, calibrated spread), each (B, S), of the next state."""

@@ -13,7 +13,13 @@ by the move and what the plant's loops do about it.
 ``simulate_pairs`` runs ``batches`` base batches (``pendata.strategies``'
 ``mix-excite`` plans on the dataset's plant) and ``moves`` moved copies of
 each; ``pair_windows`` cuts paired training windows from them, both runs'
-windows at the same start, at or after the switch. ``pair_loss`` is the error
+windows at the same start, at or after the switch. A *pulse* (``pulse`` > 0)
+moves the input for that many steps only and its windows start at the switch:
+the transient the move sets off, which a hybrid agent's short imagined
+rollouts differentiate (the plant's H = 10 gradient is almost all of it: more
+sugar for one step makes more penicillin in that same step, through the
+production rate's Gaussian in S), and which logged trials that hold a step
+for 4-24 h show about once a day. ``pair_loss`` is the error
 of the model's predicted difference between the two rollouts against the
 plant's, each (step, channel) in units of the spread, over all pairs, of the
 difference the plant accrues within a window (``pair_scale``): what the model
@@ -58,17 +64,20 @@ class PairData:
     switch: np.ndarray      # (M,) the switch step (row index of the last unmoved state)
     inputs: list            # (M,) the moved input's name
     factors: np.ndarray     # (M,)
+    pulse: int = 0          # steps a move lasts (0: to the end of the batch)
     scale: torch.Tensor | None = None   # (steps, states) the plant's difference spread, set by pair_scale
     yield_scale: torch.Tensor | None = None   # (steps,) the spread of the pairs' yield differences, likewise
 
 
 def simulate_pairs(batches: int, moves: int, n_hist: int, steps: int, seed: int = 0, plant: str = "env",
-                   dt_minutes: float = 12.0, states=None, actions=None, part: int = 0) -> PairData:
+                   dt_minutes: float = 12.0, states=None, actions=None, part: int = 0, pulse: int = 0) -> PairData:
     """``batches`` base batches and ``moves`` moved copies of each (one input scaled from a random switch step
-    after the model's first history window to ``steps`` before the end), simulated from t = 0. ``part`` picks
-    disjoint base seeds and draws (e.g. 0 for training, 1 for validation)."""
+    after the model's first history window to ``steps`` before the end, for ``pulse`` steps or, 0, to the end),
+    simulated from t = 0. ``part`` picks disjoint base seeds and draws (e.g. 0 for training, 1 for validation)."""
     if batches < 1 or moves < 1:
         raise ModelError(f"pairs need at least one base batch and one move (got {batches}, {moves})")
+    if isinstance(pulse, bool) or not isinstance(pulse, int) or pulse < 0:
+        raise ModelError(f"pairs: pulse must be an integer number of steps >= 0 (got {pulse!r})")
     if seed < 0:
         raise ModelError(f"pairs: seed must be >= 0 (got {seed})")
     states = STATES if states is None else states
@@ -87,22 +96,24 @@ def simulate_pairs(batches: int, moves: int, n_hist: int, steps: int, seed: int 
     factors = 1.0 + rng.choice([-1.0, 1.0], of.size) * rng.uniform(*MOVE_RANGE, of.size)
     # the switch: row k0 is the last state before the move (table row k0 is the input over (k0, k0 + 1])
     switch = rng.integers(n_hist - 1, eng.n_steps - steps, of.size)
-    moved_tabs = np.stack([moved_table(tables[b], n, f, k) for b, n, f, k in zip(of, names, factors, switch)])
+    moved_tabs = np.stack([moved_table(tables[b], n, f, k, k + pulse if pulse else None)
+                           for b, n, f, k in zip(of, names, factors, switch)])
     # "dataset": each plan under its own settings, which on_plant set to the dataset's plant
     base = simulated_trajectories(_simulate(plans, tables, "dataset", dt_minutes), eng.dt_h, seeds, states, actions)
     moved = simulated_trajectories(_simulate([plans[b] for b in of], moved_tabs, "dataset", dt_minutes), eng.dt_h,
                                    [seeds[b] for b in of], states, actions)
-    return PairData(base, moved, of, switch, names, factors)
+    return PairData(base, moved, of, switch, names, factors, pulse)
 
 
 def pair_windows(pairs: PairData, n_hist: int, steps: int, idx: np.ndarray, rng: np.random.Generator,
                  start_after: int = START_AFTER) -> tuple[dict, dict]:
     """Windows of the moved runs ``idx`` and of their base batches, both starting at the switch plus a uniform
-    0 .. ``start_after`` steps (within the batch)."""
+    0 .. ``start_after`` steps (within the batch); a pulse's at the switch."""
     n = pairs.base.t.shape[1]
     k0 = pairs.switch[idx]
     last = n - 1 - steps
-    k = k0 + np.minimum(rng.integers(0, start_after + 1, idx.size), last - k0)
+    after = 0 if pairs.pulse else start_after
+    k = k0 + np.minimum(rng.integers(0, after + 1, idx.size), last - k0)
     return (windows(pairs.base, n_hist, k, pairs.of[idx], steps), windows(pairs.moved, n_hist, k, idx, steps))
 
 

@@ -130,11 +130,12 @@ class Runs:
         return moved_table(self.base_tables, name, f, self.switch_step(s))
 
 
-def moved_table(tables: np.ndarray, name: str, factor: float, k0: int) -> np.ndarray:
-    """Inputs (..., n_steps, 7) with one input scaled by ``factor`` on every step from k0 on, within its bounds."""
+def moved_table(tables: np.ndarray, name: str, factor: float, k0: int, until: int | None = None) -> np.ndarray:
+    """Inputs (..., n_steps, 7) with one input scaled by ``factor`` on every step from k0 on (to step ``until``,
+    exclusive; None: the end), within its bounds."""
     j = ctl.MANIPULATED.index(name)
     out = tables.copy()
-    out[..., k0:, j] = np.clip(out[..., k0:, j] * factor, *BOUNDS[name])
+    out[..., k0:until, j] = np.clip(out[..., k0:until, j] * factor, *BOUNDS[name])
     return out
 
 

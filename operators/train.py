@@ -19,7 +19,19 @@ import torch
 
 from pendata.schema import window_points
 
-from .base import BATCH_HOURS, MODEL_INPUTS, STATES, History, ModelConfig, ModelError, WorldModel, compute_stats
+from .base import (
+    BATCH_HOURS,
+    COMMON,
+    MODEL_INPUTS,
+    STATES,
+    History,
+    ModelConfig,
+    ModelError,
+    WorldModel,
+    compute_stats,
+    warp_array,
+    warp_index,
+)
 from .data import PARAMETERS, all_starts, load_trajectories, windows
 from .registry import FAMILIES
 
@@ -61,6 +73,9 @@ class TrainConfig:
     #: within the pairs' loss, the weight of the difference in penicillin gained over the rollout (the response
     #: a planner or an agent reads) beside the states' (weight 1)
     pair_yield_weight: float = 0.0
+    #: the pairs' moves last this many steps (a pulse, its windows from the move on; ``operators.pairs``);
+    #: 0: from the switch to the end of the batch
+    pair_pulse: int = 0
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -97,6 +112,8 @@ class TrainConfig:
             raise ModelError(f"response_pairs must be an integer >= 0 (got {self.response_pairs!r})")
         if isinstance(self.pair_moves, bool) or not isinstance(self.pair_moves, int) or self.pair_moves < 1:
             raise ModelError(f"pair_moves must be a positive integer (got {self.pair_moves!r})")
+        if isinstance(self.pair_pulse, bool) or not isinstance(self.pair_pulse, int) or self.pair_pulse < 0:
+            raise ModelError(f"pair_pulse must be an integer number of steps >= 0 (got {self.pair_pulse!r})")
         if self.response_pairs and self.known_parameters:
             raise ModelError("response_pairs: simulated pairs carry no seeded-parameter channels "
                              "(known_parameters must be false)")
@@ -121,10 +138,11 @@ def _loss(model: WorldModel, batch: dict, noise: float = 0.0, gen: torch.Generat
     """
     states = batch["states"]
     if noise > 0:
-        states = states + noise * model.state_std * torch.randn(states.shape, generator=gen)
+        states = model.unwarp(model.warp(states) + noise * model.state_std * torch.randn(states.shape, generator=gen))
     h = History(states, batch["actions"], batch["t"])
     pred = model.rollout(h, batch["future_actions"], batch["dts"])
-    return (((pred - batch["targets"]) / (model.rate_std * batch["dts"][..., None])) ** 2).mean()
+    err = model.warp(pred) - model.warp(batch["targets"])        # in the model's units (``WorldModel.warp``)
+    return ((err / (model.rate_std * batch["dts"][..., None])) ** 2).mean()
 
 
 def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
@@ -145,10 +163,11 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     n_hist = window_points(cfg.history_hours, tr.dt_h)
     if n_hist >= tr.t.shape[1] - cfg.rollout_steps:
         raise ModelError(f"history of {cfg.history_hours} h is longer than the batches")
-    rates = np.diff(tr.states, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
-    stats = compute_stats(tr.states.reshape(-1, tr.states.shape[2]), tr.actions[:, :-1].reshape(-1, len(actions)),
-                          rates.reshape(-1, rates.shape[2]))
     hyper = {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}      # every hyper-parameter, written out
+    ws = warp_array(tr.states, *warp_index({**COMMON, **hyper}, STATES))  # the statistics in the model's units
+    rates = np.diff(ws, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
+    stats = compute_stats(ws.reshape(-1, ws.shape[2]), tr.actions[:, :-1].reshape(-1, len(actions)),
+                          rates.reshape(-1, rates.shape[2]))
     config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=actions,
                          history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
                          training=json.loads(json.dumps(asdict(cfg))))
@@ -173,7 +192,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         from . import pairs as pr
 
         sim = {"n_hist": n_hist, "steps": cfg.rollout_steps, "seed": cfg.seed, "plant": _plant_of(dataset, root),
-               "dt_minutes": tr.dt_h * 60.0, "actions": actions}
+               "dt_minutes": tr.dt_h * 60.0, "actions": actions, "pulse": cfg.pair_pulse}
         pairs = pr.simulate_pairs(cfg.response_pairs, cfg.pair_moves, **sim)
         floor = 0.01 * model.rate_std.detach() * float(tr.dt_h)
         pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, cfg.rollout_steps, floor, seed=cfg.seed)

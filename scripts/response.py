@@ -19,9 +19,10 @@ computed here:
   batches of the same mix; 1000 batches of which half are ``excite`` plant
   trials, every agent input stepped at random within +-10 %; the same on the
   control env's plant, ``--plant env``; ``excite1000-r128`` and ``excite1000env-r128`` on
-  request: training rollouts of 128 steps instead of 32; ``excite1000env-noclock``: no culture-time input), scored on
+  request: training rollouts of 128 steps instead of 32; ``excite1000env-noclock``: no culture-time input;
+  the training variants of ``TRAINING``: interventional pairs, pulses, the sugar's scale), scored on
   separate development seeds (``--dev-seeds``), the only seeds any choice was
-  made on.
+  made on. ``--ablation-ensemble`` also scores each variant's models as one ensemble.
 
 Trained models, datasets and evaluations are cached under ``--root`` and reused
 by a rerun with the same root.
@@ -81,7 +82,18 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-pairs": ("excite1000env", {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0}),
             # the same with the pairs' difference in penicillin gained weighted as much as the states' together
             "excite1000env-pairs-yield": ("excite1000env", {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0,
-                                                            "pair_yield_weight": 1.0})}
+                                                            "pair_yield_weight": 1.0}),
+            # the sugar read, predicted and scored as asinh(S / 0.5 mg/L) (operators.base.COMMON)
+            "excite1000env-sugar": ("excite1000env", {"hyper": (("sugar_scale", 5e-4),)}),
+            # one-step pulses instead of sustained moves, their windows from the pulse on (operators.pairs)
+            "excite1000env-pulses": ("excite1000env", {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0,
+                                                       "pair_yield_weight": 1.0, "pair_pulse": 1}),
+            "excite1000env-pulses-w20": ("excite1000env", {"response_pairs": 400, "pair_moves": 8,
+                                                           "pair_weight": 20.0, "pair_yield_weight": 1.0,
+                                                           "pair_pulse": 1}),
+            "excite1000env-pulses-sugar": ("excite1000env", {"response_pairs": 400, "pair_moves": 8,
+                                                             "pair_weight": 5.0, "pair_yield_weight": 1.0,
+                                                             "pair_pulse": 1, "hyper": (("sugar_scale", 5e-4),)})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -135,6 +147,34 @@ def trained_model(root: Path, variant: str, family: str, seed: int) -> tuple[Pat
         model.save(tmp)
         (tmp / "record.json").write_text(json.dumps(record, indent=2) + "\n")
     return folder, record["train_seconds"]
+
+
+#: the ``seed`` of an ablation row that is the ensemble of the variant's training seeds
+ENSEMBLE_SEED = "ensemble"
+
+
+def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -> tuple[Path, float]:
+    """The models of ``trained_model`` under ``seeds`` as one ensemble, its spread calibrated on the variant's
+    validation batches (what ``operators train --members K --threads 1`` trains: the same members), cached."""
+    from operators.ensemble import Ensemble
+    from operators.evaluate import spread_calibration
+
+    if len(seeds) < 2:
+        raise ValueError("an ensemble needs at least two training seeds")
+    folder = root / "models" / f"{variant}-{family}-ensemble-{'-'.join(map(str, seeds))}"
+    trained = [trained_model(root, variant, family, s) for s in seeds]
+    secs = float(sum(t for _, t in trained))
+    if (folder / "record.json").exists():
+        return folder, secs
+    members = [load(f) for f, _ in trained]
+    data, _ = TRAINING.get(variant, (variant, {}))
+    val = load_trajectories(generate(DATA[data], root / "datasets", name=NAMES[data], workers=1).path, "validation")
+    scale = spread_calibration(Ensemble.from_members(members), val)
+    ens = Ensemble.from_members(members, spread_scale=scale)
+    with atomic_folder(folder, replace=True) as tmp:
+        ens.save(tmp)
+        (tmp / "record.json").write_text(json.dumps({"train_seconds": secs, "seeds": seeds}, indent=2) + "\n")
+    return folder, secs
 
 
 def _accuracy(model, tr) -> dict:
@@ -194,6 +234,8 @@ def main() -> int:
                     help="data variants (empty: none)")
     ap.add_argument("--ablation-seeds", default="0,1", help="training seeds per variant")
     ap.add_argument("--ablation-family", default="fno", help="the family the ablation trains (default config)")
+    ap.add_argument("--ablation-ensemble", action="store_true",
+                    help="also score each variant's models under --ablation-seeds as one ensemble")
     ap.add_argument("--root", default=str(Path("/tmp") / "response-root"))
     ap.add_argument("--out", default=str(REPO / "results" / "response-v1"))
     ap.add_argument("--ablation-only", action="store_true",
@@ -214,6 +256,8 @@ def main() -> int:
         ap.error(f"--ablation: unknown variant(s) {', '.join(bad)} (choose {', '.join([*DATA, *TRAINING])})")
     if args.ablation_out and not args.ablation_only:
         ap.error("--ablation-out goes with --ablation-only")
+    if args.ablation_ensemble and len(set(tseeds)) < 2:
+        ap.error("--ablation-ensemble needs at least two --ablation-seeds")
     if set(seeds) & set(dev):
         ap.error("--seeds and --dev-seeds must be disjoint")
     cfg = ResponseConfig()
@@ -226,32 +270,37 @@ def main() -> int:
         default_test = load_trajectories(generate(DATA["default"], root / "datasets", name=NAMES["default"]).path,
                                          "test")
         dev_env = load_trajectories(generate(DEV_ENV, root / "datasets", name="indpensim-dev-env").path, None)
+        def score(v: str, seed, folder: Path, secs: float) -> None:
+            fp = _fingerprint(folder)
+            model = load(folder)
+            rec = _cached(root, "response", {"model": fp, "seeds": dev, "cfg": cfg.to_dict()},
+                          lambda m=model: response(ModelResponder(m, dev_runs), dev_runs))
+            acc = _cached(root, "rollout", {"model": fp, "data": default_test.source},
+                          lambda m=model: rollout_metrics(m, default_test))
+            acc_env = _cached(root, "rollout", {"model": fp, "data": dev_env.source},
+                              lambda m=model: rollout_metrics(m, dev_env))
+            # the H = 10 action gradient on the first development seeds (both strategies)
+            gdev = _cached(root, "gradient-dev", {"model": fp, "seeds": dev[:DEV_GRAD_SEEDS],
+                                                  "switch": GRAD_SWITCH_H, "steps": [10]},
+                           lambda m=model: gradient_check({"m": m}, held_out_plans(dev[:DEV_GRAD_SEEDS]),
+                                                          GRAD_SWITCH_H, (10,)))
+            ablation.append({"variant": v, "family": args.ablation_family, "seed": seed, "train_seconds": secs,
+                             "dev_env_full_nrmse": acc_env["rollout_nrmse"]["full"],
+                             "dev_env_yield_error_pct_median": acc_env["yield_error_pct_median"],
+                             "response": rec,
+                             "gradient_cosine_h10": {str(c["switch_h"]): c["models"]["m"]["cosine_median"]
+                                                     for c in gdev["cells"]},
+                             "gradient_h10": {str(c["switch_h"]): _per_input(c) for c in gdev["cells"]},
+                             "summary": _summary(rec["cells"]), "test_full_nrmse": acc["rollout_nrmse"]["full"],
+                             "test_yield_error_pct_median": acc["yield_error_pct_median"]})
+            print(f"ablation {v} s{seed}: {ablation[-1]['summary']['pass']}/{ablation[-1]['summary']['cells']} "
+                  f"cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+
         for v in variants:
             for s in tseeds:
-                folder, secs = trained_model(root, v, args.ablation_family, s)
-                fp = _fingerprint(folder)
-                model = load(folder)
-                rec = _cached(root, "response", {"model": fp, "seeds": dev, "cfg": cfg.to_dict()},
-                              lambda m=model: response(ModelResponder(m, dev_runs), dev_runs))
-                acc = _cached(root, "rollout", {"model": fp, "data": default_test.source},
-                              lambda m=model: rollout_metrics(m, default_test))
-                acc_env = _cached(root, "rollout", {"model": fp, "data": dev_env.source},
-                                  lambda m=model: rollout_metrics(m, dev_env))
-                # the H = 10 action gradient on the first development seeds (both strategies)
-                gdev = _cached(root, "gradient-dev", {"model": fp, "seeds": dev[:DEV_GRAD_SEEDS],
-                                                      "switch": GRAD_SWITCH_H, "steps": [10]},
-                               lambda m=model: gradient_check({"m": m}, held_out_plans(dev[:DEV_GRAD_SEEDS]),
-                                                              GRAD_SWITCH_H, (10,)))
-                ablation.append({"variant": v, "family": args.ablation_family, "seed": s, "train_seconds": secs,
-                                 "dev_env_full_nrmse": acc_env["rollout_nrmse"]["full"],
-                                 "dev_env_yield_error_pct_median": acc_env["yield_error_pct_median"],
-                                 "response": rec,
-                                 "gradient_cosine_h10": {str(c["switch_h"]): c["models"]["m"]["cosine_median"]
-                                                         for c in gdev["cells"]},
-                                 "summary": _summary(rec["cells"]), "test_full_nrmse": acc["rollout_nrmse"]["full"],
-                                 "test_yield_error_pct_median": acc["yield_error_pct_median"]})
-                print(f"ablation {v} s{s}: {ablation[-1]['summary']['pass']}/{ablation[-1]['summary']['cells']} "
-                      f"cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+                score(v, s, *trained_model(root, v, args.ablation_family, s))
+            if args.ablation_ensemble:           # the seeds' models as one ensemble, as `--members` trains them
+                score(v, ENSEMBLE_SEED, *ablation_ensemble(root, v, args.ablation_family, tseeds))
     if args.ablation_only:
         text = "\n".join(_ablation_lines(ablation, variants, dev))
         print(text)
@@ -260,8 +309,7 @@ def main() -> int:
             head = ["# What the response error comes from (written by `scripts/response.py --ablation-only`)", "",
                     f"Command: `python scripts/response.py {cmd}`; torch {torch.__version__}.", ""]
             summary = ["", "Mean over the training seeds (and, for the gradient, over the three switch times):", ""]
-            for v in variants:
-                rs = [a for a in ablation if a["variant"] == v]
+            for v, rs in _groups(ablation, variants):
                 cos = [c for a in rs for c in a["gradient_cosine_h10"].values()]
                 summary.append(f"- {v}: {np.mean([a['summary']['pass'] for a in rs]):.1f} cells of 108 pass; "
                                f"H = 10 gradient median cosine {np.mean(cos):.2f} (0.8 asked)")
@@ -345,6 +393,45 @@ def _ablation_records(ablation: list[dict]) -> list[dict]:
     return [{k: v for k, v in a.items() if k != "response"} | {"cells": a["response"]["cells"]} for a in ablation]
 
 
+def _groups(ablation: list[dict], variants: list[str]) -> list[tuple[str, list[dict]]]:
+    """The ablation's rows by variant: each variant's training seeds, then (if scored) their ensemble."""
+    out = []
+    for v in variants:
+        out.append((v, [a for a in ablation if a["variant"] == v and a["seed"] != ENSEMBLE_SEED]))
+        ens = [a for a in ablation if a["variant"] == v and a["seed"] == ENSEMBLE_SEED]
+        if ens:
+            out.append((f"{v}, ensemble of its seeds", ens))
+    return out
+
+
+def _per_input(cell: dict) -> dict:
+    """A gradient cell's per-input gradients (summed over the horizon; median over the batches) of the plant and
+    the model, and the model's median norm ratio."""
+    m = cell["models"]["m"]
+    return {"plant": np.median(cell["plant_per_input"], axis=0).tolist(),
+            "model": np.median(m["per_input"], axis=0).tolist(), "magnitude_ratio": m["magnitude_ratio_median"]}
+
+
+def _gradient_input_lines(ablation: list[dict], variants: list[str]) -> list[str]:
+    """The ablation's H = 10 gradients input by input, beside the plant's."""
+    if not ablation or "gradient_h10" not in ablation[0]:
+        return []
+    L = ["### The H = 10 gradient input by input", "",
+         "d(sum of the next 10 gains)/d a per input, summed over the 10 steps (kg per unit deviation, a unit being "
+         "the env's +-10 % of the recipe), median over the development batches; a variant's mean over its training "
+         "seeds; *norm ratio*: the median ratio of the model's gradient norm to the plant's.", "",
+         "| switch | | " + " | ".join(INPUTS) + " | norm ratio |", "|---|---|" + "---:|" * (len(INPUTS) + 1)]
+    for s in GRAD_SWITCH_H:
+        key = str(s)
+        L.append(f"| {s:g} h | plant | " + " | ".join(f"{x:+.3f}" for x in ablation[0]["gradient_h10"][key]["plant"])
+                 + " | 1 |")
+        for v, rs in _groups(ablation, variants):
+            g = [a["gradient_h10"][key] for a in rs]
+            L.append(f"| {s:g} h | {v} | " + " | ".join(f"{x:+.3f}" for x in np.mean([r["model"] for r in g], axis=0))
+                     + f" | {np.mean([r['magnitude_ratio'] for r in g]):.2f} |")
+    return L + [""]
+
+
 def _fmt(v: float, spec: str = "+.0f") -> str:
     return "–" if v is None or not np.isfinite(v) else format(v, spec)
 
@@ -363,7 +450,7 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
     fam = ablation[0]["family"]
     L = [f"## What the response error comes from ({fam.upper()}, development seeds)", "",
          f"{fam.upper()}s of the default training config (`operators train {fam}`) under training seeds "
-         f"{', '.join(str(s) for s in sorted({a['seed'] for a in ablation}))} on each data variant: "
+         f"{', '.join(str(s) for s in sorted({a['seed'] for a in ablation} - {ENSEMBLE_SEED}))} on each data variant: "
          + "; ".join(_variant_text(v) for v in variants)
          + f". Scored on development seeds {dev[0]}–{dev[-1]} (a recipe and an operator batch each), which no "
          "other section uses. Cells pass as in the acceptance: within +-25 kg where the plant's mean effect is "
@@ -371,14 +458,16 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
          f"as the section on it, on development seeds {dev[0]}–{dev[min(DEV_GRAD_SEEDS, len(dev)) - 1]}. Open-loop "
          "accuracy (mean over the seeds) on the default dataset's 10 test batches and on 20 development batches of "
          f"the env's plant (`pendata generate --batches {DEV_ENV.batches} --seed {DEV_ENV.seed} --plant env`) "
-         "beside it.", "",
+         "beside it."
+         + (" A row *ensemble of its seeds*: those models as one ensemble (the members' mean, the spread calibrated "
+            "on the variant's validation batches), the ensemble `operators train --members K --threads 1` trains."
+            if any(a["seed"] == ENSEMBLE_SEED for a in ablation) else ""), "",
          "| data | cells passing (of 108), per training seed | mean abs. error of the cells' mean change, 10 h / "
          "end of batch (kg) | Fs x1.1 8 h->end: model kg (plant) | Fg x1.1 8 h->end | pressure x1.1 8 h->end | "
          "Foil x1.1 8 h->end | gradient H = 10: median cosine at 50 / 120 / 180 h | default test split: full nRMSE P, "
          "median yield error % | env plant (20 development batches): full nRMSE P, median yield error % |",
          "|---|---|---|---|---|---|---|---|---|---|"]
-    for v in variants:
-        rs = [a for a in ablation if a["variant"] == v]
+    for v, rs in _groups(ablation, variants):
         passes = ", ".join(str(a["summary"]["pass"]) for a in rs)
 
         def col(name, rs=rs):
@@ -395,7 +484,7 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
         grad = ", ".join(" / ".join(f"{a['gradient_cosine_h10'][str(s)]:.2f}" for s in GRAD_SWITCH_H) for a in rs)
         L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | {grad} | "
                  f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} |")
-    return L + [""]
+    return L + [""] + _gradient_input_lines(ablation, variants)
 
 
 def _equation_lines(cfg, equations: dict) -> list[str]:

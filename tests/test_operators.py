@@ -251,7 +251,7 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
             "--quiet", "--hyper", "hidden=8", "--weight-decay", "0.05")
     assert r.returncode == 0, r.stderr
     written = json.loads((out / "config.json").read_text())
-    assert written["hyper"] == {"balances": 0, "clock": 1, "hidden": 8, "layers": 2}
+    assert written["hyper"] == {"balances": 0, "clock": 1, "hidden": 8, "layers": 2, "sugar_scale": 0.0}
     assert written["training"]["weight_decay"] == 0.05
     assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
     card = (out / "README.md").read_text()
@@ -559,3 +559,52 @@ def test_a_model_without_the_clock_reads_no_culture_time(data, trained, family):
         torch.testing.assert_close(ens(later, dt), model(later, dt), rtol=1e-4, atol=1e-4)
     with pytest.raises(ModelError, match="clock"):
         train(data, _small(family, hyper=(("clock", 2),)), log=lambda s: None)
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_a_warped_sugar_is_read_predicted_and_scored_as_asinh_and_its_dilution_follows_the_chain_rule(data, family):
+    """``sugar_scale``: S in the model's units is asinh(S / c); the training statistics are of it; with the
+    network's rate zero and the balances on, one step dilutes S by the physical balance to first order in dt;
+    the members' batched path of an ensemble reads it alike; a bad scale is one ModelError."""
+    from operators.base import warp_array
+    from operators.ensemble import Ensemble
+
+    c = 5e-4
+    model, _ = train(data, _small(family, hyper=(("sugar_scale", c), ("balances", 1))), log=lambda s: None)
+    names = list(model.config.states)
+    i = names.index("S")
+    tr = load_trajectories(data, "train")
+    np.testing.assert_allclose(model.config.stats["state_mean"][i], np.arcsinh(tr.states[..., i] / c).mean(),
+                               rtol=1e-6)
+    x = torch.tensor(tr.states[:2, ::97]).double()
+    torch.testing.assert_close(model.unwarp(model.warp(x)), x)
+    np.testing.assert_allclose(warp_array(x.numpy(), i, c)[..., i], np.arcsinh(x[..., i].numpy() / c))
+    # the network's rate and the skip path zero: what is left is the balances, in the warped units for S
+    zero = FAMILIES[family](model.config).double().eval()
+    zero.core = lambda z, dt: torch.zeros(z.shape[0], len(names), dtype=z.dtype)
+    n = model.config.n_history
+    te = load_trajectories(data, "test")
+    w = windows(te, n, np.array([300, 600, 900]), np.array([0, 1, 0]), 1)
+    h = History(w["states"].double(), w["actions"].double(), w["t"].double())
+    acts = list(model.config.actions)
+    a, last = h.actions[:, -1], h.states[:, -1]
+    for dt_h in (0.2, 0.02):
+        dt = torch.full((3,), dt_h, dtype=torch.float64)
+        with torch.no_grad():
+            got = zero(h, dt)
+        inflow = (sum(a[:, acts.index(f)] for f in ("Fs", "Fw", "Fpaa")) + got[:, names.index("Fa")]
+                  + got[:, names.index("Fb")])
+        want = last[:, i] * (1 - dt_h * inflow / last[:, names.index("V")])
+        err = ((got[:, i] - want) / (last[:, i] - want)).abs().max()       # relative to the dilution itself
+        assert err < (0.02 if dt_h == 0.2 else 0.002), (dt_h, err)
+    h32 = History(h.states.float(), h.actions.float(), h.t.float())
+    with torch.no_grad():
+        ens = Ensemble.from_members([model, model])
+        torch.testing.assert_close(ens(h32, torch.full((3,), 0.2)), model(h32, torch.full((3,), 0.2)),
+                                   rtol=1e-4, atol=1e-6)
+    for bad, msg in ((-1.0, "sugar_scale must be"), ("x", "sugar_scale must be")):
+        with pytest.raises(ModelError, match=msg):
+            FAMILIES[family](dataclasses.replace(model.config, hyper={**model.config.hyper, "sugar_scale": bad}))
+    with pytest.raises(ModelError, match="needs the state S"):
+        FAMILIES[family](ModelConfig(family=family, hyper={"sugar_scale": c},
+                                     states=tuple(s for s in names if s != "S")))

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from operators.base import ModelError
 from operators.ensemble import Ensemble
 from operators.response import (
     MechanisticModel,
@@ -317,6 +318,34 @@ def test_a_response_pair_is_one_batch_run_twice_with_one_input_moved_from_its_sw
     assert torch.allclose(g[:, 0], first) and g.shape == (12, steps)
 
 
+def test_a_pulse_pair_moves_its_input_for_its_steps_only_and_its_windows_start_at_the_move():
+    """simulate_pairs(pulse=n): the moved input is factor x the base's on the n steps from the switch and the
+    base's before and after; the windows read one history and two futures that differ from the first step."""
+    from operators.base import MODEL_INPUTS
+    from operators.pairs import pair_windows, simulate_pairs
+
+    n_hist, steps, pulse = 40, 4, 2
+    p = simulate_pairs(3, 4, n_hist, steps, seed=0, plant="env", pulse=pulse)
+    assert p.pulse == pulse
+    for m in range(12):
+        b, k0, j = p.of[m], p.switch[m], MODEL_INPUTS.index(p.inputs[m])
+        base, moved = p.base.actions[p.of[m]], p.moved.actions[m]
+        lo, hi = BOUNDS[p.inputs[m]]
+        want = np.clip(base[k0:k0 + pulse, j].astype(np.float64) * p.factors[m], lo, hi)
+        assert np.allclose(moved[k0:k0 + pulse, j], want, rtol=1e-6, atol=1e-6)
+        assert np.array_equal(moved[k0 + pulse:-1, j], base[k0 + pulse:-1, j])
+        assert np.array_equal(moved[:k0, j], base[:k0, j])
+        assert np.array_equal(p.moved.states[m, :k0 + 1], p.base.states[b, :k0 + 1])
+    wb, wm = pair_windows(p, n_hist, steps, np.arange(12), np.random.default_rng(0))    # no start_after
+    assert torch.equal(wb["states"], wm["states"])
+    assert torch.allclose(wb["t"][:, -1], torch.from_numpy(p.switch * p.base.dt_h).float())
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ModelError, match="pulse must be"):
+            simulate_pairs(1, 1, n_hist, steps, pulse=bad)
+        with pytest.raises(ModelError, match="pair_pulse must be"):
+            TrainConfig(family="mlp", pair_pulse=bad)
+
+
 def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
     """TrainConfig(response_pairs=N): the pairs come from the dataset's plant, their loss is recorded on
     training and validation pairs, weighting it in makes the model's predicted differences closer to the
@@ -343,7 +372,9 @@ def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
 
 
 @pytest.mark.parametrize("argv,msg", [(["--ablation-out", "x"], "--ablation-out goes with --ablation-only"),
-                                      (["--ablation", "excite1000env-pairz"], "unknown variant(s) excite1000env-pairz")])
+                                      (["--ablation", "excite1000env-pairz"], "unknown variant(s) excite1000env-pairz"),
+                                      (["--ablation-ensemble", "--ablation-seeds", "0,0"],
+                                       "--ablation-ensemble needs at least two")])
 def test_the_response_script_refuses_bad_flags_before_any_work(tmp_path, monkeypatch, capsys, argv, msg):
     from pathlib import Path
 
@@ -355,3 +386,50 @@ def test_the_response_script_refuses_bad_flags_before_any_work(tmp_path, monkeyp
         script.main()
     assert exc.value.code == 2 and msg in capsys.readouterr().err
     assert not (tmp_path / "root").exists()
+
+
+def test_the_ablation_ensemble_is_the_seeds_models_as_one_calibrated_ensemble(tmp_path, monkeypatch):
+    """scripts/response.py's ablation_ensemble: the variant's models under the seeds, loaded as one ensemble whose
+    prediction is their mean and whose spread is calibrated on the variant's validation batches; cached."""
+    from pathlib import Path
+
+    from operators import load
+    from operators.base import History
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import response as script
+
+    small = GenerateConfig(batches=10, split=(0.6, 0.2, 0.2), plant="env")
+    monkeypatch.setitem(script.DATA, "tiny", small)
+    monkeypatch.setitem(script.NAMES, "tiny", "indpensim-tiny")
+    calls = []
+
+    def trained(root, variant, family, seed):
+        calls.append(seed)
+        folder = root / "models" / f"{variant}-{family}-s{seed}"
+        if not (folder / "record.json").exists():
+            ds = generate(small, root / "datasets", name="indpensim-tiny").path
+            cfg = TrainConfig(family="mlp", epochs=1, samples_per_epoch=256, val_samples=128, rollout_steps=2,
+                              batch_size=64, threads=1, seed=seed)
+            model, rec = train(ds, cfg, log=lambda s: None)
+            model.save(folder)
+            (folder / "record.json").write_text('{"train_seconds": 1.5}')
+        return folder, 1.5
+
+    monkeypatch.setattr(script, "trained_model", trained)
+    folder, secs = script.ablation_ensemble(tmp_path, "tiny", "mlp", [0, 1])
+    assert secs == 3.0 and calls == [0, 1]
+    ens, members = load(folder), [load(tmp_path / "models" / f"tiny-mlp-s{s}") for s in (0, 1)]
+    assert ens.k == 2 and not torch.allclose(ens.spread_scale, torch.ones_like(ens.spread_scale))
+    n = members[0].config.n_history
+    g = torch.Generator().manual_seed(0)
+    hist = History(torch.rand(3, n, members[0].n_states, generator=g) * members[0].state_std + members[0].state_mean,
+                   torch.rand(3, n, len(members[0].config.actions), generator=g) * members[0].action_std,
+                   torch.arange(n, dtype=torch.float32).repeat(3, 1) * 0.2 + 20.0)
+    dt = torch.full((3,), 0.2)
+    with torch.no_grad():
+        torch.testing.assert_close(ens(hist, dt), (members[0](hist, dt) + members[1](hist, dt)) / 2,
+                                   rtol=1e-5, atol=1e-5)
+    before = (folder / "model.safetensors").read_bytes()
+    assert script.ablation_ensemble(tmp_path, "tiny", "mlp", [0, 1])[0] == folder     # cached: not rebuilt
+    assert (folder / "model.safetensors").read_bytes() == before
