@@ -231,7 +231,7 @@ def main() -> int:
     ap.add_argument("--grad-seeds", default="101-105", help="held-out seeds of the gradient check (both strategies)")
     ap.add_argument("--dev-seeds", default="201-210", help="development seeds of the ablation")
     ap.add_argument("--ablation", default="default,mix1000,excite1000,excite1000env",
-                    help="data variants (empty: none)")
+                    help="data or training variants (empty: none); VARIANT@0-4 trains that one under its own seeds")
     ap.add_argument("--ablation-seeds", default="0,1", help="training seeds per variant")
     ap.add_argument("--ablation-family", default="fno", help="the family the ablation trains (default config)")
     ap.add_argument("--ablation-ensemble", action="store_true",
@@ -248,16 +248,20 @@ def main() -> int:
     try:
         seeds, dev, gseeds = seed_list(args.seeds), seed_list(args.dev_seeds), seed_list(args.grad_seeds)
         tseeds = [int(s) for s in args.ablation_seeds.split(",")]
+        # VARIANT@SEEDS: that variant under its own training seeds (a range, or seeds joined by +)
+        vseeds = {v: seed_list(s.replace("+", ",")) if s else tseeds
+                  for v, _, s in (x.partition("@") for x in args.ablation.split(",") if x)}
     except ValueError:
-        ap.error("seed lists are comma-separated integers or ranges such as 101-110")
-    variants = [v for v in args.ablation.split(",") if v]
+        ap.error("seed lists are comma-separated integers or ranges such as 101-110 (VARIANT@0-4 or @0+2 in "
+                 "--ablation)")
+    variants = list(vseeds)
     bad = [v for v in variants if v not in DATA and v not in TRAINING]
     if bad:
         ap.error(f"--ablation: unknown variant(s) {', '.join(bad)} (choose {', '.join([*DATA, *TRAINING])})")
     if args.ablation_out and not args.ablation_only:
         ap.error("--ablation-out goes with --ablation-only")
-    if args.ablation_ensemble and len(set(tseeds)) < 2:
-        ap.error("--ablation-ensemble needs at least two --ablation-seeds")
+    if args.ablation_ensemble and not any(len(set(s)) > 1 for s in vseeds.values()):
+        ap.error("--ablation-ensemble needs a variant with at least two training seeds")
     if set(seeds) & set(dev):
         ap.error("--seeds and --dev-seeds must be disjoint")
     cfg = ResponseConfig()
@@ -297,10 +301,10 @@ def main() -> int:
                   f"cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
         for v in variants:
-            for s in tseeds:
+            for s in vseeds[v]:
                 score(v, s, *trained_model(root, v, args.ablation_family, s))
-            if args.ablation_ensemble:           # the seeds' models as one ensemble, as `--members` trains them
-                score(v, ENSEMBLE_SEED, *ablation_ensemble(root, v, args.ablation_family, tseeds))
+            if args.ablation_ensemble and len(set(vseeds[v])) > 1:    # as one ensemble, as `--members` trains it
+                score(v, ENSEMBLE_SEED, *ablation_ensemble(root, v, args.ablation_family, vseeds[v]))
     if args.ablation_only:
         text = "\n".join(_ablation_lines(ablation, variants, dev))
         print(text)
@@ -448,10 +452,13 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
     if not ablation:
         return []
     fam = ablation[0]["family"]
+    seeds = [[a["seed"] for a in ablation if a["variant"] == v and a["seed"] != ENSEMBLE_SEED] for v in variants]
     L = [f"## What the response error comes from ({fam.upper()}, development seeds)", "",
          f"{fam.upper()}s of the default training config (`operators train {fam}`) under training seeds "
-         f"{', '.join(str(s) for s in sorted({a['seed'] for a in ablation} - {ENSEMBLE_SEED}))} on each data variant: "
-         + "; ".join(_variant_text(v) for v in variants)
+         + (f"{', '.join(map(str, seeds[0]))} on each data variant: " if all(s == seeds[0] for s in seeds)
+            else "(listed per variant) on each data variant: ")
+         + "; ".join(_variant_text(v) + ("" if all(s == seeds[0] for s in seeds) else f", seeds {', '.join(map(str, s))}")
+                     for v, s in zip(variants, seeds))
          + f". Scored on development seeds {dev[0]}–{dev[-1]} (a recipe and an operator batch each), which no "
          "other section uses. Cells pass as in the acceptance: within +-25 kg where the plant's mean effect is "
          "below 25 kg, else sign right on >= 90 % of batches and the mean within +-25 % of the plant's. The gradient: "

@@ -374,7 +374,8 @@ def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
 @pytest.mark.parametrize("argv,msg", [(["--ablation-out", "x"], "--ablation-out goes with --ablation-only"),
                                       (["--ablation", "excite1000env-pairz"], "unknown variant(s) excite1000env-pairz"),
                                       (["--ablation-ensemble", "--ablation-seeds", "0,0"],
-                                       "--ablation-ensemble needs at least two")])
+                                       "--ablation-ensemble needs a variant with at least two"),
+                                      (["--ablation", "excite1000env@x"], "VARIANT@0-4")])
 def test_the_response_script_refuses_bad_flags_before_any_work(tmp_path, monkeypatch, capsys, argv, msg):
     from pathlib import Path
 
