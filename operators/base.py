@@ -63,8 +63,8 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 #: w = asinh(S / sugar_scale), linear below the scale and logarithmic above it. In the production phase S
 #: sits at 0.0005-0.0025 g/L, where IndPenSim's production rate is a Gaussian of S (mean 0.002, sd 0.0015
 #: g/L) and the feed moves yield through it; in units of S's spread over a batch (0.5 g/L, the early
-#: phase's sugar) that range is a few thousandths, too fine for a network to read or a loss to score
-#: (results/response-ablation-v2). 0: S as it is
+#: phase's sugar) that range is a few thousandths. On development seeds it did not improve the response or
+#: the action gradient, alone or with pulse pairs (results/response-ablation-v2), so it stays off. 0: S as it is
 COMMON = {"balances": 0, "clock": 1, "sugar_scale": 0.0}
 #: the channel ``sugar_scale`` warps
 WARPED = "S"

@@ -37,6 +37,7 @@ import hashlib
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -91,6 +92,8 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-pulses-w20": ("excite1000env", {"response_pairs": 400, "pair_moves": 8,
                                                            "pair_weight": 20.0, "pair_yield_weight": 1.0,
                                                            "pair_pulse": 1}),
+            "excite1000env-pulses-e20": ("excite1000env", {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0,
+                                                           "pair_yield_weight": 1.0, "pair_pulse": 1, "epochs": 20}),
             "excite1000env-pulses-sugar": ("excite1000env", {"response_pairs": 400, "pair_moves": 8,
                                                              "pair_weight": 5.0, "pair_yield_weight": 1.0,
                                                              "pair_pulse": 1, "hyper": (("sugar_scale", 5e-4),)})}
@@ -226,7 +229,8 @@ def _cell(rec: dict, name: str, factor: float, switch: float, horizon) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--models", default="fno-pensim-v1,mlp-pensim-v1,lstm-pensim-v1,fno-pensim-v2,mlp-pensim-v2",
-                    help="zoo names or checkpoint folders (missing zoo names are skipped)")
+                    help="zoo names or checkpoint folders, a folder as NAME=FOLDER to name it (missing zoo names "
+                         "are skipped)")
     ap.add_argument("--seeds", default="101-110", help="held-out seeds (each as a recipe and an operator batch)")
     ap.add_argument("--grad-seeds", default="101-105", help="held-out seeds of the gradient check (both strategies)")
     ap.add_argument("--dev-seeds", default="201-210", help="development seeds of the ablation")
@@ -335,15 +339,18 @@ def main() -> int:
                  for k in MECHANISTIC}
     passed = ", ".join(f"{k} {_summary(r['cells'])['pass']}/{len(r['cells'])}" for k, r in equations.items())
     print(f"equations: {passed} cells pass ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-    models, records = {}, {}
-    for name in args.models.split(","):
+    models, records, folders = {}, {}, {}
+    for spec in args.models.split(","):
+        name, _, where = spec.rpartition("=")          # NAME=FOLDER: a checkpoint folder under a name
+        name, where = name or where, where
         try:
-            models[name] = load_pretrained(name)
+            models[name] = load_pretrained(where)
         except ValueError as exc:
             print(f"skipping {name}: {exc}", file=sys.stderr)
+            continue
+        folders[name] = Path(where) if Path(where).is_dir() else REPO / "cards" / where
     for name, model in models.items():
-        folder = Path(name) if Path(name).is_dir() else REPO / "cards" / name
-        fp = _fingerprint(folder)
+        fp = _fingerprint(folders[name])
         records[name] = _cached(root, "response", {"model": fp, "seeds": seeds, "cfg": cfg.to_dict()},
                                 lambda m=model: response(ModelResponder(m, runs), runs))
         print(f"{name}: {_summary(records[name]['cells'])['pass']} cells pass ({time.perf_counter() - t0:.0f} s)",
@@ -356,13 +363,13 @@ def main() -> int:
         ext = load_trajectories(ext_ds, None)
         acc = {}
         for name, model in models.items():
-            fp = _fingerprint(Path(name) if Path(name).is_dir() else REPO / "cards" / name)
+            fp = _fingerprint(folders[name])
             acc[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source}, lambda m=model, e=ext: _accuracy(m, e))
         refs = _cached(root, "references", {"data": ext.source},
                        lambda d=ext_ds, e=ext: references(d, e, list(STATES), split=None))
         sets[key] = {"tr": ext, "accuracy": acc, "references": refs}
     gplans = held_out_plans(gseeds)
-    grads = _cached(root, "gradient", {"models": {n: _fingerprint(Path(n) if Path(n).is_dir() else REPO / "cards" / n)
+    grads = _cached(root, "gradient", {"models": {n: _fingerprint(folders[n])
                                                   for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
                                        "steps": GRAD_STEPS},
                     lambda: gradient_check(models, gplans, GRAD_SWITCH_H, GRAD_STEPS))
@@ -710,6 +717,18 @@ def control_rows() -> dict:
     return out
 
 
+def _model_text(model) -> str:
+    """What a checkpoint says it is: family (members), training data, non-default training fields."""
+    c = model.config
+    kind = (f"an ensemble of {c.hyper['members']} {c.hyper['family']} models" if "members" in c.hyper
+            else f"one {c.family} model")
+    default = asdict(TrainConfig(family=c.training.get("family", c.family)))
+    moved = {k: v for k, v in c.training.items()
+             if k not in ("seed", "threads", "family") and k in default and json.dumps(v) != json.dumps(default[k])}
+    return (f"{kind} trained on `{c.dataset.get('id', '?')}`"
+            + (", training " + ", ".join(f"{k}={v}" for k, v in sorted(moved.items())) if moved else ""))
+
+
 def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, ablation, variants, models, sets,
             equations) -> str:
     names = list(records)
@@ -732,7 +751,9 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
          "elsewhere sign right on >= 90 % of batches, mean within +-25 % of the plant's and (ensembles) spread <= "
          "25 % of the mean.", "",
          f"The plant scored as its own model (`operators.response.PlantModel`, the same scoring code): "
-         f"{_summary(plant_rec['cells'])['pass']}/{len(plant_rec['cells'])} cells pass, sign 100 %, ratio 1.", ""]
+         f"{_summary(plant_rec['cells'])['pass']}/{len(plant_rec['cells'])} cells pass, sign 100 %, ratio 1.", "",
+         "The models, as their checkpoints record them (training: the fields that differ from `operators train`'s "
+         "defaults):", ""] + [f"- {n}: {_model_text(models[n])}" for n in names] + [""]
     # the acceptance window: switch 8 h, to the end of the batch
     for switch in cfg.switch_h:
         L += [f"## Switch at {switch:g} h, yield change to the end of the batch (kg, mean over {n_b} batches)", "",

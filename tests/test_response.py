@@ -431,6 +431,9 @@ def test_the_ablation_ensemble_is_the_seeds_models_as_one_calibrated_ensemble(tm
     with torch.no_grad():
         torch.testing.assert_close(ens(hist, dt), (members[0](hist, dt) + members[1](hist, dt)) / 2,
                                    rtol=1e-5, atol=1e-5)
+    text = script._model_text(ens)                     # what the held-out README says of a checkpoint
+    assert text.startswith("an ensemble of 2 mlp models trained on `pensim/indpensim-tiny-v1`") and "epochs=1" in text
+    assert "seed=" not in text and "threads=" not in text and "lr=" not in text
     before = (folder / "model.safetensors").read_bytes()
     assert script.ablation_ensemble(tmp_path, "tiny", "mlp", [0, 1])[0] == folder     # cached: not rebuilt
     assert (folder / "model.safetensors").read_bytes() == before
