@@ -107,13 +107,11 @@ class TrainConfig:
             object.__setattr__(self, "known_parameters", bool(self.known_parameters))
         if not isinstance(self.known_parameters, bool):
             raise ModelError(f"known_parameters must be true or false (got {self.known_parameters!r})")
-        if isinstance(self.response_pairs, bool) or not isinstance(self.response_pairs, int) \
-                or self.response_pairs < 0:
-            raise ModelError(f"response_pairs must be an integer >= 0 (got {self.response_pairs!r})")
-        if isinstance(self.pair_moves, bool) or not isinstance(self.pair_moves, int) or self.pair_moves < 1:
-            raise ModelError(f"pair_moves must be a positive integer (got {self.pair_moves!r})")
-        if isinstance(self.pair_pulse, bool) or not isinstance(self.pair_pulse, int) or self.pair_pulse < 0:
-            raise ModelError(f"pair_pulse must be an integer number of steps >= 0 (got {self.pair_pulse!r})")
+        for name, lowest, what in (("response_pairs", 0, "an integer >= 0"), ("pair_moves", 1, "a positive integer"),
+                                   ("pair_pulse", 0, "an integer number of steps >= 0")):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lowest:
+                raise ModelError(f"{name} must be {what} (got {v!r})")
         if self.response_pairs and self.known_parameters:
             raise ModelError("response_pairs: simulated pairs carry no seeded-parameter channels "
                              "(known_parameters must be false)")
