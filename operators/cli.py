@@ -57,8 +57,11 @@ def _cmd_train(args) -> int:
         raise ValueError(f"--members must be at least 1 (got {args.members})")
     if args.bootstrap and args.members < 2:
         raise ValueError("--bootstrap needs --members 2 or more")
+    if args.workers < 1:
+        raise ValueError(f"--workers must be at least 1 (got {args.workers})")
     if args.members > 1:
-        model, record = train_ensemble(args.dataset, cfg, args.members, args.bootstrap, root=_root(args), log=log)
+        model, record = train_ensemble(args.dataset, cfg, args.members, args.bootstrap, root=_root(args), log=log,
+                                       workers=args.workers)
     else:
         model, record = train(args.dataset, cfg, root=_root(args), log=log)
     test = load_trajectories(args.dataset, "test", root=_root(args))
@@ -209,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "0: to the end of the batch")
     t.add_argument("--members", type=int, default=1,
                    help="train an ensemble of this many members (seeds --seed, --seed + 1, ...) into one folder")
+    t.add_argument("--workers", type=int, default=1,
+                   help="ensemble members trained at once, each in its own process with --threads threads "
+                        "(the same members as one at a time)")
     t.add_argument("--bootstrap", action="store_true",
                    help="each ensemble member trains on its own resample of the training batches")
     t.add_argument("--out", help="checkpoint folder (default <family>-model)")

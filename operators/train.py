@@ -272,32 +272,40 @@ def _subset(tr, idx: np.ndarray):
 
 
 def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, bootstrap: bool = False,
-                   root: Path | None = None, log: Callable[[str], None] = print, calibrate: bool = True):
+                   root: Path | None = None, log: Callable[[str], None] = print, calibrate: bool = True,
+                   workers: int = 1):
     """Train ``members`` models of ``cfg`` (seeds cfg.seed, cfg.seed + 1, ...) as one ensemble.
 
     ``bootstrap``: each member draws its training windows from its own resample (with
     replacement, seeded by its seed) of the training batches. ``calibrate``: the spread
     factor of each state channel is fitted on the validation batches' full open-loop
-    rollouts (``evaluate.spread_calibration``). Returns (ensemble, record).
+    rollouts (``evaluate.spread_calibration``). ``workers``: members trained at once, each
+    in its own process with ``cfg.threads`` torch threads (a member depends only on its
+    config and seed, so the ensemble is the one ``workers=1`` trains). Returns (ensemble, record).
     """
     from .ensemble import Ensemble
     from .evaluate import spread_calibration
 
     if isinstance(members, bool) or not isinstance(members, int) or not 1 <= members <= 64:
         raise ModelError(f"members must be an integer in 1 .. 64 (got {members!r})")
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
+        raise ModelError(f"workers must be an integer in 1 .. 64 (got {workers!r})")
     if bootstrap and members < 2:
         raise ModelError("a bootstrapped ensemble needs at least 2 members")
     n_train = load_trajectories(dataset, "train", root=root).n_batches
-    trained, records = [], []
-    t0 = time.perf_counter()
+    jobs = []
     for k in range(members):
         seed = cfg.seed + k
         idx = (np.random.default_rng([seed, _STREAM_BOOTSTRAP]).integers(0, n_train, n_train) if bootstrap
                else None)
-        model, rec = train(dataset, replace(cfg, seed=seed), root=root,
-                           log=lambda s, k=k: log(f"member {k + 1}/{members}: {s}"), sample_batches=idx)
-        trained.append(model)
-        records.append(rec)
+        jobs.append((replace(cfg, seed=seed), idx))
+    t0 = time.perf_counter()
+    if workers == 1 or members == 1:
+        out = [train(dataset, c, root=root, log=lambda s, k=k: log(f"member {k + 1}/{members}: {s}"),
+                     sample_batches=idx) for k, (c, idx) in enumerate(jobs)]
+    else:
+        out = _train_in_processes(dataset, jobs, root, min(workers, members), log)
+    trained, records = [m for m, _ in out], [r for _, r in out]
     ens = Ensemble.from_members(trained, bootstrap=bootstrap)
     scale = None
     if calibrate and members > 1:
@@ -308,6 +316,36 @@ def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, boot
               "train_seconds": time.perf_counter() - t0, "n_params": ens.n_params(),
               "spread_scale": None if scale is None else list(scale)}
     return ens, record
+
+
+def _member_job(dataset, cfg: TrainConfig, root, idx, k: int, members: int, folder: str) -> dict:
+    """One ensemble member trained in a worker process, saved to ``folder``; returns its record."""
+    import sys
+
+    model, rec = train(dataset, cfg, root=root, sample_batches=idx,
+                       log=lambda s: print(f"member {k + 1}/{members}: {s}", file=sys.stderr, flush=True))
+    model.save(Path(folder))
+    return rec
+
+
+def _train_in_processes(dataset, jobs: list, root, workers: int, log) -> list:
+    """``train`` of each (config, sample_batches) job in ``workers`` spawned processes, in job order."""
+    import multiprocessing as mp
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    from .base import load
+
+    with tempfile.TemporaryDirectory(prefix="members-") as tmp, \
+            ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+        folders = [str(Path(tmp) / f"m{k}") for k in range(len(jobs))]
+        futures = [pool.submit(_member_job, dataset, c, root, idx, k, len(jobs), f)
+                   for k, ((c, idx), f) in enumerate(zip(jobs, folders))]
+        records = []
+        for k, fut in enumerate(futures):
+            records.append(fut.result())
+            log(f"member {k + 1}/{len(jobs)}: trained in {records[-1]['train_seconds']:.0f} s")
+        return [(load(f), r) for f, r in zip(folders, records)]
 
 
 def fine_tune(model: WorldModel, trajectories: list, validation, epochs: int = 2, seed: int = 0,

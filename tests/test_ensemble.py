@@ -161,6 +161,23 @@ def test_benchmark_reports_each_member_and_the_coverage(data, ensembles):
     assert rec["family"] == "ensemble" and rec["params"] == 3 * ens.members[0].n_params()
 
 
+def test_members_trained_in_worker_processes_are_the_sequential_members(data, ensembles):
+    seq, seq_record = ensembles["fno"]
+    par, record = train_ensemble(data, _small("fno"), members=3, workers=2, log=lambda s: None)
+    assert [m.config.training["seed"] for m in par.members] == [0, 1, 2]
+    for a, b in zip(seq.members, par.members):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert record["spread_scale"] == seq_record["spread_scale"]
+    assert [r["epochs_run"] for r in record["members"]] == [r["epochs_run"] for r in seq_record["members"]]
+
+
+@pytest.mark.parametrize("workers", [0, 65, 1.5, True])
+def test_a_bad_worker_count_is_refused(data, workers):
+    with pytest.raises(ModelError, match="workers"):
+        train_ensemble(data, _small("mlp"), members=2, workers=workers, log=lambda s: None)
+
+
 def test_a_config_with_a_bad_ensemble_is_refused(ensembles, tmp_path):
     ens, _ = ensembles["mlp"]
     ens.save(tmp_path / "e")
@@ -193,7 +210,8 @@ def test_cli_trains_an_ensemble_into_one_folder_and_benchmarks_it(data, tmp_path
     assert "member 1" in r.stdout and "coverage" in r.stdout
 
 
-@pytest.mark.parametrize("args,msg", [(["--members", "0"], "--members"), (["--bootstrap"], "--bootstrap")])
+@pytest.mark.parametrize("args,msg", [(["--members", "0"], "--members"), (["--bootstrap"], "--bootstrap"),
+                                      (["--members", "2", "--workers", "0"], "--workers")])
 def test_cli_refuses_bad_ensemble_flags(data, tmp_path, args, msg):
     out = tmp_path / "bad"
     r = run_main("operators.cli", "train", "mlp", "--dataset", str(data), "--epochs", "1", "--out", str(out), *args)
