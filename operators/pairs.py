@@ -52,6 +52,10 @@ MOVE_RANGE = (0.05, 0.10)
 #: already holds dominates, and continuing it asks the rollout's accuracy, not the response)
 START_AFTER = 10
 _STREAM_PAIRS = 0x50414952  # "PAIR"
+#: the pulse pairs as TrainConfig fields: 400 base batches x 8 one-step pulses, the pairs' loss weighted 5 against
+#: the rollout loss and its yield term as much as the states' (results/response-ablation-v2: the H = 10 gradient's
+#: median cosine 0.26 -> 0.59 per model, 0.69 as a 5-member ensemble); fno-pensim-v3's members train with it
+PULSES = {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0, "pair_yield_weight": 1.0, "pair_pulse": 1}
 
 
 @dataclass

@@ -16,13 +16,19 @@ ones: chosen on the development seeds of results/response-v1's ablation), the
 spread calibrated on its validation batches, benchmarked on its own test
 batches (ensemble beside members, coverage) and on the v1 test batches.
 
+v3 (``--ensemble-version v3 --ensemble-pulses``): the same ensembles whose
+members also train on interventional one-step pulse pairs
+(``operators.pairs.PULSES``), which teach a model how the batch answers a
+moved input (results/response-pulses-v1); ``--ensemble-workers 2`` trains two
+members at once, the same members as one at a time.
+
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
 their ``zoo.json`` entries (and their folders). Every number in the cards
 comes from a run of this script.
 
     python scripts/build_zoo.py [--families fno,mlp,lstm] [--ensembles fno,mlp] [--members 5] [--root DIR]
-                                [--out cards]
+                                [--out cards] [--ensemble-version v3 --ensemble-pulses --ensemble-workers 2]
 """
 from __future__ import annotations
 
@@ -45,6 +51,7 @@ from operators.evaluate import (
     simulator_steps_per_s,
     transfer,
 )
+from operators.pairs import PULSES
 from operators.train import TrainConfig, train, train_ensemble
 from pendata.generate import GenerateConfig, generate
 from pendata.variants import make_variant
@@ -63,6 +70,10 @@ def main() -> int:
                     help="the plant the ensembles' data runs on (env: the control env's, the PAA loop on)")
     ap.add_argument("--ensemble-threads", type=int, default=1,
                     help="torch threads per ensemble member (1: the machine is shared)")
+    ap.add_argument("--ensemble-workers", type=int, default=1,
+                    help="ensemble members trained at once, each in its own process (the same members)")
+    ap.add_argument("--ensemble-pulses", action="store_true",
+                    help="the members also train on one-step pulse pairs (operators.pairs.PULSES)")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -90,6 +101,9 @@ def main() -> int:
         _write_readme(Path(args.out), z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"],
                       z.get("policies", []))
         return 0
+    if args.ensemble_workers < 1:
+        print(f"build_zoo: --ensemble-workers must be at least 1 (got {args.ensemble_workers})", file=sys.stderr)
+        return 2
     families = [f for f in args.families.split(",") if f]
     ensembles = [f for f in args.ensembles.split(",") if f]
     out = Path(args.out)
@@ -155,8 +169,8 @@ def main() -> int:
             m = json.loads((final / "metrics.json").read_text())
             record, metrics, erefs = m["record"], m["metrics"], m["references"]
         else:
-            cfg = TrainConfig(family=fam, threads=args.ensemble_threads)
-            model, record = train_ensemble(eds, cfg, members=args.members,
+            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **(PULSES if args.ensemble_pulses else {}))
+            model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, etest, name, sim_steps_per_s=sim)   # its own data's held-out test batches
             stage = out / f".{name}.partial"
@@ -172,6 +186,9 @@ def main() -> int:
         summary.append({"model": name, "family": fam, "members": model.k, "params": model.n_params(), "bytes": size,
                         "train_seconds": record["train_seconds"], "epochs_run": record["epochs_run"],
                         "training_dataset": model.config.dataset,
+                        "response_pairs": model.config.training.get("response_pairs", 0),
+                        "pair_moves": model.config.training.get("pair_moves", 0),
+                        "pair_pulse": model.config.training.get("pair_pulse", 0),
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
                         "yield_error_pct_median": metrics["yield_error_pct_median"],
@@ -235,14 +252,16 @@ def _publish_policies(args) -> int:
 
 
 def _merge(out: Path, summary: list[dict]) -> list[dict]:
-    """This run's entries, with the published entries of models it did not rebuild (v1 first, then v2)."""
+    """This run's entries, with the published entries of models it did not rebuild (v1 first, then the ensembles
+    by version, each in family order)."""
     try:
         old = json.loads((out / "zoo.json").read_text())["models"]
     except (OSError, ValueError, KeyError):
         old = []
     built = {r["model"] for r in summary}
     kept = [r for r in old if r["model"] not in built and (out / r["model"]).is_dir()]
-    return sorted(kept + summary, key=lambda r: ("members" in r, ["fno", "mlp", "lstm"].index(r["family"])
+    return sorted(kept + summary, key=lambda r: ("members" in r, r["model"].rsplit("-", 1)[-1] if "members" in r
+                                                 else "", ["fno", "mlp", "lstm"].index(r["family"])
                                                  if r["family"] in ("fno", "mlp", "lstm") else 9))
 
 
@@ -273,7 +292,8 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
         lines += ["", REFERENCE_NOTE]
     ens = [r for r in summary if "members" in r]
     if ens:
-        lines += ["", "## Ensembles (v2)", "",
+        versions = sorted({r["model"].rsplit("-", 1)[-1] for r in ens})
+        lines += ["", f"## Ensembles ({', '.join(versions)})", "",
                   "Each an ensemble of K members (training seeds 0..K-1) trained on "
                   + ", ".join(f"`{r['training_dataset']['id']}`" for r in ens[:1])
                   + " (`--strategy mix-excite --plant env`: half IndPenSim's mix, half plant trials stepping every "
@@ -285,15 +305,20 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                   "of true points inside +-2 spreads (full rollout; the members' raw std in brackets); and on the v1 "
                   "models' 10 test batches above (IndPenSim's plant without the PAA loop for recipe and operator "
                   "batches, not the plant the ensemble was trained for). Throughput: batch-steps/s of the whole "
-                  "ensemble (every member each step) at batch 1024, members evaluated together.", "",
-                  "| model | K | params | trained (s) | test batches | full nRMSE X | P | V | median yield error (%) | "
+                  "ensemble (every member each step) at batch 1024, members evaluated together. Pulse pairs: the "
+                  "members also trained on that many simulated base batches x one-step moves of one input "
+                  "(`operators.pairs`, `--ensemble-pulses`), which teach the response to the inputs.", "",
+                  "| model | K | pulse pairs | params | trained (s) | test batches | full nRMSE X | P | V | "
+                  "median yield error (%) | "
                   "members' P nRMSE (min-max) | coverage X / P / V | v1 test: P nRMSE, yield error (%) | "
                   "batch-steps/s @1024 | x PenSimPy |",
-                  "|---|---:|---:|---:|---|---:|---:|---:|---:|---|---|---|---:|---:|"]
+                  "|---|---:|---|---:|---:|---|---:|---:|---:|---:|---|---|---|---:|---:|"]
         for r in ens:
             f, c, raw = r["rollout_nrmse"]["full"], r["coverage"]["full"], r["coverage_raw"]["full"]
             mp = [m["P"] for m in r["members_full_nrmse"]]
-            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {r['params']:,} | "
+            pairs = (f"{r['response_pairs']} x {r['pair_moves']}" if r.get("response_pairs") and r.get("pair_pulse")
+                     else "–")
+            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {r['params']:,} | "
                          f"{r['train_seconds']:.0f} | {r['test_batches']} of `{r['test_dataset']['id']}` | "
                          f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                          f"{r['yield_error_pct_median']:.2f} | {min(mp):.4f}-{max(mp):.4f} | "
@@ -302,10 +327,12 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                          + f" | {r['steps_per_s_batch1024']:,.0f} | {r['pensimpy_speedup']:,.0f} |")
         for ref in ens[0]["references"]:
             f = ref["rollout_nrmse"]["full"]
-            lines.append(f"| {ref['model']} | – | – | – | the same | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+            lines.append(f"| {ref['model']} | – | – | – | – | the same | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                          f"{ref['yield_error_pct_median']:.2f} | – | – | – | – | – |")
         lines += ["", "How each model responds to every input against the plant, and its action gradient: "
-                  "[results/response-v1](../results/response-v1/README.md) (`python scripts/response.py`)."]
+                  "[results/response-v1](../results/response-v1/README.md) (`python scripts/response.py`); the "
+                  "pulse-pair ensemble beside v1 and v2: [results/response-pulses-v1]"
+                  "(../results/response-pulses-v1/README.md)."]
     lines += ["", "One training run per family on 10 test batches does not rank the families: "
               "[results/families-v1](../results/families-v1/README.md) (`python scripts/compare_families.py`) "
               "trains each under three seeds and compares them on 50 further held-out batches."]

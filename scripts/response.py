@@ -62,6 +62,7 @@ from operators.response import (
     plant_runs,
     response,
 )
+from operators.pairs import PULSES
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.store import atomic_folder
@@ -75,8 +76,6 @@ DATA = {"default": GenerateConfig(batches=100),
 #: the dataset names (the zoo's build uses the same, so a shared root shares the data)
 NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indpensim-excite",
          "excite1000env": "indpensim-excite-env"}
-#: the pulse variants' pairs: 400 base batches x 8 one-step pulses, weighted as excite1000env-pairs-yield's
-_PULSES = {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0, "pair_yield_weight": 1.0, "pair_pulse": 1}
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
 TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-r128": ("excite1000env", {"rollout_steps": 128}),
@@ -89,13 +88,13 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # the sugar read, predicted and scored as asinh(S / 0.5 mg/L) (operators.base.COMMON)
             "excite1000env-sugar": ("excite1000env", {"hyper": (("sugar_scale", 5e-4),)}),
             # one-step pulses instead of sustained moves, their windows from the pulse on (operators.pairs)
-            "excite1000env-pulses": ("excite1000env", _PULSES),
+            "excite1000env-pulses": ("excite1000env", PULSES),
             # the same with one setting moved: pair weight 20, 20 epochs, the yield term x5, 16 pulses per batch
-            "excite1000env-pulses-w20": ("excite1000env", {**_PULSES, "pair_weight": 20.0}),
-            "excite1000env-pulses-e20": ("excite1000env", {**_PULSES, "epochs": 20}),
-            "excite1000env-pulses-y5": ("excite1000env", {**_PULSES, "pair_yield_weight": 5.0}),
-            "excite1000env-pulses-m16": ("excite1000env", {**_PULSES, "pair_moves": 16}),
-            "excite1000env-pulses-sugar": ("excite1000env", {**_PULSES, "hyper": (("sugar_scale", 5e-4),)})}
+            "excite1000env-pulses-w20": ("excite1000env", {**PULSES, "pair_weight": 20.0}),
+            "excite1000env-pulses-e20": ("excite1000env", {**PULSES, "epochs": 20}),
+            "excite1000env-pulses-y5": ("excite1000env", {**PULSES, "pair_yield_weight": 5.0}),
+            "excite1000env-pulses-m16": ("excite1000env", {**PULSES, "pair_moves": 16}),
+            "excite1000env-pulses-sugar": ("excite1000env", {**PULSES, "hyper": (("sugar_scale", 5e-4),)})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
