@@ -10,6 +10,7 @@ import torch
 from operators import History, ModelError, load, load_pretrained
 from operators.data import load_trajectories
 from operators.ensemble import Ensemble
+from operators.pairs import PULSES
 from operators.evaluate import benchmark, coverage, member_full_rollouts, n_history, spread_calibration
 from operators.registry import FAMILIES, MODELS
 from operators.train import TrainConfig, train, train_ensemble
@@ -219,8 +220,8 @@ def test_cli_refuses_bad_ensemble_flags(data, tmp_path, args, msg):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name,family", [("fno-pensim-v2", "fno"), ("mlp-pensim-v2", "mlp")])
-def test_the_published_v2_ensembles_load_as_one_model_and_predict(name, family, data):
+@pytest.mark.parametrize("name,family", [("fno-pensim-v2", "fno"), ("mlp-pensim-v2", "mlp"), ("fno-pensim-v3", "fno")])
+def test_the_published_ensembles_load_as_one_model_and_predict(name, family, data):
     from operators.evaluate import one_step
     from operators.zoo import zoo_root
 
@@ -230,6 +231,8 @@ def test_the_published_v2_ensembles_load_as_one_model_and_predict(name, family, 
     assert isinstance(ens, Ensemble) and ens.k == 5 and ens.member_family == family
     assert ens.config.dataset["id"] == "pensim/indpensim-excite-env-v1"
     assert [ens.config.hyper[f"seed.{k}"] for k in range(5)] == list(range(5))
+    pulses = {k: ens.config.training.get(k) for k in PULSES}
+    assert pulses == PULSES if name.endswith("v3") else not pulses["response_pairs"]   # v3: the pulse pairs
     metrics = json.loads((folder / "metrics.json").read_text())["metrics"]
     card = (folder / "README.md").read_text()
     full = metrics["rollout_nrmse"]["full"]
