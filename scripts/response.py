@@ -47,6 +47,7 @@ from operators import load_pretrained
 from operators.base import STATES, load
 from operators.data import load_trajectories
 from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
+from operators.pairs import PULSES
 from operators.response import (
     INPUTS,
     MECHANISTIC,
@@ -62,7 +63,6 @@ from operators.response import (
     plant_runs,
     response,
 )
-from operators.pairs import PULSES
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.store import atomic_folder

@@ -10,8 +10,8 @@ import torch
 from operators import History, ModelError, load, load_pretrained
 from operators.data import load_trajectories
 from operators.ensemble import Ensemble
-from operators.pairs import PULSES
 from operators.evaluate import benchmark, coverage, member_full_rollouts, n_history, spread_calibration
+from operators.pairs import PULSES
 from operators.registry import FAMILIES, MODELS
 from operators.train import TrainConfig, train, train_ensemble
 from pendata.generate import GenerateConfig, generate
