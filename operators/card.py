@@ -24,7 +24,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
     ens = metrics.get("ensemble")
     fam = getattr(model, "member_family", cfg.family)
     # sorted as config.json stores them, so a card written after training reads as one rewritten from disk
-    training, dataset = (json.loads(json.dumps(d, sort_keys=True)) for d in (cfg.training, cfg.dataset))
+    training, dataset, hyper = (json.loads(json.dumps(d, sort_keys=True)) for d in (cfg.training, cfg.dataset, cfg.hyper))
     full = metrics["rollout_nrmse"]["full"]
     results = [{"name": f"full-rollout nRMSE {c}", "type": "nrmse", "value": round(full[c], 5)} for c in ("X", "P", "V")]
     results += [{"name": f"one-step nRMSE {c}", "type": "nrmse", "value": round(metrics["one_step_nrmse"][c], 6)}
@@ -41,7 +41,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                  "penicillin", "bioprocess", "time-series"] + (["ensemble"] if ens else []),
         "datasets": [cfg.dataset.get("id", "")],
         "pendata": {"kind": "world-model", "family": cfg.family, "parameters": model.n_params(), "dataset": dataset,
-                    "hyper": cfg.hyper, "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
+                    "hyper": hyper, "history_hours": cfg.history_hours, "train_dt_h": cfg.train_dt_h,
                     "states": list(cfg.states), "actions": list(cfg.actions), "training": training,
                     "schema_version": cfg.schema_version},
         "model-index": [{"name": name, "results": [{

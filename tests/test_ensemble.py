@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from operators import History, ModelError, load, load_pretrained
+from operators.card import write_model_card
 from operators.data import load_trajectories
 from operators.ensemble import Ensemble
 from operators.evaluate import benchmark, coverage, member_full_rollouts, n_history, spread_calibration
@@ -206,6 +207,10 @@ def test_cli_trains_an_ensemble_into_one_folder_and_benchmarks_it(data, tmp_path
     card = (out / "README.md").read_text()
     assert "An ensemble of 2 MLP world models" in card and "coverage" in card.lower()
     assert isinstance(load(out), Ensemble)
+    m = json.loads((out / "metrics.json").read_text())      # the card rewritten from disk is the same card
+    write_model_card(out, load(out), m["record"], m["metrics"], transfer=m.get("transfer"),
+                     references=m.get("references"))
+    assert (out / "README.md").read_text() == card
     r = run("benchmark", "--dataset", str(data), "--models", str(out), "--no-timing")
     assert r.returncode == 0, r.stderr
     assert "member 1" in r.stdout and "coverage" in r.stdout
