@@ -286,10 +286,9 @@ def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, boot
     from .ensemble import Ensemble
     from .evaluate import spread_calibration
 
-    if isinstance(members, bool) or not isinstance(members, int) or not 1 <= members <= 64:
-        raise ModelError(f"members must be an integer in 1 .. 64 (got {members!r})")
-    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
-        raise ModelError(f"workers must be an integer in 1 .. 64 (got {workers!r})")
+    for name, value in (("members", members), ("workers", workers)):
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 64:
+            raise ModelError(f"{name} must be an integer in 1 .. 64 (got {value!r})")
     if bootstrap and members < 2:
         raise ModelError("a bootstrapped ensemble needs at least 2 members")
     n_train = load_trajectories(dataset, "train", root=root).n_batches
