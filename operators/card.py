@@ -68,7 +68,7 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
               f"over {len(metrics['yield_error_pct'])} test batches "
               f"({', '.join(f'{e:+.1f}' for e in metrics['yield_error_pct'])} %).", ""]
     if ens:
-        lines += _ensemble_lines(model, metrics)
+        lines += _ensemble_lines(model, metrics, record)
     refs = {r["reference"]: r for r in references or []}
     if refs:
         lines += ["For scale, IndPenSim's own equations replaying the same logged inputs from each batch's true "
@@ -110,8 +110,9 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
                                                      "references": references}, indent=2))
 
 
-def _ensemble_lines(model, metrics: dict) -> list[str]:
-    """The members beside the ensemble, and the coverage of its spread."""
+def _ensemble_lines(model, metrics: dict, record: dict) -> list[str]:
+    """The members beside the ensemble (with their training records' epochs and best validation loss), and the
+    coverage of its spread."""
     ens = metrics["ensemble"]
     hp = model.config.hyper
     seeds = ", ".join(str(hp[f"seed.{k}"]) for k in range(model.k))
@@ -120,12 +121,27 @@ def _ensemble_lines(model, metrics: dict) -> list[str]:
              f"Members trained under seeds {seeds}" + (", each on its own bootstrap resample of the training "
                                                       "batches" if hp.get("bootstrap") else " on the same batches")
              + ". The ensemble's prediction is the mean of its members' own rollouts.", "",
-             "| model | full nRMSE X | P | V | median yield error (%) |", "|---|---:|---:|---:|---:|",
+             "| model | full nRMSE X | P | V | median yield error (%) | epochs run | best epoch | best validation loss |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|",
              f"| ensemble (mean) | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
-             f"{metrics['yield_error_pct_median']:.2f} |"]
-    for k, m in enumerate(ens["members"]):
+             f"{metrics['yield_error_pct_median']:.2f} | | | |"]
+    recs = record.get("members") or [{}] * model.k
+    w = model.config.training.get("pair_weight", 0.0) if model.config.training.get("response_pairs") else 0.0
+
+    def best_epoch(r):      # as ``train`` chose it (a record written before it recorded the epoch: from its history)
+        return r.get("best_epoch") or min(r["history"], key=lambda h: h["val_loss"] + w * h.get("val_pair_loss", 0))[
+            "epoch"]
+    for k, (m, r) in enumerate(zip(ens["members"], recs)):
         f = m["rollout_nrmse"]["full"]
-        lines.append(f"| member {k} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {m['yield_error_pct_median']:.2f} |")
+        lines.append(f"| member {k} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | {m['yield_error_pct_median']:.2f} | "
+                     + (f"{r['epochs_run']} | {best_epoch(r)} | {r['best_val_loss']:.4f} |" if r
+                        else " | | |"))
+    events = [r.get("pair_events") for r in recs]
+    if all(events):
+        lines += ["", "Response pairs left out as events (a plant difference beyond "
+                  f"{model.config.training.get('pair_event_limit', 0):g} spreads, `operators.pairs.pair_events`), "
+                  "training + validation pairs: " + ", ".join(f"member {k} {a} + {b}" for k, (a, b)
+                                                               in enumerate(events)) + "."]
     sc = ens["spread_scale"]
     lines += ["", "Coverage: the fraction of true test points inside the members' mean +- 2 spreads, a spread "
               "being the members' standard deviation times a per-channel factor fitted on the validation batches "

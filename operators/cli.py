@@ -47,7 +47,7 @@ def _cmd_train(args) -> int:
                       samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper,
                       threads=args.threads, response_pairs=args.response_pairs, pair_moves=args.pair_moves,
                       pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight,
-                      pair_pulse=args.pair_pulse)
+                      pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -210,6 +210,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pair-pulse", type=int, default=TrainConfig.pair_pulse, metavar="STEPS",
                    help="the pairs' moves last STEPS steps, their windows from the move on (with --response-pairs); "
                         "0: to the end of the batch")
+    t.add_argument("--pair-event-limit", type=float, default=TrainConfig.pair_event_limit, metavar="SPREADS",
+                   help="leave out the pairs whose plant difference passes SPREADS spreads: events, such as a "
+                        "controller's switch the move shifted (operators.pairs.pair_events); 0: keep all")
     t.add_argument("--members", type=int, default=1,
                    help="train an ensemble of this many members (seeds --seed, --seed + 1, ...) into one folder")
     t.add_argument("--workers", type=int, default=1,

@@ -52,10 +52,15 @@ MOVE_RANGE = (0.05, 0.10)
 #: already holds dominates, and continuing it asks the rollout's accuracy, not the response)
 START_AFTER = 10
 _STREAM_PAIRS = 0x50414952  # "PAIR"
+#: a pair whose plant difference passes this many of the pairs' spreads is an event, not a response
+#: (``pair_events``): about 2 % of the pulse pairs, whose differences reach 300-1900 spreads
+EVENT_LIMIT = 20.0
 #: the pulse pairs as TrainConfig fields: 400 base batches x 8 one-step pulses, the pairs' loss weighted 5 against
 #: the rollout loss and its yield term as much as the states' (results/response-ablation-v2: the H = 10 gradient's
-#: median cosine 0.26 -> 0.59 per model, 0.69 as a 5-member ensemble); fno-pensim-v3's members train with it
-PULSES = {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0, "pair_yield_weight": 1.0, "pair_pulse": 1}
+#: median cosine 0.26 -> 0.59 per model, 0.69 as a 5-member ensemble), events left out; fno-pensim-v4's members
+#: train with it (fno-pensim-v3's kept the events: it was trained before the limit)
+PULSES = {"response_pairs": 400, "pair_moves": 8, "pair_weight": 5.0, "pair_yield_weight": 1.0, "pair_pulse": 1,
+          "pair_event_limit": EVENT_LIMIT}
 
 
 @dataclass
@@ -119,6 +124,24 @@ def pair_windows(pairs: PairData, n_hist: int, steps: int, idx: np.ndarray, rng:
     after = 0 if pairs.pulse else start_after
     k = k0 + np.minimum(rng.integers(0, after + 1, idx.size), last - k0)
     return (windows(pairs.base, n_hist, k, pairs.of[idx], steps), windows(pairs.moved, n_hist, k, idx, steps))
+
+
+def pair_events(pairs: PairData, n_hist: int, steps: int, scale: torch.Tensor, yield_scale: torch.Tensor,
+                limit: float) -> np.ndarray:
+    """Which moved runs (bool, (M,)) are events: their plant difference over the window at the switch passes
+    ``limit`` spreads (``pair_scale``'s) in some state at some step, or in the penicillin gained.
+
+    A move of a few percent can shift in time something discrete the plant does: an acid or base
+    controller's switch, the PAA loop's, a discharge. The two runs then part by hundreds of spreads in
+    those channels (about 2 % of the pulse pairs, up to 1900 spreads in Fa, DO2, O2, pH), a difference no
+    smooth response predicts. Left in, they are most of the pairs' loss: one such validation pair (an Fg
+    pulse 17 h before the end, 186 spreads of penicillin) made fno-pensim-v3's member 3 keep its second
+    epoch, its validation pair loss a mean 29.8 over a median 0.037."""
+    idx = np.arange(pairs.of.size)
+    base, moved = pair_windows(pairs, n_hist, steps, idx, np.random.default_rng(0), start_after=0)
+    d = ((moved["targets"] - base["targets"]) - (moved["states"][:, -1:] - base["states"][:, -1:])) / scale
+    dy = (gained_kg(moved["targets"], moved) - gained_kg(base["targets"], base)) / yield_scale
+    return ((d.abs().amax((1, 2)) > limit) | (dy.abs().amax(1) > limit)).numpy()
 
 
 def pair_scale(pairs: PairData, n_hist: int, steps: int, floor: torch.Tensor, samples: int = 4096,

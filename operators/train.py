@@ -76,6 +76,9 @@ class TrainConfig:
     #: the pairs' moves last this many steps (a pulse, its windows from the move on; ``operators.pairs``);
     #: 0: from the switch to the end of the batch
     pair_pulse: int = 0
+    #: pairs whose plant difference passes this many spreads are events (``operators.pairs.pair_events``: a
+    #: controller's switch or a discharge the move shifted in time) and neither train nor validate; 0: all kept
+    pair_event_limit: float = 0.0
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -97,7 +100,7 @@ class TrainConfig:
             raise ModelError(f"unknown {self.family} hyper-parameter(s) {', '.join(unknown)} "
                              f"(choose {', '.join(known)})")
         FAMILIES[self.family].check_hyper(dict(self.hyper))
-        for name in ("input_noise", "weight_decay", "pair_weight", "pair_yield_weight"):
+        for name in ("input_noise", "weight_decay", "pair_weight", "pair_yield_weight", "pair_event_limit"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ModelError(f"{name} must be a finite number >= 0 (got {v})")
@@ -198,13 +201,26 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         pair_batch = max(1, cfg.batch_size // 4)
         # validation pairs on their own base batches; the best epoch is the best of both losses together
         vpairs = pr.simulate_pairs(max(2, cfg.response_pairs // 8), cfg.pair_moves, part=1, **sim)
-        vrng = np.random.default_rng([cfg.seed, 1])
-        vidx = vrng.integers(0, vpairs.of.size, min(cfg.val_samples // 4, 1024))
-        vpair = pr.pair_windows(vpairs, n_hist, cfg.rollout_steps, vidx, vrng)
-        log(f"{pairs.of.size} + {vpairs.of.size} response pairs on {cfg.response_pairs} + {vpairs.base.n_batches} "
-            f"base batches ({time.perf_counter() - t0:.0f} s)")
 
-    best, best_state, bad, history = math.inf, None, 0, []
+        def kept(p):            # the moved runs windows are drawn from: all, or all but the events
+            if not cfg.pair_event_limit:
+                return np.arange(p.of.size)
+            keep = np.flatnonzero(~pr.pair_events(p, n_hist, cfg.rollout_steps, pairs.scale, pairs.yield_scale,
+                                                  cfg.pair_event_limit))
+            if keep.size == 0:
+                raise ModelError(f"pair_event_limit {cfg.pair_event_limit:g}: every pair is an event")
+            return keep
+
+        keep, vkeep = kept(pairs), kept(vpairs)
+        vrng = np.random.default_rng([cfg.seed, 1])
+        vidx = vkeep[vrng.integers(0, vkeep.size, min(cfg.val_samples // 4, 1024))]
+        vpair = pr.pair_windows(vpairs, n_hist, cfg.rollout_steps, vidx, vrng)
+        pair_events = [int(pairs.of.size - keep.size), int(vpairs.of.size - vkeep.size)]
+        log(f"{pairs.of.size} + {vpairs.of.size} response pairs on {cfg.response_pairs} + {vpairs.base.n_batches} "
+            f"base batches ({time.perf_counter() - t0:.0f} s)"
+            + (f"; {pair_events[0]} + {pair_events[1]} events left out" if cfg.pair_event_limit else ""))
+
+    best, best_epoch, best_state, bad, history = math.inf, 0, None, 0, []
     for epoch in range(cfg.epochs):
         model.train()
         losses, pair_losses = [], []
@@ -217,7 +233,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
             losses.append(loss.item())
             if pairs is not None:
                 pb, pm = pr.pair_windows(pairs, n_hist, cfg.rollout_steps,
-                                         rng.integers(0, pairs.of.size, pair_batch), rng)
+                                         keep[rng.integers(0, keep.size, pair_batch)], rng)
                 lp = pr.pair_loss(model, pb, pm, *pair_args)
                 pair_losses.append(lp.item())
                 loss = loss + cfg.pair_weight * lp
@@ -240,7 +256,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         if pairs is not None:
             v = v + cfg.pair_weight * vp
         if v < best - 1e-6:
-            best, bad = v, 0
+            best, best_epoch, bad = v, epoch + 1, 0
             best_state = {k: x.detach().clone() for k, x in model.state_dict().items()}
         else:
             bad += 1
@@ -248,8 +264,10 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
                 log(f"early stop: no validation gain in {cfg.patience} epochs")
                 break
     model.load_state_dict(best_state)
-    record = {"epochs_run": len(history), "best_val_loss": best, "history": history,
+    record = {"epochs_run": len(history), "best_epoch": best_epoch, "best_val_loss": best, "history": history,
               "train_seconds": time.perf_counter() - t0, "n_params": model.n_params()}
+    if pairs is not None and cfg.pair_event_limit:
+        record["pair_events"] = pair_events                 # left out: training, validation
     return model.eval(), record
 
 

@@ -16,11 +16,13 @@ ones: chosen on the development seeds of results/response-v1's ablation), the
 spread calibrated on its validation batches, benchmarked on its own test
 batches (ensemble beside members, coverage) and on the v1 test batches.
 
-v3 (``--ensemble-version v3 --ensemble-pulses``): the same ensembles whose
+v4 (``--ensemble-version v4 --ensemble-pulses``): the same ensembles whose
 members also train on interventional one-step pulse pairs
 (``operators.pairs.PULSES``), which teach a model how the batch answers a
-moved input (results/response-pulses-v1); ``--ensemble-workers 2`` trains two
-members at once, the same members as one at a time.
+moved input (results/response-pulses-v1), the pairs that are events
+(``operators.pairs.pair_events``) left out; ``--ensemble-workers 2`` trains
+two members at once, the same members as one at a time. v3 is the same with
+the events kept (``--ensemble-event-limit 0``): it was trained before the limit.
 
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
@@ -28,7 +30,7 @@ their ``zoo.json`` entries (and their folders). Every number in the cards
 comes from a run of this script.
 
     python scripts/build_zoo.py [--families fno,mlp,lstm] [--ensembles fno,mlp] [--members 5] [--root DIR]
-                                [--out cards] [--ensemble-version v3 --ensemble-pulses --ensemble-workers 2]
+                                [--out cards] [--ensemble-version v4 --ensemble-pulses --ensemble-workers 2]
 """
 from __future__ import annotations
 
@@ -74,6 +76,9 @@ def main() -> int:
                     help="ensemble members trained at once, each in its own process (the same members)")
     ap.add_argument("--ensemble-pulses", action="store_true",
                     help="the members also train on one-step pulse pairs (operators.pairs.PULSES)")
+    ap.add_argument("--ensemble-event-limit", type=float, default=PULSES["pair_event_limit"],
+                    help="with --ensemble-pulses: the pairs beyond this many spreads are events, left out "
+                         "(operators.pairs.pair_events); 0: kept, as fno-pensim-v3 was trained")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -169,7 +174,7 @@ def main() -> int:
             m = json.loads((final / "metrics.json").read_text())
             record, metrics, erefs = m["record"], m["metrics"], m["references"]
         else:
-            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **(PULSES if args.ensemble_pulses else {}))
+            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **({**PULSES, "pair_event_limit": args.ensemble_event_limit} if args.ensemble_pulses else {}))
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, etest, name, sim_steps_per_s=sim)   # its own data's held-out test batches
@@ -186,7 +191,8 @@ def main() -> int:
         summary.append({"model": name, "family": fam, "members": model.k, "params": model.n_params(), "bytes": size,
                         "train_seconds": record["train_seconds"], "epochs_run": record["epochs_run"],
                         "training_dataset": model.config.dataset,
-                        **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse")},
+                        **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
+                                                                   "pair_event_limit")},
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
                         "yield_error_pct_median": metrics["yield_error_pct_median"],
@@ -305,7 +311,9 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                   "batches, not the plant the ensemble was trained for). Throughput: batch-steps/s of the whole "
                   "ensemble (every member each step) at batch 1024, members evaluated together. Pulse pairs: the "
                   "members also trained on that many simulated base batches x one-step moves of one input "
-                  "(`operators.pairs`, `--ensemble-pulses`), which teach the response to the inputs.", "",
+                  "(`operators.pairs`, `--ensemble-pulses`), which teach the response to the inputs; events out: the "
+                  "pairs whose plant difference passes that many spreads (a controller's switch the move shifted, "
+                  "`operators.pairs.pair_events`) were left out.", "",
                   "| model | K | pulse pairs | params | trained (s) | test batches | full nRMSE X | P | V | "
                   "median yield error (%) | "
                   "members' P nRMSE (min-max) | coverage X / P / V | v1 test: P nRMSE, yield error (%) | "
@@ -314,8 +322,9 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
         for r in ens:
             f, c, raw = r["rollout_nrmse"]["full"], r["coverage"]["full"], r["coverage_raw"]["full"]
             mp = [m["P"] for m in r["members_full_nrmse"]]
-            pairs = (f"{r['response_pairs']} x {r['pair_moves']}" if r.get("response_pairs") and r.get("pair_pulse")
-                     else "–")
+            pairs = (f"{r['response_pairs']} x {r['pair_moves']}"
+                     + (f", events > {r['pair_event_limit']:g} out" if r.get("pair_event_limit") else "")
+                     if r.get("response_pairs") and r.get("pair_pulse") else "–")
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {r['params']:,} | "
                          f"{r['train_seconds']:.0f} | {r['test_batches']} of `{r['test_dataset']['id']}` | "
                          f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "

@@ -163,11 +163,18 @@ def main(argv: list[str] | None = None) -> int:
             f"Command: `python scripts/experiment.py --seeds {args.seeds} --models {args.models} --obs {args.obs} --plan-minutes {args.plan_minutes} --td3-steps {args.td3_steps}"
             + (f" --mpc {args.mpc}" + (f" --draws {args.draws}" if "floor" in knowledge else "")
                if args.mpc != "perfect" else "")
-            + (f" --mpc-start-h {args.mpc_start_h:g}" if args.mpc_start_h else "") + "`; "
+            + (f" --mpc-start-h {args.mpc_start_h:g}" if args.mpc_start_h else "")
+            + (f" --out {_shown(out)}" if out.resolve() != (REPO / "results" / "control-v1").resolve() else "") + "`; "
             f"torch {torch.__version__}, {torch.get_num_threads()} threads.\n")
     shutil.rmtree(stage, ignore_errors=True)
     print(f"wrote {out}")
     return 0
+
+
+def _shown(path: Path) -> str:
+    """A path as a command line in a README shows it: relative to the repository where it lies inside it."""
+    path = path.resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
 def bounds_note(results: list[dict]) -> str:

@@ -237,7 +237,10 @@ def test_the_published_ensembles_load_as_one_model_and_predict(name, family, dat
     assert ens.config.dataset["id"] == "pensim/indpensim-excite-env-v1"
     assert [ens.config.hyper[f"seed.{k}"] for k in range(5)] == list(range(5))
     pulses = {k: ens.config.training.get(k) for k in PULSES}
-    assert pulses == PULSES if name.endswith("v3") else not pulses["response_pairs"]   # v3: the pulse pairs
+    if name.endswith("v2"):
+        assert not pulses["response_pairs"]
+    else:                               # the pulse pairs; v3 was trained before the event limit (events kept)
+        assert pulses == ({**PULSES, "pair_event_limit": None} if name.endswith("v3") else PULSES)
     metrics = json.loads((folder / "metrics.json").read_text())["metrics"]
     card = (folder / "README.md").read_text()
     full = metrics["rollout_nrmse"]["full"]

@@ -280,7 +280,8 @@ BAD_TRAIN += [(["fno", flag, value], msg) for flag, value, msg in (
     ("--input-noise", "inf", "input_noise must be"), ("--input-noise", "-1", "input_noise"),
     ("--history-hours", "1e9", "history_hours must be at most 230"),
     ("--response-pairs", "-2", "response_pairs must be"), ("--pair-moves", "0", "pair_moves must be"),
-    ("--pair-weight", "nan", "pair_weight must be"), ("--pair-yield-weight", "-1", "pair_yield_weight must be"))]
+    ("--pair-weight", "nan", "pair_weight must be"), ("--pair-yield-weight", "-1", "pair_yield_weight must be"),
+    ("--pair-event-limit", "-1", "pair_event_limit must be"), ("--pair-event-limit", "inf", "pair_event_limit must be"))]
 BAD_TRAIN += [(["mlp", "--out", "{tmp}/afile/m"], "is not a folder")]    # refused before any work
 
 

@@ -346,6 +346,28 @@ def test_a_pulse_pair_moves_its_input_for_its_steps_only_and_its_windows_start_a
             TrainConfig(family="mlp", pair_pulse=bad)
 
 
+def test_pair_events_are_the_moved_runs_whose_plant_difference_passes_the_limit():
+    """pair_events: a moved run is an event where its plant difference over the window at the switch passes
+    ``limit`` spreads in some state or in the penicillin gained; a run made to jump in one channel becomes one."""
+    from operators.base import STATES
+    from operators.pairs import pair_events, pair_scale, pair_windows, simulate_pairs
+
+    n_hist, steps = 40, 4
+    p = simulate_pairs(3, 4, n_hist, steps, seed=0, plant="env", pulse=1)
+    scale, yscale = pair_scale(p, n_hist, steps, torch.full((len(STATES),), 1e-3), samples=64)
+    wb, wm = pair_windows(p, n_hist, steps, np.arange(12), np.random.default_rng(0))
+    d = ((wm["targets"] - wb["targets"]) / scale).abs().amax((1, 2))
+    assert not pair_events(p, n_hist, steps, scale, yscale, float(d.max()) + 1).any()
+    ev = pair_events(p, n_hist, steps, scale, yscale, float(d.median()))
+    assert ev[(d > d.median()).numpy()].all() and 0 < ev.sum() < 12
+    quiet = int(np.argmin(d.numpy()))
+    j, k = STATES.index("Fa"), p.switch[quiet] + 2                  # the acid flow jumps 2 steps after the move
+    p.moved.states[quiet, k, j] += 30 * float(scale[1, j])
+    assert pair_events(p, n_hist, steps, scale, yscale, 25.0)[quiet]
+    p.moved.states[quiet, k, j] -= 30 * float(scale[1, j])
+    assert not pair_events(p, n_hist, steps, scale, yscale, 25.0)[quiet]
+
+
 def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
     """TrainConfig(response_pairs=N): the pairs come from the dataset's plant, their loss is recorded on
     training and validation pairs, weighting it in makes the model's predicted differences closer to the
@@ -364,8 +386,19 @@ def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
         assert all("pair_loss" in e and "val_pair_loss" in e for e in recs[w]["history"])
         assert model.config.training["response_pairs"] == 8
     assert recs[20.0]["history"][-1]["val_pair_loss"] < 0.97 * recs[0.0]["history"][-1]["val_pair_loss"]
+    assert "pair_events" not in recs[20.0] and recs[20.0]["best_epoch"] in (1, 2, 3)
+    # an event limit no pair passes trains the same model; a tight one leaves some pairs out and says how many
+    base = dict(family="mlp", epochs=1, samples_per_epoch=256, val_samples=256, rollout_steps=4, batch_size=128,
+                threads=1, response_pairs=8, pair_moves=2, pair_weight=20.0, pair_yield_weight=1.0, pair_pulse=1)
+    runs = {lim: train(ds, TrainConfig(**base, pair_event_limit=lim), log=lambda s: None) for lim in (0.0, 1e9, 2.0)}
+    same = [torch.equal(a, b) for a, b in zip(runs[0.0][0].state_dict().values(), runs[1e9][0].state_dict().values())]
+    assert all(same) and runs[1e9][1]["pair_events"] == [0, 0]
+    n_train, n_val = runs[2.0][1]["pair_events"]
+    assert 0 < n_train < 16 and 0 <= n_val < 4
+    assert runs[2.0][1]["history"][0]["val_pair_loss"] != runs[0.0][1]["history"][0]["val_pair_loss"]
     for bad, msg in (({"response_pairs": -1}, "response_pairs"), ({"pair_moves": 0}, "pair_moves"),
                      ({"pair_weight": float("nan")}, "pair_weight"), ({"pair_yield_weight": -1}, "pair_yield"),
+                     ({"pair_event_limit": -1.0}, "pair_event_limit"),
                      ({"response_pairs": 4, "known_parameters": True}, "known_parameters")):
         with pytest.raises(ModelError, match=msg):
             TrainConfig(family="mlp", **bad)
