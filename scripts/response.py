@@ -834,9 +834,13 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
     L += [REFERENCE_NOTE, ""]
     L += _ablation_lines(ablation, variants, dev)
     L += _acceptance_lines(cfg, names, records, grads, sets, equations)
+    out = Path(args.out).resolve()
+    shown = out.relative_to(REPO) if out.is_relative_to(REPO) else out
     L += [f"Command: `python scripts/response.py --models {args.models} --seeds {args.seeds} --grad-seeds "
-          f"{args.grad_seeds} --dev-seeds {args.dev_seeds} --ablation {args.ablation} --ablation-seeds "
-          f"{args.ablation_seeds}`; torch {torch.__version__}.", ""]
+          f"{args.grad_seeds} --dev-seeds {args.dev_seeds} --ablation {args.ablation or chr(34) * 2} "
+          f"--ablation-seeds {args.ablation_seeds}"
+          + (f" --out {shown}" if out != (REPO / "results" / "response-v1").resolve() else "")
+          + f"`; torch {torch.__version__}.", ""]
     return "\n".join(L)
 
 
