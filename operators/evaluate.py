@@ -367,11 +367,16 @@ def benchmark(model: WorldModel, tr: Trajectories, name: str, sim_steps_per_s: f
     if hasattr(model, "member_rollouts"):
         rec["ensemble"] = ensemble_metrics(model, tr)
     if timing:
-        rec["steps_per_s_batch1"] = throughput(model, 1)
-        rec["steps_per_s_batch1024"] = throughput(model, 1024)
-        rec["simulator_steps_per_s"] = sim_steps_per_s
-        rec["pensimpy_speedup"] = rec["steps_per_s_batch1024"] / PENSIMPY_STEPS_PER_S
+        rec.update(speed(model, sim_steps_per_s))
     return rec
+
+
+def speed(model: WorldModel, sim_steps_per_s: float | None = None) -> dict:
+    """A benchmark record's throughput fields, measured now: steps/s at batch 1, batch-steps/s at batch 1024 and
+    the ratio to PenSimPy's (on a machine that runs nothing else, or the figures are the contention's)."""
+    fast = throughput(model, 1024)
+    return {"steps_per_s_batch1": throughput(model, 1), "steps_per_s_batch1024": fast,
+            "simulator_steps_per_s": sim_steps_per_s, "pensimpy_speedup": fast / PENSIMPY_STEPS_PER_S}
 
 
 def action_response(model: WorldModel, seeds, channel: str = "Fs", factor: float = 1.1) -> dict:

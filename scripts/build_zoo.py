@@ -51,6 +51,7 @@ from operators.evaluate import (
     references,
     rollout_metrics,
     simulator_steps_per_s,
+    speed,
     transfer,
 )
 from operators.pairs import PULSES
@@ -82,6 +83,9 @@ def main() -> int:
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
+    ap.add_argument("--retime", action="store_true",
+                    help="with --ensembles-from-cards: measure the ensembles' throughput again (run on an idle "
+                         "machine) and rewrite their cards")
     ap.add_argument("--root", help="dataset root (default: a temporary folder)")
     ap.add_argument("--out", default=str(REPO / "cards"))
     ap.add_argument("--version", default="v1")
@@ -106,6 +110,9 @@ def main() -> int:
         _write_readme(Path(args.out), z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"],
                       z.get("policies", []))
         return 0
+    if args.retime and not args.ensembles_from_cards:
+        print("build_zoo: --retime goes with --ensembles-from-cards", file=sys.stderr)
+        return 2
     if args.ensemble_workers < 1:
         print(f"build_zoo: --ensemble-workers must be at least 1 (got {args.ensemble_workers})", file=sys.stderr)
         return 2
@@ -173,6 +180,15 @@ def main() -> int:
                 return 2
             m = json.loads((final / "metrics.json").read_text())
             record, metrics, erefs = m["record"], m["metrics"], m["references"]
+            if args.retime:                 # the throughput again, on this (idle) machine; the card rewritten
+                metrics |= speed(model, sim)
+                stage = out / f".{name}.partial"
+                shutil.rmtree(stage, ignore_errors=True)
+                shutil.copytree(final, stage)
+                write_model_card(stage, model, record, metrics, transfer=m.get("transfer"), references=erefs,
+                                 name=name)
+                shutil.rmtree(final)
+                stage.rename(final)
         else:
             cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **({**PULSES, "pair_event_limit": args.ensemble_event_limit} if args.ensemble_pulses else {}))
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,

@@ -225,7 +225,8 @@ def test_cli_refuses_bad_ensemble_flags(data, tmp_path, args, msg):
     assert not out.exists()
 
 
-@pytest.mark.parametrize("name,family", [("fno-pensim-v2", "fno"), ("mlp-pensim-v2", "mlp"), ("fno-pensim-v3", "fno")])
+@pytest.mark.parametrize("name,family", [("fno-pensim-v2", "fno"), ("mlp-pensim-v2", "mlp"), ("fno-pensim-v3", "fno"),
+                                         ("fno-pensim-v4", "fno")])
 def test_the_published_ensembles_load_as_one_model_and_predict(name, family, data):
     from operators.evaluate import one_step
     from operators.zoo import zoo_root
