@@ -356,7 +356,8 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                   "[results/response-v1](../results/response-v1/README.md) (`python scripts/response.py`); an "
                   "ensemble of v3's training config and seeds (trained on another CPU, so its weights differ from "
                   "v3's in their last bits and, through training, its figures a little) beside v1 and v2: "
-                  "[results/response-pulses-v1](../results/response-pulses-v1/README.md)."]
+                  "[results/response-pulses-v1](../results/response-pulses-v1/README.md); v3 and v4 themselves: "
+                  "[results/response-events-v1](../results/response-events-v1/README.md)."]
     lines += ["", "One training run per family on 10 test batches does not rank the families: "
               "[results/families-v1](../results/families-v1/README.md) (`python scripts/compare_families.py`) "
               "trains each under three seeds and compares them on 50 further held-out batches."]
