@@ -1,0 +1,100 @@
+"""Probe how far a world model's imagined batch is off the plant's because of the PAA loop.
+
+The control env's plant runs IndPenSim's PAA loop (a PI controller on the
+measured PAA, from 10 h on): it overrides the recipe's PAA feed. The world
+models were trained on the feed the plant applied. ``SurrogateEnv`` (the
+warm-up's environment) and the hybrid's imagined rollouts are given the
+recipe's commanded feed (plus, in imagination, the loop's mean offset over the
+history window, about zero at 8 h), so the model rolls out a batch fed more
+PAA than the plant gives it.
+
+For each seed this prints the plant's recipe yield (the env's rewards summed),
+the model's yield in ``SurrogateEnv`` under the recipe table, and the same with
+the PAA feed replaced by the one the plant's loop applied in that batch; and
+the mean applied and commanded PAA feeds after the window; and the model's
+yield with IndPenSim's PAA loop run on the model's own PAA prediction (what
+an imagined rollout could do instead).
+
+    python scripts/probe_surrogate_paa.py [--model fno-pensim-v4] [--seeds 101-104]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+import torch
+
+from operators import load_pretrained
+from operators.base import MODEL_INPUTS
+from operators.surrogate import SurrogateEnv
+from pendata.env import ENV_ACTIONS, PenSimVectorEnv
+from pendata.sim.control import IND_STEP_H, PAA_LOOP_START_H, PAA_SETPOINT
+from pendata.sim.engine import RECORD
+
+
+def seed_list(text: str) -> list[int]:
+    out = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default="fno-pensim-v4", help="zoo name or checkpoint folder")
+    ap.add_argument("--seeds", default="101-104")
+    args = ap.parse_args()
+    try:
+        seeds = seed_list(args.seeds)
+        model = load_pretrained(args.model)
+    except ValueError as exc:
+        print(f"probe_surrogate_paa: {exc}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
+    n = len(seeds)
+    env = PenSimVectorEnv(n)
+    env.reset(seed=seeds)
+    plant, rows = np.zeros(n), []
+    for _ in range(env._b.engine.n_steps):
+        _, reward, *_ = env.step(np.zeros((n, len(ENV_ACTIONS)), np.float32))
+        plant += reward
+        rows.append(env._b.last_rows.copy())
+    applied = np.stack(rows, 1)[:, :, RECORD.index("Fpaa")]      # (n, steps): the feed over each step
+    jp = MODEL_INPUTS.index("Fpaa")
+    ipaa = list(model.config.states).index("PAA")
+    imagined = {}
+    for name in ("commanded", "applied", "loop"):
+        sur = SurrogateEnv(model)
+        states = sur.reset(seeds)
+        k0, total = sur.k, np.zeros(n)
+        prev_paa, fpaa = sur.history.states[:, -2, ipaa].numpy().astype(np.float64), applied[:, k0 - 1].copy()
+        while sur.k < sur.n_steps:
+            u = np.tile(sur.recipe[sur.k], (n, 1)).astype(np.float64)
+            if name == "applied":
+                u[:, jp] = applied[:, sur.k]
+            elif name == "loop" and sur.k * sur.dt_h >= PAA_LOOP_START_H - 1e-9:
+                # the plant's loop on the model's own PAA (IndPenSim's PI, ``pendata.sim.control``)
+                e, e1 = PAA_SETPOINT - states[:, ipaa], PAA_SETPOINT - prev_paa
+                fpaa = np.clip(fpaa + 0.1 * ((e - e1) + e * IND_STEP_H / 0.5), 0.0, 150.0)
+                u[:, jp] = fpaa
+            prev_paa = states[:, ipaa].astype(np.float64)
+            states, y = sur.step(u)
+            total += y
+        imagined[name] = total
+    cmd = env._b.recipe[k0:, jp].mean()
+    print(f"{args.model}, recipe batches on the env plant; yield kg (imagined from {k0 * env._b.engine.dt_h:g} h)")
+    print("| seed | plant | imagined, commanded PAA feed | imagined, the plant's applied feed | imagined, the loop on "
+          "the model's PAA | applied / commanded feed |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for i, s in enumerate(seeds):
+        print(f"| {s} | {plant[i]:.1f} | "
+              + " | ".join(f"{imagined[k][i]:.1f} ({imagined[k][i] / plant[i] - 1:+.1%})"
+                           for k in ("commanded", "applied", "loop"))
+              + f" | {applied[i, k0:].mean() / cmd:.3f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
