@@ -76,6 +76,8 @@ DATA = {"default": GenerateConfig(batches=100),
 #: the dataset names (the zoo's build uses the same, so a shared root shares the data)
 NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indpensim-excite",
          "excite1000env": "indpensim-excite-env"}
+#: the pulse pairs as results/response-ablation-v2 and fno-pensim-v3 trained them: before the event limit
+_PULSES_V2 = {**PULSES, "pair_event_limit": 0.0}
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
 TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-r128": ("excite1000env", {"rollout_steps": 128}),
@@ -87,14 +89,17 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
                                                             "pair_yield_weight": 1.0}),
             # the sugar read, predicted and scored as asinh(S / 0.5 mg/L) (operators.base.COMMON)
             "excite1000env-sugar": ("excite1000env", {"hyper": (("sugar_scale", 5e-4),)}),
-            # one-step pulses instead of sustained moves, their windows from the pulse on (operators.pairs)
-            "excite1000env-pulses": ("excite1000env", PULSES),
+            # one-step pulses instead of sustained moves, their windows from the pulse on (operators.pairs), the
+            # pairs' events kept, as results/response-ablation-v2 trained them
+            "excite1000env-pulses": ("excite1000env", _PULSES_V2),
             # the same with one setting moved: pair weight 20, 20 epochs, the yield term x5, 16 pulses per batch
-            "excite1000env-pulses-w20": ("excite1000env", {**PULSES, "pair_weight": 20.0}),
-            "excite1000env-pulses-e20": ("excite1000env", {**PULSES, "epochs": 20}),
-            "excite1000env-pulses-y5": ("excite1000env", {**PULSES, "pair_yield_weight": 5.0}),
-            "excite1000env-pulses-m16": ("excite1000env", {**PULSES, "pair_moves": 16}),
-            "excite1000env-pulses-sugar": ("excite1000env", {**PULSES, "hyper": (("sugar_scale", 5e-4),)})}
+            "excite1000env-pulses-w20": ("excite1000env", {**_PULSES_V2, "pair_weight": 20.0}),
+            "excite1000env-pulses-e20": ("excite1000env", {**_PULSES_V2, "epochs": 20}),
+            "excite1000env-pulses-y5": ("excite1000env", {**_PULSES_V2, "pair_yield_weight": 5.0}),
+            "excite1000env-pulses-m16": ("excite1000env", {**_PULSES_V2, "pair_moves": 16}),
+            "excite1000env-pulses-sugar": ("excite1000env", {**_PULSES_V2, "hyper": (("sugar_scale", 5e-4),)}),
+            # PULSES itself: the events left out (operators.pairs.pair_events), as fno-pensim-v4 trains
+            "excite1000env-pulses-events": ("excite1000env", PULSES)}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
