@@ -30,7 +30,8 @@ from operators.base import MODEL_INPUTS
 from operators.surrogate import SurrogateEnv
 from pendata.env import ENV_ACTIONS, PenSimVectorEnv
 from pendata.sim.control import IND_STEP_H, PAA_LOOP_START_H, PAA_SETPOINT
-from pendata.sim.engine import RECORD
+from pendata.sim.engine import RECORD, Engine
+from pendata.sim.recipes import Recipe
 
 
 def seed_list(text: str) -> list[int]:
@@ -56,11 +57,14 @@ def main() -> int:
     n = len(seeds)
     env = PenSimVectorEnv(n)
     env.reset(seed=seeds)
+    eng = Engine()                                  # the env's plant, stepped under the same recipe, for its records
+    eng.reset(seeds)
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
     plant, rows = np.zeros(n), []
-    for _ in range(env._b.engine.n_steps):
+    for k in range(eng.n_steps):
         _, reward, *_ = env.step(np.zeros((n, len(ENV_ACTIONS)), np.float32))
         plant += reward
-        rows.append(env._b.last_rows.copy())
+        rows.append(eng.step(np.tile(tab[k], (n, 1))))
     applied = np.stack(rows, 1)[:, :, RECORD.index("Fpaa")]      # (n, steps): the feed over each step
     jp = MODEL_INPUTS.index("Fpaa")
     ipaa = list(model.config.states).index("PAA")
@@ -83,8 +87,8 @@ def main() -> int:
             states, y = sur.step(u)
             total += y
         imagined[name] = total
-    cmd = env._b.recipe[k0:, jp].mean()
-    print(f"{args.model}, recipe batches on the env plant; yield kg (imagined from {k0 * env._b.engine.dt_h:g} h)")
+    cmd = tab[k0:, jp].mean()
+    print(f"{args.model}, recipe batches on the env plant; yield kg (imagined from {k0 * eng.dt_h:g} h)")
     print("| seed | plant | imagined, commanded PAA feed | imagined, the plant's applied feed | imagined, the loop on "
           "the model's PAA | applied / commanded feed |")
     print("|---:|---:|---:|---:|---:|---:|")
