@@ -190,7 +190,8 @@ def main() -> int:
                 shutil.rmtree(final)
                 stage.rename(final)
         else:
-            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **({**PULSES, "pair_event_limit": args.ensemble_event_limit} if args.ensemble_pulses else {}))
+            pulses = {**PULSES, "pair_event_limit": args.ensemble_event_limit} if args.ensemble_pulses else {}
+            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, etest, name, sim_steps_per_s=sim)   # its own data's held-out test batches

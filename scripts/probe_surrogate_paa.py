@@ -28,18 +28,11 @@ import torch
 from operators import load_pretrained
 from operators.base import MODEL_INPUTS
 from operators.surrogate import SurrogateEnv
+from pendata.cli import UsageError, parse_seeds
 from pendata.env import ENV_ACTIONS, PenSimVectorEnv
 from pendata.sim.control import IND_STEP_H, PAA_LOOP_START_H, PAA_SETPOINT
 from pendata.sim.engine import RECORD, Engine
 from pendata.sim.recipes import Recipe
-
-
-def seed_list(text: str) -> list[int]:
-    out = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
-    return out
 
 
 def main() -> int:
@@ -48,9 +41,9 @@ def main() -> int:
     ap.add_argument("--seeds", default="101-104")
     args = ap.parse_args()
     try:
-        seeds = seed_list(args.seeds)
+        seeds = parse_seeds(args.seeds)
         model = load_pretrained(args.model)
-    except ValueError as exc:
+    except (UsageError, ValueError) as exc:
         print(f"probe_surrogate_paa: {exc}", file=sys.stderr)
         return 2
     torch.set_num_threads(1)
