@@ -343,22 +343,28 @@ class WorldModel(nn.Module):
             rate = self._balanced(h, rate, dt)
         return self.unwarp(torch.maximum(hw.states[:, -1] + dt * rate, self.lower))
 
-    def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
-        """Open-loop predictions (B, T, S) under future_actions (B, T, A) over intervals dts (B, T).
+    def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor, feedback=None) -> torch.Tensor:
+        """Predictions (B, T, S) under future_actions (B, T, A) over intervals dts (B, T).
 
         future_actions[:, j] is held over the j-th predicted interval (the
         history's last action slot is replaced by future_actions[:, 0]).
+        ``feedback(t, s, a)``, if given, turns each step's actions (B, A) into
+        the ones that act from the rollout's current times (B) and states (B, S)
+        (a plant loop, ``operators.surrogate.PaaLoop.actions``); else open loop.
         Differentiable with respect to the actions.
         """
         states, actions, t = h.states, h.actions.clone(), h.t
         out = []
         for j in range(future_actions.shape[1]):
-            actions = torch.cat([actions[:, :-1], future_actions[:, j:j + 1]], dim=1)
+            a = future_actions[:, j]
+            if feedback is not None:
+                a = feedback(t[:, -1], states[:, -1], a)
+            actions = torch.cat([actions[:, :-1], a[:, None]], dim=1)
             nxt = self.forward(History(states, actions, t), dts[:, j])
             out.append(nxt)
             t_next = t[:, -1:] + dts[:, j:j + 1]
             states = torch.cat([states[:, 1:], nxt[:, None]], dim=1)
-            actions = torch.cat([actions[:, 1:], future_actions[:, j:j + 1]], dim=1)
+            actions = torch.cat([actions[:, 1:], a[:, None]], dim=1)
             t = torch.cat([t[:, 1:], t_next], dim=1)
         return torch.stack(out, dim=1)
 

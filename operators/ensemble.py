@@ -157,7 +157,7 @@ class Ensemble(WorldModel):
 
     # -- the members together
     def _encode(self, states: torch.Tensor, actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """``WorldModel.encode`` for states (K, B, n, S) under shared actions (B, n, A) and times (B, n)."""
+        """``WorldModel.encode`` for states (K, B, n, S) under actions (K, B, n, A) and shared times (B, n)."""
         m = self.members[0]
         zs = (states - m.state_mean) / m.state_std
         za = (actions - m.action_mean) / m.action_std
@@ -166,7 +166,7 @@ class Ensemble(WorldModel):
         zr = torch.cat([rate[:, :, :1], rate], dim=2) if rate.shape[2] else torch.zeros_like(zs)
         time = torch.stack([t / BATCH_HOURS * m.clock, dt / 0.2], dim=-1)
         k = states.shape[0]
-        return torch.cat([zs, zr, za.expand((k,) + za.shape), time.expand((k,) + time.shape)], dim=-1)
+        return torch.cat([zs, zr, za, time.expand((k,) + time.shape)], dim=-1)
 
     def _core_fno(self, P: dict, z: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         t0 = self.members[0]
@@ -222,11 +222,14 @@ class Ensemble(WorldModel):
 
     def _member_step(self, states: torch.Tensor, actions: torch.Tensor, t: torch.Tensor,
                      dt_next: torch.Tensor) -> torch.Tensor:
-        """Every member's next state (K, B, S) from its own states (K, B, n, S), shared actions and times."""
+        """Every member's next state (K, B, S) from its own states (K, B, n, S), shared times, and actions
+        shared (B, n, A) or its own (K, B, n, A)."""
         kk, b = states.shape[:2]
+        if actions.dim() == 3:
+            actions = actions.expand((kk,) + actions.shape)
         if b > self.chunk and not torch.is_grad_enabled():     # cache-sized pieces: faster at large batches
             dt_next = dt_next.reshape(-1).expand(b)
-            return torch.cat([self._member_step(states[:, i:i + self.chunk], actions[i:i + self.chunk],
+            return torch.cat([self._member_step(states[:, i:i + self.chunk], actions[:, i:i + self.chunk],
                                                 t[i:i + self.chunk], dt_next[i:i + self.chunk])
                               for i in range(0, b, self.chunk)], dim=1)
         m0 = self.members[0]
@@ -243,7 +246,7 @@ class Ensemble(WorldModel):
             core = torch.stack([m.core(z[i], dt / 0.2) for i, m in enumerate(self.members)])
         rate = (core + _lin(P, "skip", z[:, :, -1])) * m0.rate_std
         if m0.balances:
-            flat = History(physical[:, :, -1].reshape(kk * b, 1, -1), actions[:, -1:].repeat(kk, 1, 1),
+            flat = History(physical[:, :, -1].reshape(kk * b, 1, -1), actions[:, :, -1:].reshape(kk * b, 1, -1),
                            t[:, -1:].repeat(kk, 1))
             rate = m0._balanced(flat, rate.reshape(kk * b, -1), dt.repeat(kk, 1)).reshape(kk, b, -1)
         return m0.unwarp(torch.maximum(states[:, :, -1] + dt * rate, m0.lower))
@@ -255,17 +258,22 @@ class Ensemble(WorldModel):
     #: the name policies.hybrid reads
     forward_members = member_forward
 
-    def member_rollouts(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
-        """Every member's own open-loop rollout (K, B, T, S), as ``WorldModel.rollout``; differentiable."""
+    def member_rollouts(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor,
+                        feedback=None) -> torch.Tensor:
+        """Every member's own rollout (K, B, T, S), as ``WorldModel.rollout``; differentiable. With
+        ``feedback`` each member's actions follow its own states (the loop's state becomes (K, B))."""
         states = h.states.expand((self.k,) + h.states.shape)
-        actions, t = h.actions.clone(), h.t
+        actions, t = h.actions.expand((self.k,) + h.actions.shape).clone(), h.t
         out = []
         for j in range(future_actions.shape[1]):
-            actions = torch.cat([actions[:, :-1], future_actions[:, j:j + 1]], dim=1)
+            a = future_actions[:, j].expand((self.k,) + future_actions[:, j].shape)
+            if feedback is not None:
+                a = feedback(t[:, -1], states[:, :, -1], a)
+            actions = torch.cat([actions[:, :, :-1], a[:, :, None]], dim=2)
             nxt = self._member_step(states, actions, t, dts[:, j])
             out.append(nxt)
             states = torch.cat([states[:, :, 1:], nxt[:, :, None]], dim=2)
-            actions = torch.cat([actions[:, 1:], future_actions[:, j:j + 1]], dim=1)
+            actions = torch.cat([actions[:, :, 1:], a[:, :, None]], dim=2)
             t = torch.cat([t[:, 1:], t[:, -1:] + dts[:, j:j + 1]], dim=1)
         return torch.stack(out, dim=2)
 
@@ -273,9 +281,9 @@ class Ensemble(WorldModel):
         """The members' mean next state (B, S)."""
         return self.member_forward(h, dt_next).mean(dim=0)
 
-    def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor) -> torch.Tensor:
+    def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor, feedback=None) -> torch.Tensor:
         """The mean (B, T, S) of the members' own rollouts."""
-        return self.member_rollouts(h, future_actions, dts).mean(dim=0)
+        return self.member_rollouts(h, future_actions, dts, feedback).mean(dim=0)
 
     def spread(self, preds: torch.Tensor) -> torch.Tensor:
         """The calibrated spread (..., S) of member predictions (K, ..., S): their std times ``spread_scale``."""

@@ -9,8 +9,10 @@ batches of seeds the models never saw) run on the simulator under their own
 inputs, and again with one input (Fs, Foil, Fg, pressure, discharge or Fw)
 scaled by a factor (0.9, 1.1) from a switch time on (8, 50, 120 h), within
 the input's bounds, the plant's loops reacting as they do. A model reads the
-plant's true history window up to the switch and rolls out open loop under
-each run's commanded inputs; its yield change over a horizon after the
+plant's true history window up to the switch and rolls out under each
+run's commanded inputs (on the ``env`` plant the PAA feed set by the plant's
+loop run on the model's own PAA, ``operators.surrogate.PaaLoop``, as every
+imagined batch does); its yield change over a horizon after the
 switch (10 h, 50 h, the end of the batch; IndPenSim's bookkeeping on V, P and
 the discharge, ``operators.surrogate.step_yield_kg``) is compared with the
 plant's. Per (input, factor, switch, horizon): the plant's mean change, the
@@ -46,7 +48,7 @@ from pendata.sim.recipes import BOUNDS
 from pendata.strategies import Plan, plan_batches
 
 from .base import History, ModelError, WorldModel
-from .surrogate import step_yield_kg
+from .surrogate import PaaLoop, step_yield_kg
 
 #: the manipulated inputs an agent moves, the factors, switch times (h) and horizons (h; None: the batch's end)
 INPUTS = ENV_ACTIONS
@@ -272,13 +274,9 @@ class ModelResponder:
         r, cfg = self.runs, self.model.config
         m, b = tables.shape[:2]
         s, a, t = _window(r.base_rows, k0, self.n_hist, cfg.states, cfg.actions)
-        off = paa_offset(a, r.base_tables, k0, cfg.actions) if r.cfg.plant == "env" else np.zeros(b)
         s, a, t = (np.tile(x, (m,) + (1,) * (x.ndim - 1)) for x in (s, a, t))      # case-major, as tables
         flat = tables.reshape((m * b,) + tables.shape[2:])
         fut = flat[:, k0:k0 + steps][:, :, self._a]
-        if "Fpaa" in cfg.actions:
-            j = cfg.actions.index("Fpaa")
-            fut[..., j] = np.maximum(fut[..., j] + np.tile(off, m)[:, None], 0.0)
         dis = flat[:, k0:k0 + steps, ctl.MANIPULATED.index("discharge")]
         members = getattr(self.model, "member_rollouts", None)
         out = []
@@ -288,7 +286,9 @@ class ModelResponder:
                         torch.tensor(t[sl] * r.dt_h, dtype=torch.float32))
             f = torch.tensor(fut[sl], dtype=torch.float32)
             dts = torch.full(f.shape[:2], r.dt_h)
-            pred = (members(h, f, dts) if members else self.model.rollout(h, f, dts)[None]).double()  # (K, b, T, S)
+            loop = PaaLoop.for_model(cfg, h, r.dt_h) if r.cfg.plant == "env" else None  # the env plant's PAA loop
+            fb = loop and loop.actions
+            pred = (members(h, f, dts, fb) if members else self.model.rollout(h, f, dts, fb)[None]).double()
             prev = torch.cat([h.states[None, :, -1:].double().expand(pred.shape[0], -1, -1, -1), pred[:, :, :-1]],
                              dim=2)
             g = step_yield_kg(prev[..., self._iv], prev[..., self._ip], pred[..., self._iv], pred[..., self._ip],
@@ -296,21 +296,6 @@ class ModelResponder:
             out.append(g.numpy())
         g = np.concatenate(out, axis=1)
         return g.reshape(g.shape[0], m, b, steps)
-
-
-def paa_offset(window_actions: np.ndarray, tables: np.ndarray, k0: int, actions) -> np.ndarray:
-    """Per batch, the PAA loop's mean offset from the commanded feed over the window before row k0 (B,).
-
-    Under the control env's plant the PAA loop, not the recipe, sets the feed; a model is
-    given the commanded feed plus this recent offset, as ``policies.baselines``' learned
-    MPC does, since nobody knows the loop's future output.
-    """
-    if "Fpaa" not in actions:
-        return np.zeros(len(tables))
-    n = window_actions.shape[1]
-    j, col = list(actions).index("Fpaa"), ctl.MANIPULATED.index("Fpaa")
-    applied = window_actions[:, :-1, j]                      # the inputs held over the window's intervals
-    return applied.mean(axis=1) - tables[:, k0 - n + 1:k0, col].mean(axis=1)
 
 
 def _horizon_steps(runs: Runs, k0: int, hours) -> int:
@@ -482,14 +467,12 @@ def model_gradients(model: WorldModel, plant: dict, switch_h: float, steps: int)
     h = History(torch.tensor(s, dtype=torch.float32), torch.tensor(a, dtype=torch.float32),
                 torch.tensor(t * dt_h, dtype=torch.float32))
     tab = plant["tables"][:, k0:k_end].copy()
-    if plant.get("plant") == "env":            # the PAA loop's recent offset, as in the response measure
-        j = ctl.MANIPULATED.index("Fpaa")
-        tab[..., j] = np.maximum(tab[..., j] + paa_offset(a, plant["tables"], k0, cfg.actions)[:, None], 0.0)
+    loop = PaaLoop.for_model(cfg, h, dt_h) if plant.get("plant") == "env" else None    # as in the response measure
     base = torch.tensor(tab, dtype=torch.float32)
     act = torch.zeros(base.shape[:2] + (len(ENV_ACTIONS),), requires_grad=True)
     u = deviation_inputs(base, act)[..., [ctl.MANIPULATED.index(c) for c in cfg.actions]]
     dts = torch.full(u.shape[:2], dt_h)
-    pred = model.rollout(h, u, dts)
+    pred = model.rollout(h, u, dts, loop and loop.actions)
     iv, ip = cfg.states.index("V"), cfg.states.index("P")
     prev = torch.cat([h.states[:, -1:], pred[:, :-1]], dim=1)
     r = step_yield_kg(prev[..., iv], prev[..., ip], pred[..., iv], pred[..., ip],

@@ -15,9 +15,9 @@ candidates. They differ only in the model a candidate is scored by:
 - ``LearnedMPCPolicy`` reads nothing but the observations: it keeps the history
   of the world model's state channels (true values under ``obs="oracle"``,
   UKF estimates of the unmeasured ones under ``obs="estimated"``) and scores
-  candidates by open-loop world-model rollouts to the end of the batch (the
-  PAA feed, which the plant's loop moves off the recipe, keeps its offset from
-  the recipe over the history window). What
+  candidates by world-model rollouts to the end of the batch under the plan
+  (the PAA feed set, as on the plant, by its loop run on the model's PAA:
+  ``operators.surrogate.PaaLoop``). What
   either gains costs model batch-steps, counted in ``model_steps``.
 """
 from __future__ import annotations
@@ -324,18 +324,13 @@ class LearnedMPCPolicy(_ShootingMPC):
         import torch
 
         from operators.base import History
-        from operators.surrogate import step_yield_kg
+        from operators.surrogate import PaaLoop, step_yield_kg
 
         cfg = self.model.config
         n, c = plans.shape[:2]
         states, past, t_hist = self._history(k)
         u = np.stack([plan_inputs(self.recipe, k, self.dt_h, plans[i], self.cols, self.cfg.block_h)
                       for i in range(n)])[..., self._u_idx]                     # (n, c, T, A)
-        if "Fpaa" in cfg.actions:   # the plant's PAA loop moves the feed off the recipe: carry its recent offset
-            j, col = cfg.actions.index("Fpaa"), INPUTS.index("Fpaa")
-            k0 = int(round(t_hist[0] / self.dt_h))
-            offset = past[:, :, j].mean(axis=1) - self.recipe[k0:k, col].mean()
-            u[..., j] = np.maximum(u[..., j] + offset[:, None, None], 0.0)
         fut, dts = self._coarse(u.reshape(n * c, u.shape[2], -1))
         hs = np.repeat(states, c, axis=0)
         ha = np.concatenate([np.repeat(past, c, axis=0), fut[:, :1]], axis=1)    # the last slot: the first input
@@ -349,7 +344,8 @@ class LearnedMPCPolicy(_ShootingMPC):
                 f = torch.tensor(fut[sl], dtype=torch.float32)
                 hist = History(torch.tensor(hs[sl], dtype=torch.float32), torch.tensor(ha[sl], dtype=torch.float32),
                                torch.tensor(t[sl], dtype=torch.float32))
-                pred = self.model.rollout(hist, f, dt.expand(f.shape[0], -1))
+                loop = PaaLoop.for_model(cfg, hist, self.stride * self.dt_h)   # the plant's loop sets the PAA feed
+                pred = self.model.rollout(hist, f, dt.expand(f.shape[0], -1), loop and loop.actions)
                 prev = torch.cat([hist.states[:, -1:], pred[:, :-1]], dim=1)
                 r = step_yield_kg(prev[..., iv], prev[..., ip], pred[..., iv], pred[..., ip], f[..., idis], dt)
                 ok = torch.isfinite(pred).all(dim=2).all(dim=1)

@@ -54,8 +54,11 @@ from pendata.schema import BATCH_HOURS, window_points
 
 from .td3 import TD3, TD3Config
 
-#: the PAA feed is the plant's loop's, not the agent's: imagination carries its recent offset from the recipe
+#: the PAA feed is the plant's loop's, not the agent's: imagination runs the loop on the model's PAA
 _FPAA = INPUTS.index("Fpaa")
+#: how imagination feeds a world model beyond what a config says; caches of trained runs key on it
+#: (1: the recipe's PAA feed plus its recent offset; 2: the plant's PAA loop run on the model's PAA)
+IMAGINATION_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -181,11 +184,22 @@ class Imagination:
         per = getattr(self.model, "forward_members", None)
         return per(h, dt) if per is not None else self.model(h, dt)[None]
 
-    def inputs(self, k: torch.Tensor, a: torch.Tensor, paa_offset: torch.Tensor) -> torch.Tensor:
-        """The plant's inputs (B, 7) at steps k under actions a: the recipe's deviations, the PAA feed offset."""
+    def inputs(self, k: torch.Tensor, a: torch.Tensor, loop, s: torch.Tensor, tk: torch.Tensor) -> torch.Tensor:
+        """The plant's inputs (B, 7) at steps k under actions a from states s at times tk: the recipe's
+        deviations, the PAA feed the plant's loop (``operators.surrogate.PaaLoop``; None: the recipe's) sets."""
         u = deviation_inputs(self.recipe[k.clamp(max=self.T - 1)], a)
-        fpaa = (u[:, _FPAA] + paa_offset).clamp_min(0.0)
+        if loop is None:
+            return u
+        fpaa = loop(tk, s[:, loop.state_index], u[:, _FPAA])
         return torch.cat([u[:, :_FPAA], fpaa[:, None], u[:, _FPAA + 1:]], dim=-1)
+
+    def loop(self, history):
+        """The PAA loop started from a history's last points (model-order inputs), or None."""
+        from operators.base import MODEL_INPUTS
+        from operators.surrogate import PaaLoop
+
+        assert MODEL_INPUTS.index("Fpaa") == _FPAA
+        return PaaLoop.for_model(self.model.config, history, self.dt_h)
 
     def loss(self, buf, rng: np.random.Generator, actor, critics) -> tuple[torch.Tensor, torch.Tensor]:
         """L_WM on ``batch`` start points from the buffer, and the mean |return| it estimates (detached)."""
@@ -198,16 +212,15 @@ class Imagination:
         states = torch.from_numpy(buf.states[e[:, None], rows])
         acts = torch.from_numpy(buf.inputs[e[:, None], rows][..., v.model_inputs])
         t = torch.from_numpy(buf.t[e[:, None], rows])
-        paa = torch.from_numpy(buf.inputs[e[:, None], rows[:, :-1]][..., _FPAA]).mean(1)
         kk = torch.from_numpy(k)
-        paa_offset = paa - self.recipe[(kk[:, None] + torch.arange(-self.n_hist + 1, 0)).clamp(min=0), _FPAA].mean(1)
+        loop = self.loop(History(states, acts, t))
         dt = torch.full((len(k),), self.dt_h)
         with _frozen(critics):
             s, tk, G = states[:, -1], t[:, -1], torch.zeros(len(k))
             alive, disc = torch.ones(len(k)), 1.0
             for j in range(self.H):
                 a = actor(v.encode(s, tk))
-                u = self.inputs(kk + j, a, paa_offset)
+                u = self.inputs(kk + j, a, loop, s, tk)
                 um = u[:, v.model_inputs]
                 acts = torch.cat([acts[:, :-1], um[:, None]], dim=1)
                 nxt = self.model(History(states, acts, t), dt)
@@ -242,7 +255,7 @@ class Imagination:
         v = self.view
         B, T = history.states.shape[0], self.T
         states, acts, t = history.states.clone(), history.actions[..., :].clone(), history.t.clone()
-        paa_offset = self._paa_offset(history, k0)
+        loop = self.loop(history)
         dt = torch.full((B,), self.dt_h)
         std = torch.as_tensor(np.asarray(self.model.config.stats.get("state_std", [1.0] * len(v.states)),
                                          dtype=np.float32))
@@ -253,7 +266,7 @@ class Imagination:
         for k in range(k0, T):
             with torch.no_grad():
                 a = torch.as_tensor(act(v.encode(s, tk), k), dtype=torch.float32)
-                u = self.inputs(torch.full((B,), k), a, paa_offset)
+                u = self.inputs(torch.full((B,), k), a, loop, s, tk)
                 um = u[:, v.model_inputs]
                 acts = torch.cat([acts[:, :-1], um[:, None]], dim=1)
                 m = self.members(History(states, acts, t), dt)                     # (K, B, S)
@@ -285,19 +298,6 @@ class Imagination:
             t = torch.cat([t[:, 1:], tk[:, None]], dim=1)
             s = nxt
         return {"cut_at": cut_at, "disagreement": disagreement}
-
-    def _paa_offset(self, history, k0: int) -> torch.Tensor:
-        """The PAA feed's mean offset from the recipe over the window (the plant's loop moves it)."""
-        from operators.base import MODEL_INPUTS
-
-        names = list(self.model.config.actions)
-        if "Fpaa" not in names:
-            return torch.zeros(history.states.shape[0])
-        j = names.index("Fpaa")
-        assert MODEL_INPUTS.index("Fpaa") == _FPAA
-        past = history.actions[:, :-1, j].mean(1)
-        rec = self.recipe[max(0, k0 - self.n_hist + 1):k0, _FPAA].mean()
-        return past - rec
 
 
 class EquationsImagination(Imagination):
@@ -387,7 +387,7 @@ class HybridTD3(TD3):
 def describe() -> str:
     """One line on the action encoding the hybrid's imagination uses (for cards)."""
     return (f"actions: deviations in [-1, 1] of {', '.join(ENV_ACTIONS)} (±{DEVIATION:.0%} of the recipe), "
-            "the PAA feed at the recipe plus its recent offset (the plant's loop sets it)")
+            "the PAA feed set by the plant's PAA loop run on the model's own PAA")
 
 
 def _warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):

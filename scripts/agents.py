@@ -49,7 +49,7 @@ from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
 from policies.cql import CQLConfig
-from policies.hybrid import HybridConfig
+from policies.hybrid import IMAGINATION_VERSION, HybridConfig
 from policies.td3 import TD3Config
 from policies.train import TRAIN_SEED0, AgentConfig, train_agent
 
@@ -105,7 +105,10 @@ TARGETED = ("hybrid-fno", "hybrid-equations", "hybrid-equations-warmup")
 
 
 def _key(cfg: AgentConfig) -> str:
-    return hashlib.sha256(json.dumps(asdict(cfg), sort_keys=True).encode()).hexdigest()[:12]
+    d = asdict(cfg)
+    if cfg.hybrid is not None and cfg.hybrid.model != EQUATIONS:   # how imagination feeds a world model is code
+        d["imagination"] = IMAGINATION_VERSION
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def run_folder(work: Path, method: str, cfg: AgentConfig) -> Path:

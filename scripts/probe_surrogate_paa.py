@@ -3,10 +3,11 @@
 The control env's plant runs IndPenSim's PAA loop (a PI controller on the
 measured PAA, from 10 h on): it overrides the recipe's PAA feed. The world
 models were trained on the feed the plant applied. ``SurrogateEnv`` (the
-warm-up's environment) and the hybrid's imagined rollouts are given the
+warm-up's environment) and the hybrid's imagined rollouts were given the
 recipe's commanded feed (plus, in imagination, the loop's mean offset over the
-history window, about zero at 8 h), so the model rolls out a batch fed more
-PAA than the plant gives it.
+history window, about zero at 8 h), so the model rolled out a batch fed more
+PAA than the plant gives it. They now run the loop on the model's own PAA
+(``operators.surrogate.PaaLoop``).
 
 For each seed this prints the plant's recipe yield (the env's rewards summed),
 the model's yield in ``SurrogateEnv`` under the recipe table, and the same with
@@ -30,7 +31,6 @@ from operators.base import MODEL_INPUTS
 from operators.surrogate import SurrogateEnv
 from pendata.cli import UsageError, parse_seeds
 from pendata.env import ENV_ACTIONS, PenSimVectorEnv
-from pendata.sim.control import IND_STEP_H, PAA_LOOP_START_H, PAA_SETPOINT
 from pendata.sim.engine import RECORD, Engine
 from pendata.sim.recipes import Recipe
 
@@ -60,24 +60,16 @@ def main() -> int:
         rows.append(eng.step(np.tile(tab[k], (n, 1))))
     applied = np.stack(rows, 1)[:, :, RECORD.index("Fpaa")]      # (n, steps): the feed over each step
     jp = MODEL_INPUTS.index("Fpaa")
-    ipaa = list(model.config.states).index("PAA")
     imagined = {}
     for name in ("commanded", "applied", "loop"):
-        sur = SurrogateEnv(model)
-        states = sur.reset(seeds)
+        sur = SurrogateEnv(model, paa_control=name == "loop")   # the loop: IndPenSim's, on the model's own PAA
+        sur.reset(seeds)
         k0, total = sur.k, np.zeros(n)
-        prev_paa, fpaa = sur.history.states[:, -2, ipaa].numpy().astype(np.float64), applied[:, k0 - 1].copy()
         while sur.k < sur.n_steps:
-            u = np.tile(sur.recipe[sur.k], (n, 1)).astype(np.float64)
+            u = np.tile(sur.recipe[sur.k], (n, 1)).astype(np.float32)
             if name == "applied":
                 u[:, jp] = applied[:, sur.k]
-            elif name == "loop" and sur.k * sur.dt_h >= PAA_LOOP_START_H - 1e-9:
-                # the plant's loop on the model's own PAA (IndPenSim's PI, ``pendata.sim.control``)
-                e, e1 = PAA_SETPOINT - states[:, ipaa], PAA_SETPOINT - prev_paa
-                fpaa = np.clip(fpaa + 0.1 * ((e - e1) + e * IND_STEP_H / 0.5), 0.0, 150.0)
-                u[:, jp] = fpaa
-            prev_paa = states[:, ipaa].astype(np.float64)
-            states, y = sur.step(u)
+            _, y = sur.step(u)
             total += y
         imagined[name] = total
     cmd = tab[k0:, jp].mean()

@@ -78,6 +78,15 @@ def test_members_are_the_seeds_and_the_mean_is_the_members_mean(ensembles, famil
         for k, m in enumerate(ens.members):
             torch.testing.assert_close(rolls[k], m.rollout(h, fut, dts), rtol=1e-5, atol=1e-3)
         assert not torch.equal(rolls[0], rolls[1])             # the seeds differ
+        # with the PAA loop as feedback every member's feed follows its own PAA, as that member's own rollout
+        from operators.surrogate import PaaLoop
+
+        h.t[:] += 10.0                                           # past 10 h: the loop is on
+        looped = ens.member_rollouts(h, fut, dts, PaaLoop.for_model(ens.config, h, 0.2).actions)
+        for k, m in enumerate(ens.members):
+            torch.testing.assert_close(looped[k], m.rollout(h, fut, dts, PaaLoop.for_model(ens.config, h, 0.2).actions),
+                                       rtol=1e-5, atol=1e-3)
+        assert not torch.allclose(looped, ens.member_rollouts(h, fut, dts))
         # the spread and the disagreement come from the members' standard deviation
         torch.testing.assert_close(ens.spread(rolls), rolls.std(dim=0) * ens.spread_scale)
         assert ens.disagreement(rolls).shape == (4, 6)

@@ -241,6 +241,68 @@ def test_the_surrogate_env_steps_like_the_engine(trained):
         env.step(np.zeros((3, 7)))
 
 
+def test_the_paa_loop_on_the_plants_own_paa_gives_the_feed_the_plant_applied():
+    """``PaaLoop`` is the engine's loop: fed the plant's PAA it reproduces the feed the plant recorded."""
+    from operators.surrogate import PaaLoop
+    from pendata import Engine, Recipe
+    from pendata.sim.engine import RECORD
+
+    eng = Engine()
+    eng.reset([3, 4])
+    tab = Recipe().table(eng.dt_h, eng.n_steps)
+    rows = np.stack([eng.step(np.tile(tab[k], (2, 1))) for k in range(200)], 1)      # rows 1..200
+    paa = torch.tensor(rows[:, :, RECORD.index("PAA")], dtype=torch.float64)     # paa[:, i]: row i + 1
+    fed = torch.tensor(rows[:, :, RECORD.index("Fpaa")], dtype=torch.float64)    # fed[:, i]: over (row i, row i + 1]
+    k0 = 30                                                                        # 6 h, before the loop starts
+    loop = PaaLoop(eng.dt_h, paa[:, k0 - 2], fed[:, k0 - 1])
+    out = []
+    for k in range(k0, 200):
+        commanded = torch.full((2,), float(tab[k, 6]), dtype=torch.float64)
+        out.append(loop(torch.full((2,), k * eng.dt_h, dtype=torch.float64), paa[:, k - 1], commanded))
+    out = torch.stack(out, 1)
+    np.testing.assert_allclose(out.numpy(), fed[:, k0:].numpy(), rtol=1e-9, atol=1e-9)
+    assert not np.allclose(fed[:, 60:].numpy(), tab[61:201, 6])        # the loop did move the feed off the recipe
+    np.testing.assert_array_equal(out[:, :20].numpy(), np.tile(tab[k0:k0 + 20, 6], (2, 1)))   # before 10 h: recipe
+
+
+def test_the_surrogate_and_the_rollouts_feed_the_model_through_the_paa_loop(trained):
+    from operators.surrogate import PaaLoop
+
+    model, _ = trained["fno"]
+    cfg = model.config
+    j = cfg.actions.index("Fpaa")
+    u = np.tile(np.array([80.0, 30, 60, 0.9, 0, 100, 8], np.float32), (2, 1))
+    free, looped = SurrogateEnv(model, paa_control=False), SurrogateEnv(model)
+    free.reset([1, 2])
+    looped.reset([1, 2])
+    while looped.k * looped.dt_h < 10.0:                              # before 10 h the commanded feed acts
+        free.step(u)
+        looped.step(u)
+        assert np.array_equal(looped.applied, u)
+    fed = []
+    for _ in range(20):
+        free.step(u)
+        looped.step(u)
+        fed.append(looped.applied[:, j])
+        assert np.array_equal(free.applied, u)
+    assert not np.allclose(fed, u[0, j])                               # after, the loop's
+    assert not np.allclose(looped.history.states.numpy(), free.history.states.numpy())
+    # a rollout's feedback: the loop decides the feed, the commanded one is ignored
+    h = looped.history
+    fut = torch.tensor(np.tile(u, (1, 5, 1)).reshape(2, 5, 7), dtype=torch.float32)
+    other = fut.clone()
+    other[..., j] = 0.0
+    dts = torch.full((2, 5), looped.dt_h)
+    with torch.no_grad():
+        a = model.rollout(h, fut, dts, PaaLoop.for_model(cfg, h, looped.dt_h).actions)
+        b = model.rollout(h, other, dts, PaaLoop.for_model(cfg, h, looped.dt_h).actions)
+        assert torch.equal(a, b) and not torch.equal(a, model.rollout(h, fut, dts))
+    from types import SimpleNamespace
+
+    no_paa = SimpleNamespace(states=tuple(c for c in cfg.states if c != "PAA"), actions=cfg.actions)
+    assert PaaLoop.for_model(no_paa, h, 0.2) is None                  # no PAA state: the commanded feed acts
+
+
 def run(*args):
     return subprocess.run([sys.executable, "-m", "operators.cli", *args], capture_output=True, text=True)
 

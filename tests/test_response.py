@@ -177,20 +177,6 @@ def test_excite_batches_step_every_agent_input_within_ten_percent_of_the_recipe(
     assert assign(10, "mix") == ["recipe"] * 3 + ["operator"] * 3 + ["apc"] * 3 + ["fault"]
 
 
-def test_the_paa_loops_recent_offset_is_carried_into_the_models_future_feed():
-    from operators.response import paa_offset
-
-    actions = ("Fs", "Fpaa")
-    tables = np.zeros((2, 50, 7))
-    tables[:, :, ctl.MANIPULATED.index("Fpaa")] = 5.0
-    window = np.zeros((2, 11, 2))
-    window[0, :, 1] = 5.0                     # the loop fed as commanded
-    window[1, :, 1] = 7.5                     # the loop fed 2.5 L/h more
-    window[1, -1, 1] = 100.0                  # the slot after the window's end is not part of it
-    np.testing.assert_allclose(paa_offset(window, tables, 20, actions), [0.0, 2.5])
-    assert np.array_equal(paa_offset(window[..., :1], tables, 20, ("Fs",)), [0.0, 0.0])
-
-
 def test_the_acceptance_table_sets_the_mpc_target_against_what_a_model_can_know(tmp_path, monkeypatch):
     """scripts/response.py quotes the mechanistic MPC at each level of knowledge (results/control-bounds-v1)."""
     import json

@@ -44,6 +44,10 @@ T_SETPOINT = 298.0
 PH_SETPOINT = 6.5
 PAA_SETPOINT = 1200.0
 PAA_LOOP_START_H = 10.0
+#: the PAA loop's PI: gain per g/L of error, integral time (h), the feed's ceiling (L/h)
+PAA_KP = 0.1
+PAA_TI_H = 0.5
+PAA_FEED_MAX = 150.0
 #: IndPenSim's step: the loops' clock and the unit of its fault windows
 IND_STEP_H = 0.2
 IND_STEP_S = 720
@@ -143,7 +147,7 @@ def loop_outputs(c: np.ndarray, st: np.ndarray, k12: int) -> None:
     if st[K_PAA_CTRL] > 0.5 and k12 * IND_STEP_H >= PAA_LOOP_START_H - 1e-9:
         e = st[K_PAA_SP] - c[C_PAA0]
         e1 = e if k12 <= 2 else st[K_PAA_SP] - c[C_PAA1]
-        cmd = pid(c[C_FPAA], e, e1, 0.0, 0.0, 0.0, 0.0, 150.0, 0.1, 0.50, 0.0, h)
+        cmd = pid(c[C_FPAA], e, e1, 0.0, 0.0, 0.0, 0.0, PAA_FEED_MAX, PAA_KP, PAA_TI_H, 0.0, h)
 
     c[C_FA] = fa
     c[C_FB] = fb
