@@ -30,6 +30,12 @@ def step_yield_kg(v0, p0, v1, p1, discharge, dt_h: float):
     return (v1 * p1 - v0 * p0 + discharge * p1 * dt_h) / 1000.0
 
 
+#: how an imagined batch feeds a world model the PAA on the env plant, which no config records; caches of
+#: results that roll a model out under new inputs key on it (1: the recipe's feed plus its recent offset over
+#: the history window; 2: ``PaaLoop``)
+PAA_FEED_VERSION = 2
+
+
 class PaaLoop:
     """IndPenSim's PAA loop on a world model's predicted PAA: batched torch, differentiable.
 

@@ -56,9 +56,6 @@ from .td3 import TD3, TD3Config
 
 #: the PAA feed is the plant's loop's, not the agent's: imagination runs the loop on the model's PAA
 _FPAA = INPUTS.index("Fpaa")
-#: how imagination feeds a world model beyond what a config says; caches of trained runs key on it
-#: (1: the recipe's PAA feed plus its recent offset; 2: the plant's PAA loop run on the model's PAA)
-IMAGINATION_VERSION = 2
 
 
 @dataclass(frozen=True)

@@ -44,12 +44,13 @@ import numpy as np
 import torch
 
 from operators.mechanistic import EQUATIONS
+from operators.surrogate import PAA_FEED_VERSION
 from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
 from policies.cql import CQLConfig
-from policies.hybrid import IMAGINATION_VERSION, HybridConfig
+from policies.hybrid import HybridConfig
 from policies.td3 import TD3Config
 from policies.train import TRAIN_SEED0, AgentConfig, train_agent
 
@@ -107,7 +108,7 @@ TARGETED = ("hybrid-fno", "hybrid-equations", "hybrid-equations-warmup")
 def _key(cfg: AgentConfig) -> str:
     d = asdict(cfg)
     if cfg.hybrid is not None and cfg.hybrid.model != EQUATIONS:   # how imagination feeds a world model is code
-        d["imagination"] = IMAGINATION_VERSION
+        d["imagination"] = PAA_FEED_VERSION
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
 
 

@@ -63,6 +63,7 @@ from operators.response import (
     plant_runs,
     response,
 )
+from operators.surrogate import PAA_FEED_VERSION
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.store import atomic_folder
@@ -285,7 +286,8 @@ def main() -> int:
         def score(v: str, seed, folder: Path, secs: float) -> None:
             fp = _fingerprint(folder)
             model = load(folder)
-            rec = _cached(root, "response", {"model": fp, "seeds": dev, "cfg": cfg.to_dict()},
+            rec = _cached(root, "response", {"model": fp, "seeds": dev, "cfg": cfg.to_dict(),
+                                             "feed": PAA_FEED_VERSION},
                           lambda m=model: response(ModelResponder(m, dev_runs), dev_runs))
             acc = _cached(root, "rollout", {"model": fp, "data": default_test.source},
                           lambda m=model: rollout_metrics(m, default_test))
@@ -293,7 +295,8 @@ def main() -> int:
                               lambda m=model: rollout_metrics(m, dev_env))
             # the H = 10 action gradient on the first development seeds (both strategies)
             gdev = _cached(root, "gradient-dev", {"model": fp, "seeds": dev[:DEV_GRAD_SEEDS],
-                                                  "switch": GRAD_SWITCH_H, "steps": [10]},
+                                                  "switch": GRAD_SWITCH_H, "steps": [10],
+                                                  "feed": PAA_FEED_VERSION},
                            lambda m=model: gradient_check({"m": m}, held_out_plans(dev[:DEV_GRAD_SEEDS]),
                                                           GRAD_SWITCH_H, (10,)))
             ablation.append({"variant": v, "family": args.ablation_family, "seed": seed, "train_seconds": secs,
@@ -355,7 +358,8 @@ def main() -> int:
         folders[name] = Path(where) if Path(where).is_dir() else REPO / "cards" / where
     for name, model in models.items():
         fp = _fingerprint(folders[name])
-        records[name] = _cached(root, "response", {"model": fp, "seeds": seeds, "cfg": cfg.to_dict()},
+        records[name] = _cached(root, "response", {"model": fp, "seeds": seeds, "cfg": cfg.to_dict(),
+                                                    "feed": PAA_FEED_VERSION},
                                 lambda m=model: response(ModelResponder(m, runs), runs))
         print(f"{name}: {_summary(records[name]['cells'])['pass']} cells pass ({time.perf_counter() - t0:.0f} s)",
               file=sys.stderr, flush=True)
@@ -375,7 +379,7 @@ def main() -> int:
     gplans = held_out_plans(gseeds)
     grads = _cached(root, "gradient", {"models": {n: _fingerprint(folders[n])
                                                   for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
-                                       "steps": GRAD_STEPS},
+                                       "steps": GRAD_STEPS, "feed": PAA_FEED_VERSION},
                     lambda: gradient_check(models, gplans, GRAD_SWITCH_H, GRAD_STEPS))
     # the bounds of the gradient measure: the equations knowing less of the batch, by the plant's finite differences
     eq_grads = _cached(root, "gradient-equations", {"seeds": gseeds, "switch": GRAD_SWITCH_H, "steps": GRAD_STEPS,
