@@ -47,7 +47,8 @@ def _cmd_train(args) -> int:
                       samples_per_epoch=args.samples_per_epoch, weight_decay=args.weight_decay, hyper=hyper,
                       threads=args.threads, response_pairs=args.response_pairs, pair_moves=args.pair_moves,
                       pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight,
-                      pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit)
+                      pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit,
+                      paa_feed=not args.no_paa_feed)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -213,6 +214,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pair-event-limit", type=float, default=TrainConfig.pair_event_limit, metavar="SPREADS",
                    help="leave out the pairs whose plant difference passes SPREADS spreads: events, such as a "
                         "controller's switch the move shifted (operators.pairs.pair_events); 0: keep all")
+    t.add_argument("--no-paa-feed", action="store_true",
+                   help="leave the PAA feed out of the inputs: on the env plant the PAA loop sets it from the "
+                        "PAA the production consumed, and a model given it takes it as a cause of that production")
     t.add_argument("--members", type=int, default=1,
                    help="train an ensemble of this many members (seeds --seed, --seed + 1, ...) into one folder")
     t.add_argument("--workers", type=int, default=1,

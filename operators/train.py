@@ -64,6 +64,11 @@ class TrainConfig:
     #: (``operators.data.PARAMETERS``) as constant input channels. A plant does not reveal them, so
     #: such a model cannot drive a controller; it bounds what inferring them from the window could give
     known_parameters: bool = False
+    #: whether the PAA feed is an input. On the env plant (IndPenSim's PAA loop on) the loop sets the feed from
+    #: the PAA it measures, after the PAA the production consumed: a model given the feed takes it as a cause of
+    #: the production it follows. False: the model reads the six inputs an agent moves and learns the loop with
+    #: the plant
+    paa_feed: bool = True
     #: interventional pairs (``operators.pairs``): this many base batches simulated on the dataset's plant, each
     #: with ``pair_moves`` copies of one input moved from a switch step on; the model is also trained on the
     #: difference between each pair's rollouts, weighted ``pair_weight`` against the rollout loss. 0: none
@@ -106,10 +111,12 @@ class TrainConfig:
                 raise ModelError(f"{name} must be a finite number >= 0 (got {v})")
         if self.history_hours > BATCH_HOURS:
             raise ModelError(f"history_hours must be at most {BATCH_HOURS:g} (got {self.history_hours})")
-        if type(self.known_parameters) is int and self.known_parameters in (0, 1):    # KEY=1 on a command line
-            object.__setattr__(self, "known_parameters", bool(self.known_parameters))
-        if not isinstance(self.known_parameters, bool):
-            raise ModelError(f"known_parameters must be true or false (got {self.known_parameters!r})")
+        for name in ("known_parameters", "paa_feed"):
+            v = getattr(self, name)
+            if type(v) is int and v in (0, 1):    # KEY=1 on a command line
+                object.__setattr__(self, name, bool(v))
+            if not isinstance(getattr(self, name), bool):
+                raise ModelError(f"{name} must be true or false (got {v!r})")
         for name, lowest, what in (("response_pairs", 0, "an integer >= 0"), ("pair_moves", 1, "a positive integer"),
                                    ("pair_pulse", 0, "an integer number of steps >= 0")):
             v = getattr(self, name)
@@ -158,7 +165,8 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     rng = np.random.default_rng(cfg.seed)
-    actions = (*MODEL_INPUTS, *PARAMETERS) if cfg.known_parameters else MODEL_INPUTS
+    inputs = MODEL_INPUTS if cfg.paa_feed else tuple(c for c in MODEL_INPUTS if c != "Fpaa")
+    actions = (*inputs, *PARAMETERS) if cfg.known_parameters else inputs
     tr = load_trajectories(dataset, "train", actions=actions, root=root)
     va = load_trajectories(dataset, "validation", actions=actions, root=root)
     n_hist = window_points(cfg.history_hours, tr.dt_h)

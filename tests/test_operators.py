@@ -303,6 +303,22 @@ def test_the_surrogate_and_the_rollouts_feed_the_model_through_the_paa_loop(trai
     assert PaaLoop.for_model(no_paa, h, 0.2) is None                  # no PAA state: the commanded feed acts
 
 
+def test_a_model_without_the_paa_feed_reads_the_six_inputs_an_agent_moves(data):
+    from operators.surrogate import PaaLoop
+
+    model, _ = train(data, _small("mlp", paa_feed=False), log=lambda s: None)
+    assert model.config.actions == ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
+    assert model.config.training["paa_feed"] is False
+    env = SurrogateEnv(model)
+    env.reset([1])
+    assert env.loop is None                                              # no feed to set: the model learnt the loop
+    nxt, reward = env.step(np.array([[80.0, 30, 60, 0.9, 0, 100]], np.float32))
+    assert np.all(np.isfinite(nxt)) and np.isfinite(reward).all()
+    assert PaaLoop.for_model(model.config, env.history, 0.2) is None
+    with pytest.raises(ModelError, match="paa_feed"):
+        TrainConfig(paa_feed="no")
+
+
 def run(*args):
     return subprocess.run([sys.executable, "-m", "operators.cli", *args], capture_output=True, text=True)
 
