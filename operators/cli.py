@@ -65,7 +65,8 @@ def _cmd_train(args) -> int:
                                        workers=args.workers)
     else:
         model, record = train(args.dataset, cfg, root=_root(args), log=log)
-    test = load_trajectories(args.dataset, "test", root=_root(args))
+    test = load_trajectories(args.dataset, "test", states=model.config.states, actions=model.config.actions,
+                             root=_root(args))
     metrics = benchmark(model, test, out.name, timing=False)
     from pendata.store import atomic_folder
 
@@ -115,6 +116,7 @@ def _ensemble_table(r: dict) -> str:
 
 
 def _cmd_benchmark(args) -> int:
+    from .base import MODEL_INPUTS, STATES
     from .data import load_trajectories
     from .evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s
     from .zoo import load_pretrained
@@ -125,7 +127,14 @@ def _cmd_benchmark(args) -> int:
     names = args.models.split(",")
     models = [load_pretrained(m) for m in names]
     sim = None if args.no_timing else simulator_steps_per_s()
-    records = [benchmark(model, test, m, sim_steps_per_s=sim, timing=not args.no_timing)
+
+    def channels(model):          # the test split in the model's channels (a model may predict the PAA feed)
+        cfg = model.config
+        if (tuple(cfg.states), tuple(cfg.actions)) == (STATES, MODEL_INPUTS):
+            return test
+        return load_trajectories(args.dataset, "test", states=cfg.states, actions=cfg.actions, root=_root(args))
+
+    records = [benchmark(model, channels(model), m, sim_steps_per_s=sim, timing=not args.no_timing)
                for model, m in zip(models, names)]
     refs = references(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args),
                       known_h=models[0].config.history_hours)

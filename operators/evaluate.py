@@ -209,7 +209,7 @@ def transfer(model: WorldModel, datasets, root=None) -> list[dict]:
 
     records = []
     for ds in datasets:
-        tr = load_trajectories(ds, "test", root=root)
+        tr = load_trajectories(ds, "test", states=model.config.states, actions=model.config.actions, root=root)
         rec = {"model": model.family, "dataset": tr.source["id"], "dt_h": tr.dt_h,
                "train_dt_h": model.config.train_dt_h}
         rec.update(rollout_metrics(model, tr))

@@ -165,19 +165,21 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     rng = np.random.default_rng(cfg.seed)
+    # without the PAA feed as an input the model predicts it, as it predicts the acid and base flows of the pH loop
+    states = STATES if cfg.paa_feed else (*STATES, "Fpaa")
     inputs = MODEL_INPUTS if cfg.paa_feed else tuple(c for c in MODEL_INPUTS if c != "Fpaa")
     actions = (*inputs, *PARAMETERS) if cfg.known_parameters else inputs
-    tr = load_trajectories(dataset, "train", actions=actions, root=root)
-    va = load_trajectories(dataset, "validation", actions=actions, root=root)
+    tr = load_trajectories(dataset, "train", states=states, actions=actions, root=root)
+    va = load_trajectories(dataset, "validation", states=states, actions=actions, root=root)
     n_hist = window_points(cfg.history_hours, tr.dt_h)
     if n_hist >= tr.t.shape[1] - cfg.rollout_steps:
         raise ModelError(f"history of {cfg.history_hours} h is longer than the batches")
     hyper = {**FAMILIES[cfg.family].defaults, **dict(cfg.hyper)}      # every hyper-parameter, written out
-    ws = warp_array(tr.states, *warp_index({**COMMON, **hyper}, STATES))  # the statistics in the model's units
+    ws = warp_array(tr.states, *warp_index({**COMMON, **hyper}, states))  # the statistics in the model's units
     rates = np.diff(ws, axis=1) / np.diff(tr.t, axis=1)[:, :, None]
     stats = compute_stats(ws.reshape(-1, ws.shape[2]), tr.actions[:, :-1].reshape(-1, len(actions)),
                           rates.reshape(-1, rates.shape[2]))
-    config = ModelConfig(family=cfg.family, hyper=hyper, states=STATES, actions=actions,
+    config = ModelConfig(family=cfg.family, hyper=hyper, states=states, actions=actions,
                          history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
                          training=json.loads(json.dumps(asdict(cfg))))
     model = FAMILIES[cfg.family](config)
@@ -201,7 +203,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         from . import pairs as pr
 
         sim = {"n_hist": n_hist, "steps": cfg.rollout_steps, "seed": cfg.seed, "plant": _plant_of(dataset, root),
-               "dt_minutes": tr.dt_h * 60.0, "actions": actions, "pulse": cfg.pair_pulse}
+               "dt_minutes": tr.dt_h * 60.0, "states": states, "actions": actions, "pulse": cfg.pair_pulse}
         pairs = pr.simulate_pairs(cfg.response_pairs, cfg.pair_moves, **sim)
         floor = 0.01 * model.rate_std.detach() * float(tr.dt_h)
         pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, cfg.rollout_steps, floor, seed=cfg.seed)
@@ -334,7 +336,8 @@ def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, boot
     ens = Ensemble.from_members(trained, bootstrap=bootstrap)
     scale = None
     if calibrate and members > 1:
-        scale = spread_calibration(ens, load_trajectories(dataset, "validation", root=root))
+        scale = spread_calibration(ens, load_trajectories(dataset, "validation", states=ens.config.states,
+                                                          actions=ens.config.actions, root=root))
         ens = Ensemble.from_members(trained, spread_scale=scale, bootstrap=bootstrap)
     record = {"members": records, "epochs_run": max(r["epochs_run"] for r in records),
               "best_val_loss": float(np.mean([r["best_val_loss"] for r in records])),

@@ -153,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                "mean (no hidden state read either).\n" if "estimated-state" in knowledge else "")
             +
             "- `mpc:<model>`: the same planner scoring candidates by open-loop rollouts of a zoo world model "
-            "from the observed history; `oracle` observations hold the true states, `estimated` holds the UKF's "
+            "from the observed history (a model that reads the PAA feed is fed by the plant's PAA loop run on its "
+            "own PAA, `operators.surrogate.PaaLoop`); `oracle` observations hold the true states, `estimated` holds the UKF's "
             "estimates of the unmeasured ones. At 24 min the model steps over two plant intervals (history every "
             "second row, inputs averaged over each pair): the zoo models were trained at 12 and 24 min.\n"
             "- `Fs+10%`: the sugar feed 10 % above the recipe for the whole batch.\n"

@@ -59,20 +59,21 @@ def main() -> int:
         plant += reward
         rows.append(eng.step(np.tile(tab[k], (n, 1))))
     applied = np.stack(rows, 1)[:, :, RECORD.index("Fpaa")]      # (n, steps): the feed over each step
-    jp = MODEL_INPUTS.index("Fpaa")
+    cols = [MODEL_INPUTS.index(c) for c in model.config.actions]
+    jp = model.config.actions.index("Fpaa") if "Fpaa" in model.config.actions else None   # None: not an input
     imagined = {}
     for name in ("commanded", "applied", "loop"):
         sur = SurrogateEnv(model, paa_control=name == "loop")   # the loop: IndPenSim's, on the model's own PAA
         sur.reset(seeds)
         k0, total = sur.k, np.zeros(n)
         while sur.k < sur.n_steps:
-            u = np.tile(sur.recipe[sur.k], (n, 1)).astype(np.float32)
-            if name == "applied":
+            u = np.tile(sur.recipe[sur.k, cols], (n, 1)).astype(np.float32)
+            if name == "applied" and jp is not None:
                 u[:, jp] = applied[:, sur.k]
             _, y = sur.step(u)
             total += y
         imagined[name] = total
-    cmd = tab[k0:, jp].mean()
+    cmd = tab[k0:, MODEL_INPUTS.index("Fpaa")].mean()
     print(f"{args.model}, recipe batches on the env plant; yield kg (imagined from {k0 * eng.dt_h:g} h)")
     print("| seed | plant | imagined, commanded PAA feed | imagined, the plant's applied feed | imagined, the loop on "
           "the model's PAA | applied / commanded feed |")

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from operators import load_pretrained
-from operators.base import STATES, load
+from operators.base import MODEL_INPUTS, STATES, load
 from operators.data import load_trajectories
 from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
 from operators.pairs import PULSES
@@ -182,6 +182,14 @@ def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -
         ens.save(tmp)
         (tmp / "record.json").write_text(json.dumps({"train_seconds": secs, "seeds": seeds}, indent=2) + "\n")
     return folder, secs
+
+
+def _in_channels(tr, dataset, model):
+    """``tr`` (the default channels) or the same batches read again in the model's channels."""
+    cfg = model.config
+    if (tuple(cfg.states), tuple(cfg.actions)) == (STATES, MODEL_INPUTS):
+        return tr
+    return load_trajectories(dataset, None, states=cfg.states, actions=cfg.actions)
 
 
 def _accuracy(model, tr) -> dict:
@@ -372,7 +380,8 @@ def main() -> int:
         acc = {}
         for name, model in models.items():
             fp = _fingerprint(folders[name])
-            acc[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source}, lambda m=model, e=ext: _accuracy(m, e))
+            acc[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source},
+                                lambda m=model, e=ext, d=ext_ds: _accuracy(m, _in_channels(e, d, m)))
         refs = _cached(root, "references", {"data": ext.source},
                        lambda d=ext_ds, e=ext: references(d, e, list(STATES), split=None))
         sets[key] = {"tr": ext, "accuracy": acc, "references": refs}
@@ -745,12 +754,12 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
          f"Held-out batches: seeds {seeds[0]}–{seeds[-1]}, each as a `recipe` and an `operator` batch "
          f"({n_b} batches; `pendata.strategies`), on "
          + ("the control environment's plant (`plant=env`: IndPenSim's PAA loop on, as `pendata/PenSim-v0`, where "
-            "agents and planners act; a model is given the commanded PAA feed plus the loop's mean offset over its "
-            "window, as the learned MPC does)" if cfg.plant == "env" else
+            "agents and planners act; a model that reads the PAA feed is given the feed of the plant's PAA loop run "
+            "on its own PAA, `operators.surrogate.PaaLoop`, as every imagined batch is)" if cfg.plant == "env" else
             "the plant each strategy is generated on (`plant=dataset`: recipe and operator batches without the PAA "
             "loop)") + ". Each batch runs under its own "
          "inputs and with one input scaled by 0.9 or 1.1 from the switch time on (within its bounds; the plant's "
-         "loops react). A model reads the plant's history window up to the switch and rolls out open loop under "
+         "loops react). A model reads the plant's history window up to the switch and rolls out under "
          "the same commanded inputs; the yield change is IndPenSim's bookkeeping (V, P, discharge) over the "
          "horizon after the switch. *Sign* counts the batches whose plant change is at least "
          f"{cfg.min_change_kg:g} kg; *ratio* is predicted/true on those (median [quartiles]); *spread* is the "

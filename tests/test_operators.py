@@ -308,6 +308,7 @@ def test_a_model_without_the_paa_feed_reads_the_six_inputs_an_agent_moves(data):
 
     model, _ = train(data, _small("mlp", paa_feed=False), log=lambda s: None)
     assert model.config.actions == ("Fs", "Foil", "Fg", "pressure", "discharge", "Fw")
+    assert model.config.states[-1] == "Fpaa"                             # predicted, as the pH loop's flows are
     assert model.config.training["paa_feed"] is False
     env = SurrogateEnv(model)
     env.reset([1])
