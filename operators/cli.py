@@ -136,7 +136,7 @@ def _cmd_benchmark(args) -> int:
 
     records = [benchmark(model, channels(model), m, sim_steps_per_s=sim, timing=not args.no_timing)
                for model, m in zip(models, names)]
-    refs = references(args.dataset, test, list(records[0]["one_step_nrmse"]), root=_root(args),
+    refs = references(args.dataset, test, [c for c in records[0]["one_step_nrmse"] if c in STATES], root=_root(args),
                       known_h=models[0].config.history_hours)
     print(_table(records + refs))
     for r in records:

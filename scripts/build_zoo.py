@@ -80,6 +80,9 @@ def main() -> int:
     ap.add_argument("--ensemble-event-limit", type=float, default=PULSES["pair_event_limit"],
                     help="with --ensemble-pulses: the pairs beyond this many spreads are events, left out "
                          "(operators.pairs.pair_events); 0: kept, as fno-pensim-v3 was trained")
+    ap.add_argument("--ensemble-no-paa-feed", action="store_true",
+                    help="the members leave the PAA feed out of their inputs and predict it "
+                         "(operators train --no-paa-feed)")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -191,10 +194,13 @@ def main() -> int:
                 stage.rename(final)
         else:
             pulses = {**PULSES, "pair_event_limit": args.ensemble_event_limit} if args.ensemble_pulses else {}
-            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, **pulses)
+            cfg = TrainConfig(family=fam, threads=args.ensemble_threads, paa_feed=not args.ensemble_no_paa_feed,
+                              **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
-            metrics = benchmark(model, etest, name, sim_steps_per_s=sim)   # its own data's held-out test batches
+            mtest = etest if cfg.paa_feed else load_trajectories(eds, "test", states=model.config.states,
+                                                                 actions=model.config.actions)
+            metrics = benchmark(model, mtest, name, sim_steps_per_s=sim)   # its own data's held-out test batches
             stage = out / f".{name}.partial"
             shutil.rmtree(stage, ignore_errors=True)
             model.save(stage)

@@ -324,6 +324,21 @@ def run(*args):
     return subprocess.run([sys.executable, "-m", "operators.cli", *args], capture_output=True, text=True)
 
 
+def test_cli_trains_and_benchmarks_a_model_without_the_paa_feed(data, tmp_path):
+    out = tmp_path / "nofeed"
+    r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--rollout-steps", "1", "--out", str(out),
+            "--quiet", "--hyper", "hidden=8", "--no-paa-feed")
+    assert r.returncode == 0, r.stderr
+    written = json.loads((out / "config.json").read_text())
+    assert "Fpaa" not in written["actions"] and written["states"][-1] == "Fpaa"
+    # benchmarked beside a model with the feed, each on the test batches in its own channels
+    r = run("benchmark", "--dataset", str(data), "--models", f"{out},fno-pensim-v1", "--no-timing",
+            "--json", str(tmp_path / "b.json"))
+    assert r.returncode == 0, r.stderr
+    recs = json.loads((tmp_path / "b.json").read_text())
+    assert "Fpaa" in recs[0]["one_step_nrmse"] and "Fpaa" not in recs[1]["one_step_nrmse"]
+
+
 def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
     out = tmp_path / "mlp"
     r = run("train", "mlp", "--dataset", str(data), "--epochs", "1", "--rollout-steps", "1", "--out", str(out),
