@@ -116,8 +116,8 @@ def _ensemble_table(r: dict) -> str:
 
 
 def _cmd_benchmark(args) -> int:
-    from .base import MODEL_INPUTS, STATES
-    from .data import load_trajectories
+    from .base import STATES
+    from .data import in_model_channels, load_trajectories
     from .evaluate import REFERENCE_NOTE, benchmark, references, simulator_steps_per_s
     from .zoo import load_pretrained
 
@@ -127,15 +127,8 @@ def _cmd_benchmark(args) -> int:
     names = args.models.split(",")
     models = [load_pretrained(m) for m in names]
     sim = None if args.no_timing else simulator_steps_per_s()
-
-    def channels(model):          # the test split in the model's channels (a model may predict the PAA feed)
-        cfg = model.config
-        if (tuple(cfg.states), tuple(cfg.actions)) == (STATES, MODEL_INPUTS):
-            return test
-        return load_trajectories(args.dataset, "test", states=cfg.states, actions=cfg.actions, root=_root(args))
-
-    records = [benchmark(model, channels(model), m, sim_steps_per_s=sim, timing=not args.no_timing)
-               for model, m in zip(models, names)]
+    records = [benchmark(model, in_model_channels(test, args.dataset, "test", model.config, _root(args)), m,
+                         sim_steps_per_s=sim, timing=not args.no_timing) for model, m in zip(models, names)]
     refs = references(args.dataset, test, [c for c in records[0]["one_step_nrmse"] if c in STATES], root=_root(args),
                       known_h=models[0].config.history_hours)
     print(_table(records + refs))

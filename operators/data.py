@@ -96,6 +96,14 @@ def _actions_after(u: np.ndarray) -> np.ndarray:
     return np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
 
 
+def in_model_channels(tr: Trajectories, dataset: str | Path, split: str | None, config, root=None) -> Trajectories:
+    """``tr`` (``dataset``'s ``split`` read in the default channels), or the same split read again in a
+    model's own channels (one without the PAA feed input predicts the feed as a state)."""
+    if (tuple(config.states), tuple(config.actions)) == (STATES, MODEL_INPUTS):
+        return tr
+    return load_trajectories(dataset, split, states=config.states, actions=config.actions, root=root)
+
+
 def simulated_trajectories(rows: np.ndarray, dt_h: float, seeds, states=STATES, actions=MODEL_INPUTS) -> Trajectories:
     """Simulator record rows (batches x steps + 1 x RECORD, the t = 0 rows first) as trajectories."""
     from pendata.sim.engine import RECORD

@@ -263,17 +263,19 @@ class Ensemble(WorldModel):
         """Every member's own rollout (K, B, T, S), as ``WorldModel.rollout``; differentiable. With
         ``feedback`` each member's actions follow its own states (the loop's state becomes (K, B))."""
         states = h.states.expand((self.k,) + h.states.shape)
-        actions, t = h.actions.expand((self.k,) + h.actions.shape).clone(), h.t
+        actions, t = h.actions.clone(), h.t            # shared (B, n, A); per member (K, B, n, A) with feedback
+        if feedback is not None:
+            actions = actions.expand((self.k,) + actions.shape).clone()
         out = []
         for j in range(future_actions.shape[1]):
-            a = future_actions[:, j].expand((self.k,) + future_actions[:, j].shape)
+            a = future_actions[:, j]
             if feedback is not None:
-                a = feedback(t[:, -1], states[:, :, -1], a)
-            actions = torch.cat([actions[:, :, :-1], a[:, :, None]], dim=2)
+                a = feedback(t[:, -1], states[:, :, -1], a.expand((self.k,) + a.shape))
+            actions = torch.cat([actions[..., :-1, :], a[..., None, :]], dim=-2)
             nxt = self._member_step(states, actions, t, dts[:, j])
             out.append(nxt)
             states = torch.cat([states[:, :, 1:], nxt[:, :, None]], dim=2)
-            actions = torch.cat([actions[:, :, 1:], a[:, :, None]], dim=2)
+            actions = torch.cat([actions[..., 1:, :], a[..., None, :]], dim=-2)
             t = torch.cat([t[:, 1:], t[:, -1:] + dts[:, j:j + 1]], dim=1)
         return torch.stack(out, dim=2)
 

@@ -44,7 +44,7 @@ from pathlib import Path
 
 from operators.base import STATES, load
 from operators.card import write_model_card
-from operators.data import load_trajectories
+from operators.data import in_model_channels, load_trajectories
 from operators.evaluate import (
     REFERENCE_NOTE,
     benchmark,
@@ -198,9 +198,8 @@ def main() -> int:
                               **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
-            mtest = etest if cfg.paa_feed else load_trajectories(eds, "test", states=model.config.states,
-                                                                 actions=model.config.actions)
-            metrics = benchmark(model, mtest, name, sim_steps_per_s=sim)   # its own data's held-out test batches
+            metrics = benchmark(model, in_model_channels(etest, eds, "test", model.config), name,
+                                sim_steps_per_s=sim)   # its own data's held-out test batches
             stage = out / f".{name}.partial"
             shutil.rmtree(stage, ignore_errors=True)
             model.save(stage)

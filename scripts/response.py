@@ -44,8 +44,8 @@ import numpy as np
 import torch
 
 from operators import load_pretrained
-from operators.base import MODEL_INPUTS, STATES, load
-from operators.data import load_trajectories
+from operators.base import STATES, load
+from operators.data import in_model_channels, load_trajectories
 from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
 from operators.pairs import PULSES
 from operators.response import (
@@ -182,14 +182,6 @@ def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -
         ens.save(tmp)
         (tmp / "record.json").write_text(json.dumps({"train_seconds": secs, "seeds": seeds}, indent=2) + "\n")
     return folder, secs
-
-
-def _in_channels(tr, dataset, model):
-    """``tr`` (the default channels) or the same batches read again in the model's channels."""
-    cfg = model.config
-    if (tuple(cfg.states), tuple(cfg.actions)) == (STATES, MODEL_INPUTS):
-        return tr
-    return load_trajectories(dataset, None, states=cfg.states, actions=cfg.actions)
 
 
 def _accuracy(model, tr) -> dict:
@@ -381,7 +373,7 @@ def main() -> int:
         for name, model in models.items():
             fp = _fingerprint(folders[name])
             acc[name] = _cached(root, "accuracy", {"model": fp, "data": ext.source},
-                                lambda m=model, e=ext, d=ext_ds: _accuracy(m, _in_channels(e, d, m)))
+                                lambda m=model, e=ext, d=ext_ds: _accuracy(m, in_model_channels(e, d, None, m.config)))
         refs = _cached(root, "references", {"data": ext.source},
                        lambda d=ext_ds, e=ext: references(d, e, list(STATES), split=None))
         sets[key] = {"tr": ext, "accuracy": acc, "references": refs}
