@@ -91,7 +91,7 @@ def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0, a
 
     model = world["model"]
     view = ModelView(model)
-    tr = load_trajectories(world["dataset"], "train")
+    tr = load_trajectories(world["dataset"], "train", states=model.config.states, actions=model.config.actions)
     T = tr.t.shape[1] - 1
     buf = EpisodeBuffer(len(view.names), 6, len(view.states), len(INPUTS), T, capacity=4)
     st, t = torch.from_numpy(tr.states[:2]), torch.from_numpy(tr.t[:2].astype(np.float32))
@@ -162,6 +162,50 @@ def test_the_model_based_loss_reaches_the_actor_through_the_world_model_only(wor
                 bias[j] -= sgn * eps
         fd = (vals[0] - vals[1]) / (2 * eps)
         assert fd == pytest.approx(float(grad[j]), rel=0.05, abs=1e-4), (j, fd, float(grad[j]))
+
+
+@pytest.fixture(scope="module")
+def no_feed_world(world):
+    """The same data and model family without the PAA feed input: the model predicts the feed as a state."""
+    from operators.train import TrainConfig, train
+
+    model, _ = train(world["dataset"], TrainConfig(family="mlp", epochs=1, samples_per_epoch=256, val_samples=128,
+                                                   rollout_steps=2, batch_size=64, hyper=(("hidden", 16),),
+                                                   paa_feed=False), log=lambda s: None)
+    model.save(world["root"] / "wm-no-feed")
+    return {**world, "model_dir": world["root"] / "wm-no-feed", "model": model}
+
+
+def test_a_model_without_the_feed_input_imagines_without_the_loop_and_its_hybrid_trains(no_feed_world, tmp_path):
+    from pendata.env import INPUTS, OBS_SETS
+    from policies.train import AgentConfig, train_agent
+
+    model = no_feed_world["model"]
+    assert "Fpaa" in model.config.states and "Fpaa" not in model.config.actions
+    view = ModelView(model)
+    # the actor reads the feed the plant's loop applied, an online channel, as one of the model's states
+    assert "Fpaa" in view.states and view.columns(OBS_SETS["online"] + ("S", "X", "P", "PAA", "NH3", "viscosity"))
+    assert INPUTS.index("Fpaa") not in view.model_inputs
+    agent, imag, buf = _imagination(no_feed_world, lam=0.5, horizon=3, batch=8)
+    from operators.base import History
+
+    h = History(torch.from_numpy(buf.states[:1, :imag.n_hist]),
+                torch.from_numpy(buf.inputs[:1, :imag.n_hist][..., view.model_inputs]),
+                torch.from_numpy(buf.t[:1, :imag.n_hist]))
+    assert imag.loop(h) is None                 # nothing to close: the model predicts the feed itself
+    loss, g = imag.loss(buf, np.random.default_rng(1), agent.actor, (agent.critic1, agent.critic2))
+    loss.backward()
+    grad = agent.actor.net[-1].bias.grad
+    assert torch.isfinite(loss) and grad.abs().sum() > 0 and float(g) > 0
+    cfg = AgentConfig(algo="hybrid", obs="estimated", steps=300, envs=1, start_steps=0, updates_per_step=0.1,
+                      eval_seeds=(101,), buffer=5000,
+                      hybrid=HybridConfig(model=str(no_feed_world["model_dir"]),
+                                          root=str(no_feed_world["root"] / "datasets"), warmup_batches=2,
+                                          warmup_envs=2, warmup_updates_per_step=0.02, horizon=2, wm_batch=8,
+                                          actor_start=4))
+    folder, rec = train_agent(cfg, tmp_path / "h", log=lambda s: None)
+    assert rec["warmup"]["imagined_steps"] > 0 and rec["model_steps"] > 0 and rec["plant_steps"] == 300
+    assert np.isfinite(rec["eval_yield_kg"])
 
 
 def test_the_hybrid_trains_warms_up_and_its_folder_loads_to_the_same_actions(world, tmp_path):
