@@ -207,7 +207,7 @@ def main() -> int:
             if final.exists():
                 shutil.rmtree(final)
             stage.rename(final)
-        default = rollout_metrics(model, test)                              # and the v1 models' test batches
+        default = rollout_metrics(model, in_model_channels(test, ds, "test", model.config))  # the v1 models' test
         size = sum(p.stat().st_size for p in final.iterdir())
         e = metrics["ensemble"]
         summary.append({"model": name, "family": fam, "members": model.k, "params": model.n_params(), "bytes": size,
