@@ -14,7 +14,9 @@ the baseline of the buffer-reusing path it takes without autograd.
 Ensembles (``--ensembles``, the zoo's v2 ones where published): the rollout
 of all K members evaluated together (stacked weights) against the same
 members rolled out one after another in the same process (the baseline),
-at batch 1024 and 256, and the cost of the gradient a hybrid agent takes:
+at batch 1024 and 256; the rollout's floating-point rate against a large matrix
+product's on the same machine (the ceiling of a network of matrix products);
+and the cost of the gradient a hybrid agent takes:
 an H = 10 rollout at batch 256 with the gradient of the predicted yield
 with respect to the actions, against the same rollout without autograd.
 
@@ -82,6 +84,32 @@ def _median_rate(fn, work: int, repeats: int = 3) -> float:
     return statistics.median(rates)
 
 
+def matmul_gflops(n: int = 2048, repeats: int = 3) -> float:
+    """This machine's fp32 matrix-product rate (GFLOP/s) on a large square product: the ceiling of a
+    network made of matrix products."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return _median_rate(lambda: a @ b, 2 * n ** 3, repeats) / 1e9
+
+
+def roofline(ens, rate: float) -> None:
+    """The ensemble's rollout against the machine's matrix-product ceiling: floating-point operations per
+    batch-step (its matrix products, counted by torch's flop counter), the rate it reaches, and the rate
+    the 100x PenSimPy target needs."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    h, fut, dts = _inputs(ens, 64, 1)
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        ens.member_rollouts(h, fut, dts)
+    per_step = counter.get_total_flops() / 64
+    peak = matmul_gflops()
+    need = 100 * PENSIMPY_STEPS_PER_S * per_step / 1e9
+    print(f"matrix products: {per_step / 1e6:.2f} MFLOP per ensemble batch-step; at batch 1024 it runs "
+          f"{rate * per_step / 1e9:.1f} GFLOP/s, {rate * per_step / 1e9 / peak:.0%} of this machine's "
+          f"{peak:.0f} GFLOP/s on a 2048^2 product; 100x PenSimPy ({100 * PENSIMPY_STEPS_PER_S:,.0f} "
+          f"batch-steps/s) needs {need:.0f} GFLOP/s, {need / peak:.0%} of it")
+
+
 def bench_ensemble(name: str, ens) -> None:
     """Members together against members one by one; the action-gradient pass against the plain rollout."""
     from pendata.env import deviation_inputs
@@ -89,6 +117,7 @@ def bench_ensemble(name: str, ens) -> None:
     print(f"\n{name}: {ens.k} {ens.member_family} members, {ens.n_params():,} parameters")
     print("| batch | together: ensemble batch-steps/s | one member after another (baseline) | ratio | x PenSimPy |")
     print("|---:|---:|---:|---:|---:|")
+    rate = 0.0
     for batch in (1024, 256):
         h, fut, dts = _inputs(ens, batch, 20)
         with torch.no_grad():
@@ -96,6 +125,8 @@ def bench_ensemble(name: str, ens) -> None:
             looped = _median_rate(lambda h=h, f=fut, d=dts: [m.rollout(h, f, d) for m in ens.members], batch * 20)
         print(f"| {batch} | {together:,.0f} | {looped:,.0f} | {together / looped:.2f} | "
               f"{together / PENSIMPY_STEPS_PER_S:,.0f} |")
+        rate = together if batch == 1024 else rate
+    roofline(ens, rate)
     batch, H = 256, 10
     h, fut, dts = _inputs(ens, batch, H)
     cfg = ens.config
