@@ -483,14 +483,16 @@ PUBLISHED = {"td3": "td3-pensim-v1", "cql": "cql-pensim-v1", "hybrid-fno": "hybr
              "hybrid-mlp": "hybrid-mlp-pensim-v1"}
 
 
-def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log) -> list[dict]:
+def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log,
+            names: dict[str, str] | None = None) -> list[dict]:
     """The seed-0 run of each published method (trained here unless cached) as a zoo card folder.
 
-    The folder holds the policy's config, weights and card (its figures written by the training run,
-    on the held-out seeds of its config) and any refit world models; not the training state.
+    ``names``: method -> card name (default ``PUBLISHED``). The folder holds the policy's config,
+    weights and card (its figures written by the training run, on the held-out seeds of its config)
+    and any refit world models; not the training state.
     """
     rows = []
-    for method, name in PUBLISHED.items():
+    for method, name in (PUBLISHED if names is None else names).items():
         cfg = replace(configs[method], seed=0)
         rec = run(method, cfg, work, log)
         src = run_folder(work, method, cfg)

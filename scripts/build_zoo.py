@@ -96,6 +96,10 @@ def main() -> int:
     ap.add_argument("--policies", action="store_true",
                     help="publish the seed-0 policies of --agents-results (their runs read from --agents-work, "
                          "trained there unless cached) as policy cards; no world model is built")
+    ap.add_argument("--policy-methods", help="with --policies: the published methods to publish (default all: "
+                                             "td3, cql, hybrid-fno, hybrid-mlp), others' cards kept")
+    ap.add_argument("--policy-version", default="v1", help="with --policies: the cards' version, e.g. "
+                                                           "hybrid-fno-pensim-v2")
     ap.add_argument("--agents-results", default=str(REPO / "results" / "agents-v1" / "results.json"),
                     help="the comparison whose settings the published policies are trained with")
     ap.add_argument("--agents-work", default="agents-work", help="scripts/agents.py's run cache")
@@ -261,19 +265,28 @@ def _publish_policies(args) -> int:
         print(f"build_zoo: --agents-results {args.agents_results}: {exc} (run scripts/agents.py first)",
               file=sys.stderr)
         return 2
-    missing = [m for m in agents.PUBLISHED if m not in res["configs"]]
+    methods = list(agents.PUBLISHED) if args.policy_methods is None else [
+        m for m in args.policy_methods.split(",") if m]
+    unknown = [m for m in methods if m not in agents.PUBLISHED]
+    if unknown or not methods:
+        print(f"build_zoo: --policy-methods: choose among {', '.join(agents.PUBLISHED)} (got "
+              f"{args.policy_methods!r})", file=sys.stderr)
+        return 2
+    missing = [m for m in methods if m not in res["configs"]]
     if missing:
         print(f"build_zoo: --agents-results holds no {', '.join(missing)} run", file=sys.stderr)
         return 2
-    configs = {m: AgentConfig.from_dict(res["configs"][m]) for m in agents.PUBLISHED}
-    rows = agents.publish(configs, Path(args.agents_work), out, lambda s: print(s, flush=True))
+    names = {m: agents.PUBLISHED[m].rsplit("-v", 1)[0] + f"-{args.policy_version}" for m in methods}
+    configs = {m: AgentConfig.from_dict(res["configs"][m]) for m in methods}
+    rows = agents.publish(configs, Path(args.agents_work), out, lambda s: print(s, flush=True), names)
     for r in rows:
         r["comparison"] = str(Path(args.agents_results).resolve().relative_to(REPO)
                               if Path(args.agents_results).resolve().is_relative_to(REPO) else args.agents_results)
     z = json.loads((out / "zoo.json").read_text())
-    z["policies"] = rows
+    new = {r["model"] for r in rows}
+    z["policies"] = [r for r in z.get("policies", []) if r["model"] not in new] + rows
     (out / "zoo.json").write_text(json.dumps(z, indent=2) + "\n")
-    _write_readme(out, z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"], rows)
+    _write_readme(out, z["dataset"], z["models"], z["references"], z["simulator_steps_per_s"], z["policies"])
     return 0
 
 
@@ -369,15 +382,15 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
               "trains each under three seeds and compares them on 50 further held-out batches."]
     if policies:
         lines += ["", "## Policies", "",
-                  "The seed-0 run of each published method of the comparison "
-                  f"([{Path(policies[0]['comparison']).parent}]({Path('..') / Path(policies[0]['comparison']).parent}/README.md)"
-                  "), evaluated on the held-out seeds "
+                  "The seed-0 run of a published method in a comparison (`scripts/agents.py`, the one named in "
+                  "each row), evaluated on the held-out seeds "
                   f"{policies[0]['eval_seeds'][0]}–{policies[0]['eval_seeds'][-1]} against the recipe on the same "
                   "seeds; lineage: the offline dataset or the world model (and its dataset) it was trained from. "
                   "Load one with `policies.load_pretrained(NAME)`.", "",
-                  "| policy | method | plant batches | yield kg | vs recipe kg (%) | better than recipe on | "
-                  "trained from |", "|---|---|---:|---:|---:|---:|---|"]
+                  "| policy | method | comparison | plant batches | yield kg | vs recipe kg (%) | better than recipe on | "
+                  "trained from |", "|---|---|---|---:|---:|---:|---:|---|"]
         for r in policies:
+            comp = Path(r["comparison"]).parent
             lin = r["lineage"]
             src = []
             if "offline_dataset" in lin:
@@ -386,7 +399,8 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
             if "world_model" in lin:
                 w = lin["world_model"]
                 src.append(f"`{w['name']}` on `{w['dataset'].get('id')}` ({str(w['dataset'].get('fingerprint', ''))[:12]})")
-            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['method']} | {r['plant_batches']} | "
+            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['method']} | "
+                         f"[{comp.name}]({Path('..') / comp}/README.md) | {r['plant_batches']} | "
                          f"{r['yield_kg']:.1f} | {r['gain_kg']:+.1f} ({r['gain_pct']:+.2f} %) | {r['wins']}/{r['n']} | "
                          f"{', '.join(src) or 'the plant only'} |")
     lines += ["", f"Our compiled simulator on the same machine: {sim:,.0f} batch-steps/s (100 batches, 2 cores).",
