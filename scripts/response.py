@@ -701,9 +701,13 @@ def bounds_text() -> str:
                if "mpc-estimated-state" in g else ""))
 
 
-#: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes
+#: the control comparisons (scripts/experiment.py) whose MPC rows the acceptance table quotes; a later file's
+#: row of a model replaces an earlier one's (control-loop-v1: fno-pensim-v4 fed through the PAA loop, as every
+#: imagined batch now is)
 CONTROL_RESULTS = (REPO / "results" / "control-v1" / "results.json",
-                   REPO / "results" / "control-ensemble-v1" / "results.json")
+                   REPO / "results" / "control-ensemble-v1" / "results.json",
+                   REPO / "results" / "control-loop-v1" / "results.json",
+                   REPO / "results" / "control-nofeed-v1" / "results.json")
 MPC_SEEDS = "101–110"
 
 
