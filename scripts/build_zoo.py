@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shutil
 import sys
 import tempfile
@@ -271,6 +272,10 @@ def _publish_policies(args) -> int:
     if unknown or not methods:
         print(f"build_zoo: --policy-methods: choose among {', '.join(agents.PUBLISHED)} (got "
               f"{args.policy_methods!r})", file=sys.stderr)
+        return 2
+    if not re.fullmatch(r"v[0-9]+", args.policy_version):
+        print(f"build_zoo: --policy-version must be v followed by a number (got {args.policy_version!r})",
+              file=sys.stderr)
         return 2
     missing = [m for m in methods if m not in res["configs"]]
     if missing:
