@@ -218,6 +218,7 @@ def main() -> int:
         summary.append({"model": name, "family": fam, "members": model.k, "params": model.n_params(), "bytes": size,
                         "train_seconds": record["train_seconds"], "epochs_run": record["epochs_run"],
                         "training_dataset": model.config.dataset,
+                        "paa_feed": bool(model.config.training.get("paa_feed", True)),
                         **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
                                                                    "pair_event_limit")},
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
@@ -353,19 +354,24 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                   "members also trained on that many simulated base batches x one-step moves of one input "
                   "(`operators.pairs`, `--ensemble-pulses`), which teach the response to the inputs; events out: the "
                   "pairs whose plant difference passes that many spreads (a controller's switch the move shifted, "
-                  "`operators.pairs.pair_events`) were left out.", "",
-                  "| model | K | pulse pairs | params | trained (s) | test batches | full nRMSE X | P | V | "
+                  "`operators.pairs.pair_events`) were left out. PAA feed: an input of the members, or predicted as "
+                  "a state (`--ensemble-no-paa-feed`; on the env plant the loop sets it from the PAA that production "
+                  "consumed, so under logged inputs a model that reads it is told about the batch as it rolls out).",
+                  "",
+                  "| model | K | pulse pairs | PAA feed | params | trained (s) | test batches | full nRMSE X | P | V | "
                   "median yield error (%) | "
                   "members' P nRMSE (min-max) | coverage X / P / V | v1 test: P nRMSE, yield error (%) | "
                   "batch-steps/s @1024 | x PenSimPy |",
-                  "|---|---:|---|---:|---:|---|---:|---:|---:|---:|---|---|---|---:|---:|"]
+                  "|---|---:|---|---|---:|---:|---|---:|---:|---:|---:|---|---|---|---:|---:|"]
         for r in ens:
             f, c, raw = r["rollout_nrmse"]["full"], r["coverage"]["full"], r["coverage_raw"]["full"]
             mp = [m["P"] for m in r["members_full_nrmse"]]
             pairs = (f"{r['response_pairs']} x {r['pair_moves']}"
                      + (f", events > {r['pair_event_limit']:g} out" if r.get("pair_event_limit") else "")
                      if r.get("response_pairs") and r.get("pair_pulse") else "–")
-            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {r['params']:,} | "
+            feed = "input" if r.get("paa_feed", True) else "predicted"
+            lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {feed} | "
+                         f"{r['params']:,} | "
                          f"{r['train_seconds']:.0f} | {r['test_batches']} of `{r['test_dataset']['id']}` | "
                          f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                          f"{r['yield_error_pct_median']:.2f} | {min(mp):.4f}-{max(mp):.4f} | "
@@ -374,7 +380,7 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                          + f" | {r['steps_per_s_batch1024']:,.0f} | {r['pensimpy_speedup']:,.0f} |")
         for ref in ens[0]["references"]:
             f = ref["rollout_nrmse"]["full"]
-            lines.append(f"| {ref['model']} | – | – | – | – | the same | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
+            lines.append(f"| {ref['model']} | – | – | – | – | – | the same | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                          f"{ref['yield_error_pct_median']:.2f} | – | – | – | – | – |")
         lines += ["", "How each model responds to every input against the plant, and its action gradient: "
                   "[results/response-v1](../results/response-v1/README.md) (`python scripts/response.py`); an "
