@@ -34,7 +34,7 @@ def parse_hyper(text: str) -> tuple[str, object]:
 
 def _cmd_train(args) -> int:
     from .card import write_model_card
-    from .data import load_trajectories
+    from .data import load_for_model
     from .evaluate import benchmark
     from .train import TrainConfig, train, train_ensemble
 
@@ -65,8 +65,7 @@ def _cmd_train(args) -> int:
                                        workers=args.workers)
     else:
         model, record = train(args.dataset, cfg, root=_root(args), log=log)
-    test = load_trajectories(args.dataset, "test", states=model.config.states, actions=model.config.actions,
-                             root=_root(args))
+    test = load_for_model(args.dataset, "test", model.config, _root(args))
     metrics = benchmark(model, test, out.name, timing=False)
     from pendata.store import atomic_folder
 

@@ -96,12 +96,17 @@ def _actions_after(u: np.ndarray) -> np.ndarray:
     return np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
 
 
+def load_for_model(dataset: str | Path, split: str | None, config, root=None) -> Trajectories:
+    """``dataset``'s ``split`` in a model config's own channels (its ``states`` and ``actions``)."""
+    return load_trajectories(dataset, split, states=config.states, actions=config.actions, root=root)
+
+
 def in_model_channels(tr: Trajectories, dataset: str | Path, split: str | None, config, root=None) -> Trajectories:
     """``tr`` (``dataset``'s ``split`` read in the default channels), or the same split read again in a
     model's own channels (one without the PAA feed input predicts the feed as a state)."""
     if (tuple(config.states), tuple(config.actions)) == (STATES, MODEL_INPUTS):
         return tr
-    return load_trajectories(dataset, split, states=config.states, actions=config.actions, root=root)
+    return load_for_model(dataset, split, config, root)
 
 
 def simulated_trajectories(rows: np.ndarray, dt_h: float, seeds, states=STATES, actions=MODEL_INPUTS) -> Trajectories:

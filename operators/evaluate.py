@@ -205,11 +205,11 @@ def transfer(model: WorldModel, datasets, root=None) -> list[dict]:
     Each record carries ``ratio_to_training_rate``: its full-rollout nRMSE over
     that of the dataset at the model's training interval (the first one if none is).
     """
-    from .data import load_trajectories
+    from .data import load_for_model
 
     records = []
     for ds in datasets:
-        tr = load_trajectories(ds, "test", states=model.config.states, actions=model.config.actions, root=root)
+        tr = load_for_model(ds, "test", model.config, root)
         rec = {"model": model.family, "dataset": tr.source["id"], "dt_h": tr.dt_h,
                "train_dt_h": model.config.train_dt_h}
         rec.update(rollout_metrics(model, tr))

@@ -32,7 +32,7 @@ from .base import (
     warp_array,
     warp_index,
 )
-from .data import PARAMETERS, all_starts, load_trajectories, windows
+from .data import PARAMETERS, all_starts, load_for_model, load_trajectories, windows
 from .registry import FAMILIES
 
 #: the stream tag of a member's bootstrap resample
@@ -336,8 +336,7 @@ def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, boot
     ens = Ensemble.from_members(trained, bootstrap=bootstrap)
     scale = None
     if calibrate and members > 1:
-        scale = spread_calibration(ens, load_trajectories(dataset, "validation", states=ens.config.states,
-                                                          actions=ens.config.actions, root=root))
+        scale = spread_calibration(ens, load_for_model(dataset, "validation", ens.config, root))
         ens = Ensemble.from_members(trained, spread_scale=scale, bootstrap=bootstrap)
     record = {"members": records, "epochs_run": max(r["epochs_run"] for r in records),
               "best_val_loss": float(np.mean([r["best_val_loss"] for r in records])),

@@ -390,7 +390,7 @@ def describe() -> str:
 def _warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):
     """n logged windows (the first n_hist points of batches of the model's own training data): History, k0."""
     from operators.base import History
-    from operators.data import load_trajectories
+    from operators.data import load_for_model
 
     from .networks import PolicyError
 
@@ -398,7 +398,7 @@ def _warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):
     if not did:
         raise PolicyError("the world model names no training dataset to start its imagined batches from")
     try:
-        tr = load_trajectories(did, "train", states=model.config.states, actions=model.config.actions, root=root)
+        tr = load_for_model(did, "train", model.config, root)
     except ValueError as exc:      # ModelError: the dataset is not under the root
         raise PolicyError(f"the warm-up starts from the world model's training data: {' '.join(str(exc).split())}"
                           ) from None
@@ -695,13 +695,13 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
 
 def _refit(model, plant_rows, hyb: HybridConfig, seed: int, log):
     """The world model refit on its training data plus the plant batches so far, from its current weights."""
-    from operators.data import load_trajectories, simulated_trajectories
+    from operators.data import load_for_model, simulated_trajectories
     from operators.train import fine_tune
 
     root = Path(hyb.root) if hyb.root else None
     did = model.config.dataset.get("id")
-    base = load_trajectories(did, "train", states=model.config.states, actions=model.config.actions, root=root)
-    val = load_trajectories(did, "validation", states=model.config.states, actions=model.config.actions, root=root)
+    base = load_for_model(did, "train", model.config, root)
+    val = load_for_model(did, "validation", model.config, root)
     rows = np.concatenate([r for r, _ in plant_rows])
     seeds = [s for _, sd in plant_rows for s in sd]
     new = simulated_trajectories(rows, base.dt_h, seeds, model.config.states, model.config.actions)
