@@ -91,6 +91,14 @@ class HybridConfig:
         "help": "critic updates before the actor's first (the actor stays at the recipe meanwhile; 0: none)"})
     zero_init: bool = field(default=True, metadata={
         "help": "start the actor at the recipe (zero output layer): prior knowledge every method has"})
+    #: the TD3 term follows critics fitted to a handful of plant batches; in results/agents-nofeed-v1 one
+    #: training seed's actor left its first plant batch's +266 kg for -56 kg on the held-out seeds while its
+    #: own world model rated that last actor at -122 kg: the model can tell the agent which snapshot to keep
+    select: int = field(default=8, metadata={
+        "help": "logged windows of the world model's training data on which its imagined batches score the "
+                "actor's snapshots (the start, after the warm-up, after each plant episode) by the penalised "
+                "gain over the recipe; the final policy is the best-rated one (0: the last actor; the "
+                "equations' runs keep the last actor)"})
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.lam <= 1.0):
@@ -99,7 +107,7 @@ class HybridConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name} must be a positive integer (got {v!r})")
-        for name in ("warmup_batches", "refit_every", "actor_start"):
+        for name in ("warmup_batches", "refit_every", "actor_start", "select"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be a whole number >= 0 (got {v!r})")
@@ -566,6 +574,13 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     t0 = time.perf_counter()
     record: dict = {"world_model": {"name": str(hyb.model), "family": model.config.family,
                                     "dataset": dict(model.config.dataset)}}
+    select = hyb.select if not equations else 0
+    snapshots: list[tuple[str, dict]] = []
+
+    def snapshot(name: str) -> None:
+        if select:
+            snapshots.append((name, {k: v.clone() for k, v in agent.actor.state_dict().items()}))
+    snapshot("start")
     # -- the warm-up: imagined batches only, from logged windows of the model's training data
     warm = {"batches": 0, "imagined_steps": 0, "cut": 0, "mean_yield_kg": [], "disagreement": []}
     if hyb.warmup_batches and equations:
@@ -612,6 +627,8 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         warm["imagined_steps"] = int(buf.transitions)
         warm["seconds"] = time.perf_counter() - t0
     record["warmup"] = warm
+    if hyb.warmup_batches:
+        snapshot("warm-up")
     # -- the online stage: plant batches
     t1 = time.perf_counter()
     done_steps, episode, returns, batch_yields = 0, 0, [], []
@@ -667,13 +684,21 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             f"{done_steps:,} steps, {agent.updates:,} updates"
             + (f", critic loss {np.mean(losses):.4g}" if losses else "")
             + (f", L_WM x{agent.last.get('scale', float('nan')):.3g}" if agent.last else ""))
+        snapshot(f"episode {episode}")
         episode += 1
     if bar is not None:
         bar.close()
-    train_s = time.perf_counter() - t0
     seeds = list(cfg.eval_seeds)
+    if select:
+        sel = record["selection"] = _select(agent.actor, snapshots, imag, hyb, cfg.seed, log)
+    train_s = time.perf_counter() - t0
+    if select and sel["chosen"] != snapshots[-1][0]:     # the last actor's held-out yield, beside the chosen one's
+        sel["last_eval_yield_kg"] = run_policy(policy, seeds, obs=cfg.obs)["summary"]["yield_kg"]["mean"]
+        agent.actor.load_state_dict(dict(snapshots)[sel["chosen"]])
     ev = run_policy(policy, seeds, obs=cfg.obs)
     rec = run_policy(RecipePolicy(), seeds, obs=cfg.obs)
+    if select:
+        sel.setdefault("last_eval_yield_kg", ev["summary"]["yield_kg"]["mean"])
     record.update({"train_seconds": train_s, "online_seconds": time.perf_counter() - t1, "plant_steps": done_steps,
                    "episodes": episode, "updates": agent.updates, "model_steps": imag.model_steps,
                    "episode_mean_yield_kg": returns, "batch_yields_kg": batch_yields, "eval_seeds": seeds,
@@ -718,6 +743,46 @@ def _refit(model, plant_rows, hyb: HybridConfig, seed: int, log):
     return refit
 
 
+def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: HybridConfig, seed: int,
+            log) -> dict:
+    """The snapshot the world model (its latest refit) rates best: the mean over ``hyb.select`` logged
+    windows of its training data (drawn by their own generator: training is the same with or without this)
+    of the imagined yield to the batch's end, MOPO-penalised, minus the recipe's on the same windows.
+    Leaves ``actor`` as it found it; the record names every snapshot's rating and the chosen one."""
+    import time
+
+    t0 = time.perf_counter()
+    hist, k0, source = _warmup_windows(imag.model, hyb.select, imag.n_hist, np.random.default_rng([seed, 11]),
+                                       Path(hyb.root) if hyb.root else None)
+    keep = {k: v.clone() for k, v in actor.state_dict().items()}
+    n_act = len(ENV_ACTIONS)
+    recipe = _imagined_yield(imag, hist, k0, lambda z, k: np.zeros((z.shape[0], n_act), np.float32), hyb.penalty)
+    gains = []
+    for _, sd in snapshots:
+        actor.load_state_dict(sd)
+        with torch.no_grad():
+            gains.append(float(np.mean(_imagined_yield(imag, hist, k0, lambda z, k: actor(z).numpy(), hyb.penalty)
+                                       - recipe)))
+    actor.load_state_dict(keep)
+    best = int(np.argmax(gains))
+    names = [n for n, _ in snapshots]
+    log("snapshots rated by the world model (penalised imagined gain, kg): "
+        + ", ".join(f"{n} {g:+.0f}" for n, g in zip(names, gains)) + f"; keeping {names[best]}")
+    return {"windows": {**source, "n": hyb.select}, "from_h": k0 * imag.dt_h, "snapshots": names,
+            "gain_kg": gains, "chosen": names[best], "seconds": time.perf_counter() - t0}
+
+
+def _imagined_yield(imag: Imagination, history, k0: int, act, penalty: float) -> np.ndarray:
+    """Each window's imagined yield (kg) from row k0 to the batch's end under ``act``, uncut."""
+    total = np.zeros(history.states.shape[0])
+
+    def on_step(k, st):
+        total[st["live"]] += st["rew"][st["live"]]
+
+    imag.episodes(history, k0, act, penalty, 0.0, on_step)
+    return total
+
+
 def plant_inputs(actions: np.ndarray, model) -> np.ndarray:
     """A world model's inputs (..., A, its order) as the plant's seven (``INPUTS`` order; absent ones 0)."""
     names = list(model.config.actions)
@@ -745,18 +810,9 @@ def imagined_gain(policy, model, seeds) -> dict:
     sur = SurrogateEnv(model)
     sur.reset(seeds)
     imag = Imagination(model, view, env.recipe, env.dt_h, 1.0, 1.0, 1, 1)
-
-    def run(act) -> np.ndarray:
-        total = np.zeros(len(seeds))
-
-        def on_step(k, st):
-            total[st["live"]] += st["rew"][st["live"]]
-
-        imag.episodes(sur.history, sur.k, act, 0.0, 0.0, on_step)
-        return total
-
     with torch.no_grad():
-        pol = run(lambda z, k: policy.actor(z).numpy())
-        rec = run(lambda z, k: np.zeros((z.shape[0], len(ENV_ACTIONS)), np.float32))
+        pol = _imagined_yield(imag, sur.history, sur.k, lambda z, k: policy.actor(z).numpy(), 0.0)
+        rec = _imagined_yield(imag, sur.history, sur.k,
+                              lambda z, k: np.zeros((z.shape[0], len(ENV_ACTIONS)), np.float32), 0.0)
     return {"seeds": seeds, "from_h": sur.k * env.dt_h, "policy_kg": pol.tolist(), "recipe_kg": rec.tolist(),
             "gain_kg": float(np.mean(pol - rec))}

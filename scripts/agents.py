@@ -256,6 +256,9 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
         }
         if all("imagined" in r for r in runs):
             out[name]["imagined_gain_kg"] = [r["imagined"]["gain_kg"] for r in runs]
+        if all("selection" in r for r in runs):
+            out[name]["selection"] = [{k: r["selection"][k] for k in ("snapshots", "gain_kg", "chosen",
+                                                                      "last_eval_yield_kg", "seconds")} for r in runs]
     base = "hybrid-fno"
     paired = {}
     if base in out:
@@ -421,6 +424,22 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         for name, r in hyb.items():
             lines.append(f"| {name} | `{res['configs'][name]['hybrid']['model']}` | "
                          f"{_ms(r['imagined_gain_kg'], '+.1f')} | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} |")
+    picked = {n: r for n, r in m.items() if r.get("selection")}
+    if picked:
+        lines += ["", "## The snapshot each hybrid kept", "",
+                  "Each hybrid rates its actor's snapshots (the start, which is the recipe; after the warm-up; after "
+                  "each plant episode) by its world model's MOPO-penalised imagined gain over the recipe on logged "
+                  "windows of the model's training data (`HybridConfig.select`; no held-out seed is used), and "
+                  "deploys the best-rated one. The held-out gains of the kept and of the last actor:", "",
+                  "| method | seed | ratings kg (start, warm-up, episodes ...) | kept | kept's gain kg | "
+                  "last actor's gain kg |", "|---|---:|---|---|---:|---:|"]
+        for name, r in picked.items():
+            for seed, sel, y in zip(seeds[name], r["selection"], r["final_yield_kg"]):
+                lines.append(f"| {name} | {seed} | {' / '.join(f'{g:+.0f}' for g in sel['gain_kg'])} | "
+                             f"{sel['chosen']} | {y - rec:+.1f} | {sel['last_eval_yield_kg'] - rec:+.1f} |")
+            last = np.array([sel["last_eval_yield_kg"] for sel in r["selection"]]) - rec
+            lines.append(f"| {name} | mean | | | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} | "
+                         f"{_ms(last, '+.1f')} |")
     runs = res["runs"]
     lines += ["", "## Stage timings", "",
               "Training wall time of each method's runs as each run recorded it (summed over its seeds; runs "
@@ -444,7 +463,8 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             h = c["hybrid"]
             extra = (f"; world model `{h['model']}`, lambda {h['lam']}, H {h['horizon']}, {h['wm_batch']} start "
                      f"points, {h['warmup_batches']} warm-up batches, penalty {h['penalty']}, cut {h['cut']}, "
-                     f"refit every {h['refit_every'] or 'never'}")
+                     f"refit every {h['refit_every'] or 'never'}, "
+                     + (f"the best of its snapshots on {h['select']} windows" if h.get("select") else "the last actor"))
         lines.append(f"- {name}: obs `{c['obs']}`, {c['updates_per_step']} updates per transition, "
                      f"{c['start_steps']:,} random-action steps" + extra)
     lines += ["", f"Command: `python scripts/agents.py {' '.join(args.argv)}`; torch {torch.__version__}.", ""]
@@ -534,6 +554,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=int, help="the hybrid's imagined horizon H (default HybridConfig's)")
     ap.add_argument("--wm-batch", type=int, help="the hybrid's start points per actor update (default HybridConfig's)")
     ap.add_argument("--warmup-batches", type=int, help="the hybrid's imagined warm-up batches (default HybridConfig's)")
+    ap.add_argument("--select", type=int, help="logged windows that rate the hybrid's snapshots (0: keep the last "
+                                               "actor; default HybridConfig's)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
     ap.add_argument("--out", default=str(REPO / "results" / "agents-v1"))
     ap.add_argument("--backend", default="local", choices=BACKENDS,
@@ -559,12 +581,15 @@ def main(argv: list[str] | None = None) -> int:
         eval_seeds = parse_seeds(args.eval_seeds)
     except UsageError as exc:
         ap.error(f"--eval-seeds: {exc}")
-    configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
-                             args.world_fno, args.world_mlp, args.dataset,
-                             str(Path(args.root).resolve()) if args.root else None,
-                             {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
-                             {"horizon": args.horizon, "wm_batch": args.wm_batch,
-                              "warmup_batches": args.warmup_batches})
+    try:
+        configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
+                                 args.world_fno, args.world_mlp, args.dataset,
+                                 str(Path(args.root).resolve()) if args.root else None,
+                                 {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
+                                 {"horizon": args.horizon, "wm_batch": args.wm_batch,
+                                  "warmup_batches": args.warmup_batches, "select": args.select})
+    except ValueError as exc:                   # a config's own check (e.g. --horizon 0)
+        ap.error(str(exc))
     names = args.methods.split(",")
     unknown = [n for n in names if n not in configs]
     if unknown:

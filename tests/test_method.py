@@ -243,6 +243,43 @@ def test_the_hybrid_trains_warms_up_and_its_folder_loads_to_the_same_actions(wor
         pol.config.__class__(**{**pol.config.__dict__, "obs_names": OBS_SETS["online"]}).input_columns()
 
 
+def test_the_world_model_picks_the_snapshot_it_rates_best_and_training_is_unchanged(world, tmp_path):
+    """select = k scores the actor's snapshots on k logged windows and keeps the best-rated; everything
+    else (critics, plant batches) is the select = 0 run's, whose final policy is the last actor."""
+    from dataclasses import replace
+
+    from safetensors.torch import load_file
+
+    from pendata.env import PenSimVectorEnv
+    from policies import load_pretrained
+    from policies.hybrid import _select
+    from policies.train import AgentConfig, train_agent
+
+    hyb = HybridConfig(model=str(world["model_dir"]), root=str(world["root"] / "datasets"), warmup_batches=2,
+                       warmup_envs=2, warmup_updates_per_step=0.05, horizon=2, wm_batch=8, actor_start=4)
+    base = dict(algo="hybrid", obs="estimated", steps=600, envs=1, start_steps=0, updates_per_step=0.1,
+                eval_seeds=(101,), buffer=5000)
+    f0, r0 = train_agent(AgentConfig(**base, hybrid=replace(hyb, select=0)), tmp_path / "last", log=lambda s: None)
+    f2, r2 = train_agent(AgentConfig(**base, hybrid=replace(hyb, select=3)), tmp_path / "sel", log=lambda s: None)
+    assert "selection" not in r0
+    sel = r2["selection"]
+    eps = [f"episode {i}" for i in range(r2["episodes"])]
+    assert sel["snapshots"] == ["start", "warm-up", *eps] and sel["windows"]["n"] == 3
+    assert sel["gain_kg"][0] == 0.0                   # the zero-initialised actor is the recipe
+    assert sel["chosen"] == sel["snapshots"][int(np.argmax(sel["gain_kg"]))]
+    w0, w2 = load_file(str(f0 / "model.safetensors")), load_file(str(f2 / "model.safetensors"))
+    assert all(torch.equal(w0[k], w2[k]) for k in w0 if k.startswith("critic"))
+    assert r2["batch_yields_kg"] == r0["batch_yields_kg"]
+    assert sel["last_eval_yield_kg"] == r0["eval_yield_kg"]
+    # the saved actor is the chosen snapshot: the world model rates it as the selection did
+    pol = load_pretrained(f2)
+    imag = Imagination(world["model"], ModelView(world["model"]), PenSimVectorEnv(1).recipe, 0.2, 0.99, 1.0, 2, 8)
+    again = _select(pol.actor, [("saved", pol.actor.state_dict())], imag, replace(hyb, select=3), 0, lambda s: None)
+    assert again["gain_kg"][0] == pytest.approx(sel["gain_kg"][sel["snapshots"].index(sel["chosen"])], abs=1e-6)
+    same = all(torch.equal(w0[k], w2[k]) for k in w0 if k.startswith("actor"))
+    assert same == (sel["chosen"] == eps[-1])
+
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "policies.cli", *args], capture_output=True, text=True, cwd=cwd)
 

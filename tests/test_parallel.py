@@ -118,6 +118,13 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
         "hybrid-equations-warmup": [record([3620, 3600, 3700, 3700], [y + 210 for y in recipe_eval])] * 2,
         "hybrid-equations": [record([3400, 3400, 3500, 3500], [y + 190 for y in recipe_eval])] * 2,
     }
+    # the warmed-up hybrid kept its warm-up actor on one seed (the last actor gave +50 kg there), its last on the other
+    sel = {"snapshots": ["start", "warm-up", "episode 0", "episode 1"], "seconds": 1.0}
+    methods["hybrid-equations-warmup"] = [
+        {**methods["hybrid-equations-warmup"][0], "selection": {**sel, "gain_kg": [0.0, 250.0, 240.0, -20.0],
+                                                                "chosen": "warm-up", "last_eval_yield_kg": 3570.0}},
+        {**methods["hybrid-equations-warmup"][1], "selection": {**sel, "gain_kg": [0.0, 100.0, 150.0, 200.0],
+                                                                "chosen": "episode 1", "last_eval_yield_kg": 3730.0}}]
     res = agents.analyse(methods, refs, envs)
     t = res["targets"]
     w = t["hybrid-equations-warmup"]
@@ -150,3 +157,7 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert "| hybrid-equations | not met (-100.0 kg) | not met (+190.0 against +200.0 kg" in text
     assert "hybrid-equations-warmup beats hybrid-equations (+20.0 kg" in text
     assert "## hybrid-fno against each method" not in text          # no hybrid-fno among the runs
+    assert "| hybrid-equations-warmup | 0 | +0 / +250 / +240 / -20 | warm-up | +210.0 | +50.0 |" in text
+    assert "| hybrid-equations-warmup | 1 | +0 / +100 / +150 / +200 | episode 1 | +210.0 | +210.0 |" in text
+    assert "| hybrid-equations-warmup | mean | | | +210.0 ± +0.0 | +130.0 ± +113.1 |" in text
+    assert "| hybrid-equations | 0 |" not in text                  # a run without selection has no row
