@@ -48,7 +48,7 @@ def _cmd_train(args) -> int:
                       threads=args.threads, response_pairs=args.response_pairs, pair_moves=args.pair_moves,
                       pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight,
                       pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit,
-                      paa_feed=not args.no_paa_feed)
+                      pair_time_bins=args.pair_time_bins, paa_feed=not args.no_paa_feed)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -215,6 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pair-event-limit", type=float, default=TrainConfig.pair_event_limit, metavar="SPREADS",
                    help="leave out the pairs whose plant difference passes SPREADS spreads: events, such as a "
                         "controller's switch the move shifted (operators.pairs.pair_events); 0: keep all")
+    t.add_argument("--pair-time-bins", type=int, default=TrainConfig.pair_time_bins, metavar="N",
+                   help="the pairs' loss units per N equal parts of the batch the move falls in, so an early "
+                        "move's smaller response weighs as much as a late one's (with --response-pairs); 0: one "
+                        "spread over all pairs")
     t.add_argument("--no-paa-feed", action="store_true",
                    help="leave the PAA feed out of the inputs: on the env plant the PAA loop sets it from the "
                         "PAA the production consumed, and a model given it takes it as a cause of that production")

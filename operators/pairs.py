@@ -74,8 +74,22 @@ class PairData:
     inputs: list            # (M,) the moved input's name
     factors: np.ndarray     # (M,)
     pulse: int = 0          # steps a move lasts (0: to the end of the batch)
-    scale: torch.Tensor | None = None   # (steps, states) the plant's difference spread, set by pair_scale
-    yield_scale: torch.Tensor | None = None   # (steps,) the spread of the pairs' yield differences, likewise
+    scale: torch.Tensor | None = None   # ([bins,] steps, states) the plant's difference spread, set by pair_scale
+    yield_scale: torch.Tensor | None = None   # ([bins,] steps) the spread of the pairs' yield differences, likewise
+
+
+def switch_bins(switch: np.ndarray, n_rows: int, bins: int) -> np.ndarray:
+    """Which of ``bins`` equal parts of a batch of ``n_rows`` rows each switch step falls in."""
+    return np.minimum(np.asarray(switch) * bins // n_rows, bins - 1)
+
+
+def scales_at(scale: torch.Tensor, yield_scale: torch.Tensor, switch: np.ndarray, n_rows: int):
+    """The loss units of windows switching at ``switch``: ``pair_scale``'s, per window where it has switch-time
+    bins (scale (bins, steps, states)), as they are where it has one spread over all pairs."""
+    if scale.ndim == 2:
+        return scale, yield_scale
+    b = torch.from_numpy(switch_bins(switch, n_rows, scale.shape[0]))
+    return scale[b], yield_scale[b]
 
 
 def simulate_pairs(batches: int, moves: int, n_hist: int, steps: int, seed: int = 0, plant: str = "env",
@@ -139,25 +153,40 @@ def pair_events(pairs: PairData, n_hist: int, steps: int, scale: torch.Tensor, y
     epoch, its validation pair loss a mean 29.8 over a median 0.037."""
     idx = np.arange(pairs.of.size)
     base, moved = pair_windows(pairs, n_hist, steps, idx, np.random.default_rng(0), start_after=0)
+    scale, yield_scale = scales_at(scale, yield_scale, pairs.switch[idx], pairs.base.t.shape[1])
     d = ((moved["targets"] - base["targets"]) - (moved["states"][:, -1:] - base["states"][:, -1:])) / scale
     dy = (gained_kg(moved["targets"], moved) - gained_kg(base["targets"], base)) / yield_scale
     return ((d.abs().amax((1, 2)) > limit) | (dy.abs().amax(1) > limit)).numpy()
 
 
 def pair_scale(pairs: PairData, n_hist: int, steps: int, floor: torch.Tensor, samples: int = 4096,
-               seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+               seed: int = 0, bins: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     """The spread (steps, states) of the difference the plant's pairs accrue over a window's rollout (the
     difference after k steps minus the one at the window's last state), at least ``floor`` (states,): the
     unit of ``pair_loss``. (The difference itself, carried over from before the window, would swamp the
     response to the move.) Also the spread (steps,) of the pairs' difference in penicillin gained since the
-    window's last state (kg, IndPenSim's bookkeeping), at least 1 g."""
+    window's last state (kg, IndPenSim's bookkeeping), at least 1 g.
+
+    ``bins`` > 0: one spread per part of the batch the switch falls in (``switch_bins``; (bins, steps, states)
+    and (bins, steps), ``scales_at`` picks a window's): early in a batch the plant answers a move by a
+    fraction of what it answers later (the H = 10 yield gradient at 50 h is about a fifth of the one at
+    120 h, results/response-nofeed-v1), so in one spread over all pairs an early response's error, its sign
+    included, costs little. A bin without samples takes the spread over all pairs."""
     rng = np.random.default_rng([seed, _STREAM_PAIRS, 100])
     idx = rng.integers(0, pairs.of.size, samples)
     b, m = pair_windows(pairs, n_hist, steps, idx, rng)
     d = ((m["targets"] - b["targets"]) - (m["states"][:, -1:] - b["states"][:, -1:])).double()
     dy = (gained_kg(m["targets"], m) - gained_kg(b["targets"], b)).double()
-    return (torch.maximum(d.pow(2).mean(0).sqrt(), floor.double()[None]).float(),
-            dy.pow(2).mean(0).sqrt().clamp_min(1e-3).float())
+
+    def spread(sel):
+        return (torch.maximum(d[sel].pow(2).mean(0).sqrt(), floor.double()[None]).float(),
+                dy[sel].pow(2).mean(0).sqrt().clamp_min(1e-3).float())
+
+    if not bins:
+        return spread(slice(None))
+    which = torch.from_numpy(switch_bins(pairs.switch[idx], pairs.base.t.shape[1], bins))
+    per = [spread(which == i) if bool((which == i).any()) else spread(slice(None)) for i in range(bins)]
+    return torch.stack([s for s, _ in per]), torch.stack([y for _, y in per])
 
 
 _V, _P, _DISCHARGE = STATES.index("V"), STATES.index("P"), MODEL_INPUTS.index("discharge")

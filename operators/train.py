@@ -84,6 +84,10 @@ class TrainConfig:
     #: pairs whose plant difference passes this many spreads are events (``operators.pairs.pair_events``: a
     #: controller's switch or a discharge the move shifted in time) and neither train nor validate; 0: all kept
     pair_event_limit: float = 0.0
+    #: the pairs' loss units per part of the batch the switch falls in (this many equal parts,
+    #: ``operators.pairs.pair_scale``), so an early move's smaller response weighs as much as a late one's; 0: one
+    #: spread over all pairs
+    pair_time_bins: int = 0
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -118,7 +122,8 @@ class TrainConfig:
             if not isinstance(getattr(self, name), bool):
                 raise ModelError(f"{name} must be true or false (got {v!r})")
         for name, lowest, what in (("response_pairs", 0, "an integer >= 0"), ("pair_moves", 1, "a positive integer"),
-                                   ("pair_pulse", 0, "an integer number of steps >= 0")):
+                                   ("pair_pulse", 0, "an integer number of steps >= 0"),
+                                   ("pair_time_bins", 0, "an integer >= 0")):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lowest:
                 raise ModelError(f"{name} must be {what} (got {v!r})")
@@ -206,8 +211,12 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
                "dt_minutes": tr.dt_h * 60.0, "states": states, "actions": actions, "pulse": cfg.pair_pulse}
         pairs = pr.simulate_pairs(cfg.response_pairs, cfg.pair_moves, **sim)
         floor = 0.01 * model.rate_std.detach() * float(tr.dt_h)
-        pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, cfg.rollout_steps, floor, seed=cfg.seed)
-        pair_args = (pairs.scale, pairs.yield_scale, cfg.pair_yield_weight)
+        pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, cfg.rollout_steps, floor, seed=cfg.seed,
+                                                       bins=cfg.pair_time_bins)
+        n_rows = pairs.base.t.shape[1]
+
+        def units(p, idx):      # the loss units of p's moved runs idx
+            return pr.scales_at(pairs.scale, pairs.yield_scale, p.switch[idx], n_rows)
         pair_batch = max(1, cfg.batch_size // 4)
         # validation pairs on their own base batches; the best epoch is the best of both losses together
         vpairs = pr.simulate_pairs(max(2, cfg.response_pairs // 8), cfg.pair_moves, part=1, **sim)
@@ -225,6 +234,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         vrng = np.random.default_rng([cfg.seed, 1])
         vidx = vkeep[vrng.integers(0, vkeep.size, min(cfg.val_samples // 4, 1024))]
         vpair = pr.pair_windows(vpairs, n_hist, cfg.rollout_steps, vidx, vrng)
+        vunits = units(vpairs, vidx)
         pair_events = [int(pairs.of.size - keep.size), int(vpairs.of.size - vkeep.size)]
         log(f"{pairs.of.size} + {vpairs.of.size} response pairs on {cfg.response_pairs} + {vpairs.base.n_batches} "
             f"base batches ({time.perf_counter() - t0:.0f} s)"
@@ -242,9 +252,9 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
             loss = _loss(model, batch, cfg.input_noise, gen)
             losses.append(loss.item())
             if pairs is not None:
-                pb, pm = pr.pair_windows(pairs, n_hist, cfg.rollout_steps,
-                                         keep[rng.integers(0, keep.size, pair_batch)], rng)
-                lp = pr.pair_loss(model, pb, pm, *pair_args)
+                pidx = keep[rng.integers(0, keep.size, pair_batch)]
+                pb, pm = pr.pair_windows(pairs, n_hist, cfg.rollout_steps, pidx, rng)
+                lp = pr.pair_loss(model, pb, pm, *units(pairs, pidx), cfg.pair_yield_weight)
                 pair_losses.append(lp.item())
                 loss = loss + cfg.pair_weight * lp
             opt.zero_grad()
@@ -256,7 +266,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         with torch.no_grad():
             v = float(np.mean([_loss(model, {k: x[i:i + 1024] for k, x in val.items()}).item()
                                for i in range(0, len(val["states"]), 1024)]))
-            vp = pr.pair_loss(model, *vpair, *pair_args).item() if pairs is not None else None
+            vp = pr.pair_loss(model, *vpair, *vunits, cfg.pair_yield_weight).item() if pairs is not None else None
         history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_loss": v,
                         "seconds": time.perf_counter() - t0}
                        | ({"pair_loss": float(np.mean(pair_losses)), "val_pair_loss": vp} if pairs is not None else {}))

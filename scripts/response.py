@@ -100,7 +100,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-pulses-m16": ("excite1000env", {**_PULSES_V2, "pair_moves": 16}),
             "excite1000env-pulses-sugar": ("excite1000env", {**_PULSES_V2, "hyper": (("sugar_scale", 5e-4),)}),
             # PULSES itself: the events left out (operators.pairs.pair_events), as fno-pensim-v4 trains
-            "excite1000env-pulses-events": ("excite1000env", PULSES)}
+            "excite1000env-pulses-events": ("excite1000env", PULSES),
+            # fno-pensim-v5's members: PULSES without the PAA feed input
+            "excite1000env-pulses-nofeed": ("excite1000env", {**PULSES, "paa_feed": False}),
+            # the same with the pairs' loss units per eighth of the batch the pulse falls in (operators.pairs)
+            "excite1000env-pulses-nofeed-bins8": ("excite1000env", {**PULSES, "paa_feed": False,
+                                                                    "pair_time_bins": 8})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -193,24 +198,26 @@ def _accuracy(model, tr) -> dict:
 
 
 def _zoo_member(ds: Path, cfg: TrainConfig):
-    """The zoo v2 ensemble's member trained with exactly ``cfg`` on ``ds`` (same data, same config), if any.
+    """A zoo ensemble's member (``cards/<family>-pensim-v*``) trained with exactly ``cfg`` on ``ds`` (same
+    data, same config), if any.
 
-    Returns (model, its training record) or (None, None): the ensemble's members are the runs this
+    Returns (model, its training record) or (None, None): the ensembles' members are the runs this
     script would train, so the ablation reuses them instead of training them again.
     """
     from operators.data import load_trajectories as _lt
 
-    folder = REPO / "cards" / f"{cfg.family}-pensim-v2"
-    try:
-        ens = load(folder)
-        record = json.loads((folder / "metrics.json").read_text())["record"]
-    except (ValueError, OSError, KeyError):
-        return None, None
-    if not hasattr(ens, "members") or ens.config.dataset != _lt(ds, "validation").source:
-        return None, None
-    for k, m in enumerate(ens.members):
-        if same_training(m.config.training, cfg):
-            return m, record["members"][k]
+    source = _lt(ds, "validation").source
+    for folder in sorted((REPO / "cards").glob(f"{cfg.family}-pensim-v*")):
+        try:
+            ens = load(folder)
+            record = json.loads((folder / "metrics.json").read_text())["record"]
+        except (ValueError, OSError, KeyError):
+            continue
+        if not hasattr(ens, "members") or ens.config.dataset != source:
+            continue
+        for k, m in enumerate(ens.members):
+            if same_training(m.config.training, cfg):
+                return m, record["members"][k]
     return None, None
 
 

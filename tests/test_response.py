@@ -291,6 +291,22 @@ def test_a_response_pair_is_one_batch_run_twice_with_one_input_moved_from_its_sw
     scale, yscale = pair_scale(p, n_hist, steps, torch.full((len(STATES),), 1e-3), samples=64)
     assert scale.shape == (steps, len(STATES)) and bool((scale >= 1e-3 - 1e-9).all())
     assert yscale.shape == (steps,) and bool((yscale >= 1e-3 - 1e-9).all())
+    # per switch-time bin: each bin's spread is the one over its own pairs; a window takes its bin's
+    from operators.pairs import scales_at, switch_bins
+
+    n_rows = p.base.t.shape[1]
+    bs, bys = pair_scale(p, n_hist, steps, torch.full((len(STATES),), 1e-3), samples=64, bins=3)
+    assert bs.shape == (3, steps, len(STATES)) and bys.shape == (3, steps)
+    which = switch_bins(p.switch, n_rows, 3)
+    assert set(which.tolist()) <= {0, 1, 2} and switch_bins(np.array([0, n_rows - 1]), n_rows, 3).tolist() == [0, 2]
+    ws, wys = scales_at(bs, bys, p.switch, n_rows)
+    assert ws.shape == (12, steps, len(STATES)) and all(torch.equal(ws[m], bs[which[m]]) for m in range(12))
+    assert all(torch.equal(wys[m], bys[which[m]]) for m in range(12))
+    assert scales_at(scale, yscale, p.switch, n_rows) == (scale, yscale)        # one spread: as it is
+    one = pair_scale(p, n_hist, steps, torch.full((len(STATES),), 1e-3), samples=64, bins=1)
+    assert torch.allclose(one[0][0], scale) and torch.allclose(one[1][0], yscale)
+    with pytest.raises(ModelError, match="pair_time_bins must be"):
+        TrainConfig(family="mlp", pair_time_bins=-1)
     # the penicillin gained along the plant's own states is the engine's yield bookkeeping
     from operators.pairs import gained_kg
     from operators.surrogate import step_yield_kg
@@ -382,6 +398,12 @@ def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
     n_train, n_val = runs[2.0][1]["pair_events"]
     assert 0 < n_train < 16 and 0 <= n_val < 4
     assert runs[2.0][1]["history"][0]["val_pair_loss"] != runs[0.0][1]["history"][0]["val_pair_loss"]
+    # switch-time bins change the pairs' units, and so the model; one bin is the one spread within rounding
+    binned = {n: train(ds, TrainConfig(**base, pair_time_bins=n), log=lambda s: None) for n in (1, 4)}
+    assert binned[1][1]["history"][0]["val_pair_loss"] == pytest.approx(runs[0.0][1]["history"][0]["val_pair_loss"],
+                                                                          rel=1e-4)
+    assert binned[4][1]["history"][0]["val_pair_loss"] != runs[0.0][1]["history"][0]["val_pair_loss"]
+    assert binned[4][0].config.training["pair_time_bins"] == 4
     for bad, msg in (({"response_pairs": -1}, "response_pairs"), ({"pair_moves": 0}, "pair_moves"),
                      ({"pair_weight": float("nan")}, "pair_weight"), ({"pair_yield_weight": -1}, "pair_yield"),
                      ({"pair_event_limit": -1.0}, "pair_event_limit"),
