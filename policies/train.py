@@ -435,7 +435,12 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
              f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
              f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}.",
              "- Mean batch yield per episode (kg): " + ", ".join(f"{x:.0f}" for x in record["episode_mean_yield_kg"])
-             + ".", "",
+             + ".",
+             *([f"- The deployed actor is the snapshot `{sel['chosen']}`, the one the world model rated best "
+                f"(penalised imagined gain over the recipe on {sel['windows']['n']} logged windows of its training "
+                "data, kg: " + ", ".join(f"{n} {g:+.0f}" for n, g in zip(sel["snapshots"], sel["gain_kg"]))
+                + f"); the last actor gave {sel['last_eval_yield_kg']:.1f} kg on the evaluation seeds."]
+               if (sel := record.get("selection")) else []), "",
              "## Evaluation (`policies evaluate` protocol)", "",
              f"Seeds {', '.join(map(str, record['eval_seeds']))}: mean yield {record['eval_yield_kg']:.1f} kg against "
              f"the recipe's {record['recipe_yield_kg']:.1f} kg, {v['gain_kg']:+.1f} ± {v['gain_std_kg']:.1f} kg "

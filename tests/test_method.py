@@ -271,6 +271,8 @@ def test_the_world_model_picks_the_snapshot_it_rates_best_and_training_is_unchan
     assert all(torch.equal(w0[k], w2[k]) for k in w0 if k.startswith("critic"))
     assert r2["batch_yields_kg"] == r0["batch_yields_kg"]
     assert sel["last_eval_yield_kg"] == r0["eval_yield_kg"]
+    assert f"snapshot `{sel['chosen']}`" in (f2 / "README.md").read_text()
+    assert "snapshot" not in (f0 / "README.md").read_text()
     # the saved actor is the chosen snapshot: the world model rates it as the selection did
     pol = load_pretrained(f2)
     imag = Imagination(world["model"], ModelView(world["model"]), PenSimVectorEnv(1).recipe, 0.2, 0.99, 1.0, 2, 8)
