@@ -81,6 +81,9 @@ def main() -> int:
     ap.add_argument("--ensemble-event-limit", type=float, default=PULSES["pair_event_limit"],
                     help="with --ensemble-pulses: the pairs beyond this many spreads are events, left out "
                          "(operators.pairs.pair_events); 0: kept, as fno-pensim-v3 was trained")
+    ap.add_argument("--ensemble-pair-time-bins", type=int, default=0, metavar="N",
+                    help="with --ensemble-pulses: the pairs' loss units per N parts of the batch the pulse falls in "
+                         "(operators train --pair-time-bins); 0: one spread over all pairs")
     ap.add_argument("--ensemble-no-paa-feed", action="store_true",
                     help="the members leave the PAA feed out of their inputs and predict it "
                          "(operators train --no-paa-feed)")
@@ -123,6 +126,10 @@ def main() -> int:
         return 2
     if args.ensemble_workers < 1:
         print(f"build_zoo: --ensemble-workers must be at least 1 (got {args.ensemble_workers})", file=sys.stderr)
+        return 2
+    if args.ensemble_pair_time_bins < 0 or (args.ensemble_pair_time_bins and not args.ensemble_pulses):
+        print("build_zoo: --ensemble-pair-time-bins takes an integer >= 0 and goes with --ensemble-pulses",
+              file=sys.stderr)
         return 2
     families = [f for f in args.families.split(",") if f]
     ensembles = [f for f in args.ensembles.split(",") if f]
@@ -198,7 +205,8 @@ def main() -> int:
                 shutil.rmtree(final)
                 stage.rename(final)
         else:
-            pulses = {**PULSES, "pair_event_limit": args.ensemble_event_limit} if args.ensemble_pulses else {}
+            pulses = ({**PULSES, "pair_event_limit": args.ensemble_event_limit,
+                       "pair_time_bins": args.ensemble_pair_time_bins} if args.ensemble_pulses else {})
             cfg = TrainConfig(family=fam, threads=args.ensemble_threads, paa_feed=not args.ensemble_no_paa_feed,
                               **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
@@ -220,7 +228,7 @@ def main() -> int:
                         "training_dataset": model.config.dataset,
                         "paa_feed": bool(model.config.training.get("paa_feed", True)),
                         **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
-                                                                   "pair_event_limit")},
+                                                                   "pair_event_limit", "pair_time_bins")},
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
                         "yield_error_pct_median": metrics["yield_error_pct_median"],
@@ -368,6 +376,7 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
             mp = [m["P"] for m in r["members_full_nrmse"]]
             pairs = (f"{r['response_pairs']} x {r['pair_moves']}"
                      + (f", events > {r['pair_event_limit']:g} out" if r.get("pair_event_limit") else "")
+                     + (f", units per {r['pair_time_bins']} switch-time bins" if r.get("pair_time_bins") else "")
                      if r.get("response_pairs") and r.get("pair_pulse") else "–")
             feed = "input" if r.get("paa_feed", True) else "predicted"
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {feed} | "
