@@ -45,7 +45,7 @@ import torch
 
 from operators import load_pretrained
 from operators.base import STATES, load
-from operators.data import in_model_channels, load_trajectories
+from operators.data import in_model_channels, load_for_model, load_trajectories
 from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
 from operators.pairs import PULSES
 from operators.response import (
@@ -180,7 +180,8 @@ def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -
         return folder, secs
     members = [load(f) for f, _ in trained]
     data, _ = TRAINING.get(variant, (variant, {}))
-    val = load_trajectories(generate(DATA[data], root / "datasets", name=NAMES[data], workers=1).path, "validation")
+    val = load_for_model(generate(DATA[data], root / "datasets", name=NAMES[data], workers=1).path, "validation",
+                         members[0].config)
     scale = spread_calibration(Ensemble.from_members(members), val)
     ens = Ensemble.from_members(members, spread_scale=scale)
     with atomic_folder(folder, replace=True) as tmp:
@@ -286,9 +287,10 @@ def main() -> int:
     ablation = []
     if variants:
         dev_runs = plant_runs(held_out_plans(dev), cfg)
-        default_test = load_trajectories(generate(DATA["default"], root / "datasets", name=NAMES["default"]).path,
-                                         "test")
-        dev_env = load_trajectories(generate(DEV_ENV, root / "datasets", name="indpensim-dev-env").path, None)
+        default_ds = generate(DATA["default"], root / "datasets", name=NAMES["default"]).path
+        default_test = load_trajectories(default_ds, "test")
+        dev_ds = generate(DEV_ENV, root / "datasets", name="indpensim-dev-env").path
+        dev_env = load_trajectories(dev_ds, None)
 
         def score(v: str, seed, folder: Path, secs: float) -> None:
             fp = _fingerprint(folder)
@@ -297,9 +299,10 @@ def main() -> int:
                                              "feed": PAA_FEED_VERSION},
                           lambda m=model: response(ModelResponder(m, dev_runs), dev_runs))
             acc = _cached(root, "rollout", {"model": fp, "data": default_test.source},
-                          lambda m=model: rollout_metrics(m, default_test))
+                          lambda m=model: rollout_metrics(m, in_model_channels(default_test, default_ds, "test",
+                                                                               m.config)))
             acc_env = _cached(root, "rollout", {"model": fp, "data": dev_env.source},
-                              lambda m=model: rollout_metrics(m, dev_env))
+                              lambda m=model: rollout_metrics(m, in_model_channels(dev_env, dev_ds, None, m.config)))
             # the H = 10 action gradient on the first development seeds (both strategies)
             gdev = _cached(root, "gradient-dev", {"model": fp, "seeds": dev[:DEV_GRAD_SEEDS],
                                                   "switch": GRAD_SWITCH_H, "steps": [10],
