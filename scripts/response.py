@@ -205,9 +205,7 @@ def _zoo_member(ds: Path, cfg: TrainConfig):
     Returns (model, its training record) or (None, None): the ensembles' members are the runs this
     script would train, so the ablation reuses them instead of training them again.
     """
-    from operators.data import load_trajectories as _lt
-
-    source = _lt(ds, "validation").source
+    source = load_trajectories(ds, "validation").source
     for folder in sorted((REPO / "cards").glob(f"{cfg.family}-pensim-v*")):
         try:
             ens = load(folder)
