@@ -715,7 +715,8 @@ def bounds_text() -> str:
 CONTROL_RESULTS = (REPO / "results" / "control-v1" / "results.json",
                    REPO / "results" / "control-ensemble-v1" / "results.json",
                    REPO / "results" / "control-loop-v1" / "results.json",
-                   REPO / "results" / "control-nofeed-v1" / "results.json")
+                   REPO / "results" / "control-nofeed-v1" / "results.json",
+                   REPO / "results" / "control-bins-v1" / "results.json")
 MPC_SEEDS = "101–110"
 
 
