@@ -12,7 +12,10 @@ the logsumexp an estimate of log of the integral of exp(Q) over the action
 box. It pushes Q down on actions the data does not support and up on the
 data's, so an actor that maximises Q stays near the data. The actor is TD3's
 (deterministic; its loss is -Q1(s, pi(s))), as the method paper's TD3-based
-agents are. ``alpha = 0`` is TD3 exactly.
+agents are, or with ``actor = "gaussian"`` SAC's tanh-Gaussian actor, as
+CQL's paper and d3rlpy have it (its own samples then are the proposals, and
+the deployed action is its mean). ``alpha = 0`` with the deterministic actor
+is TD3 exactly.
 """
 from __future__ import annotations
 
@@ -22,7 +25,18 @@ from dataclasses import dataclass, field
 import torch
 
 from .checkpoint import load_optimizer_state, optimizer_state
+from .networks import GaussianActor
 from .td3 import TD3, TD3Config
+
+ACTORS = ("deterministic", "gaussian")
+#: d3rlpy's CQLConfig defaults in our units (TD3Config and CQLConfig overrides): the Gaussian actor updated
+#: with the targets every critic step, gamma 0.99, actor learning rate 1e-4; the penalty at our reward scale
+#: (0.1): weight 5 and a logsumexp over raw Q values are alpha 0.5 at temperature 0.1 here; CQL-Lagrange from
+#: there, its threshold 10 per critic on raw rewards 2 summed over our two critics, alpha's rate 1e-4; its
+#: initial entropy temperature 1 on raw rewards our 0.1 (``scripts/ablate_cql.py``'s "sac" variant)
+D3RLPY = ({"gamma": 0.99, "lr_actor": 1e-4, "policy_delay": 1},
+          {"actor": "gaussian", "alpha": 0.5, "temperature": 0.1, "target_gap": 2.0, "alpha_lr": 1e-4,
+           "entropy_temperature": 0.1})
 
 
 @dataclass(frozen=True)
@@ -51,6 +65,18 @@ class CQLConfig:
     #: returns of +30)
     target_gap: float = field(default=0.0, metadata={
         "help": "CQL-Lagrange: learn alpha so that the penalty settles at this gap (0: a fixed --alpha)"})
+    #: CQL as Kumar et al. built it (and d3rlpy runs it) is SAC-based: a tanh-Gaussian actor trained on
+    #: temp * log pi - min(Q1, Q2) with its entropy temperature learned toward an entropy of -|A|, the
+    #: penalty's policy proposals its own samples with their densities; the deployed action is its mean.
+    #: "deterministic" is TD3's actor (the method paper's agents are TD3-based)
+    actor: str = field(default="deterministic", metadata={
+        "help": "the offline actor: deterministic (TD3's) or gaussian (SAC's tanh-Gaussian with a learned "
+                "entropy temperature, as CQL's paper; it acts by its mean)"})
+    #: d3rlpy's initial temperature 1.0 is on raw rewards; ours are scaled by TD3's reward scale (0.1)
+    entropy_temperature: float = field(default=0.1, metadata={
+        "help": "with --actor gaussian: the initial entropy temperature (learned from there)"})
+    alpha_lr: float = field(default=0.0, metadata={
+        "help": "CQL-Lagrange: learning rate of alpha (0: the critics' rate; d3rlpy's is 1e-4)"})
     init: str | None = field(default=None, metadata={
         "help": "cql-td3: start from this cql run's folder (its networks, targets and optimisers) instead of "
                 "training the offline stage again"})
@@ -67,12 +93,16 @@ class CQLConfig:
         "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "online_alpha", "sample_noise", "target_gap", "target_noise"):
+        if self.actor not in ACTORS:
+            raise ValueError(f"actor must be one of {', '.join(ACTORS)} (got {self.actor!r})")
+        for name in ("alpha", "online_alpha", "sample_noise", "target_gap", "target_noise", "alpha_lr"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
-        if not (self.temperature > 0 and math.isfinite(self.temperature)):
-            raise ValueError(f"temperature must be a positive number (got {self.temperature})")
+        for name in ("temperature", "entropy_temperature"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a positive number (got {v})")
         if not 0.0 <= self.offline_ratio <= 1.0:
             raise ValueError(f"offline_ratio must be in [0, 1] (got {self.offline_ratio})")
         if isinstance(self.penalty_batch, bool) or not isinstance(self.penalty_batch, int) or self.penalty_batch < 0:
@@ -87,17 +117,29 @@ class CQL(TD3):
     """TD3 whose critics carry the CQL(H) penalty (weight ``alpha``, settable between stages)."""
 
     def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, cql: CQLConfig, seed: int = 0) -> None:
+        #: SAC's actor and losses (the offline stage of ``--actor gaussian``; online fine-tuning is TD3's)
+        self.soft = cql.actor == "gaussian"
+        if self.soft:
+            self.actor_class = GaussianActor
         super().__init__(n_obs, n_act, cfg, seed=seed)
         self.cql = cql
         self.alpha = cql.alpha
         self.target_noise = cql.target_noise
         self.last_penalty = float("nan")
         self.log_alpha = torch.tensor(math.log(max(cql.alpha, 1e-8)), requires_grad=True)
-        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_critic)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cql.alpha_lr or cfg.lr_critic)
         self.lagrange = cql.target_gap > 0
+        self.log_temp = torch.tensor(math.log(cql.entropy_temperature), requires_grad=True)
+        self.opt_temp = torch.optim.Adam([self.log_temp], lr=cfg.lr_actor)
+        self.target_entropy = -float(n_act)
+        self.last_temp = cql.entropy_temperature
 
     def _proposal(self, obs: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """n noisy actor actions per state (B, n, A) and their log density under the Gaussian."""
+        """n actions per state (B, n, A) around the actor and their log density: the Gaussian actor's own
+        samples, else the deterministic actor's action with Gaussian noise."""
+        if self.soft:
+            with torch.no_grad():
+                return self.actor.sample(obs, n, self.gen)
         s = self.cql.sample_noise
         with torch.no_grad():
             mean = self.actor(obs)
@@ -144,10 +186,27 @@ class CQL(TD3):
         self.last_alpha = float(alpha.detach())
         return loss + alpha.detach() * (pen - self.cql.target_gap)
 
+    def actor_loss(self, obs) -> torch.Tensor:
+        """TD3's, or with the Gaussian actor SAC's: temp * log pi(a|s) - min(Q1, Q2)(s, a), a ~ pi, after a
+        step of the temperature toward the target entropy."""
+        if not self.soft:
+            return super().actor_loss(obs)
+        a, logp = self.actor.sample(obs, None, self.gen)
+        loss_t = -(self.log_temp.exp() * (logp.detach() + self.target_entropy)).mean()
+        self.opt_temp.zero_grad(set_to_none=True)
+        loss_t.backward()
+        self.opt_temp.step()
+        temp = float(self.log_temp.detach().exp())
+        self.last_temp = temp
+        return (temp * logp - torch.min(self.critic1(obs, a), self.critic2(obs, a))).mean()
+
     def training_state(self) -> tuple[dict[str, torch.Tensor], dict]:
         tensors, meta = super().training_state()
         tensors["log_alpha"] = self.log_alpha.detach().clone().reshape(1)
         t, meta["opt_alpha"] = optimizer_state(self.opt_alpha, "opt_alpha")
+        tensors.update(t)
+        tensors["log_temp"] = self.log_temp.detach().clone().reshape(1)
+        t, meta["opt_temp"] = optimizer_state(self.opt_temp, "opt_temp")
         tensors.update(t)
         meta["alpha"] = self.alpha
         return tensors, meta
@@ -158,3 +217,7 @@ class CQL(TD3):
             with torch.no_grad():
                 self.log_alpha.copy_(tensors["log_alpha"].reshape(()))
             load_optimizer_state(self.opt_alpha, "opt_alpha", tensors, meta["opt_alpha"])
+        if "log_temp" in tensors:
+            with torch.no_grad():
+                self.log_temp.copy_(tensors["log_temp"].reshape(()))
+            load_optimizer_state(self.opt_temp, "opt_temp", tensors, meta["opt_temp"])

@@ -7,12 +7,14 @@ the weights, so a checkpoint acts on the environment's raw observations.
 from __future__ import annotations
 
 import json
+import math
 import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from pendata import schema
@@ -45,6 +47,35 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs))
+
+
+class GaussianActor(Actor):
+    """SAC's tanh-Gaussian policy (CQL's actor in Kumar et al. 2020 and d3rlpy): the mean is ``Actor``'s
+    network, the log-std a second head on its last hidden layer (state-dependent, clamped to
+    [``LOG_STD_MIN``, ``LOG_STD_MAX``]). ``forward`` is the deterministic action tanh(mean), so a checkpoint
+    acts, and TD3 fine-tunes it, exactly as an ``Actor``; ``sample`` draws squashed actions with their
+    log-density (the change of variables through tanh)."""
+
+    LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
+
+    def __init__(self, n_obs: int, n_act: int, hidden: int) -> None:
+        super().__init__(n_obs, n_act, hidden)
+        self.log_std = nn.Linear(hidden, n_act)
+
+    def sample(self, obs: torch.Tensor, n: int | None = None, generator: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actions (..., [n,] A) in (-1, 1) drawn from the policy at ``obs`` and their log-densities (..., [n])."""
+        h = self.net[:-1](obs)
+        mu = self.net[-1](h)
+        log_std = self.log_std(h).clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
+        if n is not None:
+            mu, log_std = mu.unsqueeze(-2).expand(*mu.shape[:-1], n, mu.shape[-1]), log_std.unsqueeze(-2)
+        eps = torch.randn(mu.shape, generator=generator)
+        u = mu + log_std.exp() * eps
+        # log N(u; mu, std) - sum log(1 - tanh(u)^2), the latter in the stable form 2 (log 2 - u - softplus(-2u))
+        logp = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        return torch.tanh(u), logp
 
 
 class Critic(nn.Module):
@@ -229,8 +260,10 @@ def load_policy(folder: str | Path):
 
 
 def actor_policy(config: PolicyConfig, weights: dict[str, dict[str, torch.Tensor]], folder: Path) -> ActorPolicy:
-    """The frozen actor of a checkpoint (every TD3-family agent acts through its actor)."""
-    actor = Actor(len(config.obs_mean), config.n_act, config.hidden)
+    """The frozen actor of a checkpoint (every TD3-family agent acts through its actor; a tanh-Gaussian
+    actor, CQL's ``--actor gaussian``, acts by its mean)."""
+    cls = GaussianActor if "log_std.weight" in weights.get("actor", {}) else Actor
+    actor = cls(len(config.obs_mean), config.n_act, config.hidden)
     try:
         actor.load_state_dict(weights.get("actor", {}), strict=True)
     except RuntimeError as exc:

@@ -55,11 +55,14 @@ class TD3Config:
 class TD3:
     """The networks, their targets and optimisers, and one gradient update."""
 
+    #: the actor network (CQL's Gaussian variant sets its own before calling this)
+    actor_class: type = Actor
+
     def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, seed: int = 0) -> None:
         self.cfg = cfg
         with torch.random.fork_rng():     # seeded initialisation that leaves the global stream alone
             torch.manual_seed(seed)
-            self.actor = Actor(n_obs, n_act, cfg.hidden)
+            self.actor = self.actor_class(n_obs, n_act, cfg.hidden)
             self.critic1, self.critic2 = Critic(n_obs, n_act, cfg.hidden), Critic(n_obs, n_act, cfg.hidden)
         self.actor_t = copy.deepcopy(self.actor)
         self.critic1_t, self.critic2_t = copy.deepcopy(self.critic1), copy.deepcopy(self.critic2)

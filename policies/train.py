@@ -296,7 +296,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             if (i + 1) % max(1, cfg.cql.updates // 10) == 0:
                 log(f"offline update {i + 1:,}/{cfg.cql.updates:,}: critic loss {np.mean(prog.losses[-200:]):.4g}, "
                     f"CQL penalty {agent.last_penalty:.4g}"
-                    + (f", alpha {agent.last_alpha:.3g}" if getattr(agent, "lagrange", False) else ""))
+                    + (f", alpha {agent.last_alpha:.3g}" if getattr(agent, "lagrange", False) else "")
+                    + (f", entropy temperature {agent.last_temp:.3g}" if getattr(agent, "soft", False) else ""))
             del prog.losses[:-200]
             if on_offline_update is not None:
                 on_offline_update(i + 1, policy)
@@ -305,7 +306,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                           "offline_transitions": int(len(data.rewards)), "offline_dataset": data.source,
                           "clipped_actions": data.clipped}
     if offline:                            # online fine-tuning is TD3's (unless asked otherwise)
-        agent.alpha, agent.target_noise = cfg.cql.online_alpha, cfg.td3.policy_noise
+        agent.alpha, agent.target_noise, agent.soft = cfg.cql.online_alpha, cfg.td3.policy_noise, False
     online_steps = 0 if cfg.algo == "cql" else cfg.steps
 
     def sample():

@@ -34,7 +34,7 @@ import torch
 from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.store import atomic_folder, atomic_path
-from policies.cql import CQLConfig
+from policies.cql import D3RLPY, CQLConfig
 from policies.td3 import TD3Config
 from policies.train import AgentConfig, train_agent
 
@@ -59,6 +59,15 @@ VARIANTS = {
               {"alpha": 0.5, "temperature": 0.1}),
     "scale-all": ("the scaled penalty with gamma 0.99 and actor lr 1e-4", {"gamma": 0.99, "lr_actor": 1e-4},
                   {"alpha": 0.5, "temperature": 0.1}),
+    # CQL as its paper built it and d3rlpy runs it is SAC-based: the one structural difference left after
+    # "scale-all". "gaussian" swaps in SAC's actor alone (d3rlpy updates it, and the targets, every critic
+    # step); "sac" is d3rlpy's CQLConfig whole: the scaled penalty under CQL-Lagrange (alpha from 0.5, i.e.
+    # d3rlpy's initial 1 x weight 5; its threshold 10 per critic on raw rewards is 2 summed over the two
+    # critics here; alpha's learning rate 1e-4), gamma 0.99, actor lr 1e-4
+    "gaussian": ("SAC's tanh-Gaussian actor and entropy temperature, updated every step, on the scaled penalty",
+                 {"policy_delay": 1}, {"actor": "gaussian", "alpha": 0.5, "temperature": 0.1}),
+    "sac": ("d3rlpy's CQL: the Gaussian actor, gamma 0.99, actor lr 1e-4, the scaled penalty under CQL-Lagrange",
+            *D3RLPY),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
@@ -231,6 +240,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     if HELD_OUT & set(seeds):
         ap.error("--dev-seeds must not include the held-out seeds 101-120")
+    from pendata.store import StoreError, resolve
+
+    try:                                   # a missing dataset is the user's to fix: one line, before any run
+        resolve(args.dataset, args.root)
+    except (StoreError, ValueError) as exc:
+        ap.error(f"--dataset {args.dataset}: {' '.join(str(exc).split())}")
     sys.path.insert(0, str(REPO / "scripts"))
     from agents import GAMMA  # the comparison's gamma, which cql-pensim-v1 trained with
 

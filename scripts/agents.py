@@ -49,7 +49,7 @@ from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
-from policies.cql import CQLConfig
+from policies.cql import D3RLPY, CQLConfig
 from policies.hybrid import HybridConfig
 from policies.td3 import TD3Config
 from policies.train import TRAIN_SEED0, AgentConfig, train_agent
@@ -60,24 +60,34 @@ STEPS_PER_BATCH = batch_steps(0.2)
 #: effective horizon of ~200 steps (40 h): 0.99 sees ~20 h of a 230-h batch, where the feed's effect on the
 #: penicillin builds up over tens of hours; every method gets the same
 GAMMA = 0.995
+#: the offline methods' settings (TD3Config and CQLConfig overrides): ours, or d3rlpy's CQL
+CQL_SETTINGS = {"ours": ({}, {}), "d3rlpy": D3RLPY}
 
 
 def method_configs(online_batches: int, envs: int, updates_per_step: float, eval_seeds: tuple[int, ...],
                    world_fno: str, world_mlp: str, dataset: str, root: str | None,
-                   cql_fields: dict | None = None, hybrid_fields: dict | None = None) -> dict[str, AgentConfig]:
+                   cql_fields: dict | None = None, hybrid_fields: dict | None = None,
+                   cql_settings: str = "ours") -> dict[str, AgentConfig]:
     """Every method's training config (seed 0); a run's seed replaces it. ``cql_fields`` and
-    ``hybrid_fields`` override CQLConfig's and HybridConfig's defaults (None values ignored)."""
+    ``hybrid_fields`` override CQLConfig's and HybridConfig's defaults (None values ignored);
+    ``cql_settings="d3rlpy"`` gives cql and cql-td3 d3rlpy's CQL (``policies.cql.D3RLPY``: SAC's actor and
+    d3rlpy's defaults in our units) in place of ours (TD3's actor, the comparison's gamma)."""
     steps = online_batches * STEPS_PER_BATCH
     td3 = TD3Config(gamma=GAMMA)
     common = dict(steps=steps, envs=envs, updates_per_step=updates_per_step, eval_seeds=eval_seeds, td3=td3)
-    cql = CQLConfig(dataset=dataset, root=root, **{k: v for k, v in (cql_fields or {}).items() if v is not None})
+    if cql_settings not in CQL_SETTINGS:
+        raise ValueError(f"cql settings must be one of {', '.join(CQL_SETTINGS)} (got {cql_settings!r})")
+    cql_td3, cql_own = CQL_SETTINGS[cql_settings]
+    cql = CQLConfig(dataset=dataset, root=root, **{**cql_own, **{k: v for k, v in (cql_fields or {}).items()
+                                                                  if v is not None}})
+    offline = {**common, "td3": replace(td3, **cql_td3)}
     hyb = HybridConfig(model=world_fno, root=root,
                        **{k: v for k, v in (hybrid_fields or {}).items() if v is not None})
     return {
         # TD3 as its authors run it: the first episode acts at random
         "td3": AgentConfig(algo="td3", obs="online", start_steps=envs * STEPS_PER_BATCH, **common),
-        "cql": AgentConfig(algo="cql", obs="online", cql=cql, **common),
-        "cql-td3": AgentConfig(algo="cql-td3", obs="online", start_steps=0, cql=cql, **common),
+        "cql": AgentConfig(algo="cql", obs="online", cql=cql, **offline),
+        "cql-td3": AgentConfig(algo="cql-td3", obs="online", start_steps=0, cql=cql, **offline),
         "hybrid-fno": AgentConfig(algo="hybrid", obs="estimated", start_steps=0, hybrid=hyb, **common),
         "hybrid-mlp": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
                                   hybrid=replace(hyb, model=world_mlp), **common),
@@ -456,7 +466,9 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         extra = ""
         if c["algo"] in ("cql", "cql-td3"):
             q = c["cql"]
-            extra = (f"; offline data `{q['dataset']}`, alpha {q['alpha']}, {q['samples']} samples, "
+            lagrange = f" (CQL-Lagrange to gap {q['target_gap']})" if q.get("target_gap") else ""
+            extra = (f"; offline data `{q['dataset']}`, {q.get('actor', 'deterministic')} actor, gamma "
+                     f"{c['td3']['gamma']}, alpha {q['alpha']}{lagrange}, {q['samples']} samples, "
                      f"{q['updates']:,} offline updates, penalty batch {q['penalty_batch'] or 'all'}, "
                      f"offline ratio {q['offline_ratio']}")
         elif c["algo"] == "hybrid":
@@ -551,6 +563,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
     ap.add_argument("--cql-updates", type=int, help="CQL's offline updates (default CQLConfig's)")
     ap.add_argument("--penalty-batch", type=int, help="CQL's penalty mini-batch (default CQLConfig's: all)")
+    ap.add_argument("--cql-settings", default="ours", choices=tuple(CQL_SETTINGS),
+                    help="cql and cql-td3: ours (TD3's actor, the comparison's gamma) or d3rlpy's CQL (SAC's "
+                         "actor, gamma 0.99, CQL-Lagrange: policies.cql.D3RLPY)")
     ap.add_argument("--horizon", type=int, help="the hybrid's imagined horizon H (default HybridConfig's)")
     ap.add_argument("--wm-batch", type=int, help="the hybrid's start points per actor update (default HybridConfig's)")
     ap.add_argument("--warmup-batches", type=int, help="the hybrid's imagined warm-up batches (default HybridConfig's)")
@@ -587,7 +602,8 @@ def main(argv: list[str] | None = None) -> int:
                                  str(Path(args.root).resolve()) if args.root else None,
                                  {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
                                  {"horizon": args.horizon, "wm_batch": args.wm_batch,
-                                  "warmup_batches": args.warmup_batches, "select": args.select})
+                                  "warmup_batches": args.warmup_batches, "select": args.select},
+                                 cql_settings=args.cql_settings)
     except ValueError as exc:                   # a config's own check (e.g. --horizon 0)
         ap.error(str(exc))
     names = args.methods.split(",")

@@ -398,6 +398,78 @@ def test_cql_lagrange_moves_alpha_toward_the_target_gap_and_resumes_it():
     assert torch.equal(high.log_alpha, again.log_alpha) and torch.equal(_params(high.critic1), _params(again.critic1))
 
 
+def test_the_gaussian_actor_samples_with_the_tanh_gaussian_density_and_acts_by_its_mean():
+    from torch.distributions import Normal, TransformedDistribution
+    from torch.distributions.transforms import TanhTransform
+
+    from policies.networks import Actor, GaussianActor
+
+    actor = GaussianActor(5, 6, 16)
+    obs = torch.randn(8, 5)
+    a, logp = actor.sample(obs, 4, torch.Generator().manual_seed(0))
+    assert a.shape == (8, 4, 6) and logp.shape == (8, 4) and bool((a.abs() < 1).all())
+    h = actor.net[:-1](obs)
+    mu, std = actor.net[-1](h), actor.log_std(h).exp()
+    ref = TransformedDistribution(Normal(mu[:, None], std[:, None]), [TanhTransform()]).log_prob(a).sum(-1)
+    assert torch.allclose(logp, ref, atol=1e-3)
+    # the deterministic action is tanh(mean), the same network an Actor has: the mean's weights load into one
+    plain = Actor(5, 6, 16)
+    plain.load_state_dict({k: v for k, v in actor.state_dict().items() if k.startswith("net.")})
+    assert torch.equal(actor(obs), plain(obs)) and torch.allclose(actor(obs), torch.tanh(mu))
+
+
+def test_cql_with_the_gaussian_actor_trains_sac_and_keeps_its_state():
+    buf, rng = _synthetic()
+    cfg = CQLConfig(actor="gaussian", alpha=5.0, entropy_temperature=0.5)
+    cql = CQL(5, 6, TD3Config(hidden=32, policy_delay=1), cfg, seed=3)
+    assert cql.soft and hasattr(cql.actor, "sample")
+    a, logp = cql._proposal(torch.randn(4, 5), 3)                     # the actor's own samples and densities
+    assert a.shape == (4, 3, 6) and torch.isfinite(logp).all()
+    std0 = float(cql.actor.log_std.bias.detach().exp().mean())
+    for _ in range(300):
+        cql.update(buf.sample(128, rng))
+    # the entropy of a 6-dimensional policy that starts near std 1 is far above the target -6: the
+    # temperature falls; the conservative penalty still lifts the data's actions (near 0) over unseen ones
+    assert cql.last_temp < 0.5 and np.isfinite(cql.last_penalty)
+    obs = torch.from_numpy(buf.obs[:256])
+    far = torch.rand((256, 6), generator=torch.Generator().manual_seed(0)) * 2 - 1
+    assert float((cql.critic1(obs, torch.zeros(256, 6)) - cql.critic1(obs, far)).mean().detach()) > 0.5   # 1.3
+    assert float(cql.actor.log_std.bias.detach().exp().mean()) != std0
+    tensors, meta = cql.training_state()
+    again = CQL(5, 6, TD3Config(hidden=32, policy_delay=1), cfg, seed=9)
+    again.load_training_state(tensors, meta)
+    b = buf.sample(64, rng)
+    cql.update(b)
+    again.update(b)
+    assert torch.equal(cql.log_temp, again.log_temp) and torch.equal(_params(cql.actor), _params(again.actor))
+    with pytest.raises(ValueError, match="actor must be one of"):
+        CQLConfig(actor="stochastic")
+    with pytest.raises(ValueError, match="entropy_temperature"):
+        CQLConfig(entropy_temperature=0.0)
+
+
+def test_a_gaussian_cql_run_saves_loads_and_fine_tunes_as_td3(world, tmp_path):
+    from policies import load_pretrained
+    from policies.train import AgentConfig, train_agent
+
+    quiet = lambda s: None
+    cql = CQLConfig(dataset=str(world["dataset"]), updates=20, penalty_batch=32, actor="gaussian")
+    base = dict(obs="online", steps=120, envs=1, start_steps=0, eval_seeds=(101,), buffer=2000,
+                td3=TD3Config(batch_size=64, hidden=32))
+    folder, rec = train_agent(AgentConfig(algo="cql", cql=cql, **base), tmp_path / "cql", log=quiet)
+    obs = np.random.default_rng(0).standard_normal((3, 21)).astype(np.float32)
+    pol = load_pretrained(folder)
+    from policies.networks import GaussianActor
+
+    assert isinstance(pol.actor, GaussianActor)
+    with torch.no_grad():
+        again = pol.actor(pol.normalise(obs)).numpy()
+    assert np.array_equal(pol.act(obs, None), again) and rec["offline_updates"] == 20
+    # the offline stage resumed into online TD3 fine-tuning: the deterministic actor's loss from there on
+    _, rec2 = train_agent(AgentConfig(algo="cql-td3", cql=cql, **base), tmp_path / "ft", log=quiet)
+    assert rec2["updates"] == 20 + 120 and np.isfinite(rec2["eval_yield_kg"])
+
+
 def test_imagined_gain_is_zero_for_the_recipe_and_moves_with_the_actions(world):
     from pendata.env import OBS_SETS
     from policies.hybrid import imagined_gain
@@ -424,9 +496,10 @@ def test_the_cql_ablation_refuses_the_held_out_seeds_and_unknown_variants(tmp_pa
 
     script = str(Path(__file__).resolve().parent.parent / "scripts" / "ablate_cql.py")
     for args, msg in ((["--dev-seeds", "95-105"], "must not include the held-out seeds"),
-                      (["--variants", "base,sac"], "unknown sac"),
+                      (["--variants", "base,td4"], "unknown td4"),
                       (["--every", "0"], "must be positive"),
                       (["--dev-seeds", "x"], "malformed seed list"),
+                      (["--root", str(tmp_path / "none")], "no dataset pensim/indpensim-excite-env"),
                       (["--backend", "dask"], "invalid choice")):
         r = run_main(script, *args, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o"))
         assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)

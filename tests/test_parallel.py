@@ -84,6 +84,25 @@ def test_an_agents_run_as_a_ray_task_is_the_local_run(ray_instance, tmp_path):
     assert strip(local) == strip(remote)
 
 
+def test_the_comparison_gives_the_offline_methods_d3rlpys_cql_on_request():
+    """--cql-settings d3rlpy: cql and cql-td3 get policies.cql.D3RLPY (the Gaussian actor, its own gamma and
+    rates); every other method keeps the comparison's settings, and ours stays the default."""
+    from policies.cql import D3RLPY
+
+    agents = _script("agents")
+    args = (2, 1, 0.25, (101,), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim", None, {"updates": 7})
+    ours = agents.method_configs(*args)
+    theirs = agents.method_configs(*args, cql_settings="d3rlpy")
+    for m in ("cql", "cql-td3"):
+        c = theirs[m]
+        assert c.cql.actor == "gaussian" and c.cql.target_gap == D3RLPY[1]["target_gap"] and c.cql.updates == 7
+        assert (c.td3.gamma, c.td3.lr_actor, c.td3.policy_delay) == (0.99, 1e-4, 1)
+        assert ours[m].cql.actor == "deterministic" and ours[m].td3.gamma == agents.GAMMA
+    assert all(theirs[m] == ours[m] for m in ours if m not in ("cql", "cql-td3"))
+    with pytest.raises(ValueError, match="cql settings"):
+        agents.method_configs(*args, cql_settings="corl")
+
+
 @pytest.mark.parametrize("script", ["agents", "compare_families"])
 def test_the_scripts_refuse_a_bad_backend_in_one_line(script):
     for args, msg in ((["--backend", "dask"], "invalid choice: 'dask'"),
