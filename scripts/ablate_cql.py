@@ -186,8 +186,10 @@ def readme(res: dict, command: str) -> str:
               + ", ".join(f"{k} {d:+.1f}" for k, d in drift.items()) + ".", "",
               "## Setup", "",
               f"- Baseline: {res['base_summary']}.",
-              f"- Train wall: the offline stage with its snapshot runs, as each run recorded it ({res['backend']} backend, "
-              f"{res['threads']} torch thread(s) per run on this machine's {res['cpus']} CPUs).",
+              f"- Train wall: the offline stage with its snapshot runs, as each run recorded it when it trained "
+              f"({res['threads']} torch thread(s) per run on this machine's {res['cpus']} CPUs, sharing them with "
+              f"whatever else ran; a run read back from `--work` keeps its own figure; this invocation's backend: "
+              f"{res['backend']}).",
               "", f"Command: `{command}`.", "", "![curves](curves.png)", ""]
     return "\n".join(lines)
 
