@@ -304,8 +304,17 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
             t["td3_plant_batches"] = td3["plant_batches"]
             t["batches_to_td3_final"] = gains[name](t["td3_final_gain_kg"])
         targets[name] = t
+    # issue 16's offline target: cql from its dataset alone at least the recipe on the held-out seeds, paired by
+    # seed (each seed's yield averaged over the training seeds)
+    offline = {}
+    if "cql" in out:
+        rec_seed = np.array([b["yield_kg"] for b in refs["eval"]["recipe"]["per_batch"]])
+        d = np.array(out["cql"]["final_yield_per_seed"]) - rec_seed
+        m, lo, hi = _t_interval(d)
+        offline["cql"] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
+                          "per_training_seed_kg": [float(y) - rec_eval for y in out["cql"]["final_yield_kg"]]}
     return {"methods": out, "paired_vs_hybrid_fno": paired, "paired_hybrid_equations": right, "targets": targets,
-            "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
+            "offline_target": offline, "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
 
 def _ms(x, fmt=".1f") -> str:
@@ -316,6 +325,14 @@ def _ms(x, fmt=".1f") -> str:
     return f"{x.mean():{fmt}} ± {x.std(ddof=1) if x.size > 1 else 0.0:{fmt}}"
 
 
+def _gammas(configs: dict) -> str:
+    """The discount the methods trained with, in words (one for all, or the comparison's and the others')."""
+    other = {n: c["td3"]["gamma"] for n, c in configs.items() if c["td3"]["gamma"] != GAMMA}
+    if not other:
+        return f"gamma {GAMMA} for every agent"
+    return f"gamma {GAMMA} for every agent but " + ", ".join(f"{n} ({g})" for n, g in other.items())
+
+
 def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) -> None:
     m, refs = res["analysis"]["methods"], res["references"]["eval"]
     rec = refs["recipe"]["summary"]["yield_kg"]["mean"]
@@ -324,7 +341,7 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
              + ". The same online budget of "
              f"{args.online_batches} plant batches ({args.envs} stepped together per episode, on the fresh seeds "
              f"{TRAIN_SEED0}..); final policies evaluated on the held-out seeds {eval_seeds[0]}–{eval_seeds[-1]} "
-             f"({len(eval_seeds)} batches; never tuned on). gamma {GAMMA} for every agent. Mean ± std over training "
+             f"({len(eval_seeds)} batches; never tuned on). {_gammas(res['configs'])}. Mean ± std over training "
              "seeds unless stated. Gains are against the recipe on the same seeds.", "",
              "## Final policies on the held-out seeds", "",
              "| method | plant batches | yield kg | gain vs recipe kg | final P g/L | X MAE | P MAE | P ITAE | "
@@ -394,6 +411,15 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
             lines.append(f"{p['a']} {how} {p['b']} ({p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, "
                          f"{p['hi_kg']:+.1f}]).")
+    off = res["analysis"].get("offline_target", {}).get("cql")
+    if off:
+        met = "**met**" if off["mean_kg"] >= 0 else "not met"
+        lines += ["", "## CQL from its dataset alone", "",
+                  f"`cql` (no plant batch) against the recipe on the held-out seeds, paired by seed (each seed's "
+                  f"yield averaged over the training seeds): {off['mean_kg']:+.1f} kg, 95 % [{off['lo_kg']:+.1f}, "
+                  f"{off['hi_kg']:+.1f}], better on {off['wins']}/{off['n']} seeds; per training seed "
+                  + ", ".join(f"{g:+.1f}" for g in off["per_training_seed_kg"])
+                  + f" kg. At least the recipe: {met}."]
     tg = res["analysis"].get("targets", {})
     if tg:
         lines += ["", "## The hybrid's targets", "",

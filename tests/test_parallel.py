@@ -144,7 +144,16 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
                                                                 "chosen": "warm-up", "last_eval_yield_kg": 3570.0}},
         {**methods["hybrid-equations-warmup"][1], "selection": {**sel, "gain_kg": [0.0, 100.0, 150.0, 200.0],
                                                                 "chosen": "episode 1", "last_eval_yield_kg": 3730.0}}]
+    # cql: no plant batch; per held-out seed +30, -10, +40 kg over the recipe on one training seed, +10 more on the other
+    refs["eval"]["recipe"]["per_batch"] = [{"yield_kg": y} for y in recipe_eval]
+    methods["cql"] = [{"train_seconds": 1.0, "updates": 10, "eval": {
+        "per_batch": [{"yield_kg": y + d + extra} for y, d in zip(recipe_eval, (30, -10, 40))],
+        "summary": {"yield_kg": {"mean": 0.0}}}} for extra in (0, 10)]
     res = agents.analyse(methods, refs, envs)
+    off = res["offline_target"]["cql"]
+    assert abs(off["mean_kg"] - 25.0) < 1e-9 and off["wins"] == 2 and off["n"] == 3 and off["lo_kg"] < 0 < off["hi_kg"]
+    assert [round(g, 6) for g in off["per_training_seed_kg"]] == [20.0, 30.0]
+    assert res["methods"]["cql"]["plant_batches"] == 0
     t = res["targets"]
     w = t["hybrid-equations-warmup"]
     assert w["first_gain_kg"] == 120.0 and w["final_gain_kg"] == 210.0 and w["mpc_gain_kg"] == 200.0
@@ -171,6 +180,8 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     args = types.SimpleNamespace(online_batches=n, envs=envs, argv=["--methods", ",".join(names)])
     agents.write_readme(tmp_path / "README.md", out, args, {k: [0, 1] for k in names}, [101, 102, 103], {})
     text = (tmp_path / "README.md").read_text()
+    assert "per training seed +20.0, +30.0 kg. At least the recipe: **met**." in text
+    assert "gamma 0.995 for every agent." in text
     assert ("| hybrid-equations-warmup | **met** (+120.0 kg) | **met** (+210.0 against +200.0 kg, 4 batches) | "
             "**met** (2 batches; TD3 +100.0 kg in 4, half 2) |") in text
     assert "| hybrid-equations | not met (-100.0 kg) | not met (+190.0 against +200.0 kg" in text
