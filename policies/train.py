@@ -429,6 +429,11 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
                 "the encoding could not reproduce (clipped): "
                 + (", ".join(f"{k} {v:,}" for k, v in record.get("clipped_actions", {}).items() if v) or "none")
                 + ".", ""] if "dataset" in lineage else []),
+             *([f"Actor: SAC's tanh-Gaussian (CQL as its paper and d3rlpy build it: entropy temperature learned, "
+                f"the penalty's proposals its own samples), deployed by its mean; gamma {t['td3']['gamma']}, "
+                f"alpha {t['cql']['alpha']}" + (f" under CQL-Lagrange to gap {t['cql']['target_gap']}"
+                                                if t["cql"].get("target_gap") else "") + ".", ""]
+               if (t.get("cql") or {}).get("actor") == "gaussian" else []),
              *([f"World model: `{lineage['world_model']['name']}` ({lineage['world_model']['family']}), trained on "
                 f"`{lineage['world_model']['dataset'].get('id')}` (fingerprint "
                 f"`{lineage['world_model']['dataset'].get('fingerprint')}`).", ""] if "world_model" in lineage else []),

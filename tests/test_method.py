@@ -465,6 +465,7 @@ def test_a_gaussian_cql_run_saves_loads_and_fine_tunes_as_td3(world, tmp_path):
     with torch.no_grad():
         again = pol.actor(pol.normalise(obs)).numpy()
     assert np.array_equal(pol.act(obs, None), again) and rec["offline_updates"] == 20
+    assert "Actor: SAC's tanh-Gaussian" in (folder / "README.md").read_text()
     # the offline stage resumed into online TD3 fine-tuning: the deterministic actor's loss from there on
     _, rec2 = train_agent(AgentConfig(algo="cql-td3", cql=cql, **base), tmp_path / "ft", log=quiet)
     assert rec2["updates"] == 20 + 120 and np.isfinite(rec2["eval_yield_kg"])
