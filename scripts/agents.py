@@ -239,7 +239,7 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
         n = min((c.size for c in curves), default=0)
         curves = np.array([c[:n] for c in curves]) if n else np.zeros((len(runs), 0))
         gain = curves - rec_train[:n][None]
-        regret = (mpc_train[:n][None] - curves).sum(1) if n else np.zeros(len(runs))
+        regret = (mpc_train[:n][None] - curves).sum(1) if n else np.full(len(runs), np.nan)   # no plant batch: none
 
         def reach(target, gain=gain):
             hits = []

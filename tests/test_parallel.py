@@ -154,6 +154,7 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert abs(off["mean_kg"] - 25.0) < 1e-9 and off["wins"] == 2 and off["n"] == 3 and off["lo_kg"] < 0 < off["hi_kg"]
     assert [round(g, 6) for g in off["per_training_seed_kg"]] == [20.0, 30.0]
     assert res["methods"]["cql"]["plant_batches"] == 0
+    assert all(r != r for r in res["methods"]["cql"]["regret_kg"])       # no plant batch: no regret, not 0
     t = res["targets"]
     w = t["hybrid-equations-warmup"]
     assert w["first_gain_kg"] == 120.0 and w["final_gain_kg"] == 210.0 and w["mpc_gain_kg"] == 200.0
