@@ -33,7 +33,7 @@ import torch
 
 from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
-from pendata.store import atomic_folder, atomic_path
+from pendata.store import StoreError, atomic_folder, atomic_path, resolve
 from policies.cql import D3RLPY, CQLConfig
 from policies.td3 import TD3Config
 from policies.train import AgentConfig, train_agent
@@ -61,9 +61,7 @@ VARIANTS = {
                   {"alpha": 0.5, "temperature": 0.1}),
     # CQL as its paper built it and d3rlpy runs it is SAC-based: the one structural difference left after
     # "scale-all". "gaussian" swaps in SAC's actor alone (d3rlpy updates it, and the targets, every critic
-    # step); "sac" is d3rlpy's CQLConfig whole: the scaled penalty under CQL-Lagrange (alpha from 0.5, i.e.
-    # d3rlpy's initial 1 x weight 5; its threshold 10 per critic on raw rewards is 2 summed over the two
-    # critics here; alpha's learning rate 1e-4), gamma 0.99, actor lr 1e-4
+    # step); "sac" is d3rlpy's CQLConfig whole (policies.cql.D3RLPY, whose comment converts it to our units)
     "gaussian": ("SAC's tanh-Gaussian actor and entropy temperature, updated every step, on the scaled penalty",
                  {"policy_delay": 1}, {"actor": "gaussian", "alpha": 0.5, "temperature": 0.1}),
     "sac": ("d3rlpy's CQL: the Gaussian actor, gamma 0.99, actor lr 1e-4, the scaled penalty under CQL-Lagrange",
@@ -242,8 +240,6 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     if HELD_OUT & set(seeds):
         ap.error("--dev-seeds must not include the held-out seeds 101-120")
-    from pendata.store import StoreError, resolve
-
     try:                                   # a missing dataset is the user's to fix: one line, before any run
         resolve(args.dataset, args.root)
     except (StoreError, ValueError) as exc:
