@@ -26,8 +26,17 @@ same settings trains nothing. ``--backend ray [--address ...]`` runs the
 independent runs (and the reference rows) as Ray tasks, cql-td3 after the
 cql runs it starts from; results are those of the local run.
 
-    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 20] [--envs 4]
-                             [--eval-seeds 101-120] [--work agents-work] [--out results/agents-v1]
+The defaults are results/agents-v2's settings: 10 plant batches, 2 per
+episode; the hybrids over the zoo's ``fno-pensim-v6`` and ``mlp-pensim-v4``
+(H = 5, 32 start points, 16 warm-up batches); cql and cql-td3 d3rlpy's CQL
+(``--cql-settings d3rlpy``) for 15,000 updates on
+``pensim/indpensim-excite-env``, the env plant's dataset the world models were
+trained on (``pendata generate --batches 1000 --strategy mix-excite --plant env
+--seed 5 --name indpensim-excite-env --out DATASETS`` builds it, as
+``scripts/build_zoo.py`` does).
+
+    python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 10]
+                             [--envs 2] [--eval-seeds 101-120] [--root DATASETS] [--work agents-work] [--out results/agents-v2]
 """
 from __future__ import annotations
 
@@ -575,30 +584,35 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log,
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
-                                         "hybrid-fno-no-penalty,hybrid-equations,hybrid-equations-warmup")
+                                         "hybrid-fno-no-penalty",
+                    help="comma-separated; also hybrid-equations, hybrid-equations-warmup (the hybrid through "
+                         "IndPenSim's own equations)")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--method-seeds", action="append", default=[], metavar="METHOD=SEEDS",
                     help="one method's training seeds instead of --seeds, e.g. hybrid-fno-no-warmup=0 (repeatable)")
-    ap.add_argument("--online-batches", type=int, default=20)
-    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--online-batches", type=int, default=10)
+    ap.add_argument("--envs", type=int, default=2)
     ap.add_argument("--updates-per-step", type=float, default=0.25)
     ap.add_argument("--eval-seeds", default="101-120")
-    ap.add_argument("--world-fno", default="fno-pensim-v1", help="the hybrid's FNO world model (zoo name or folder)")
-    ap.add_argument("--world-mlp", default="mlp-pensim-v1", help="the MLP ablation's world model")
-    ap.add_argument("--dataset", default="pensim/indpensim", help="CQL's offline data (and the world models')")
+    ap.add_argument("--world-fno", default="fno-pensim-v6", help="the hybrid's FNO world model (zoo name or folder)")
+    ap.add_argument("--world-mlp", default="mlp-pensim-v4", help="the MLP ablation's world model")
+    ap.add_argument("--dataset", default="pensim/indpensim-excite-env",
+                    help="CQL's offline data (the world models name their own)")
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
-    ap.add_argument("--cql-updates", type=int, help="CQL's offline updates (default CQLConfig's)")
-    ap.add_argument("--penalty-batch", type=int, help="CQL's penalty mini-batch (default CQLConfig's: all)")
-    ap.add_argument("--cql-settings", default="ours", choices=tuple(CQL_SETTINGS),
+    ap.add_argument("--cql-updates", type=int, default=15000, help="CQL's offline updates")
+    ap.add_argument("--penalty-batch", type=int, default=64, help="CQL's penalty mini-batch (0: all)")
+    ap.add_argument("--cql-settings", default="d3rlpy", choices=tuple(CQL_SETTINGS),
                     help="cql and cql-td3: ours (TD3's actor, the comparison's gamma) or d3rlpy's CQL (SAC's "
                          "actor, gamma 0.99, CQL-Lagrange: policies.cql.D3RLPY)")
-    ap.add_argument("--horizon", type=int, help="the hybrid's imagined horizon H (default HybridConfig's)")
-    ap.add_argument("--wm-batch", type=int, help="the hybrid's start points per actor update (default HybridConfig's)")
-    ap.add_argument("--warmup-batches", type=int, help="the hybrid's imagined warm-up batches (default HybridConfig's)")
+    ap.add_argument("--horizon", type=int, default=5, help="the hybrid's imagined horizon H")
+    ap.add_argument("--wm-batch", type=int, default=32,
+                    help="the hybrid's start points per actor update")
+    ap.add_argument("--warmup-batches", type=int, default=16,
+                    help="the hybrid's imagined warm-up batches")
     ap.add_argument("--select", type=int, help="logged windows that rate the hybrid's snapshots (0: keep the last "
                                                "actor; default HybridConfig's)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
-    ap.add_argument("--out", default=str(REPO / "results" / "agents-v1"))
+    ap.add_argument("--out", default=str(REPO / "results" / "agents-v2"))
     ap.add_argument("--backend", default="local", choices=BACKENDS,
                     help="run the independent (method, seed) runs one after another here, or as Ray tasks")
     ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --work must be on a "
