@@ -581,7 +581,8 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log,
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line; its defaults are the current comparison's settings (results/agents-v2)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
                                          "hybrid-fno-no-penalty",
@@ -617,6 +618,22 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the independent (method, seed) runs one after another here, or as Ray tasks")
     ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --work must be on a "
                                       "filesystem every node sees)")
+    return ap
+
+
+def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[str, AgentConfig]:
+    """Every method's config (seed 0) from the parsed command line; ValueError from a config's own check."""
+    return method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
+                          args.world_fno, args.world_mlp, args.dataset,
+                          str(Path(args.root).resolve()) if args.root else None,
+                          {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
+                          {"horizon": args.horizon, "wm_batch": args.wm_batch,
+                           "warmup_batches": args.warmup_batches, "select": args.select},
+                          cql_settings=args.cql_settings)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = parser()
     args = ap.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)     # the command the README records
     try:
@@ -637,13 +654,7 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         ap.error(f"--eval-seeds: {exc}")
     try:
-        configs = method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
-                                 args.world_fno, args.world_mlp, args.dataset,
-                                 str(Path(args.root).resolve()) if args.root else None,
-                                 {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
-                                 {"horizon": args.horizon, "wm_batch": args.wm_batch,
-                                  "warmup_batches": args.warmup_batches, "select": args.select},
-                                 cql_settings=args.cql_settings)
+        configs = configs_from_args(args, eval_seeds)
     except ValueError as exc:                   # a config's own check (e.g. --horizon 0)
         ap.error(str(exc))
     names = args.methods.split(",")
