@@ -6,7 +6,7 @@ on the same fresh training seeds from 1,000,000 up), then its final policy is
 evaluated by one protocol (``policies.evaluate.run_policy``) on the held-out
 seeds (default 101-120; never tuned on). Reference rows on the same seeds:
 the recipe, a fixed +10 % sugar feed, the perfect-model MPC and the MPC over
-the FNO. Writes ``results/agents-v1/``: ``results.json``, ``README.md`` (the
+the FNO. Writes ``results/agents-v2/``: ``results.json``, ``README.md`` (the
 tables, written here), ``learning_curves.png``.
 
 Per method: the learning curve (the yield of every online plant batch, mean
@@ -24,7 +24,12 @@ Each (method, seed) run is cached under ``--work`` by a hash of its config,
 so an interrupted comparison continues where it stopped and a rerun with the
 same settings trains nothing. ``--backend ray [--address ...]`` runs the
 independent runs (and the reference rows) as Ray tasks, cql-td3 after the
-cql runs it starts from; results are those of the local run.
+cql runs it starts from; results are those of the local run. ``--reuse
+RESULTS_JSON`` takes the methods an earlier comparison already ran with the
+same config (dataset roots aside), training seeds, held-out seeds and
+reference rows from its results.json instead of training them again
+(results/agents-v2 took cql and cql-td3 from results/agents-cql-v1 so); the
+targeted hybrids are always run.
 
 The defaults are results/agents-v2's settings: 10 plant batches, 2 per
 episode; the hybrids over the zoo's ``fno-pensim-v6`` and ``mlp-pensim-v4``
@@ -36,7 +41,8 @@ trained on (``pendata generate --batches 1000 --strategy mix-excite --plant env
 ``scripts/build_zoo.py`` does).
 
     python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 10]
-                             [--envs 2] [--eval-seeds 101-120] [--root DATASETS] [--work agents-work] [--out results/agents-v2]
+                             [--envs 2] [--eval-seeds 101-120] [--root DATASETS] [--work agents-work] [--reuse RESULTS_JSON]
+                             [--out results/agents-v2]
 """
 from __future__ import annotations
 
@@ -237,12 +243,23 @@ def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
-def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
-    """Per method: curves, dip, batches to the recipe and the MPC, regret, final metrics; paired differences."""
+def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[str, dict] | None = None) -> dict:
+    """Per method: curves, dip, batches to the recipe and the MPC, regret, final metrics; paired differences.
+
+    ``reused``: method -> its per-method analysis from an earlier comparison with the same configs, seeds and
+    references (``reusable``), taken as it stands; ``methods`` may name it with no records (its place in the order).
+    """
     rec_train = np.array(refs["train"]["recipe"])
     mpc_train = np.array(refs["train"]["mpc"])
+    reused = reused or {}
+    bad = [n for n in reused if n in TARGETED]
+    if bad:
+        raise ValueError(f"{', '.join(bad)}: a targeted method's analysis is not reused (its targets need its runs)")
     out, gains = {}, {}
     for name, runs in methods.items():
+        if name in reused:
+            out[name] = reused[name]
+            continue
         curves = [np.concatenate([np.asarray(ep) for ep in r.get("batch_yields_kg", [])]) if r.get("batch_yields_kg")
                   else np.zeros(0) for r in runs]
         n = min((c.size for c in curves), default=0)
@@ -326,6 +343,23 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int) -> dict:
             "offline_target": offline, "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
 
+def _rootless(cfg: dict) -> dict:
+    """A recorded config without its dataset roots (where a machine kept the data, not what was trained)."""
+    return {k: ({kk: vv for kk, vv in v.items() if kk != "root"} if isinstance(v, dict) else v) for k, v in cfg.items()}
+
+
+def reusable(prev: dict, configs: dict[str, dict], seeds: dict[str, list[int]], eval_seeds: list[int],
+             refs: dict) -> list[str]:
+    """The methods of ``configs`` an earlier comparison's results (``prev``) holds as this one would make them:
+    the same config (dataset roots aside), training seeds, held-out seeds and reference rows. Targeted methods
+    are never reused (their targets need the runs' records)."""
+    if prev.get("eval_seeds") != list(eval_seeds) or prev.get("references") != refs:
+        return []
+    return [n for n, c in configs.items() if n not in TARGETED and n in prev.get("configs", {})
+            and _rootless(prev["configs"][n]) == _rootless(c) and prev.get("seeds", {}).get(n) == seeds.get(n)
+            and n in prev.get("analysis", {}).get("methods", {}) and n in prev.get("runs", {})]
+
+
 def _ms(x, fmt=".1f") -> str:
     x = np.asarray(x, dtype=float)
     x = x[np.isfinite(x)] if x.size else x
@@ -351,11 +385,15 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
              f"{args.online_batches} plant batches ({args.envs} stepped together per episode, on the fresh seeds "
              f"{TRAIN_SEED0}..); final policies evaluated on the held-out seeds {eval_seeds[0]}–{eval_seeds[-1]} "
              f"({len(eval_seeds)} batches; never tuned on). {_gammas(res['configs'])}. Mean ± std over training "
-             "seeds unless stated. Gains are against the recipe on the same seeds.", "",
-             "## Final policies on the held-out seeds", "",
-             "| method | plant batches | yield kg | gain vs recipe kg | final P g/L | X MAE | P MAE | P ITAE | "
-             "violations/batch | viscosity max cP | updates | train s |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "seeds unless stated. Gains are against the recipe on the same seeds.", ""]
+    for f in sorted(set(res.get("reused", {}).values())):
+        which = [n for n, g in res["reused"].items() if g == f]
+        lines += [f"{', '.join(which)}: taken from `{f}`, the same config (dataset roots aside), training seeds, "
+                  "held-out seeds and reference rows; not trained again here.", ""]
+    lines += ["## Final policies on the held-out seeds", "",
+              "| method | plant batches | yield kg | gain vs recipe kg | final P g/L | X MAE | P MAE | P ITAE | "
+              "violations/batch | viscosity max cP | updates | train s |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, r in refs.items():
         s = r["summary"]
         lines.append(f"| {name} (reference) | – | {s['yield_kg']['mean']:.1f} | {s['yield_kg']['mean'] - rec:+.1f} | "
@@ -613,6 +651,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--select", type=int, help="logged windows that rate the hybrid's snapshots (0: keep the last "
                                                "actor; default HybridConfig's)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
+    ap.add_argument("--reuse", action="append", default=[], metavar="RESULTS_JSON",
+                    help="an earlier comparison's results.json: its methods whose configs, training seeds, held-out "
+                         "seeds and reference rows are this one's are taken from it, not trained again (repeatable)")
     ap.add_argument("--out", default=str(REPO / "results" / "agents-v2"))
     ap.add_argument("--backend", default="local", choices=BACKENDS,
                     help="run the independent (method, seed) runs one after another here, or as Ray tasks")
@@ -664,35 +705,57 @@ def main(argv: list[str] | None = None) -> int:
     if set(own) - set(names):
         ap.error(f"--method-seeds: {', '.join(sorted(set(own) - set(names)))} not among --methods")
     seeds = {n: own.get(n, main_seeds) for n in names}
+    prevs = []
+    for f in args.reuse:
+        try:
+            prevs.append((f, json.loads(Path(f).read_text())))
+        except (OSError, ValueError) as exc:
+            ap.error(f"--reuse {f}: not a readable results.json ({exc.__class__.__name__})")
     work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
     refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
+    t0 = time.perf_counter()
+    timings, reused, reused_from, reused_runs = {}, {}, {}, {}
+    if prevs:                       # the reference rows first: an earlier comparison is reused only on the same
+        (refs,) = run_jobs(job, [("references", refs_file, eval_seeds, train_seeds)], args.backend, args.address)
+        timings["references"] = refs.pop("job_seconds", 0.0)
+        recorded = json.loads(json.dumps({n: asdict(configs[n]) for n in names}))      # as results.json holds them
+        for f, prev in prevs:
+            for n in reusable(prev, recorded, seeds, eval_seeds, refs):
+                if n not in reused:
+                    reused[n], reused_runs[n], reused_from[n] = prev["analysis"]["methods"][n], prev["runs"][n], f
+        for n, f in reused_from.items():
+            log(f"[{n}] taken from {f}: the same config, seeds and references")
     plan = []                      # (method, cfg), in the order of --methods and its seeds
-    for name in names:
+    for name in (n for n in names if n not in reused):
         for s in seeds[name]:
             cfg = replace(configs[name], seed=s)
             cql_run = run_folder(work, "cql", replace(configs["cql"], seed=s))
-            if name == "cql-td3" and ((cql_run / "state.json").is_file() or s in seeds.get("cql", ())):
+            if name == "cql-td3" and ((cql_run / "state.json").is_file()
+                                      or (s in seeds.get("cql", ()) and "cql" not in reused)):
                 # the same seed's cql run is this one's offline stage (bit-identical to training it again)
                 cfg = replace(cfg, cql=replace(cfg.cql, init=str(cql_run.resolve())))
             plan.append((name, cfg))
     # two waves: a cql-td3 run starts from its cql run, which the first wave trains
     waves = [[p for p in plan if p[1].cql is None or not p[1].cql.init],
              [p for p in plan if p[1].cql is not None and p[1].cql.init]]
-    t0 = time.perf_counter()
-    refs, *done = run_jobs(job, [("references", refs_file, eval_seeds, train_seeds)]
-                           + [("method", n, c, work, eval_seeds) for n, c in waves[0]], args.backend, args.address)
+    first = [] if prevs else [("references", refs_file, eval_seeds, train_seeds)]
+    done = run_jobs(job, first + [("method", n, c, work, eval_seeds) for n, c in waves[0]], args.backend, args.address)
+    if not prevs:
+        refs, *done = done
+        timings["references"] = refs.pop("job_seconds", 0.0)
     done += run_jobs(job, [("method", n, c, work, eval_seeds) for n, c in waves[1]], args.backend, args.address)
     log(f"all runs in {time.perf_counter() - t0:.0f} s ({args.backend})")
     methods = {name: [] for name in names}
-    timings = {"references": refs.pop("job_seconds", 0.0)}
     for (name, _), rec in sorted(zip(waves[0] + waves[1], done), key=lambda x: plan.index(x[0])):
         timings[name] = timings.get(name, 0.0) + rec.pop("job_seconds")
         methods[name].append(rec)
-    res = {"references": refs, "analysis": analyse(methods, refs, args.envs),
+    runs = {n: reused_runs[n] if n in reused else [{k: v for k, v in r.items() if k != "eval"} for r in rs]
+            for n, rs in methods.items()}
+    res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
-           "runs": {n: [{k: v for k, v in r.items() if k != "eval"} for r in rs] for n, rs in methods.items()}}
+           "runs": runs, "reused": reused_from}
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(res, indent=1))
