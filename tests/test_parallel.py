@@ -192,3 +192,56 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert "| hybrid-equations-warmup | 1 | +0 / +100 / +150 / +200 | episode 1 | +210.0 | +210.0 |" in text
     assert "| hybrid-equations-warmup | mean | | | +210.0 ± +0.0 | +130.0 ± +113.1 |" in text
     assert "| hybrid-equations | 0 |" not in text                  # a run without selection has no row
+
+
+def test_the_comparisons_defaults_are_the_published_comparisons_settings():
+    """``python scripts/agents.py`` with no flags plans what results/agents-v2 ran: its methods are among the
+    defaults (every main method there; an ablation it did not run only in the defaults) and each has the
+    same config (dataset roots aside: the published run read its datasets from a temporary root), its seeds
+    the default's or the ones its recorded --method-seeds named."""
+    agents = _script("agents")
+    res = json.loads((REPO / "results" / "agents-v2" / "results.json").read_text())
+    args = agents.parser().parse_args([])
+    assert Path(args.out) == REPO / "results" / "agents-v2"
+    ours = json.loads(json.dumps({n: agents.asdict(c)
+                                  for n, c in agents.configs_from_args(args, res["eval_seeds"]).items()}))
+    names = args.methods.split(",")
+    assert {"hybrid-fno", "hybrid-mlp", "td3", "cql", "cql-td3"} <= set(res["configs"]) <= set(names)
+    for n in res["configs"]:
+        assert agents._rootless(ours[n]) == agents._rootless(res["configs"][n]), n
+    default_seeds = [int(s) for s in args.seeds.split(",")]
+    text = (REPO / "results" / "agents-v2" / "README.md").read_text()
+    for n, seeds in res["seeds"].items():
+        assert seeds == default_seeds or f"{n}={','.join(map(str, seeds))}" in text, n
+
+
+def test_an_earlier_comparisons_methods_are_reused_only_as_this_one_would_make_them(tmp_path):
+    """``--reuse``: a method comes from an earlier results.json only with the same config (its dataset root
+    aside), training seeds, held-out seeds and reference rows, and never a targeted one; analyse takes its
+    per-method analysis as it stands and pairs hybrid-fno against it."""
+    agents = _script("agents")
+    cfg = agents.method_configs(2, 2, 0.25, (101, 102, 103), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim",
+                                "/here")
+    ours = json.loads(json.dumps({n: agents.asdict(c) for n, c in cfg.items()}))
+    refs = {"eval": {"recipe": {"summary": {"yield_kg": {"mean": 3500.0}}}}, "train_seeds": [1, 2]}
+    seeds = {n: [0, 1, 2] for n in ours}
+    elsewhere = {n: {**c, "cql": c["cql"] and {**c["cql"], "root": "/there"}} for n, c in ours.items()}
+    prev = {"eval_seeds": [101, 102, 103], "references": refs, "configs": elsewhere, "seeds": seeds,
+            "analysis": {"methods": {n: {"final_yield_per_seed": [3600.0, 3610.0, 3620.0]} for n in ours}},
+            "runs": {n: [{}] * 3 for n in ours}}
+    got = agents.reusable(prev, ours, seeds, [101, 102, 103], refs)
+    assert "cql" in got and "td3" in got and "hybrid-fno" not in got       # targeted: never reused
+    assert agents.reusable(prev, ours, seeds, [101, 102], refs) == []
+    assert agents.reusable(prev, ours, seeds, [101, 102, 103], {**refs, "train_seeds": [1, 3]}) == []
+    assert "td3" not in agents.reusable(prev, ours, {**seeds, "td3": [0, 1]}, [101, 102, 103], refs)
+    changed = {**ours, "cql": {**ours["cql"], "cql": {**ours["cql"]["cql"], "updates": 1}}}
+    assert "cql" not in agents.reusable(prev, changed, seeds, [101, 102, 103], refs)
+    with pytest.raises(ValueError, match="hybrid-fno"):
+        agents.analyse({"hybrid-fno": []}, {"train": {"recipe": [], "mpc": []}}, 2,
+                       {"hybrid-fno": prev["analysis"]["methods"]["td3"]})
+    bad = tmp_path / "results.json"
+    bad.write_text("{not json")
+    for f in (bad, tmp_path / "missing.json"):
+        r = run_main(str(REPO / "scripts" / "agents.py"), "--reuse", str(f), "--work", str(tmp_path / "work"))
+        assert r.returncode == 2 and "--reuse" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "work").exists()
