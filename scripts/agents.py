@@ -716,17 +716,17 @@ def main(argv: list[str] | None = None) -> int:
     train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
     refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
     t0 = time.perf_counter()
-    timings, reused, reused_from, reused_runs = {}, {}, {}, {}
-    if prevs:                       # the reference rows first: an earlier comparison is reused only on the same
+    timings, taken = {}, {}          # taken: method -> (path, results) of the earlier comparison it comes from
+    if prevs:                       # the reference rows first: a method is reused only on the same rows
         (refs,) = run_jobs(job, [("references", refs_file, eval_seeds, train_seeds)], args.backend, args.address)
         timings["references"] = refs.pop("job_seconds", 0.0)
         recorded = json.loads(json.dumps({n: asdict(configs[n]) for n in names}))      # as results.json holds them
         for f, prev in prevs:
             for n in reusable(prev, recorded, seeds, eval_seeds, refs):
-                if n not in reused:
-                    reused[n], reused_runs[n], reused_from[n] = prev["analysis"]["methods"][n], prev["runs"][n], f
-        for n, f in reused_from.items():
-            log(f"[{n}] taken from {f}: the same config, seeds and references")
+                if n not in taken:
+                    taken[n] = (f, prev)
+                    log(f"[{n}] taken from {f}: the same config, seeds and references")
+    reused = {n: prev["analysis"]["methods"][n] for n, (_, prev) in taken.items()}
     plan = []                      # (method, cfg), in the order of --methods and its seeds
     for name in (n for n in names if n not in reused):
         for s in seeds[name]:
@@ -751,11 +751,11 @@ def main(argv: list[str] | None = None) -> int:
     for (name, _), rec in sorted(zip(waves[0] + waves[1], done), key=lambda x: plan.index(x[0])):
         timings[name] = timings.get(name, 0.0) + rec.pop("job_seconds")
         methods[name].append(rec)
-    runs = {n: reused_runs[n] if n in reused else [{k: v for k, v in r.items() if k != "eval"} for r in rs]
+    runs = {n: taken[n][1]["runs"][n] if n in taken else [{k: v for k, v in r.items() if k != "eval"} for r in rs]
             for n, rs in methods.items()}
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
-           "runs": runs, "reused": reused_from}
+           "runs": runs, "reused": {n: f for n, (f, _) in taken.items()}}
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(res, indent=1))
