@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import sys
 import types
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +63,7 @@ class Transitions:
     truncations: np.ndarray             # (N,) bool
     episode: np.ndarray                 # (N,) int64, the batch (simulator seed)
     step: np.ndarray                    # (N,) int64, k: the transition goes from row k to row k + 1
+    clipped_step: np.ndarray            # (N,) bool, the transitions with an input the encoding could not reproduce
     episode_starts: np.ndarray          # (E,) int64, index of each episode's first transition
     episode_ids: np.ndarray             # (E,) int64, the batches in order
     episode_info: dict[str, np.ndarray]  # (E,) per batch: strategy, split, fault, paa_control, yield_kg
@@ -91,6 +92,19 @@ class Transitions:
     def episode_slice(self, i: int) -> slice:
         """The transitions of the i-th episode."""
         return slice(int(self.episode_starts[i]), int(self.episode_starts[i]) + int(self.episode_lengths[i]))
+
+    def select(self, keep: np.ndarray) -> Transitions:
+        """The transitions where ``keep`` (an (N,) bool mask) holds; episodes keep their order and ids (one whose
+        transitions are all dropped stays, with no transition), the counts of what was clipped stay the
+        dataset's."""
+        keep = np.asarray(keep, dtype=bool)
+        if keep.shape != (len(self),):
+            raise ValueError(f"keep must be a bool mask of the {len(self)} transitions")
+        before = np.concatenate([[0], np.cumsum(keep)])
+        per = {k: getattr(self, k)[keep] for k in ("observations", "next_observations", "actions", "rewards",
+                                                   "terminations", "truncations", "episode", "step",
+                                                   "clipped_step")}
+        return replace(self, **per, episode_starts=before[self.episode_starts].astype(np.int64))
 
     def summary(self) -> str:
         """One line: transitions, episodes, what was clipped."""
@@ -146,7 +160,8 @@ def transitions(dataset_id_or_folder: str | Path, split: str | None = None, obs:
     t_pos = names.index("t_h") if "t_h" in names else None
     ch_pos = [names.index(c) for c in channels]
 
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next", "act", "rew", "term", "trunc", "ep", "k")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next", "act", "rew", "term", "trunc", "ep", "k",
+                                                   "clip")}
     clipped = np.zeros(len(ENV_ACTIONS), dtype=np.int64)
     clipped_steps = missing_steps = 0
     ep_starts, n_total = [], 0
@@ -192,13 +207,14 @@ def transitions(dataset_id_or_folder: str | Path, split: str | None = None, obs:
         parts["trunc"].append(trunc)
         parts["ep"].append(np.full(n, b, dtype=np.int64))
         parts["k"].append(np.arange(n, dtype=np.int64))
+        parts["clip"].append(bad.any(axis=1))
         ep_starts.append(n_total)
         n_total += n
 
     cat = {k: np.concatenate(v) for k, v in parts.items()}
     return Transitions(
         observations=cat["obs"], next_observations=cat["next"], actions=cat["act"], rewards=cat["rew"],
-        terminations=cat["term"], truncations=cat["trunc"], episode=cat["ep"], step=cat["k"],
+        terminations=cat["term"], truncations=cat["trunc"], episode=cat["ep"], step=cat["k"], clipped_step=cat["clip"],
         episode_starts=np.asarray(ep_starts, dtype=np.int64), episode_ids=ids.astype(np.int64),
         episode_info=_episode_info(folder, [s for s, _ in files], ids),
         obs=obs, obs_names=tuple(names), action_names=tuple(ENV_ACTIONS), dt_minutes=dt_s / 60.0,

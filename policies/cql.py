@@ -89,6 +89,11 @@ class CQLConfig:
         "help": "target policy smoothing std of the offline stage (TD3's --policy-noise online)"})
     #: CQL's online fine-tuning is TD3's (alpha 0 online); a positive value keeps some conservatism
     online_alpha: float = field(default=0.0, metadata={"help": "penalty weight in online fine-tuning (cql-td3)"})
+    #: a logged input beyond the env's +-10 % is clipped to the bound in the encoding, so its transition
+    #: credits the bound with what the larger move did (the default dataset's operator batches: Fs on 9,703 of
+    #: 92,000 steps); dropped, the data holds only moves the agent can make
+    drop_clipped: bool = field(default=False, metadata={
+        "help": "drop the dataset's transitions whose logged inputs the env's actions cannot reproduce"})
     offline_ratio: float = field(default=0.5, metadata={
         "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
 

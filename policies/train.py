@@ -189,7 +189,7 @@ def offline_transitions(cfg: AgentConfig):
         raise PolicyError(f"--dataset {cfg.cql.dataset}: {' '.join(str(exc).split())}") from None
     if tuple(tr.obs_names) != tuple(OBS_SETS[cfg.obs]):
         raise PolicyError(f"--dataset {cfg.cql.dataset}: its observations are not the env's {cfg.obs!r} set")
-    return tr
+    return tr.select(~tr.clipped_step) if cfg.cql.drop_clipped else tr
 
 
 def _cql_init(cfg: AgentConfig):
@@ -304,7 +304,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         prog.offline_updates = cfg.cql.updates
         offline_record = {"offline_updates": cfg.cql.updates, "offline_seconds": time.perf_counter() - t0,
                           "offline_transitions": int(len(data.rewards)), "offline_dataset": data.source,
-                          "clipped_actions": data.clipped}
+                          "clipped_actions": data.clipped,
+                          "offline_dropped_clipped": data.clipped_steps if cfg.cql.drop_clipped else 0}
     if offline:                            # online fine-tuning is TD3's (unless asked otherwise)
         agent.alpha, agent.target_noise, agent.soft = cfg.cql.online_alpha, cfg.td3.policy_noise, False
     online_steps = 0 if cfg.algo == "cql" else cfg.steps
@@ -428,6 +429,8 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
                 f"{record['offline_transitions']:,} transitions, {record['offline_updates']:,} offline updates; actions "
                 "the encoding could not reproduce (clipped): "
                 + (", ".join(f"{k} {v:,}" for k, v in record.get("clipped_actions", {}).items() if v) or "none")
+                + (f"; the {record['offline_dropped_clipped']:,} transitions with one left out (`--drop-clipped`)"
+                   if record.get("offline_dropped_clipped") else "")
                 + ".", ""] if "dataset" in lineage else []),
              *([f"Actor: SAC's tanh-Gaussian (CQL as its paper and d3rlpy build it: entropy temperature learned, "
                 f"the penalty's proposals its own samples), deployed by its mean; gamma {t['td3']['gamma']}, "

@@ -66,6 +66,8 @@ VARIANTS = {
                  {"policy_delay": 1}, {"actor": "gaussian", "alpha": 0.5, "temperature": 0.1}),
     "sac": ("d3rlpy's CQL: the Gaussian actor, gamma 0.99, actor lr 1e-4, the scaled penalty under CQL-Lagrange",
             *D3RLPY),
+    "sac-drop-clipped": ("d3rlpy's CQL on the dataset without its clipped transitions (logged inputs beyond the "
+                         "env's +-10 %)", D3RLPY[0], {**D3RLPY[1], "drop_clipped": True}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request

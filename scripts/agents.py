@@ -344,7 +344,10 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
 
 
 def _rootless(cfg: dict) -> dict:
-    """A recorded config without its dataset roots (where a machine kept the data, not what was trained)."""
+    """A recorded config as this code reads it (a field added since it was recorded at its default, which is
+    the behaviour it was recorded with), without its dataset roots (where a machine kept the data, not what
+    was trained)."""
+    cfg = json.loads(json.dumps(asdict(AgentConfig.from_dict(cfg))))
     return {k: ({kk: vv for kk, vv in v.items() if kk != "root"} if isinstance(v, dict) else v) for k, v in cfg.items()}
 
 
@@ -640,6 +643,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
     ap.add_argument("--cql-updates", type=int, default=15000, help="CQL's offline updates")
     ap.add_argument("--penalty-batch", type=int, default=64, help="CQL's penalty mini-batch (0: all)")
+    ap.add_argument("--drop-clipped", action=argparse.BooleanOptionalAction, default=False,
+                    help="cql and cql-td3: leave out the dataset's transitions whose logged inputs the env's actions "
+                         "cannot make (beyond +-10 %%)")
     ap.add_argument("--cql-settings", default="d3rlpy", choices=tuple(CQL_SETTINGS),
                     help="cql and cql-td3: ours (TD3's actor, the comparison's gamma) or d3rlpy's CQL (SAC's "
                          "actor, gamma 0.99, CQL-Lagrange: policies.cql.D3RLPY)")
@@ -667,7 +673,8 @@ def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[s
     return method_configs(args.online_batches, args.envs, args.updates_per_step, tuple(eval_seeds),
                           args.world_fno, args.world_mlp, args.dataset,
                           str(Path(args.root).resolve()) if args.root else None,
-                          {"updates": args.cql_updates, "penalty_batch": args.penalty_batch},
+                          {"updates": args.cql_updates, "penalty_batch": args.penalty_batch,
+                           "drop_clipped": args.drop_clipped},
                           {"horizon": args.horizon, "wm_batch": args.wm_batch,
                            "warmup_batches": args.warmup_batches, "select": args.select},
                           cql_settings=args.cql_settings)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+import pendata
 from policies.buffer import EpisodeBuffer
 from policies.cql import CQL, CQLConfig
 from policies.hybrid import HybridConfig, HybridTD3, Imagination, ModelView
@@ -295,6 +296,16 @@ def test_cql_trains_on_a_dataset_alone(world, tmp_path):
     ev = json.loads((tmp_path / "c" / "evaluation.json").read_text())       # the final evaluation, kept
     assert ev["seeds"] == [101] and ev["summary"]["yield_kg"]["mean"] == rec["eval_yield_kg"]
     assert rec["offline_transitions"] == 3 * 1150 and rec["offline_dataset"]["fingerprint"]
+    assert rec["offline_dropped_clipped"] == 0 and rec["clipped_actions"]["Fs"] > 0
+    # --drop-clipped: the transitions whose logged inputs the env's actions cannot make are left out
+    r = _cli("train", "cql", "--dataset", str(world["dataset"]), "--updates", "4", "--batch-size", "64",
+             "--eval-seeds", "101", "--drop-clipped", "--out", str(tmp_path / "d"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    drop = json.loads((tmp_path / "d" / "config.json").read_text())["training"]["record"]
+    steps = pendata.transitions(world["dataset"], split="train").clipped_steps
+    assert steps > 0 and drop["offline_dropped_clipped"] == steps
+    assert drop["offline_transitions"] == 3 * 1150 - steps and drop["clipped_actions"] == rec["clipped_actions"]
+    assert f"the {steps:,} transitions with one left out (`--drop-clipped`)" in (tmp_path / "d" / "README.md").read_text()
 
 
 def test_the_offline_hook_sees_every_update_of_the_live_actor_and_changes_nothing(world, tmp_path):

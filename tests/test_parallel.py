@@ -236,6 +236,12 @@ def test_an_earlier_comparisons_methods_are_reused_only_as_this_one_would_make_t
     assert "td3" not in agents.reusable(prev, ours, {**seeds, "td3": [0, 1]}, [101, 102, 103], refs)
     changed = {**ours, "cql": {**ours["cql"], "cql": {**ours["cql"]["cql"], "updates": 1}}}
     assert "cql" not in agents.reusable(prev, changed, seeds, [101, 102, 103], refs)
+    # a config recorded before a field existed is that field at its default: reused; the field set, not
+    older = {**elsewhere, "cql": {**elsewhere["cql"], "cql": {k: v for k, v in elsewhere["cql"]["cql"].items()
+                                                             if k != "drop_clipped"}}}
+    assert "cql" in agents.reusable({**prev, "configs": older}, ours, seeds, [101, 102, 103], refs)
+    dropping = {**ours, "cql": {**ours["cql"], "cql": {**ours["cql"]["cql"], "drop_clipped": True}}}
+    assert "cql" not in agents.reusable({**prev, "configs": older}, dropping, seeds, [101, 102, 103], refs)
     with pytest.raises(ValueError, match="hybrid-fno"):
         agents.analyse({"hybrid-fno": []}, {"train": {"recipe": [], "mpc": []}}, 2,
                        {"hybrid-fno": prev["analysis"]["methods"]["td3"]})

@@ -141,12 +141,24 @@ def test_actions_invert_the_envs_encoding_and_what_it_cannot_reproduce_is_clippe
         for j, c in enumerate(ENV_ACTIONS):
             n_bad[c] += int(outside[:, j].sum())
         n_bad_steps += int(outside.any(axis=1).sum())
+        assert np.array_equal(tr.clipped_step[tr.episode_slice(i)], outside.any(axis=1))
         if strat[i] in ("recipe", "apc"):
             assert not a.any(), strat[i]
         if strat[i] == "operator":
             assert outside[:, 0].any()           # the PRBS on the sugar feed goes past +-10 % of the recipe
     assert tr.clipped == n_bad and tr.clipped_steps == n_bad_steps and tr.clipped["Fs"] > 0 and tr.clipped["Fg"] > 0
     assert f"Fs {n_bad['Fs']}" in tr.summary()
+    # without them: what is left is reproducible by the env's actions, the episodes and their order kept
+    kept = tr.select(~tr.clipped_step)
+    assert len(kept) == len(tr) - n_bad_steps and not kept.clipped_step.any() and np.all(np.abs(kept.actions) < 1)
+    assert np.array_equal(kept.observations, tr.observations[~tr.clipped_step])
+    assert np.array_equal(kept.rewards, tr.rewards[~tr.clipped_step])
+    assert kept.episode_ids.tolist() == tr.episode_ids.tolist() and kept.episode_lengths.sum() == len(kept)
+    for i in range(len(tr.episode_ids)):
+        assert kept.episode_lengths[i] == int((~tr.clipped_step[tr.episode_slice(i)]).sum())
+        assert np.all(kept.episode[kept.episode_slice(i)] == tr.episode_ids[i])
+    with pytest.raises(ValueError, match="bool mask"):
+        tr.select(np.ones(3, bool))
 
 
 def test_deviation_of_inputs_is_the_inverse_and_a_zero_recipe_value_gives_zero():
