@@ -622,7 +622,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             warm["mean_yield_kg"].append(float(gained.mean()))
             warm["disagreement"].append(float(np.nanmean(res["disagreement"])))
             log(f"warm-up batches {c0 + n}/{hyb.warmup_batches}: imagined gain after {k0 * env.dt_h:g} h "
-                f"{gained.mean():.0f} kg (penalised), {warm['cut']} cut, {agent.updates:,} updates"
+                f"{gained.mean():.0f} kg{' (penalised)' if hyb.penalty else ''}, {warm['cut']} cut, {agent.updates:,} updates"
                 + (f", critic loss {np.mean(losses):.4g}" if losses else ""))
         warm["imagined_steps"] = int(buf.transitions)
         warm["seconds"] = time.perf_counter() - t0
