@@ -68,6 +68,12 @@ VARIANTS = {
             *D3RLPY),
     "sac-drop-clipped": ("d3rlpy's CQL on the dataset without its clipped transitions (logged inputs beyond the "
                          "env's +-10 %)", D3RLPY[0], {**D3RLPY[1], "drop_clipped": True}),
+    # under CQL-Lagrange the penalty sits below d3rlpy's threshold on this data and alpha decays (0.5 to 0.12
+    # over 15,000 updates on the default dataset): the same at a fixed weight, d3rlpy's 0.5 and four times it
+    "sac-fixed-drop-clipped": ("sac-drop-clipped at a fixed alpha 0.5 (no CQL-Lagrange)", D3RLPY[0],
+                               {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}),
+    "sac-fixed2-drop-clipped": ("sac-drop-clipped at a fixed alpha 2.0 (no CQL-Lagrange)", D3RLPY[0],
+                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request

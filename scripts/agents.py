@@ -643,6 +643,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
     ap.add_argument("--cql-updates", type=int, default=15000, help="CQL's offline updates")
     ap.add_argument("--penalty-batch", type=int, default=64, help="CQL's penalty mini-batch (0: all)")
+    ap.add_argument("--target-gap", type=float,
+                    help="cql and cql-td3: CQL-Lagrange's gap (0: a fixed alpha; default the --cql-settings')")
     ap.add_argument("--drop-clipped", action=argparse.BooleanOptionalAction, default=False,
                     help="cql and cql-td3: leave out the dataset's transitions whose logged inputs the env's actions "
                          "cannot make (beyond +-10 %%)")
@@ -674,7 +676,7 @@ def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[s
                           args.world_fno, args.world_mlp, args.dataset,
                           str(Path(args.root).resolve()) if args.root else None,
                           {"updates": args.cql_updates, "penalty_batch": args.penalty_batch,
-                           "drop_clipped": args.drop_clipped},
+                           "drop_clipped": args.drop_clipped, "target_gap": args.target_gap},
                           {"horizon": args.horizon, "wm_batch": args.wm_batch,
                            "warmup_batches": args.warmup_batches, "select": args.select},
                           cql_settings=args.cql_settings)

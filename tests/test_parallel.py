@@ -213,6 +213,13 @@ def test_the_comparisons_defaults_are_the_published_comparisons_settings():
     text = (REPO / "results" / "agents-v2" / "README.md").read_text()
     for n, seeds in res["seeds"].items():
         assert seeds == default_seeds or f"{n}={','.join(map(str, seeds))}" in text, n
+    # the offline stage's flags reach cql and cql-td3 (and only them)
+    args = agents.parser().parse_args(["--target-gap", "0", "--drop-clipped"])
+    moved = agents.configs_from_args(args, res["eval_seeds"])
+    for n in ("cql", "cql-td3"):
+        assert moved[n].cql.target_gap == 0.0 and moved[n].cql.drop_clipped, n
+        assert agents.asdict(moved[n].td3) == ours[n]["td3"] and moved[n].cql.alpha == ours[n]["cql"]["alpha"]
+    assert all(json.loads(json.dumps(agents.asdict(moved[n]))) == ours[n] for n in ours if n not in ("cql", "cql-td3"))
 
 
 def test_an_earlier_comparisons_methods_are_reused_only_as_this_one_would_make_them(tmp_path):
