@@ -243,11 +243,46 @@ def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
-def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[str, dict] | None = None) -> dict:
+def _paired(a: dict, b: dict) -> dict:
+    """Method ``a`` minus ``b`` per held-out seed, each seed's yield averaged over the training seeds the two share
+    (a seed effect is not a method effect: an ablation run under fewer seeds is paired on those), with a 95 %
+    t-interval over the held-out seeds. Where a method's per-training-seed yields are not at hand (an analysis
+    reused from an earlier comparison) and the seed sets differ, its own mean is paired and ``matched`` says so."""
+    sa, sb = a.get("training_seeds"), b.get("training_seeds")
+    common = sorted(set(sa) & set(sb)) if sa is not None and sb is not None else []
+
+    def mean_over(r: dict, seeds: list[int] | None) -> tuple[np.ndarray, bool]:
+        own = r.get("training_seeds")
+        if own is None or seeds is None or sorted(own) == seeds:
+            return np.array(r["final_yield_per_seed"]), own is not None
+        if "final_yield_by_seed" not in r:
+            return np.array(r["final_yield_per_seed"]), False
+        by = np.array(r["final_yield_by_seed"])
+        return by[[own.index(x) for x in seeds]].mean(0), True
+
+    ya, ma = mean_over(a, common or None)
+    yb, mb = mean_over(b, common or None)
+    d = ya - yb
+    m, lo, hi = _t_interval(d)
+    return {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
+            "training_seeds": common, "matched": bool(common and ma and mb)}
+
+
+def _seeds_said(p: dict) -> str:
+    """A paired row's training seeds: the shared ones, or that each method's own mean was paired."""
+    if p.get("matched"):
+        return ", ".join(str(x) for x in p["training_seeds"])
+    return "each method's own (not matched)"
+
+
+def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[str, dict] | None = None,
+            seeds: dict[str, list[int]] | None = None) -> dict:
     """Per method: curves, dip, batches to the recipe and the MPC, regret, final metrics; paired differences.
 
     ``reused``: method -> its per-method analysis from an earlier comparison with the same configs, seeds and
     references (``reusable``), taken as it stands; ``methods`` may name it with no records (its place in the order).
+    ``seeds``: method -> its training seeds, in the order of its records (then a paired difference between two
+    methods is taken over the training seeds they share, see ``_paired``).
     """
     rec_train = np.array(refs["train"]["recipe"])
     mpc_train = np.array(refs["train"]["mpc"])
@@ -289,29 +324,25 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
             "final_yield_kg": [float(y) for y in per_seed.mean(1)], "summary": summ,
             "train_seconds": [r["train_seconds"] for r in runs], "updates": [r["updates"] for r in runs],
             "plant_batches": n,
+            # the held-out yields of each training seed's policy, in the order of ``training_seeds``
+            "final_yield_by_seed": per_seed.tolist(),
         }
         if all("imagined" in r for r in runs):
             out[name]["imagined_gain_kg"] = [r["imagined"]["gain_kg"] for r in runs]
         if all("selection" in r for r in runs):
             out[name]["selection"] = [{k: r["selection"][k] for k in ("snapshots", "gain_kg", "chosen",
                                                                       "last_eval_yield_kg", "seconds")} for r in runs]
+    for name in out:
+        if seeds and name in seeds:
+            out[name]["training_seeds"] = [int(x) for x in seeds[name]]
     base = "hybrid-fno"
     paired = {}
     if base in out:
         for name in out:
-            if name == base:
-                continue
-            d = np.array(out[base]["final_yield_per_seed"]) - np.array(out[name]["final_yield_per_seed"])
-            m, lo, hi = _t_interval(d)
-            paired[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size)}
+            if name != base:
+                paired[name] = _paired(out[base], out[name])
     # the method with a right world model
-    right = []
-    for a, b in EQUATION_PAIRS:
-        if a in out and b in out:
-            d = np.array(out[a]["final_yield_per_seed"]) - np.array(out[b]["final_yield_per_seed"])
-            m, lo, hi = _t_interval(d)
-            right.append({"a": a, "b": b, "mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()),
-                          "n": int(d.size)})
+    right = [{"a": a, "b": b, **_paired(out[a], out[b])} for a, b in EQUATION_PAIRS if a in out and b in out]
     # issue 16's targets: the first plant batch at least the recipe; the final policy at least the perfect-model
     # MPC's gain on the held-out seeds; TD3's final gain reached in at most half of TD3's plant batches
     targets = {}
@@ -425,11 +456,13 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
     paired = res["analysis"]["paired_vs_hybrid_fno"]
     if paired:
         lines += ["", "## hybrid-fno against each method", "",
-                  "Paired by held-out seed (each method's yield averaged over its training seeds), mean difference "
-                  "with a 95 % t-interval over the seeds:", "",
-                  "| hybrid-fno minus | kg | 95 % interval | hybrid better on |", "|---|---:|---|---:|"]
+                  "Paired by held-out seed (each method's yield averaged over the training seeds the two share), "
+                  "mean difference with a 95 % t-interval over the seeds:", "",
+                  "| hybrid-fno minus | kg | 95 % interval | hybrid better on | training seeds |",
+                  "|---|---:|---|---:|---|"]
     for name, p in paired.items():
-        lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} |")
+        lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} | "
+                     f"{_seeds_said(p)} |")
 
     def verdict(name: str) -> str:
         p = paired[name]
@@ -452,11 +485,11 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                   "from the UKF's estimate of each plant state, without warm-up; `hybrid-equations-warmup` adds as many "
                   "warm-up batches as hybrid-fno's, the equations' own: the population's mean plant stepped from "
                   "t = 0 (`policies.hybrid._equations_warmup`). Paired by held-out seed (each method's yield averaged "
-                  "over its training seeds), mean difference with a 95 % t-interval over the seeds:", "",
-                  "| difference | kg | 95 % interval | first better on |", "|---|---:|---|---:|"]
+                  "over the training seeds the two share), mean difference with a 95 % t-interval over the seeds:", "",
+                  "| difference | kg | 95 % interval | first better on | training seeds |", "|---|---:|---|---:|---|"]
         for p in eq:
             lines.append(f"| {p['a']} minus {p['b']} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] "
-                         f"| {p['wins']}/{p['n']} |")
+                         f"| {p['wins']}/{p['n']} | {_seeds_said(p)} |")
         for p in eq:
             how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
             lines.append(f"{p['a']} {how} {p['b']} ({p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, "
@@ -762,7 +795,7 @@ def main(argv: list[str] | None = None) -> int:
         methods[name].append(rec)
     runs = {n: taken[n][1]["runs"][n] if n in taken else [{k: v for k, v in r.items() if k != "eval"} for r in rs]
             for n, rs in methods.items()}
-    res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused),
+    res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused, seeds),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
            "runs": runs, "reused": {n: f for n, (f, _) in taken.items()}}
     out = Path(args.out)

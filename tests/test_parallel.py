@@ -6,6 +6,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import ray
 
@@ -192,6 +193,43 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert "| hybrid-equations-warmup | 1 | +0 / +100 / +150 / +200 | episode 1 | +210.0 | +210.0 |" in text
     assert "| hybrid-equations-warmup | mean | | | +210.0 ± +0.0 | +130.0 ± +113.1 |" in text
     assert "| hybrid-equations | 0 |" not in text                  # a run without selection has no row
+
+
+def test_paired_differences_are_taken_over_the_training_seeds_both_methods_ran():
+    """An ablation under fewer training seeds is paired with hybrid-fno on those seeds only: a seed effect is not a
+    method effect. An analysis reused without per-seed yields pairs its own mean, and says it is not matched."""
+    agents = _script("agents")
+    envs, n = 2, 2
+    refs = {"train": {"recipe": [3500.0] * n, "mpc": [3700.0] * n},
+            "eval": {"recipe": {"summary": {"yield_kg": {"mean": 3500.0}}, "per_batch": [{"yield_kg": 3500.0}] * 3},
+                     "mpc": {"summary": {"yield_kg": {"mean": 3700.0}}}}}
+
+    def record(final):
+        return {"batch_yields_kg": [[3500.0, 3500.0]], "train_seconds": 1.0, "updates": 1,
+                "eval": {"per_batch": [{"yield_kg": y} for y in final],
+                         "summary": {"yield_kg": {"mean": float(np.mean(final))}}}}
+
+    # hybrid-fno: training seed 2 is a bad one (-300 kg); the ablation ran seeds 0 and 1 only, 10 kg below
+    hyb = [record([3600.0, 3610.0, 3620.0]), record([3700.0, 3710.0, 3720.0]), record([3300.0, 3310.0, 3320.0])]
+    abl = [record([3590.0, 3600.0, 3610.0]), record([3690.0, 3700.0, 3710.0])]
+    seeds = {"hybrid-fno": [0, 1, 2], "ablation": [0, 1], "other": [0, 1, 2]}
+    reused = {"other": {"final_yield_per_seed": [3500.0, 3510.0, 3520.0]}}
+    res = agents.analyse({"hybrid-fno": hyb, "ablation": abl, "other": []}, refs, envs, reused, seeds)
+    p = res["paired_vs_hybrid_fno"]["ablation"]
+    assert abs(p["mean_kg"] - 10.0) < 1e-9 and p["wins"] == 3 and p["training_seeds"] == [0, 1] and p["matched"]
+    # over each method's own seeds the bad seed would have turned it round: -106.7 kg
+    own = np.mean([r["eval"]["per_batch"][0]["yield_kg"] for r in hyb]) - np.mean([3590.0, 3690.0])
+    assert abs(own + 320 / 3) < 1e-9
+    # the same seed sets: the means pair exactly, matched even without per-seed yields
+    q = res["paired_vs_hybrid_fno"]["other"]
+    assert q["matched"] and q["training_seeds"] == [0, 1, 2] and abs(q["mean_kg"] - 100 / 3) < 1e-6
+    # a reused analysis on other seeds, without its per-seed yields: its own mean, not matched
+    seeds["other"] = [0, 1, 3]
+    res = agents.analyse({"hybrid-fno": hyb, "ablation": abl, "other": []}, refs, envs, reused, seeds)
+    q = res["paired_vs_hybrid_fno"]["other"]
+    assert not q["matched"] and q["training_seeds"] == [0, 1]
+    assert agents._seeds_said(q) == "each method's own (not matched)"
+    assert agents._seeds_said(res["paired_vs_hybrid_fno"]["ablation"]) == "0, 1"
 
 
 def test_the_comparisons_defaults_are_the_published_comparisons_settings():
