@@ -264,8 +264,12 @@ def _paired(a: dict, b: dict) -> dict:
     yb, mb = mean_over(b, common or None)
     d = ya - yb
     m, lo, hi = _t_interval(d)
+    # the same difference per shared training seed (its policies' mean over the held-out seeds): the interval above
+    # is over held-out seeds with the training seeds fixed; these show how far the training seed moves it
+    per_train = ([float(a["final_yield_kg"][sa.index(x)] - b["final_yield_kg"][sb.index(x)]) for x in common]
+                 if common and "final_yield_kg" in a and "final_yield_kg" in b else [])
     return {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
-            "training_seeds": common, "matched": bool(common and ma and mb)}
+            "training_seeds": common, "matched": bool(common and ma and mb), "per_training_seed_kg": per_train}
 
 
 def _seeds_said(p: dict) -> str:
@@ -273,6 +277,29 @@ def _seeds_said(p: dict) -> str:
     if p.get("matched"):
         return ", ".join(str(x) for x in p["training_seeds"])
     return "each method's own (not matched)"
+
+
+def _per_train_said(p: dict) -> str:
+    return " / ".join(f"{x:+.1f}" for x in p.get("per_training_seed_kg", [])) or "–"
+
+
+def _how(p: dict) -> str:
+    """A paired difference's verdict: it counts where its interval over the held-out seeds excludes 0 and every
+    shared training seed gives it the same sign (the interval holds the training seeds fixed)."""
+    per = p.get("per_training_seed_kg", [])
+    if p["lo_kg"] > 0 and all(x > 0 for x in per):
+        return "beats"
+    if p["hi_kg"] < 0 and all(x < 0 for x in per):
+        return "loses to"
+    return "is not told apart from"
+
+
+def _said(p: dict) -> str:
+    out = f"{p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}]"
+    per = p.get("per_training_seed_kg", [])
+    if per and (p["lo_kg"] > 0 or p["hi_kg"] < 0) and _how(p) == "is not told apart from":
+        out += f"; the training seeds disagree: {_per_train_said(p)}"
+    return out
 
 
 def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[str, dict] | None = None,
@@ -458,26 +485,29 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         lines += ["", "## hybrid-fno against each method", "",
                   "Paired by held-out seed (each method's yield averaged over the training seeds the two share), "
                   "mean difference with a 95 % t-interval over the seeds:", "",
-                  "| hybrid-fno minus | kg | 95 % interval | hybrid better on | training seeds |",
-                  "|---|---:|---|---:|---|"]
+                  "| hybrid-fno minus | kg | 95 % interval | hybrid better on | training seeds | per training seed kg |",
+                  "|---|---:|---|---:|---|---|"]
     for name, p in paired.items():
         lines.append(f"| {name} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {p['wins']}/{p['n']} | "
-                     f"{_seeds_said(p)} |")
+                     f"{_seeds_said(p)} | {_per_train_said(p)} |")
+    if paired:
+        lines += ["", "The interval is over the held-out seeds with the training seeds fixed; the last column, the "
+                  "difference under each shared training seed (its policies' mean over the held-out seeds), shows "
+                  "how far the training seed alone moves it."]
 
     def verdict(name: str) -> str:
         p = paired[name]
-        how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
-        return f"hybrid-fno {how} {name} ({p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}])"
+        return f"hybrid-fno {_how(p)} {name} ({_said(p)})"
 
     said = [verdict(n) for n in ("td3", "cql-td3", "hybrid-mlp") if n in paired]
     if said:
-        lines += ["", "Verdict (from the intervals above, over held-out seeds; training seeds as stated at the top): "
-                  + "; ".join(said) + "."]
+        lines += ["", "Verdict (a difference counts where its interval over the held-out seeds excludes 0 and every "
+                  "shared training seed gives it the same sign): " + "; ".join(said) + "."]
         if "hybrid-mlp" in paired:
-            p = paired["hybrid-mlp"]
-            lines.append("Does the FNO matter? " + ("yes, for the better" if p["lo_kg"] > 0 else
+            how = _how(paired["hybrid-mlp"])
+            lines.append("Does the FNO matter? " + ("yes, for the better" if how == "beats" else
                                                      "yes, for the worse: the MLP world model does better"
-                                                     if p["hi_kg"] < 0 else "not resolved at these seeds") + ".")
+                                                     if how == "loses to" else "not resolved at these seeds") + ".")
     eq = res["analysis"].get("paired_hybrid_equations", [])
     if eq:
         lines += ["", "## The hybrid through IndPenSim's own equations", "",
@@ -486,14 +516,13 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                   "warm-up batches as hybrid-fno's, the equations' own: the population's mean plant stepped from "
                   "t = 0 (`policies.hybrid._equations_warmup`). Paired by held-out seed (each method's yield averaged "
                   "over the training seeds the two share), mean difference with a 95 % t-interval over the seeds:", "",
-                  "| difference | kg | 95 % interval | first better on | training seeds |", "|---|---:|---|---:|---|"]
+                  "| difference | kg | 95 % interval | first better on | training seeds | per training seed kg |",
+                  "|---|---:|---|---:|---|---|"]
         for p in eq:
             lines.append(f"| {p['a']} minus {p['b']} | {p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] "
-                         f"| {p['wins']}/{p['n']} | {_seeds_said(p)} |")
+                         f"| {p['wins']}/{p['n']} | {_seeds_said(p)} | {_per_train_said(p)} |")
         for p in eq:
-            how = ("beats" if p["lo_kg"] > 0 else "loses to" if p["hi_kg"] < 0 else "is not told apart from")
-            lines.append(f"{p['a']} {how} {p['b']} ({p['mean_kg']:+.1f} kg, 95 % [{p['lo_kg']:+.1f}, "
-                         f"{p['hi_kg']:+.1f}]).")
+            lines.append(f"{p['a']} {_how(p)} {p['b']} ({_said(p)}).")
     off = res["analysis"].get("offline_target", {}).get("cql")
     if off:
         met = "**met**" if off["mean_kg"] >= 0 else "not met"

@@ -217,6 +217,8 @@ def test_paired_differences_are_taken_over_the_training_seeds_both_methods_ran()
     res = agents.analyse({"hybrid-fno": hyb, "ablation": abl, "other": []}, refs, envs, reused, seeds)
     p = res["paired_vs_hybrid_fno"]["ablation"]
     assert abs(p["mean_kg"] - 10.0) < 1e-9 and p["wins"] == 3 and p["training_seeds"] == [0, 1] and p["matched"]
+    assert [round(x, 9) for x in p["per_training_seed_kg"]] == [10.0, 10.0]
+    assert agents._per_train_said(p) == "+10.0 / +10.0"
     # over each method's own seeds the bad seed would have turned it round: -106.7 kg
     own = np.mean([r["eval"]["per_batch"][0]["yield_kg"] for r in hyb]) - np.mean([3590.0, 3690.0])
     assert abs(own + 320 / 3) < 1e-9
@@ -230,6 +232,12 @@ def test_paired_differences_are_taken_over_the_training_seeds_both_methods_ran()
     assert not q["matched"] and q["training_seeds"] == [0, 1]
     assert agents._seeds_said(q) == "each method's own (not matched)"
     assert agents._seeds_said(res["paired_vs_hybrid_fno"]["ablation"]) == "0, 1"
+    # a verdict counts only where every shared training seed agrees with the held-out interval's sign
+    p = {"mean_kg": -50.0, "lo_kg": -60.0, "hi_kg": -40.0, "per_training_seed_kg": [80.0, -120.0, -110.0]}
+    assert agents._how(p) == "is not told apart from"
+    assert agents._said(p).endswith("the training seeds disagree: +80.0 / -120.0 / -110.0")
+    assert agents._how({**p, "per_training_seed_kg": [-80.0, -120.0, -110.0]}) == "loses to"
+    assert agents._how({**p, "lo_kg": 10.0, "hi_kg": 20.0, "per_training_seed_kg": [1.0]}) == "beats"
 
 
 def test_the_comparisons_defaults_are_the_published_comparisons_settings():
