@@ -604,8 +604,9 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         extra = ""
         if c["algo"] in ("cql", "cql-td3"):
             q = c["cql"]
-            lagrange = f" (CQL-Lagrange to gap {q['target_gap']})" if q.get("target_gap") else ""
-            extra = (f"; offline data `{q['dataset']}`, {q.get('actor', 'deterministic')} actor, gamma "
+            lagrange = f" (CQL-Lagrange to gap {q['target_gap']})" if q.get("target_gap") else " (fixed)"
+            dropped = " without its clipped transitions (--drop-clipped)" if q.get("drop_clipped") else ""
+            extra = (f"; offline data `{q['dataset']}`{dropped}, {q.get('actor', 'deterministic')} actor, gamma "
                      f"{c['td3']['gamma']}, alpha {q['alpha']}{lagrange}, {q['samples']} samples, "
                      f"{q['updates']:,} offline updates, penalty batch {q['penalty_batch'] or 'all'}, "
                      f"offline ratio {q['offline_ratio']}")
