@@ -251,25 +251,22 @@ def _paired(a: dict, b: dict) -> dict:
     sa, sb = a.get("training_seeds"), b.get("training_seeds")
     common = sorted(set(sa) & set(sb)) if sa is not None and sb is not None else []
 
-    def mean_over(r: dict, seeds: list[int] | None) -> tuple[np.ndarray, bool]:
+    def over_common(r: dict) -> np.ndarray:
         own = r.get("training_seeds")
-        if own is None or seeds is None or sorted(own) == seeds:
-            return np.array(r["final_yield_per_seed"]), own is not None
-        if "final_yield_by_seed" not in r:
-            return np.array(r["final_yield_per_seed"]), False
-        by = np.array(r["final_yield_by_seed"])
-        return by[[own.index(x) for x in seeds]].mean(0), True
+        if common and sorted(own) != common and "final_yield_by_seed" in r:
+            return np.array(r["final_yield_by_seed"])[[own.index(x) for x in common]].mean(0)
+        return np.array(r["final_yield_per_seed"])
 
-    ya, ma = mean_over(a, common or None)
-    yb, mb = mean_over(b, common or None)
-    d = ya - yb
+    matched = bool(common) and all(sorted(r["training_seeds"]) == common or "final_yield_by_seed" in r
+                                   for r in (a, b))
+    d = over_common(a) - over_common(b)
     m, lo, hi = _t_interval(d)
     # the same difference per shared training seed (its policies' mean over the held-out seeds): the interval above
     # is over held-out seeds with the training seeds fixed; these show how far the training seed moves it
     per_train = ([float(a["final_yield_kg"][sa.index(x)] - b["final_yield_kg"][sb.index(x)]) for x in common]
                  if common and "final_yield_kg" in a and "final_yield_kg" in b else [])
     return {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
-            "training_seeds": common, "matched": bool(common and ma and mb), "per_training_seed_kg": per_train}
+            "training_seeds": common, "matched": matched, "per_training_seed_kg": per_train}
 
 
 def _seeds_said(p: dict) -> str:
