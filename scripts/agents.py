@@ -31,6 +31,15 @@ reference rows from its results.json instead of training them again
 (results/agents-v2 took cql and cql-td3 from results/agents-cql-v1 so); the
 targeted hybrids are always run.
 
+A ``--methods`` entry ``METHOD:field=value[:field=value]`` is a hybrid's
+variant with those numeric ``HybridConfig`` fields changed (e.g.
+``hybrid-fno:penalty=0.25``), a row of its own, paired against hybrid-fno.
+``--dev-seeds 201-220`` also evaluates every final policy on development
+seeds, apart from the held-out ones: the README's development table is where
+a setting is chosen (it names the best of hybrid-fno and the methods that
+differ from it only in hybrid settings), the held-out table where it is
+reported (results/hybrid-penalty-dev-v1 chose the MOPO coefficient so).
+
 The defaults are results/agents-v2's settings: 10 plant batches, 2 per
 episode; the hybrids over the zoo's ``fno-pensim-v6`` and ``mlp-pensim-v4``
 (H = 5, 32 start points, 16 warm-up batches); cql and cql-td3 d3rlpy's CQL
@@ -41,18 +50,19 @@ trained on (``pendata generate --batches 1000 --strategy mix-excite --plant env
 ``scripts/build_zoo.py`` does).
 
     python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 10]
-                             [--envs 2] [--eval-seeds 101-120] [--root DATASETS] [--work agents-work] [--reuse RESULTS_JSON]
-                             [--out results/agents-v2]
+                             [--envs 2] [--eval-seeds 101-120] [--dev-seeds 201-220] [--penalty P] [--cut C]
+                             [--root DATASETS] [--work agents-work] [--reuse RESULTS_JSON] [--out results/agents-v2]
 """
 from __future__ import annotations
 
 import argparse
 import hashlib
 import json
+import re
 import shutil
 import sys
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -139,7 +149,42 @@ def _key(cfg: AgentConfig) -> str:
 
 def run_folder(work: Path, method: str, cfg: AgentConfig) -> Path:
     """Where one (method, seed) run is cached: named by its method, seed and config hash."""
-    return work / f"{method}-s{cfg.seed}-{_key(cfg)}"
+    return work / f"{re.sub(r'[^A-Za-z0-9_.+-]', '_', method)}-s{cfg.seed}-{_key(cfg)}"
+
+
+def _beside(folder: Path, what: str) -> Path:
+    """A file cached next to a run's folder (``<folder>.<what>.json``; a variant's name may hold dots)."""
+    return folder.parent / f"{folder.name}.{what}.json"
+
+
+def _seeds_tag(seeds: list[int]) -> str:
+    return hashlib.sha256(json.dumps(list(seeds)).encode()).hexdigest()[:12]
+
+
+def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
+    """The config a ``--methods`` entry names: a method, or a hybrid's variant ``METHOD:field=value[:...]`` with
+    those HybridConfig fields changed (e.g. ``hybrid-fno:penalty=0.25``); ValueError for what it cannot be."""
+    base, *sets = name.split(":")
+    if base not in configs:
+        raise ValueError(f"unknown {base} (choose {', '.join(configs)})")
+    cfg = configs[base]
+    if not sets:
+        return cfg
+    if cfg.hybrid is None:
+        raise ValueError(f"{name}: only a hybrid's settings can be varied")
+    types = {f.name: f.type if isinstance(f.type, str) else f.type.__name__ for f in fields(HybridConfig)}
+    changes = {}
+    for item in sets:
+        key, eq, value = item.partition("=")
+        if not eq or key not in types or types[key] not in ("int", "float"):
+            raise ValueError(f"{name}: {item!r} is not FIELD=NUMBER for a numeric HybridConfig field "
+                             f"({', '.join(k for k, t in types.items() if t in ('int', 'float'))})")
+        try:
+            changes[key] = int(value) if types[key] == "int" else float(value)
+        except ValueError:
+            raise ValueError(f"{name}: {key} takes {'an integer' if types[key] == 'int' else 'a number'} "
+                             f"(got {value!r})") from None
+    return replace(cfg, hybrid=replace(cfg.hybrid, **changes))
 
 
 def _json_cached(path: Path, compute):
@@ -174,10 +219,11 @@ def job(kind: str, *args):
     return references_job(*args) if kind == "references" else method_job(*args)
 
 
-def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -> dict:
+def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], dev_seeds: list[int] = ()) -> dict:
     """One (method, seed) run end to end, each step cached under ``work``: trained, evaluated on
-    ``eval_seeds`` and, for a hybrid, what its world model promises; its record with ``eval`` (and
-    ``imagined``) and the seconds this call took. A job of ``pendata.parallel.run_jobs``: local or a Ray task."""
+    ``eval_seeds`` (and on the development seeds ``dev_seeds``, if any) and, for a hybrid, what its world model
+    promises; its record with ``eval`` (``dev``, ``imagined``) and the seconds this call took. A job of
+    ``pendata.parallel.run_jobs``: local or a Ray task."""
     from operators import load_pretrained as load_world_model
     from policies import load_pretrained
     from policies.evaluate import run_policy, saved_evaluation
@@ -195,19 +241,36 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int]) -
             ev.pop("traces")
         return ev
 
-    ev = _json_cached(folder.with_suffix(".eval.json"), evaluate)
+    ev = _json_cached(_beside(folder, "eval"), evaluate)
+    if dev_seeds:
+        def develop():
+            dv = run_policy(load_pretrained(folder), dev_seeds, obs=cfg.obs)
+            dv.pop("traces")
+            return dv
+
+        rec = {**rec, "dev": _json_cached(_beside(folder, f"dev-{_seeds_tag(dev_seeds)}"), develop)}
     if cfg.algo == "hybrid" and cfg.hybrid.model != EQUATIONS:   # what its world model believes it gains
         rec = {**rec, "imagined": _json_cached(
-            folder.with_suffix(".imagined.json"),
+            _beside(folder, "imagined"),
             lambda: imagined_gain(load_pretrained(folder), load_world_model(cfg.hybrid.model), eval_seeds))}
     return {**rec, "eval": ev, "job_seconds": time.perf_counter() - t0}
 
 
-def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int]) -> dict:
-    """The reference rows (cached at ``path``) and the seconds this call took; a job like method_job."""
+def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int], dev_seeds: list[int] = ()) -> dict:
+    """The reference rows (cached at ``path``; the recipe on the development seeds ``dev_seeds``, if any, beside
+    it) and the seconds this call took; a job like method_job."""
+    from policies.baselines import RecipePolicy
+    from policies.evaluate import run_policy
+
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     refs = _json_cached(path, lambda: references(eval_seeds, train_seeds, log))
+    if dev_seeds:
+        def recipe():
+            r = run_policy(RecipePolicy(), dev_seeds, obs="online")
+            return {"seeds": list(dev_seeds), "yield_kg": [b["yield_kg"] for b in r["per_batch"]]}
+
+        refs = {**refs, "dev_recipe": _json_cached(path.parent / f"recipe-dev-{_seeds_tag(dev_seeds)}.json", recipe)}
     return {**refs, "job_seconds": time.perf_counter() - t0}
 
 
@@ -398,6 +461,36 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
             "offline_target": offline, "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
 
+def development(methods: dict[str, list[dict]], dev_recipe: dict, seeds: dict[str, list[int]],
+                configs: dict[str, dict]) -> dict:
+    """The final policies on the development seeds, where settings are chosen (never on the held-out seeds): per
+    method with every run evaluated there, the gain over the recipe under each training seed; hybrid-fno minus
+    each, paired as on the held-out seeds (``_paired``); and, of hybrid-fno and the methods whose config differs
+    from its only in hybrid settings other than the world model (its ``:`` variants and ablations), the one with
+    the highest mean gain."""
+    rec = np.array(dev_recipe["yield_kg"], dtype=float)
+    out = {}
+    for name, runs in methods.items():
+        if not runs or not all("dev" in r for r in runs):
+            continue
+        by_seed = np.array([[b["yield_kg"] for b in r["dev"]["per_batch"]] for r in runs])
+        out[name] = {"gain_kg": (by_seed.mean(1) - rec.mean()).tolist(), "final_yield_kg": by_seed.mean(1).tolist(),
+                     "final_yield_per_seed": by_seed.mean(0).tolist(), "final_yield_by_seed": by_seed.tolist(),
+                     "training_seeds": [int(x) for x in seeds[name]]}
+    base = "hybrid-fno"
+    paired = {n: _paired(out[base], out[n]) for n in out if n != base} if base in out else {}
+
+    def settings_only(name: str) -> bool:
+        a, b = dict(configs[name]), dict(configs[base])
+        ha, hb = a.pop("hybrid", None), b.pop("hybrid", None)
+        return a == b and ha is not None and hb is not None and ha["model"] == hb["model"]
+
+    choice = [n for n in out if base in configs and settings_only(n)]
+    best = max(choice, key=lambda n: float(np.mean(out[n]["gain_kg"]))) if choice else None
+    return {"seeds": list(dev_recipe["seeds"]), "recipe_kg": float(rec.mean()), "methods": out,
+            "paired_vs_hybrid_fno": paired, "candidates": choice, "best": best}
+
+
 def _rootless(cfg: dict) -> dict:
     """A recorded config as this code reads it (a field added since it was recorded at its default, which is
     the behaviour it was recorded with), without its dataset roots (where a machine kept the data, not what
@@ -585,6 +678,25 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             last = np.array([sel["last_eval_yield_kg"] for sel in r["selection"]]) - rec
             lines.append(f"| {name} | mean | | | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} | "
                          f"{_ms(last, '+.1f')} |")
+    dev = res.get("development")
+    if dev and dev["methods"]:
+        ds = dev["seeds"]
+        lines += ["", f"## Development seeds {ds[0]}–{ds[-1]} (where settings are chosen)", "",
+                  f"The final policies also on the development seeds ({len(ds)} batches, not held-out; the "
+                  f"recipe gives {dev['recipe_kg']:.1f} kg there): gain against the recipe, mean ± std over "
+                  "training seeds and under each; hybrid-fno minus each, paired as above.", "",
+                  "| method | gain vs recipe kg | per training seed kg | hybrid-fno minus kg | 95 % interval | "
+                  "per training seed kg |", "|---|---:|---|---:|---|---|"]
+        for name, r in dev["methods"].items():
+            p = dev["paired_vs_hybrid_fno"].get(name)
+            cells = (f"{p['mean_kg']:+.1f} | [{p['lo_kg']:+.1f}, {p['hi_kg']:+.1f}] | {_per_train_said(p)}"
+                     if p else "– | – | –")
+            lines.append(f"| {name} | {_ms(r['gain_kg'], '+.1f')} | {' / '.join(f'{g:+.1f}' for g in r['gain_kg'])}"
+                         f" | {cells} |")
+        if dev["best"]:
+            lines += ["", f"Of {', '.join(dev['candidates'])} (hybrid-fno and the methods that differ from it only "
+                      f"in hybrid settings other than the world model), the highest mean gain on the development "
+                      f"seeds: **{dev['best']}** ({np.mean(dev['methods'][dev['best']]['gain_kg']):+.1f} kg)."]
     runs = res["runs"]
     lines += ["", "## Stage timings", "",
               "Training wall time of each method's runs as each run recorded it (summed over its seeds; runs "
@@ -696,6 +808,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--envs", type=int, default=2)
     ap.add_argument("--updates-per-step", type=float, default=0.25)
     ap.add_argument("--eval-seeds", default="101-120")
+    ap.add_argument("--dev-seeds", default="", help="development seeds the final policies are also evaluated on, "
+                    "where settings are chosen (e.g. 201-220; default none)")
     ap.add_argument("--world-fno", default="fno-pensim-v6", help="the hybrid's FNO world model (zoo name or folder)")
     ap.add_argument("--world-mlp", default="mlp-pensim-v4", help="the MLP ablation's world model")
     ap.add_argument("--dataset", default="pensim/indpensim-excite-env",
@@ -712,6 +826,8 @@ def parser() -> argparse.ArgumentParser:
                     help="cql and cql-td3: ours (TD3's actor, the comparison's gamma) or d3rlpy's CQL (SAC's "
                          "actor, gamma 0.99, CQL-Lagrange: policies.cql.D3RLPY)")
     ap.add_argument("--horizon", type=int, default=5, help="the hybrid's imagined horizon H")
+    ap.add_argument("--penalty", type=float, help="the hybrids' MOPO coefficient (default HybridConfig's)")
+    ap.add_argument("--cut", type=float, help="the hybrids' MOReL threshold (default HybridConfig's)")
     ap.add_argument("--wm-batch", type=int, default=32,
                     help="the hybrid's start points per actor update")
     ap.add_argument("--warmup-batches", type=int, default=16,
@@ -737,7 +853,8 @@ def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[s
                           str(Path(args.root).resolve()) if args.root else None,
                           {"updates": args.cql_updates, "penalty_batch": args.penalty_batch,
                            "drop_clipped": args.drop_clipped, "target_gap": args.target_gap},
-                          {"horizon": args.horizon, "wm_batch": args.wm_batch,
+                          {"horizon": args.horizon, "wm_batch": args.wm_batch, "penalty": args.penalty,
+                           "cut": args.cut,
                            "warmup_batches": args.warmup_batches, "select": args.select},
                           cql_settings=args.cql_settings)
 
@@ -764,13 +881,20 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as exc:
         ap.error(f"--eval-seeds: {exc}")
     try:
+        dev_seeds = parse_seeds(args.dev_seeds) if args.dev_seeds else []
+    except UsageError as exc:
+        ap.error(f"--dev-seeds: {exc}")
+    if set(dev_seeds) & set(eval_seeds):
+        ap.error("--dev-seeds: the development seeds must not be held-out seeds")
+    try:
         configs = configs_from_args(args, eval_seeds)
     except ValueError as exc:                   # a config's own check (e.g. --horizon 0)
         ap.error(str(exc))
     names = args.methods.split(",")
-    unknown = [n for n in names if n not in configs]
-    if unknown:
-        ap.error(f"--methods: unknown {', '.join(unknown)} (choose {', '.join(configs)})")
+    try:
+        configs = {**configs, **{n: variant(configs, n) for n in names}}
+    except ValueError as exc:
+        ap.error(f"--methods: {exc}")
     if set(own) - set(names):
         ap.error(f"--method-seeds: {', '.join(sorted(set(own) - set(names)))} not among --methods")
     seeds = {n: own.get(n, main_seeds) for n in names}
@@ -787,8 +911,9 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     timings, taken = {}, {}          # taken: method -> (path, results) of the earlier comparison it comes from
     if prevs:                       # the reference rows first: a method is reused only on the same rows
-        (refs,) = run_jobs(job, [("references", refs_file, eval_seeds, train_seeds)], args.backend, args.address)
+        (refs,) = run_jobs(job, [("references", refs_file, eval_seeds, train_seeds, dev_seeds)], args.backend, args.address)
         timings["references"] = refs.pop("job_seconds", 0.0)
+        dev_recipe = refs.pop("dev_recipe", None)
         recorded = json.loads(json.dumps({n: asdict(configs[n]) for n in names}))      # as results.json holds them
         for f, prev in prevs:
             for n in reusable(prev, recorded, seeds, eval_seeds, refs):
@@ -809,22 +934,25 @@ def main(argv: list[str] | None = None) -> int:
     # two waves: a cql-td3 run starts from its cql run, which the first wave trains
     waves = [[p for p in plan if p[1].cql is None or not p[1].cql.init],
              [p for p in plan if p[1].cql is not None and p[1].cql.init]]
-    first = [] if prevs else [("references", refs_file, eval_seeds, train_seeds)]
-    done = run_jobs(job, first + [("method", n, c, work, eval_seeds) for n, c in waves[0]], args.backend, args.address)
+    first = [] if prevs else [("references", refs_file, eval_seeds, train_seeds, dev_seeds)]
+    done = run_jobs(job, first + [("method", n, c, work, eval_seeds, dev_seeds) for n, c in waves[0]], args.backend, args.address)
     if not prevs:
         refs, *done = done
         timings["references"] = refs.pop("job_seconds", 0.0)
-    done += run_jobs(job, [("method", n, c, work, eval_seeds) for n, c in waves[1]], args.backend, args.address)
+        dev_recipe = refs.pop("dev_recipe", None)
+    done += run_jobs(job, [("method", n, c, work, eval_seeds, dev_seeds) for n, c in waves[1]], args.backend, args.address)
     log(f"all runs in {time.perf_counter() - t0:.0f} s ({args.backend})")
     methods = {name: [] for name in names}
     for (name, _), rec in sorted(zip(waves[0] + waves[1], done), key=lambda x: plan.index(x[0])):
         timings[name] = timings.get(name, 0.0) + rec.pop("job_seconds")
         methods[name].append(rec)
-    runs = {n: taken[n][1]["runs"][n] if n in taken else [{k: v for k, v in r.items() if k != "eval"} for r in rs]
+    runs = {n: taken[n][1]["runs"][n] if n in taken else [{k: v for k, v in r.items() if k not in ("eval", "dev")} for r in rs]
             for n, rs in methods.items()}
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused, seeds),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
            "runs": runs, "reused": {n: f for n, (f, _) in taken.items()}}
+    if dev_recipe is not None:
+        res["development"] = development(methods, dev_recipe, seeds, res["configs"])
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(res, indent=1))

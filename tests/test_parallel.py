@@ -304,3 +304,71 @@ def test_an_earlier_comparisons_methods_are_reused_only_as_this_one_would_make_t
         r = run_main(str(REPO / "scripts" / "agents.py"), "--reuse", str(f), "--work", str(tmp_path / "work"))
         assert r.returncode == 2 and "--reuse" in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "work").exists()
+
+
+def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between_them(tmp_path):
+    """``--methods hybrid-fno:penalty=0.25`` is hybrid-fno with that HybridConfig field changed (and nothing
+    else); a bad variant or development seeds among the held-out ones is a one-line error. On the development
+    seeds the gain under each training seed is the policy's mean there minus the recipe's, hybrid-fno is paired
+    against each method, and the best of hybrid-fno and the methods that differ from it only in hybrid
+    settings (not the world model, not the algorithm) is named."""
+    agents = _script("agents")
+    cfgs = agents.method_configs(2, 2, 0.25, (101, 102, 103), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim",
+                                 None)
+    v = agents.variant(cfgs, "hybrid-fno:penalty=0.25:cut=0.5")
+    base = cfgs["hybrid-fno"]
+    assert (v.hybrid.penalty, v.hybrid.cut) == (0.25, 0.5) and (base.hybrid.penalty, base.hybrid.cut) == (1.0, 0.25)
+    assert replace(v, hybrid=replace(v.hybrid, penalty=1.0, cut=0.25)) == base
+    assert agents.variant(cfgs, "td3") is cfgs["td3"]
+    for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
+                     ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
+                     ("hybrid-fno:horizon=2.5", "horizon takes an integer"), ("hybrid-fnoo", "unknown hybrid-fnoo")):
+        with pytest.raises(ValueError, match=msg):
+            agents.variant(cfgs, bad)
+    folder = agents.run_folder(tmp_path, "hybrid-fno:penalty=0.25", replace(v, seed=1))
+    assert ":" not in folder.name and "=" not in folder.name and folder.name.startswith("hybrid-fno_penalty_0.25-s1-")
+    assert agents._beside(folder, "eval").name == folder.name + ".eval.json"
+    assert agents.run_folder(tmp_path, "hybrid-fno", base).name == f"hybrid-fno-s0-{agents._key(base)}"
+    script = str(REPO / "scripts" / "agents.py")
+    for args, msg in ((["--methods", "hybrid-fno:penalty=x"], "--methods: hybrid-fno:penalty=x: penalty takes"),
+                      (["--dev-seeds", "115-125"], "must not be held-out seeds"),
+                      (["--dev-seeds", "2x"], "--dev-seeds:")):
+        r = run_main(script, *args, "--work", str(tmp_path / "w"), "--out", str(tmp_path / "out"))
+        assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "out").exists()
+
+    names = ["hybrid-fno", "hybrid-fno:penalty=0.25", "hybrid-fno-no-warmup", "hybrid-mlp", "td3"]
+    configs = json.loads(json.dumps({n: agents.asdict(agents.variant(cfgs, n)) for n in names}))
+
+    def record(ys):
+        return {"dev": {"per_batch": [{"yield_kg": y} for y in ys]}}
+
+    recipe = {"seeds": [201, 202], "yield_kg": [3400.0, 3600.0]}           # mean 3500
+    shift = {"hybrid-fno": 100.0, "hybrid-fno:penalty=0.25": 120.0, "hybrid-fno-no-warmup": 50.0,
+             "hybrid-mlp": 300.0, "td3": 400.0}
+    methods = {n: [record([3400.0 + s + d, 3600.0 + s + d]) for d in (0.0, 10.0, -10.0)] for n, s in shift.items()}
+    methods["cql"] = []                                                      # reused: no runs, no development row
+    seeds = {n: [0, 1, 2] for n in methods}
+    dev = agents.development(methods, recipe, seeds, configs)
+    assert dev["recipe_kg"] == 3500.0 and set(dev["methods"]) == set(shift)
+    assert np.allclose(dev["methods"]["hybrid-fno"]["gain_kg"], [100.0, 110.0, 90.0])
+    p = dev["paired_vs_hybrid_fno"]["hybrid-fno:penalty=0.25"]
+    assert abs(p["mean_kg"] + 20.0) < 1e-9 and np.allclose(p["per_training_seed_kg"], [-20.0] * 3) and p["matched"]
+    assert dev["candidates"] == ["hybrid-fno", "hybrid-fno:penalty=0.25", "hybrid-fno-no-warmup"]
+    assert dev["best"] == "hybrid-fno:penalty=0.25"
+    # the README's development table and choice
+    import types
+
+    full = {"yield_kg": 3500.0, "final_P_g_L": 27.0, "X_MAE": 6.0, "P_MAE": 15.0, "P_ITAE": 1000.0,
+            "constraint_violations": 0.0}
+    res = {"analysis": {"methods": {}, "paired_vs_hybrid_fno": {}, "mpc_gain_on_train_seeds_kg": 0.0},
+           "references": {"eval": {"recipe": {"summary": {k: {"mean": x} for k, x in full.items()}}}},
+           "configs": {}, "runs": {}, "development": dev}
+    args = types.SimpleNamespace(online_batches=2, envs=2, argv=[])
+    agents.write_readme(tmp_path / "README.md", res, args, {}, [101, 102, 103], {})
+    text = (tmp_path / "README.md").read_text()
+    assert "## Development seeds 201–202 (where settings are chosen)" in text and "gives 3500.0 kg there" in text
+    assert ("| hybrid-fno:penalty=0.25 | +120.0 ± +10.0 | +120.0 / +130.0 / +110.0 | -20.0 | [-20.0, -20.0] | "
+            "-20.0 / -20.0 / -20.0 |") in text
+    assert "| hybrid-fno | +100.0 ± +10.0 | +100.0 / +110.0 / +90.0 | – | – | – |" in text
+    assert "the highest mean gain on the development seeds: **hybrid-fno:penalty=0.25** (+120.0 kg)" in text
