@@ -76,7 +76,9 @@ class HybridConfig:
     warmup_envs: int = field(default=16, metadata={"help": "imagined batches stepped together"})
     warmup_updates_per_step: float = field(default=0.25, metadata={
         "help": "gradient updates per imagined transition"})
-    penalty: float = field(default=1.0, metadata={
+    #: chosen on the development seeds 201-220 (results/hybrid-penalty-dev-v1, three training seeds each over
+    #: fno-pensim-v6): 0.25 gained +220.9 kg over the recipe, 1.0 (the default before) +138.5, none +182.7
+    penalty: float = field(default=0.25, metadata={
         "help": "MOPO coefficient: imagined reward minus this times the members' std of it (0: none)"})
     cut: float = field(default=0.25, metadata={
         "help": "MOReL threshold: an imagined batch ends where the members' state std, in units of each "

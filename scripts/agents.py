@@ -6,7 +6,7 @@ on the same fresh training seeds from 1,000,000 up), then its final policy is
 evaluated by one protocol (``policies.evaluate.run_policy``) on the held-out
 seeds (default 101-120; never tuned on). Reference rows on the same seeds:
 the recipe, a fixed +10 % sugar feed, the perfect-model MPC and the MPC over
-the FNO. Writes ``results/agents-v2/``: ``results.json``, ``README.md`` (the
+the FNO. Writes ``results/agents-v3/``: ``results.json``, ``README.md`` (the
 tables, written here), ``learning_curves.png``.
 
 Per method: the learning curve (the yield of every online plant batch, mean
@@ -28,7 +28,7 @@ cql runs it starts from; results are those of the local run. ``--reuse
 RESULTS_JSON`` takes the methods an earlier comparison already ran with the
 same config (dataset roots aside), training seeds, held-out seeds and
 reference rows from its results.json instead of training them again
-(results/agents-v2 took cql and cql-td3 from results/agents-cql-v1 so); the
+(results/agents-v2 and -v3 took cql and cql-td3 from results/agents-cql-v1 so); the
 targeted hybrids are always run.
 
 A ``--methods`` entry ``METHOD:field=value[:field=value]`` is a hybrid's
@@ -40,9 +40,11 @@ a setting is chosen (it names the best of hybrid-fno and the methods that
 differ from it only in hybrid settings), the held-out table where it is
 reported (results/hybrid-penalty-dev-v1 chose the MOPO coefficient so).
 
-The defaults are results/agents-v2's settings: 10 plant batches, 2 per
+The defaults are results/agents-v3's settings: 10 plant batches, 2 per
 episode; the hybrids over the zoo's ``fno-pensim-v6`` and ``mlp-pensim-v4``
-(H = 5, 32 start points, 16 warm-up batches); cql and cql-td3 d3rlpy's CQL
+(H = 5, 32 start points, 16 warm-up batches, MOPO penalty 0.25, the one the
+development seeds chose in results/hybrid-penalty-dev-v1; results/agents-v2
+ran 1.0); cql and cql-td3 d3rlpy's CQL
 (``--cql-settings d3rlpy``) for 15,000 updates on
 ``pensim/indpensim-excite-env``, the env plant's dataset the world models were
 trained on (``pendata generate --batches 1000 --strategy mix-excite --plant env
@@ -51,7 +53,7 @@ trained on (``pendata generate --batches 1000 --strategy mix-excite --plant env
 
     python scripts/agents.py [--methods td3,cql,...] [--seeds 0,1,2] [--method-seeds hybrid-mlp=0] [--online-batches 10]
                              [--envs 2] [--eval-seeds 101-120] [--dev-seeds 201-220] [--penalty P] [--cut C]
-                             [--root DATASETS] [--work agents-work] [--reuse RESULTS_JSON] [--out results/agents-v2]
+                             [--root DATASETS] [--work agents-work] [--reuse RESULTS_JSON] [--out results/agents-v3]
 """
 from __future__ import annotations
 
@@ -795,7 +797,7 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log,
 
 
 def parser() -> argparse.ArgumentParser:
-    """The command line; its defaults are the current comparison's settings (results/agents-v2)."""
+    """The command line; its defaults are the current comparison's settings (results/agents-v3)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--methods", default="td3,cql,cql-td3,hybrid-fno,hybrid-mlp,hybrid-fno-no-warmup,"
                                          "hybrid-fno-no-penalty",
@@ -838,7 +840,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--reuse", action="append", default=[], metavar="RESULTS_JSON",
                     help="an earlier comparison's results.json: its methods whose configs, training seeds, held-out "
                          "seeds and reference rows are this one's are taken from it, not trained again (repeatable)")
-    ap.add_argument("--out", default=str(REPO / "results" / "agents-v2"))
+    ap.add_argument("--out", default=str(REPO / "results" / "agents-v3"))
     ap.add_argument("--backend", default="local", choices=BACKENDS,
                     help="run the independent (method, seed) runs one after another here, or as Ray tasks")
     ap.add_argument("--address", help="a running Ray cluster's address (with --backend ray; --work must be on a "

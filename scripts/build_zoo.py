@@ -104,7 +104,7 @@ def main() -> int:
                                              "td3, cql, hybrid-fno, hybrid-mlp), others' cards kept")
     ap.add_argument("--policy-version", default="v1", help="with --policies: the cards' version, e.g. "
                                                            "hybrid-fno-pensim-v2")
-    ap.add_argument("--agents-results", default=str(REPO / "results" / "agents-v2" / "results.json"),
+    ap.add_argument("--agents-results", default=str(REPO / "results" / "agents-v3" / "results.json"),
                     help="the comparison whose settings the published policies are trained with")
     ap.add_argument("--agents-work", default="agents-work", help="scripts/agents.py's run cache")
     ap.add_argument("--readme-only", action="store_true", help="rewrite README.md and every card from zoo.json and the cards' metrics.json (no training)")

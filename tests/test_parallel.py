@@ -241,14 +241,14 @@ def test_paired_differences_are_taken_over_the_training_seeds_both_methods_ran()
 
 
 def test_the_comparisons_defaults_are_the_published_comparisons_settings():
-    """``python scripts/agents.py`` with no flags plans what results/agents-v2 ran: its methods are among the
+    """``python scripts/agents.py`` with no flags plans what results/agents-v3 ran: its methods are among the
     defaults (every main method there; an ablation it did not run only in the defaults) and each has the
     same config (dataset roots aside: the published run read its datasets from a temporary root), its seeds
     the default's or the ones its recorded --method-seeds named."""
     agents = _script("agents")
-    res = json.loads((REPO / "results" / "agents-v2" / "results.json").read_text())
+    res = json.loads((REPO / "results" / "agents-v3" / "results.json").read_text())
     args = agents.parser().parse_args([])
-    assert Path(args.out) == REPO / "results" / "agents-v2"
+    assert Path(args.out) == REPO / "results" / "agents-v3"
     ours = json.loads(json.dumps({n: agents.asdict(c)
                                   for n, c in agents.configs_from_args(args, res["eval_seeds"]).items()}))
     names = args.methods.split(",")
@@ -256,7 +256,7 @@ def test_the_comparisons_defaults_are_the_published_comparisons_settings():
     for n in res["configs"]:
         assert agents._rootless(ours[n]) == agents._rootless(res["configs"][n]), n
     default_seeds = [int(s) for s in args.seeds.split(",")]
-    text = (REPO / "results" / "agents-v2" / "README.md").read_text()
+    text = (REPO / "results" / "agents-v3" / "README.md").read_text()
     for n, seeds in res["seeds"].items():
         assert seeds == default_seeds or f"{n}={','.join(map(str, seeds))}" in text, n
     # the offline stage's flags reach cql and cql-td3 (and only them)
@@ -315,18 +315,18 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     agents = _script("agents")
     cfgs = agents.method_configs(2, 2, 0.25, (101, 102, 103), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim",
                                  None)
-    v = agents.variant(cfgs, "hybrid-fno:penalty=0.25:cut=0.5")
+    v = agents.variant(cfgs, "hybrid-fno:penalty=1.0:cut=0.5")
     base = cfgs["hybrid-fno"]
-    assert (v.hybrid.penalty, v.hybrid.cut) == (0.25, 0.5) and (base.hybrid.penalty, base.hybrid.cut) == (1.0, 0.25)
-    assert replace(v, hybrid=replace(v.hybrid, penalty=1.0, cut=0.25)) == base
+    assert (v.hybrid.penalty, v.hybrid.cut) == (1.0, 0.5) and (base.hybrid.penalty, base.hybrid.cut) == (0.25, 0.25)
+    assert replace(v, hybrid=replace(v.hybrid, penalty=0.25, cut=0.25)) == base
     assert agents.variant(cfgs, "td3") is cfgs["td3"]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
                      ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
                      ("hybrid-fno:horizon=2.5", "horizon takes an integer"), ("hybrid-fnoo", "unknown hybrid-fnoo")):
         with pytest.raises(ValueError, match=msg):
             agents.variant(cfgs, bad)
-    folder = agents.run_folder(tmp_path, "hybrid-fno:penalty=0.25", replace(v, seed=1))
-    assert ":" not in folder.name and "=" not in folder.name and folder.name.startswith("hybrid-fno_penalty_0.25-s1-")
+    folder = agents.run_folder(tmp_path, "hybrid-fno:penalty=1.0:cut=0.5", replace(v, seed=1))
+    assert ":" not in folder.name and "=" not in folder.name and folder.name.startswith("hybrid-fno_penalty_1.0_cut_0.5-s1-")
     assert agents._beside(folder, "eval").name == folder.name + ".eval.json"
     assert agents.run_folder(tmp_path, "hybrid-fno", base).name == f"hybrid-fno-s0-{agents._key(base)}"
     script = str(REPO / "scripts" / "agents.py")
