@@ -159,8 +159,9 @@ def _beside(folder: Path, what: str) -> Path:
     return folder.parent / f"{folder.name}.{what}.json"
 
 
-def _seeds_tag(seeds: list[int]) -> str:
-    return hashlib.sha256(json.dumps(list(seeds)).encode()).hexdigest()[:12]
+def _tag(obj) -> str:
+    """A short hash of a JSON-able value (seed lists), naming a cached file."""
+    return hashlib.sha256(json.dumps(obj).encode()).hexdigest()[:12]
 
 
 def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
@@ -236,21 +237,16 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], d
     rec = run(name, cfg, work, log)
     folder = run_folder(work, name, cfg)
 
-    def evaluate():
-        ev = saved_evaluation(folder, eval_seeds, cfg.obs)       # training evaluated it on the same seeds
+    def evaluate(seeds):
+        ev = saved_evaluation(folder, seeds, cfg.obs)       # training evaluated it on the same seeds
         if ev is None:
-            ev = run_policy(load_pretrained(folder), eval_seeds, obs=cfg.obs)
+            ev = run_policy(load_pretrained(folder), seeds, obs=cfg.obs)
             ev.pop("traces")
         return ev
 
-    ev = _json_cached(_beside(folder, "eval"), evaluate)
+    ev = _json_cached(_beside(folder, "eval"), lambda: evaluate(eval_seeds))
     if dev_seeds:
-        def develop():
-            dv = run_policy(load_pretrained(folder), dev_seeds, obs=cfg.obs)
-            dv.pop("traces")
-            return dv
-
-        rec = {**rec, "dev": _json_cached(_beside(folder, f"dev-{_seeds_tag(dev_seeds)}"), develop)}
+        rec = {**rec, "dev": _json_cached(_beside(folder, f"dev-{_tag(list(dev_seeds))}"), lambda: evaluate(dev_seeds))}
     if cfg.algo == "hybrid" and cfg.hybrid.model != EQUATIONS:   # what its world model believes it gains
         rec = {**rec, "imagined": _json_cached(
             _beside(folder, "imagined"),
@@ -272,7 +268,7 @@ def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int], de
             r = run_policy(RecipePolicy(), dev_seeds, obs="online")
             return {"seeds": list(dev_seeds), "yield_kg": [b["yield_kg"] for b in r["per_batch"]]}
 
-        refs = {**refs, "dev_recipe": _json_cached(path.parent / f"recipe-dev-{_seeds_tag(dev_seeds)}.json", recipe)}
+        refs = {**refs, "dev_recipe": _json_cached(path.parent / f"recipe-dev-{_tag(list(dev_seeds))}.json", recipe)}
     return {**refs, "job_seconds": time.perf_counter() - t0}
 
 
@@ -487,7 +483,7 @@ def development(methods: dict[str, list[dict]], dev_recipe: dict, seeds: dict[st
         ha, hb = a.pop("hybrid", None), b.pop("hybrid", None)
         return a == b and ha is not None and hb is not None and ha["model"] == hb["model"]
 
-    choice = [n for n in out if base in configs and settings_only(n)]
+    choice = [n for n in out if settings_only(n)] if base in configs else []
     best = max(choice, key=lambda n: float(np.mean(out[n]["gain_kg"]))) if choice else None
     return {"seeds": list(dev_recipe["seeds"]), "recipe_kg": float(rec.mean()), "methods": out,
             "paired_vs_hybrid_fno": paired, "candidates": choice, "best": best}
@@ -909,7 +905,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work).resolve()
     work.mkdir(parents=True, exist_ok=True)
     train_seeds = [TRAIN_SEED0 + i for i in range(args.online_batches)]
-    refs_file = work / f"references-{hashlib.sha256(json.dumps([eval_seeds, train_seeds]).encode()).hexdigest()[:12]}.json"
+    refs_file = work / f"references-{_tag([eval_seeds, train_seeds])}.json"
     t0 = time.perf_counter()
     timings, taken = {}, {}          # taken: method -> (path, results) of the earlier comparison it comes from
     if prevs:                       # the reference rows first: a method is reused only on the same rows
