@@ -405,6 +405,8 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
             "first_gain_kg": [float(g[0]) for g in gain] if n else [],
             "dip_kg": [float(g[:5].min()) for g in gain] if n else [],
             "batches_to_recipe": reach(0.0) if n else [], "batches_to_mpc": reach(mpc_gain) if n else [],
+            # the mean gain of each run's last episode on the plant (its final online batches)
+            "last_episode_gain_kg": [float(g[-envs:].mean()) for g in gain] if n else [],
             "regret_kg": regret.tolist(), "final_yield_per_seed": per_seed.mean(0).tolist(),
             "final_yield_kg": [float(y) for y in per_seed.mean(1)], "summary": summ,
             "train_seconds": [r["train_seconds"] for r in runs], "updates": [r["updates"] for r in runs],
@@ -445,6 +447,11 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
             t["td3_final_gain_kg"] = float(np.mean(td3["final_yield_kg"])) - rec_eval
             t["td3_plant_batches"] = td3["plant_batches"]
             t["batches_to_td3_final"] = gains[name](t["td3_final_gain_kg"])
+            if td3.get("last_episode_gain_kg"):
+                # like with like: TD3's last episode on the training seeds' plant batches, the seeds every
+                # method's online batches run on (the held-out gain above sits on other seeds, without noise)
+                t["td3_online_final_gain_kg"] = float(np.mean(td3["last_episode_gain_kg"]))
+                t["batches_to_td3_online_final"] = gains[name](t["td3_online_final_gain_kg"])
         targets[name] = t
     # issue 16's offline target: cql from its dataset alone at least the recipe on the held-out seeds, paired by
     # seed (each seed's yield averaged over the training seeds)
@@ -627,9 +634,11 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                   "seed (the warm-up should remove the dip). Final: the final policy's gain on the held-out seeds "
                   "against the perfect-model MPC's there. TD3's final gain in half its batches: the first episode "
                   "whose mean gain on the training seeds reaches TD3's final held-out gain, at most half of TD3's "
-                  "plant batches.", "",
+                  "plant batches. The same on the plant's training seeds: the target is TD3's own last episode there "
+                  "(the mean over its training seeds), the seeds and the exploration every method's online batches "
+                  "share, where the perfect-model MPC gains less than on the held-out seeds.", "",
                   "| method | first batch >= recipe | final >= perfect-model MPC | TD3's final gain within half "
-                  "TD3's batches |", "|---|---|---|---|"]
+                  "TD3's batches | TD3's last online episode within half TD3's batches |", "|---|---|---|---|---|"]
 
         def ok(flag: bool) -> str:
             return "**met**" if flag else "not met"
@@ -638,16 +647,17 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             cells = [f"{ok(t['first_gain_kg'] >= 0)} ({t['first_gain_kg']:+.1f} kg)",
                      f"{ok(t['final_gain_kg'] >= t['mpc_gain_kg'])} ({t['final_gain_kg']:+.1f} against "
                      f"{t['mpc_gain_kg']:+.1f} kg, {t['plant_batches']} batches)"]
-            if "batches_to_td3_final" in t:
-                b = np.asarray(t["batches_to_td3_final"], dtype=float)
+            for key, gain in (("batches_to_td3_final", "td3_final_gain_kg"),
+                              ("batches_to_td3_online_final", "td3_online_final_gain_kg")):
+                if key not in t:
+                    cells.append("–")
+                    continue
+                b = np.asarray(t[key], dtype=float)
                 half = t["td3_plant_batches"] / 2
                 hit = np.isfinite(b).all() and float(b.mean()) <= half
                 where = (f"{b.mean():.0f} batches" if np.isfinite(b).all() else
                          f"{int(np.isfinite(b).sum())}/{b.size} seeds within the budget")
-                cells.append(f"{ok(hit)} ({where}; TD3 {t['td3_final_gain_kg']:+.1f} kg in "
-                             f"{t['td3_plant_batches']}, half {half:g})")
-            else:
-                cells.append("–")
+                cells.append(f"{ok(hit)} ({where}; TD3 {t[gain]:+.1f} kg in {t['td3_plant_batches']}, half {half:g})")
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
     hyb = {n: r for n, r in m.items() if r.get("imagined_gain_kg")}
     if hyb:

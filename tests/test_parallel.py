@@ -161,6 +161,15 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert w["first_gain_kg"] == 120.0 and w["final_gain_kg"] == 210.0 and w["mpc_gain_kg"] == 200.0
     assert w["batches_to_td3_final"] == [2.0, 2.0] and w["td3_plant_batches"] == 4
     assert all(b != b for b in t["hybrid-equations"]["batches_to_td3_final"])   # never within the budget
+    # like with like: TD3's last online episode (+100 kg over the recipe on the training seeds) as the target
+    assert w["td3_online_final_gain_kg"] == 100.0 and w["batches_to_td3_online_final"] == [2.0, 2.0]
+    assert all(b != b for b in t["hybrid-equations"]["batches_to_td3_online_final"])
+    # TD3 +150 kg in its last online episode: the warmed-up hybrid reaches it in its second (4 batches), while the
+    # held-out target (+100 kg) stays at its first
+    hi = agents.analyse({**methods, "td3": [record([3450, 3450, 3650, 3650], [y + 100 for y in recipe_eval])] * 2},
+                        refs, envs)["targets"]["hybrid-equations-warmup"]
+    assert hi["td3_online_final_gain_kg"] == 150.0 and hi["batches_to_td3_online_final"] == [4.0, 4.0]
+    assert hi["batches_to_td3_final"] == [2.0, 2.0]
     pairs = {(p["a"], p["b"]): p for p in res["paired_hybrid_equations"]}
     assert set(pairs) == {("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3"),
                           ("hybrid-equations-warmup", "td3")}
@@ -185,7 +194,8 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert "per training seed +20.0, +30.0 kg. At least the recipe: **met**." in text
     assert "gamma 0.995 for every agent." in text
     assert ("| hybrid-equations-warmup | **met** (+120.0 kg) | **met** (+210.0 against +200.0 kg, 4 batches) | "
-            "**met** (2 batches; TD3 +100.0 kg in 4, half 2) |") in text
+            "**met** (2 batches; TD3 +100.0 kg in 4, half 2) | **met** (2 batches; TD3 +100.0 kg in 4, half 2) |"
+            ) in text
     assert "| hybrid-equations | not met (-100.0 kg) | not met (+190.0 against +200.0 kg" in text
     assert "hybrid-equations-warmup beats hybrid-equations (+20.0 kg" in text
     assert "## hybrid-fno against each method" not in text          # no hybrid-fno among the runs
