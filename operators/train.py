@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pendata.parallel import set_threads
 from pendata.schema import window_points
 
 from .base import (
@@ -166,7 +167,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     resample) that the training windows are drawn from; the normalisation statistics
     still come from the whole split. None: every batch once.
     """
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     rng = np.random.default_rng(cfg.seed)

@@ -16,6 +16,22 @@ from collections.abc import Callable, Iterator, Sequence
 BACKENDS = ("local", "ray")
 
 
+def set_threads(n: int) -> None:
+    """``n`` threads for torch's operations and for the simulator's kernels (numba, capped at its maximum).
+
+    Both share one OpenMP runtime: a job that gives torch 1 thread but leaves the kernels at every CPU keeps an
+    OpenMP worker spinning between the plant's steps, a whole core of each job (two such jobs on two cores ran
+    at half speed; ``scripts/bench_agents.py`` measures it). The kernels' batches are independent, so the
+    results do not depend on ``n``.
+    """
+    import numba
+    import torch
+
+    n = max(1, int(n))
+    torch.set_num_threads(n)
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+
+
 class BackendError(ValueError):
     """An unknown backend, or Ray asked for but not installed."""
 

@@ -50,6 +50,7 @@ import numpy as np
 import torch
 
 from pendata.env import DEVIATION, ENV_ACTIONS, INPUTS, deviation_inputs
+from pendata.parallel import set_threads
 from pendata.schema import BATCH_HOURS, window_points
 
 from .td3 import TD3, TD3Config
@@ -533,7 +534,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         view.columns(OBS_SETS[cfg.obs])
     except ValueError as exc:
         raise PolicyError(f"--obs {cfg.obs}: {exc}") from None
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
     T, n_act = env.n_steps, len(ENV_ACTIONS)

@@ -30,6 +30,7 @@ import torch
 from pendata import store
 from pendata.card import to_yaml
 from pendata.env import ENV_ACTIONS, OBS_SETS, PenSimVectorEnv
+from pendata.parallel import set_threads
 
 from .buffer import ReplayBuffer
 from .checkpoint import has_state, read_state, rng_state, set_rng_state, write_state
@@ -232,7 +233,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     saved = _prepare_out(out, resume, cfg)
     offline = cfg.algo in ("cql", "cql-td3")
     data = offline_transitions(cfg) if offline else None
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
     n_act = len(ENV_ACTIONS)

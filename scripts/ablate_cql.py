@@ -29,10 +29,9 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from pendata.cli import UsageError, parse_seeds
-from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
+from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs, set_threads
 from pendata.store import StoreError, atomic_folder, atomic_path, resolve
 from policies.cql import D3RLPY, CQLConfig
 from policies.td3 import TD3Config
@@ -107,7 +106,7 @@ def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work:
     cache = folder.with_name(folder.name + ".json")
     if cache.is_file():
         return json.loads(cache.read_text())
-    torch.set_num_threads(cfg.threads)
+    set_threads(cfg.threads)
     curve: list[dict] = []
 
     def snapshot(updates: int, policy) -> None:

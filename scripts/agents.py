@@ -73,7 +73,7 @@ import torch
 from operators.mechanistic import EQUATIONS
 from operators.surrogate import PAA_FEED_VERSION
 from pendata.cli import UsageError, parse_seeds
-from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
+from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs, set_threads
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
 from policies.cql import D3RLPY, CQLConfig
@@ -232,7 +232,7 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], d
     from policies.evaluate import run_policy, saved_evaluation
     from policies.hybrid import imagined_gain
 
-    torch.set_num_threads(1)            # evaluation as the driver runs it (training sets cfg.threads)
+    set_threads(1)            # evaluation as the driver runs it (training sets cfg.threads)
     t0 = time.perf_counter()
     rec = run(name, cfg, work, log)
     folder = run_folder(work, name, cfg)
@@ -260,7 +260,7 @@ def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int], de
     from policies.baselines import RecipePolicy
     from policies.evaluate import run_policy
 
-    torch.set_num_threads(1)
+    set_threads(1)
     t0 = time.perf_counter()
     refs = _json_cached(path, lambda: references(eval_seeds, train_seeds, log))
     if dev_seeds:
@@ -875,7 +875,7 @@ def main(argv: list[str] | None = None) -> int:
         check_backend(args.backend, args.address)
     except BackendError as exc:
         ap.error(str(exc))
-    torch.set_num_threads(1)
+    set_threads(1)
     try:
         main_seeds = [int(s) for s in args.seeds.split(",")]
         own = {}

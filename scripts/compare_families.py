@@ -60,7 +60,7 @@ from operators.evaluate import (
 from operators.registry import FAMILIES
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
-from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs
+from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs, set_threads
 from pendata.store import atomic_folder
 
 REPO = Path(__file__).resolve().parent.parent
@@ -134,7 +134,7 @@ def family_job(fam: str, seed: int, ds: Path, models: Path, epochs: int | None, 
     """One (family, seed) run: trained (or read back from ``models``), evaluated on ``sets`` and by its
     sugar-feed response; a job of ``pendata.parallel.run_jobs`` (local or a Ray task), its evaluation on
     ``threads`` torch threads wherever it runs."""
-    torch.set_num_threads(threads)
+    set_threads(threads)
     model, secs = trained(fam, seed, ds, models, epochs)
     return {"family": fam, "seed": seed, "params": model.n_params(), "train_seconds": secs,
             **evaluate(model, sets), "action_response": action_response(model, RESPONSE_SEEDS)}

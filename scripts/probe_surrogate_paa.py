@@ -24,13 +24,13 @@ import argparse
 import sys
 
 import numpy as np
-import torch
 
 from operators import load_pretrained
 from operators.base import MODEL_INPUTS
 from operators.surrogate import SurrogateEnv
 from pendata.cli import UsageError, parse_seeds
 from pendata.env import ENV_ACTIONS, PenSimVectorEnv
+from pendata.parallel import set_threads
 from pendata.sim.engine import RECORD, Engine
 from pendata.sim.recipes import Recipe
 
@@ -46,7 +46,7 @@ def main() -> int:
     except (UsageError, ValueError) as exc:
         print(f"probe_surrogate_paa: {exc}", file=sys.stderr)
         return 2
-    torch.set_num_threads(1)
+    set_threads(1)
     n = len(seeds)
     env = PenSimVectorEnv(n)
     env.reset(seed=seeds)

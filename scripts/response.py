@@ -66,6 +66,7 @@ from operators.response import (
 from operators.surrogate import PAA_FEED_VERSION
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
+from pendata.parallel import set_threads
 from pendata.store import atomic_folder
 
 REPO = Path(__file__).resolve().parent.parent
@@ -257,7 +258,7 @@ def main() -> int:
     ap.add_argument("--ablation-out", help="with --ablation-only: a folder for the ablation's README.md and "
                                            "results.json (e.g. results/response-ablation-v1)")
     args = ap.parse_args()
-    torch.set_num_threads(1)
+    set_threads(1)
     root = Path(args.root)
     try:
         seeds, dev, gseeds = seed_list(args.seeds), seed_list(args.dev_seeds), seed_list(args.grad_seeds)
