@@ -20,9 +20,9 @@ def set_threads(n: int) -> None:
     """``n`` threads for torch's operations and for the simulator's kernels (numba, capped at its maximum).
 
     Both share one OpenMP runtime: a job that gives torch 1 thread but leaves the kernels at every CPU keeps an
-    OpenMP worker spinning between the plant's steps, a whole core of each job (two such jobs on two cores ran
-    at half speed; ``scripts/bench_agents.py`` measures it). The kernels' batches are independent, so the
-    results do not depend on ``n``.
+    OpenMP worker spinning between the plant's steps, a whole core of each job (two such jobs on two cores slow
+    each other down; ``scripts/bench_threads.py`` measures by how much). The kernels' batches are independent,
+    so the results do not depend on ``n``.
     """
     import numba
     import torch
