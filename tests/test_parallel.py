@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import ray
 
-from pendata.parallel import BackendError, check_backend, ray_map, run_jobs
+from pendata.parallel import BackendError, check_backend, ray_map, run_jobs, set_threads
 
 from .inprocess import run_main
 
@@ -23,6 +23,36 @@ def ray_instance():
     ray.init(num_cpus=2, log_to_driver=False, include_dashboard=False)
     yield
     ray.shutdown()
+
+
+def test_a_jobs_threads_are_torchs_and_the_simulator_kernels_together():
+    """set_threads gives torch and the numba kernels the same count (the kernels capped at numba's maximum, at
+    least 1), so no OpenMP worker of the kernels spins beside a one-thread job; the plant's steps are the same."""
+    import numba
+    import torch
+
+    from pendata.env import PenSimVectorEnv
+
+    before = torch.get_num_threads(), numba.get_num_threads()
+    top = numba.config.NUMBA_NUM_THREADS
+
+    def steps():
+        env = PenSimVectorEnv(2, obs="estimated")
+        env.reset(seed=[3, 4])
+        return np.stack([env.step(np.zeros((2, 6), np.float32))[0] for _ in range(3)])
+
+    try:
+        set_threads(1)
+        assert (torch.get_num_threads(), numba.get_num_threads()) == (1, 1)
+        one = steps()
+        set_threads(0)
+        assert (torch.get_num_threads(), numba.get_num_threads()) == (1, 1)
+        set_threads(top + 3)
+        assert (torch.get_num_threads(), numba.get_num_threads()) == (top + 3, top)
+        np.testing.assert_array_equal(steps(), one)
+    finally:
+        torch.set_num_threads(before[0])
+        numba.set_num_threads(before[1])
 
 
 def _job(a, b, shared):
