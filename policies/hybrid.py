@@ -84,6 +84,9 @@ class HybridConfig:
     cut: float = field(default=0.25, metadata={
         "help": "MOReL threshold: an imagined batch ends where the members' state std, in units of each "
                 "channel's spread, averages above this (0: never)"})
+    #: measured on the development seeds 201-220 (results/hybrid-refit-dev-v1, three training seeds over
+    #: fno-pensim-v6): refits every 4 plant batches, one epoch each, gained +201.7 kg over the recipe, the frozen
+    #: model +220.9; the new batches are 4-8 of the refit's 800-odd, so they weigh little in it
     refit_every: int = field(default=0, metadata={"help": "plant batches between world-model refits (0: never)"})
     refit_epochs: int = field(default=2, metadata={"help": "epochs of each refit, from the current weights"})
     #: with the actor trained from the first update, its gradient is an untrained critic's: in a

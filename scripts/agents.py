@@ -731,7 +731,8 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             h = c["hybrid"]
             extra = (f"; world model `{h['model']}`, lambda {h['lam']}, H {h['horizon']}, {h['wm_batch']} start "
                      f"points, {h['warmup_batches']} warm-up batches, penalty {h['penalty']}, cut {h['cut']}, "
-                     f"refit every {h['refit_every'] or 'never'}, "
+                     + (f"refit every {h['refit_every']} plant batches, {h['refit_epochs']} epoch(s) each, "
+                        if h["refit_every"] else "refit every never, ")
                      + (f"the best of its snapshots on {h['select']} windows" if h.get("select") else "the last actor"))
         lines.append(f"- {name}: obs `{c['obs']}`, {c['updates_per_step']} updates per transition, "
                      f"{c['start_steps']:,} random-action steps" + extra)
