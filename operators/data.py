@@ -8,7 +8,7 @@ actions held), so every family reads uniform windows.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +32,29 @@ class Trajectories:
     batch_ids: np.ndarray
     dt_h: float
     source: dict                 # id and fingerprint
+    #: ``coarse_actions`` per stride, with the array they were computed from
+    _coarse: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def n_batches(self) -> int:
         return self.states.shape[0]
+
+    def coarse_actions(self, stride: int) -> np.ndarray:
+        """The actions (B, n, A) of the batches sampled at ``stride`` times their interval, at every point: each the
+        mean of the ``stride`` actions from it on (fewer at the end), which keeps every flow's volume. Computed once
+        per stride and kept (``windows`` reads them at every minibatch): change ``actions`` by assigning a new
+        array, not in place."""
+        if stride == 1:
+            return self.actions
+        hit = self._coarse.get(stride)
+        if hit is None or hit[0] is not self.actions:
+            a = self.actions
+            cum = np.concatenate([np.zeros_like(a[:, :1]), np.cumsum(a, axis=1, dtype=np.float64)], axis=1)
+            last = a.shape[1]
+            hi = np.minimum(np.arange(last) + stride, last)
+            hit = (a, ((cum[:, hi] - cum[:, :last]) / (hi - np.arange(last))[None, :, None]).astype(np.float32))
+            self._coarse[stride] = hit
+        return hit[1]
 
 
 #: the seeded parameters of a simulated batch (its ``ic_*`` batch columns) that a model can be handed
@@ -149,14 +168,7 @@ def windows(tr: Trajectories, n_hist: int, starts: np.ndarray, batches: np.ndarr
     hist_idx = k[:, None] + off[None, :]
     fut_idx = k[:, None] + stride * np.arange(1, steps + 1)[None, :]
     b = batches[:, None]
-    if stride == 1:
-        acts = tr.actions
-    else:
-        cum = np.concatenate([np.zeros_like(tr.actions[:, :1]), np.cumsum(tr.actions, axis=1, dtype=np.float64)],
-                             axis=1)
-        last = tr.actions.shape[1]
-        hi = np.minimum(np.arange(last) + stride, last)
-        acts = ((cum[:, hi] - cum[:, :last]) / (hi - np.arange(last))[None, :, None]).astype(np.float32)
+    acts = tr.coarse_actions(stride)
     return {
         "states": torch.from_numpy(tr.states[b, hist_idx]),
         "actions": torch.from_numpy(acts[b, hist_idx]),

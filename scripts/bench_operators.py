@@ -9,7 +9,9 @@ measured in the same process and PenSimPy's 421 batch-steps/s; and the
 zoo's FNO reading its window with the other extension (``pad=even`` for the
 zero-padded default), for the cost of the mirrored window; and the first FNO
 above rolled out through its autograd code path (gradients on, none needed),
-the baseline of the buffer-reusing path it takes without autograd.
+the baseline of the buffer-reusing path it takes without autograd. Before
+training, a stride-2 training minibatch's windows with the coarse actions
+kept (``Trajectories.coarse_actions``) against computed at every call.
 
 Ensembles (``--ensembles``, the zoo's v2 ones where published): the rollout
 of all K members evaluated together (stacked weights) against the same
@@ -33,6 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from operators import History, load_pretrained
@@ -149,6 +152,29 @@ def bench_ensemble(name: str, ens) -> None:
           f"({batch * H / g * 1e3:.0f} ms per actor update's world-model part)")
 
 
+def bench_windows(ds, repeats: int = 20) -> None:
+    """A stride-2 training minibatch's windows (256 windows, 32 steps): the coarse actions computed at every call
+    (as before ``Trajectories.coarse_actions`` kept them) against kept."""
+    from operators.data import all_starts, load_trajectories, windows
+
+    tr = load_trajectories(ds, "train")
+    b, k = all_starts(tr, 20, 32, 2)
+    idx = np.random.default_rng(0).integers(0, b.size, 256)
+
+    def rate(clear: bool) -> float:
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            if clear:
+                tr._coarse.clear()
+            windows(tr, 20, k[idx], b[idx], 32, 2)
+        return (time.perf_counter() - t0) / repeats
+
+    windows(tr, 20, k[idx], b[idx], 32, 2)
+    kept, each = rate(False), rate(True)
+    print(f"stride-2 minibatch windows ({tr.n_batches} training batches): {each * 1e3:.1f} ms with the coarse "
+          f"actions computed each call, {kept * 1e3:.2f} ms kept ({each / kept:.0f}x)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-train", action="store_true", help="only the throughput part")
@@ -170,6 +196,7 @@ def main() -> None:
     if not args.skip_train:
         root = Path(tempfile.mkdtemp(prefix="bench-operators-"))
         ds = generate(GenerateConfig(batches=100), root).path
+        bench_windows(ds)
         t0 = time.perf_counter()
         model, record = train(ds, TrainConfig(family="fno"), log=lambda s: None)
         wall = time.perf_counter() - t0
