@@ -59,3 +59,18 @@ def summarize(per_batch: list[dict]) -> dict:
         v = np.array([b[k] for b in per_batch], dtype=float)
         out[k] = {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else 0.0}
     return out
+
+
+def paired_interval(a, b) -> tuple[float, float, float]:
+    """The mean of a - b over paired samples (seeds, batches) and its 95 % t-interval (NaN bounds below 2 pairs)."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape or a.ndim != 1 or a.size == 0:
+        raise ValueError(f"paired samples must be equal-length 1-D sequences (got {a.shape} and {b.shape})")
+    d = a - b
+    m = float(d.mean())
+    if d.size < 2:
+        return m, float("nan"), float("nan")
+    h = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
+    return m, m - h, m + h

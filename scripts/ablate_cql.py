@@ -34,6 +34,7 @@ from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs, set_threads
 from pendata.store import StoreError, atomic_folder, atomic_path, resolve
 from policies.cql import D3RLPY, CQLConfig
+from policies.metrics import paired_interval as paired
 from policies.td3 import TD3Config
 from policies.train import AgentConfig, train_agent
 
@@ -130,15 +131,6 @@ def recipe_job(seeds: list[int]) -> list[float]:
     from policies.evaluate import run_policy
 
     return [b["yield_kg"] for b in run_policy(RecipePolicy(), seeds, obs="online")["per_batch"]]
-
-
-def paired(a: list[float], b: list[float]) -> tuple[float, float, float]:
-    """Mean of a - b and its 95 % t-interval."""
-    from scipy import stats
-
-    d = np.asarray(a) - np.asarray(b)
-    h = stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
-    return float(d.mean()), float(d.mean() - h), float(d.mean() + h)
 
 
 def readme(res: dict, command: str) -> str:

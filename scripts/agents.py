@@ -78,6 +78,7 @@ from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
 from policies.cql import D3RLPY, CQLConfig
 from policies.hybrid import HybridConfig
+from policies.metrics import paired_interval
 from policies.td3 import TD3Config
 from policies.train import TRAIN_SEED0, AgentConfig, train_agent
 
@@ -295,13 +296,8 @@ def references(eval_seeds: list[int], train_seeds: list[int], log) -> dict:
 
 
 def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
-    from scipy import stats
-
-    m = float(d.mean())
-    if d.size < 2:
-        return m, float("nan"), float("nan")
-    h = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
-    return m, m - h, m + h
+    """The mean of differences ``d`` and its 95 % t-interval."""
+    return paired_interval(d, np.zeros(len(d)))
 
 
 def _paired(a: dict, b: dict) -> dict:

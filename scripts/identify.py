@@ -43,7 +43,6 @@ from pathlib import Path
 import numpy as np
 import torch
 from compare_families import KEY, parse_spec, per_batch, trained
-from scipy import stats
 
 from operators.base import MODEL_INPUTS, STATES, ModelError
 from operators.data import load_trajectories
@@ -52,6 +51,7 @@ from operators.train import TrainConfig
 from pendata.generate import GenerateConfig, generate
 from pendata.schema import BATCH_HOURS, window_points
 from pendata.store import atomic_folder
+from policies.metrics import paired_interval
 
 REPO = Path(__file__).resolve().parent.parent
 #: the rows that score a prediction: the key channels' full nRMSE and the median |yield error|
@@ -88,9 +88,8 @@ def gap_closed(model: float, mean: float, floor: float) -> float | None:
 
 def paired(a: np.ndarray, b: np.ndarray) -> dict:
     """Mean of a - b over batches with a 95 % t-interval."""
-    d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    half = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
-    return {"mean_diff": float(d.mean()), "ci95": [float(d.mean() - half), float(d.mean() + half)]}
+    m, lo, hi = paired_interval(a, b)
+    return {"mean_diff": m, "ci95": [lo, hi]}
 
 
 def parse_windows(text: str) -> list[float]:

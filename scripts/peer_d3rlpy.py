@@ -36,7 +36,6 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -80,10 +79,11 @@ def evaluation(policy, seeds: list[int]) -> dict:
 
 
 def paired(a, b) -> dict:
+    from policies.metrics import paired_interval
+
+    m, lo, hi = paired_interval(a, b)
     d = np.asarray(a) - np.asarray(b)
-    half = stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size)
-    return {"mean": float(d.mean()), "ci95": [float(d.mean() - half), float(d.mean() + half)],
-            "wins": int(np.sum(d > 0)), "n": int(d.size)}
+    return {"mean": m, "ci95": [lo, hi], "wins": int(np.sum(d > 0)), "n": int(d.size)}
 
 
 def versions() -> dict:

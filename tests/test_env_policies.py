@@ -368,3 +368,15 @@ def test_the_estimated_mpc_probe_mixes_what_its_clones_know_and_refuses_the_held
     assert not np.allclose(c.DIST[0, 100:], c.DIST[1, 100:]) and not c.DIST[:, :59].any()
     c = probe._clone(env, 1, 0, 60, "ukf", "mean", "none")
     assert (c.BASE == NOMINAL_BASE).all() and not c.DIST.any()
+
+
+def test_the_paired_interval_is_the_mean_difference_with_its_t_interval():
+    from policies.metrics import paired_interval
+
+    m, lo, hi = paired_interval([1.0, 2.0, 3.0, 4.0], [0.0, 0.0, 0.0, 0.0])
+    half = 3.182446305284263 * np.std([1, 2, 3, 4], ddof=1) / 2.0     # t(0.975, 3) * sd / sqrt(4)
+    assert m == 2.5 and lo == pytest.approx(2.5 - half) and hi == pytest.approx(2.5 + half)
+    m, lo, hi = paired_interval([3.0], [1.0])
+    assert m == 2.0 and np.isnan(lo) and np.isnan(hi)                 # one pair: no interval
+    with pytest.raises(ValueError, match="equal-length"):
+        paired_interval([1.0, 2.0], [1.0])
