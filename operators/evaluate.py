@@ -55,16 +55,42 @@ def one_step(model: WorldModel, tr: Trajectories, max_samples: int = 20000, seed
     return dict(zip(model.config.states, r.tolist()))
 
 
-@torch.no_grad()
-def full_rollouts(model: WorldModel, tr: Trajectories) -> np.ndarray:
-    """Open-loop predictions (B, n, S) of whole batches; the first window is the data."""
+def _history_and_future(model: WorldModel, tr: Trajectories, sl=slice(None)):
     n_hist = n_history(model, tr)
     k0 = n_hist - 1
-    h = History(torch.from_numpy(tr.states[:, :n_hist]), torch.from_numpy(tr.actions[:, :n_hist]),
-                torch.from_numpy(tr.t[:, :n_hist].astype(np.float32)))
-    fut = torch.from_numpy(tr.actions[:, k0:-1])
-    dts = torch.from_numpy(np.diff(tr.t[:, k0:], axis=1).astype(np.float32))
-    pred = model.rollout(h, fut, dts).numpy()
+    h = History(torch.from_numpy(tr.states[sl, :n_hist]), torch.from_numpy(tr.actions[sl, :n_hist]),
+                torch.from_numpy(tr.t[sl, :n_hist].astype(np.float32)))
+    fut = torch.from_numpy(tr.actions[sl, k0:-1])
+    dts = torch.from_numpy(np.diff(tr.t[sl, k0:], axis=1).astype(np.float32))
+    return n_hist, h, fut, dts
+
+
+def _loop(model: WorldModel, tr: Trajectories, h: History, loop: bool):
+    """With ``loop``, the feedback of the plant's PAA loop run on the model's own PAA (None where the model
+    does not read the PAA feed: it predicts it); else None, the logged inputs."""
+    if not loop:
+        return None
+    from .surrogate import PaaLoop
+
+    pl = PaaLoop.for_model(model.config, h, tr.dt_h)
+    return None if pl is None else pl.actions
+
+
+def reads_paa_feed(model: WorldModel) -> bool:
+    """Whether a model takes the PAA feed as an input and has the PAA state the plant's loop reads."""
+    return "Fpaa" in model.config.actions and "PAA" in model.config.states
+
+
+@torch.no_grad()
+def full_rollouts(model: WorldModel, tr: Trajectories, loop: bool = False) -> np.ndarray:
+    """Open-loop predictions (B, n, S) of whole batches; the first window is the data.
+
+    ``loop``: a model that reads the PAA feed gets the feed of the plant's PAA loop run on its own
+    predicted PAA (``operators.surrogate.PaaLoop``, as every imagined batch in control) instead of the
+    logged feed, which on a plant with the loop on is the loop's answer to the batch's true PAA.
+    """
+    n_hist, h, fut, dts = _history_and_future(model, tr)
+    pred = model.rollout(h, fut, dts, feedback=_loop(model, tr, h, loop)).numpy()
     return np.concatenate([tr.states[:, :n_hist], pred], axis=1)
 
 
@@ -77,9 +103,9 @@ def batch_yield(states: np.ndarray, tr: Trajectories, names) -> np.ndarray:
     return (v[:, -1] * p[:, -1] + removed) / 1000.0
 
 
-def rollout_metrics(model: WorldModel, tr: Trajectories) -> dict:
-    """nRMSE per channel at the horizons of HORIZONS_H, and the final-yield errors."""
-    return metrics_of_rollouts(full_rollouts(model, tr), tr, n_history(model, tr), model.config.states)
+def rollout_metrics(model: WorldModel, tr: Trajectories, loop: bool = False) -> dict:
+    """nRMSE per channel at the horizons of HORIZONS_H, and the final-yield errors (``loop``: ``full_rollouts``'s)."""
+    return metrics_of_rollouts(full_rollouts(model, tr, loop), tr, n_history(model, tr), model.config.states)
 
 
 def metrics_of_rollouts(pred: np.ndarray, tr: Trajectories, n_hist: int, names) -> dict:
@@ -95,18 +121,14 @@ def metrics_of_rollouts(pred: np.ndarray, tr: Trajectories, n_hist: int, names) 
 
 
 @torch.no_grad()
-def member_full_rollouts(model, tr: Trajectories, chunk: int = 64) -> np.ndarray:
-    """Every ensemble member's open-loop predictions (K, B, n, S) of whole batches; the first window is the data."""
-    n_hist = n_history(model, tr)
-    k0 = n_hist - 1
+def member_full_rollouts(model, tr: Trajectories, chunk: int = 64, loop: bool = False) -> np.ndarray:
+    """Every ensemble member's open-loop predictions (K, B, n, S) of whole batches; the first window is the data
+    (``loop``: as ``full_rollouts``'s, each member's feed from its own PAA)."""
     out = []
     for i in range(0, tr.n_batches, chunk):
         sl = slice(i, i + chunk)
-        h = History(torch.from_numpy(tr.states[sl, :n_hist]), torch.from_numpy(tr.actions[sl, :n_hist]),
-                    torch.from_numpy(tr.t[sl, :n_hist].astype(np.float32)))
-        fut = torch.from_numpy(tr.actions[sl, k0:-1])
-        dts = torch.from_numpy(np.diff(tr.t[sl, k0:], axis=1).astype(np.float32))
-        pred = model.member_rollouts(h, fut, dts).numpy()
+        n_hist, h, fut, dts = _history_and_future(model, tr, sl)
+        pred = model.member_rollouts(h, fut, dts, feedback=_loop(model, tr, h, loop)).numpy()
         first = np.broadcast_to(tr.states[None, sl, :n_hist], (pred.shape[0],) + tr.states[sl, :n_hist].shape)
         out.append(np.concatenate([first, pred], axis=2))
     return np.concatenate(out, axis=1)
@@ -150,9 +172,10 @@ def coverage(pred: np.ndarray, tr: Trajectories, n_hist: int, names, scale=None)
     return out
 
 
-def ensemble_metrics(model, tr: Trajectories) -> dict:
-    """Each member's rollout metrics beside the ensemble's, and the coverage of its spread (raw and calibrated)."""
-    pred = member_full_rollouts(model, tr)
+def ensemble_metrics(model, tr: Trajectories, loop: bool = False) -> dict:
+    """Each member's rollout metrics beside the ensemble's, and the coverage of its spread (raw and calibrated);
+    ``loop``: ``full_rollouts``'s."""
+    pred = member_full_rollouts(model, tr, loop=loop)
     n_hist, names = n_history(model, tr), model.config.states
     scale = model.spread_scale.numpy()
     return {"members": [metrics_of_rollouts(p, tr, n_hist, names) for p in pred],

@@ -46,7 +46,7 @@ import torch
 from operators import load_pretrained
 from operators.base import STATES, load
 from operators.data import in_model_channels, load_for_model, load_trajectories
-from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
+from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, reads_paa_feed, references, rollout_metrics
 from operators.pairs import PULSES
 from operators.response import (
     INPUTS,
@@ -68,6 +68,7 @@ from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.parallel import set_threads
 from pendata.store import atomic_folder
+from policies.metrics import paired_interval
 
 REPO = Path(__file__).resolve().parent.parent
 #: the data variants of the ablation: the generator config of each (seeds disjoint from the held-out ones)
@@ -191,11 +192,12 @@ def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -
     return folder, secs
 
 
-def _accuracy(model, tr) -> dict:
-    """Full-rollout nRMSE and yield errors; for an ensemble also its members' and its coverage by horizon."""
-    out = rollout_metrics(model, tr)
+def _accuracy(model, tr, loop: bool = False) -> dict:
+    """Full-rollout nRMSE and yield errors; for an ensemble also its members' and its coverage by horizon.
+    ``loop``: the PAA feed of the plant's loop on the model's own PAA (``operators.evaluate.full_rollouts``)."""
+    out = rollout_metrics(model, tr, loop)
     if hasattr(model, "member_rollouts"):
-        out["ensemble"] = ensemble_metrics(model, tr)
+        out["ensemble"] = ensemble_metrics(model, tr, loop)
     return out
 
 
@@ -385,7 +387,14 @@ def main() -> int:
                                 lambda m=model, e=ext, d=ext_ds: _accuracy(m, in_model_channels(e, d, None, m.config)))
         refs = _cached(root, "references", {"data": ext.source},
                        lambda d=ext_ds, e=ext: references(d, e, list(STATES), split=None))
-        sets[key] = {"tr": ext, "accuracy": acc, "references": refs}
+        sets[key] = {"tr": ext, "accuracy": acc, "references": refs, "loop": {}}
+        if key == "env":    # a model reading the PAA feed, closed on its own PAA as in control (not the logged feed)
+            for name, model in models.items():
+                if reads_paa_feed(model):
+                    sets[key]["loop"][name] = _cached(
+                        root, "accuracy-loop", {"model": _fingerprint(folders[name]), "data": ext.source,
+                                                "feed": PAA_FEED_VERSION},
+                        lambda m=model, e=ext, d=ext_ds: _accuracy(m, in_model_channels(e, d, None, m.config), True))
     gplans = held_out_plans(gseeds)
     grads = _cached(root, "gradient", {"models": {n: _fingerprint(folders[n])
                                                   for n in models}, "seeds": gseeds, "switch": GRAD_SWITCH_H,
@@ -547,6 +556,26 @@ def _equation_lines(cfg, equations: dict) -> list[str]:
     return L
 
 
+#: the open-loop rows of a model that reads the PAA feed, closed on its own PAA (``operators.evaluate.full_rollouts``)
+LOOP_LABEL = "with the PAA loop on its own PAA"
+LOOP_NOTE = (f"*{LOOP_LABEL}*: a model that reads the PAA feed rolls out with the feed of the plant's PAA loop run on "
+             "its own predicted PAA (`operators.surrogate.PaaLoop`), as it runs in every imagined batch of control, "
+             "instead of the logged feed. On this plant the logged feed is the loop's answer to the batch's true PAA, "
+             "which no imagined batch has; a model that predicts the feed (no PAA feed input) reads the same rows "
+             "either way.")
+
+
+def _no_worse(a: dict, base: dict) -> str:
+    """``a``'s full-rollout X, P, V and median yield error against ``base``'s: met, or the channels worse, with the
+    paired difference of the |yield error| over the batches (percentage points, 95 % t-interval)."""
+    f, b = a["rollout_nrmse"]["full"], base["rollout_nrmse"]["full"]
+    worse = [c for c in ("X", "P", "V") if f[c] > b[c]]
+    if a["yield_error_pct_median"] > base["yield_error_pct_median"]:
+        m, lo, hi = paired_interval(np.abs(a["yield_error_pct"]), np.abs(base["yield_error_pct"]))
+        worse.append(f"yield, |error| {m:+.2f} [{lo:+.2f}, {hi:+.2f}] pp")
+    return "met" if not worse else f"not met (worse: {', '.join(worse)})"
+
+
 def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[str]:
     """Issue 17's acceptance figures, per model, computed from the sections above; the response rows also for
     the equations knowing less of the batch (``equations``), the bound of what a model of its past can meet."""
@@ -598,14 +627,11 @@ def _acceptance_lines(cfg, names, records, grads, sets, equations=None) -> list[
         base = accuracy.get("fno-pensim-v1")
         if base:
             row = f"| open loop no worse than fno-pensim-v1 ({label}; X, P, V, yield) |"
-            b = base["rollout_nrmse"]["full"]
-            for n in names:
-                a = accuracy[n]
-                f = a["rollout_nrmse"]["full"]
-                worse = [c for c in ("X", "P", "V") if f[c] > b[c]] + (
-                    ["yield"] if a["yield_error_pct_median"] > base["yield_error_pct_median"] else [])
-                row += f" {yes(not worse)}" + (f" (worse: {', '.join(worse)})" if worse else "") + " |"
-            L.append(row + rest)
+            L.append(row + "".join(f" {_no_worse(accuracy[n], base)} |" for n in names) + rest)
+        base = st["loop"].get("fno-pensim-v1")
+        if base:
+            row = f"| open loop no worse than fno-pensim-v1 {LOOP_LABEL} ({label}; X, P, V, yield) |"
+            L.append(row + "".join(f" {_no_worse(st['loop'].get(n, accuracy[n]), base)} |" for n in names) + rest)
     mpc = control_rows()
     row = (f"| MPC over the model, oracle, 12 min, seeds {MPC_SEEDS} (>= the perfect-model MPC's gain - 25 %; "
            f"{', '.join(f'`{p.parent.relative_to(REPO)}`' for p in CONTROL_RESULTS)}) |")
@@ -839,8 +865,8 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
               "spread calibrated on the training data's validation batches, the raw std in brackets).", "",
               "| model | full nRMSE X | P | V | median yield error (%) | members' P nRMSE | coverage P 1 h / 10 h / "
               "full |", "|---|---:|---:|---:|---:|---|---|"]
-        for n in names:
-            a = accuracy[n]
+        rows = [(n, accuracy[n]) for n in names] + [(f"{n}, {LOOP_LABEL}", a) for n, a in st["loop"].items()]
+        for n, a in rows:
             f = a["rollout_nrmse"]["full"]
             mem, cov = "–", "–"
             if "ensemble" in a:
@@ -855,6 +881,8 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
             L.append(f"| {ref['model']} | {f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                      f"{ref['yield_error_pct_median']:.2f} | – | – |")
         L.append("")
+        if st["loop"]:
+            L += [LOOP_NOTE, ""]
     L += [REFERENCE_NOTE, ""]
     L += _ablation_lines(ablation, variants, dev)
     L += _acceptance_lines(cfg, names, records, grads, sets, equations)

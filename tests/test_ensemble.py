@@ -161,6 +161,12 @@ def test_spread_calibration_holds_95_percent_where_it_was_fitted(data, ensembles
     # a factor above 1 widens, below 1 narrows
     for c, s in zip(ens.config.states, scale):
         assert (cov[c] >= raw[c]) == (s >= 1) or cov[c] == raw[c]
+    # whole-batch rollouts closed on the members' own PAA: each member's feed its own loop's, the mean the model's
+    from operators.evaluate import full_rollouts
+
+    looped = member_full_rollouts(ens, va, loop=True)
+    assert looped.shape == pred.shape and not np.allclose(looped, pred)
+    np.testing.assert_allclose(looped.mean(axis=0), full_rollouts(ens, va, loop=True), rtol=1e-5, atol=1e-4)
 
 
 def test_benchmark_reports_each_member_and_the_coverage(data, ensembles):

@@ -303,6 +303,60 @@ def test_the_surrogate_and_the_rollouts_feed_the_model_through_the_paa_loop(trai
     assert PaaLoop.for_model(no_paa, h, 0.2) is None                  # no PAA state: the commanded feed acts
 
 
+def test_windows_at_a_stride_sample_the_states_and_average_the_actions_over_each_coarse_interval(data):
+    tr = load_trajectories(data, "train")
+    starts, batches = np.array([30, 57, 100]), np.array([0, 1, 2])
+    w = windows(tr, 4, starts, batches, 3, stride=2)
+    for i, (k, b) in enumerate(zip(starts, batches)):
+        hist = k + 2 * np.arange(-3, 1)
+        np.testing.assert_array_equal(w["states"][i].numpy(), tr.states[b, hist])
+        np.testing.assert_array_equal(w["targets"][i].numpy(), tr.states[b, k + 2 * np.arange(1, 4)])
+        # the action after a coarse point is the mean of the two fine actions it spans (the flows' volume kept)
+        np.testing.assert_allclose(w["actions"][i].numpy(), (tr.actions[b, hist] + tr.actions[b, hist + 1]) / 2,
+                                   rtol=1e-6)
+        fut = k + 2 * np.arange(0, 3)
+        np.testing.assert_allclose(w["future_actions"][i].numpy(), (tr.actions[b, fut] + tr.actions[b, fut + 1]) / 2,
+                                   rtol=1e-6)
+        np.testing.assert_allclose(w["dts"][i].numpy(), 2 * tr.dt_h, rtol=1e-6)
+    # the coarse actions are computed once per stride and follow a new actions array
+    assert tr.coarse_actions(2) is tr.coarse_actions(2) and tr.coarse_actions(1) is tr.actions
+    tr.actions = tr.actions * 2.0
+    np.testing.assert_allclose(windows(tr, 4, starts, batches, 3, stride=2)["actions"].numpy(),
+                               2 * w["actions"].numpy(), rtol=1e-6)
+    last = tr.coarse_actions(2)[:, -1]                                # the last point: its own action alone
+    np.testing.assert_array_equal(last, tr.actions[:, -1])
+
+
+def test_whole_batch_rollouts_can_close_the_paa_loop_on_the_models_own_paa(data, trained):
+    """``full_rollouts(loop=True)``: after 10 h the feed is the loop's on the model's PAA, whatever was logged."""
+    from operators.base import MODEL_INPUTS, STATES
+    from operators.data import in_model_channels
+    from operators.evaluate import full_rollouts, metrics_of_rollouts, n_history, reads_paa_feed, rollout_metrics
+    from operators.registry import MODELS
+
+    model, _ = trained["fno"]
+    tr = load_trajectories(data, "test")
+    j = model.config.actions.index("Fpaa")
+    other = load_trajectories(data, "test")
+    late = tr.t >= 10.5                                   # the loop acts from 10 h (the commanded feed before)
+    other.actions[..., j][late] = 0.0
+    assert reads_paa_feed(model)
+    looped, logged = full_rollouts(model, tr, loop=True), full_rollouts(model, tr)
+    np.testing.assert_array_equal(full_rollouts(model, other, loop=True), looped)   # the logged feed is not read
+    assert not np.allclose(full_rollouts(model, other), logged)                   # open loop it is
+    assert not np.allclose(looped, logged)
+    assert rollout_metrics(model, tr, loop=True) == metrics_of_rollouts(looped, tr, n_history(model, tr),
+                                                                        model.config.states)
+    # a model that predicts the feed (no PAA feed input) reads the same rollout either way
+    cfg = ModelConfig(family="fno", hyper={"width": 8, "modes": 2, "layers": 1}, states=(*STATES, "Fpaa"),
+                      actions=MODEL_INPUTS[:-1])
+    torch.manual_seed(0)
+    nofeed = MODELS["fno"](cfg).eval()
+    t2 = in_model_channels(tr, data, "test", cfg)
+    assert not reads_paa_feed(nofeed)
+    np.testing.assert_array_equal(full_rollouts(nofeed, t2, loop=True), full_rollouts(nofeed, t2))
+
+
 def test_a_model_without_the_paa_feed_reads_the_six_inputs_an_agent_moves(data):
     from operators.surrogate import PaaLoop
 

@@ -478,3 +478,23 @@ def test_the_ablation_ensemble_is_the_seeds_models_as_one_calibrated_ensemble(tm
     before = (folder / "model.safetensors").read_bytes()
     assert script.ablation_ensemble(tmp_path, "tiny", "mlp", [0, 1])[0] == folder     # cached: not rebuilt
     assert (folder / "model.safetensors").read_bytes() == before
+
+
+def test_the_open_loop_criterion_names_what_is_worse_and_the_yield_errors_paired_difference(monkeypatch):
+    """scripts/response.py's "no worse than fno-pensim-v1": every channel no worse and the median |yield error| no
+    larger; a larger one is quoted with the batches' paired |error| difference."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import response as script
+
+    def acc(x, p, v, errs):
+        return {"rollout_nrmse": {"full": {"X": x, "P": p, "V": v}}, "yield_error_pct": errs,
+                "yield_error_pct_median": float(np.median(np.abs(errs)))}
+
+    base = acc(0.06, 0.05, 0.06, [1.0, -2.0, 3.0, -4.0])
+    assert script._no_worse(acc(0.05, 0.05, 0.05, [1.0, 2.0, -3.0, 4.0]), base) == "met"    # ties are no worse
+    text = script._no_worse(acc(0.05, 0.06, 0.07, [2.0, -3.0, 4.0, -5.0]), base)
+    assert text == "not met (worse: P, V, yield, |error| +1.00 [+1.00, +1.00] pp)"
+    text = script._no_worse(acc(0.07, 0.04, 0.05, [1.0, -2.0, 5.0, -6.0]), base)
+    assert text.startswith("not met (worse: X, yield, |error| +1.00 [-0.84, +2.84] pp)")
