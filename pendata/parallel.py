@@ -16,8 +16,9 @@ from collections.abc import Callable, Iterator, Sequence
 BACKENDS = ("local", "ray")
 
 
-def set_threads(n: int) -> None:
-    """``n`` threads for torch's operations and for the simulator's kernels (numba, capped at its maximum).
+def set_threads(n: int, kernels: int | None = None) -> None:
+    """``n`` threads for torch's operations and for the simulator's kernels (numba, capped at its maximum);
+    ``kernels``: the kernels' own count instead (a job alone on the machine whose torch work keeps one thread).
 
     Both share one OpenMP runtime: a job that gives torch 1 thread but leaves the kernels at every CPU keeps an
     OpenMP worker spinning between the plant's steps, a whole core of each job (two such jobs on two cores slow
@@ -28,8 +29,9 @@ def set_threads(n: int) -> None:
     import torch
 
     n = max(1, int(n))
+    k = n if kernels is None else max(1, int(kernels))
     torch.set_num_threads(n)
-    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(min(k, numba.config.NUMBA_NUM_THREADS))
 
 
 class BackendError(ValueError):

@@ -253,6 +253,9 @@ def main() -> int:
     ap.add_argument("--ablation-family", default="fno", help="the family the ablation trains (default config)")
     ap.add_argument("--ablation-ensemble", action="store_true",
                     help="also score each variant's models under --ablation-seeds as one ensemble")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="the simulator kernels' threads (the plant's runs, the equations); torch keeps 1, as every "
+                         "figure here was measured (run alone on the machine: its CPU count)")
     ap.add_argument("--root", default=str(Path("/tmp") / "response-root"))
     ap.add_argument("--out", default=str(REPO / "results" / "response-v1"))
     ap.add_argument("--ablation-only", action="store_true",
@@ -260,7 +263,7 @@ def main() -> int:
     ap.add_argument("--ablation-out", help="with --ablation-only: a folder for the ablation's README.md and "
                                            "results.json (e.g. results/response-ablation-v1)")
     args = ap.parse_args()
-    set_threads(1)
+    set_threads(1, kernels=args.threads)
     root = Path(args.root)
     try:
         seeds, dev, gseeds = seed_list(args.seeds), seed_list(args.dev_seeds), seed_list(args.grad_seeds)

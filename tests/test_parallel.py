@@ -50,6 +50,10 @@ def test_a_jobs_threads_are_torchs_and_the_simulator_kernels_together():
         set_threads(top + 3)
         assert (torch.get_num_threads(), numba.get_num_threads()) == (top + 3, top)
         np.testing.assert_array_equal(steps(), one)
+        set_threads(1, kernels=top)                       # a job alone: its kernels on every CPU, torch on one
+        assert (torch.get_num_threads(), numba.get_num_threads()) == (1, top)
+        set_threads(2, kernels=0)
+        assert (torch.get_num_threads(), numba.get_num_threads()) == (2, 1)
     finally:
         torch.set_num_threads(before[0])
         numba.set_num_threads(before[1])
