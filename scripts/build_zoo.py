@@ -23,6 +23,9 @@ moved input (results/response-pulses-v1), the pairs that are events
 (``operators.pairs.pair_events``) left out; ``--ensemble-workers 2`` trains
 two members at once, the same members as one at a time. v3 is the same with
 the events kept (``--ensemble-event-limit 0``): it was trained before the limit.
+v5 leaves the PAA feed out of the inputs (``--ensemble-no-paa-feed``), v6 adds
+``--ensemble-pair-time-bins 8``, v7 is v6 trained for ``--ensemble-epochs 20``
+(v6's members were still improving at their 10th and last epoch).
 
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
@@ -31,6 +34,7 @@ comes from a run of this script.
 
     python scripts/build_zoo.py [--families fno,mlp,lstm] [--ensembles fno,mlp] [--members 5] [--root DIR]
                                 [--out cards] [--ensemble-version v4 --ensemble-pulses --ensemble-workers 2]
+                                [--ensemble-epochs 20]
 """
 from __future__ import annotations
 
@@ -84,6 +88,8 @@ def main() -> int:
     ap.add_argument("--ensemble-pair-time-bins", type=int, default=0, metavar="N",
                     help="with --ensemble-pulses: the pairs' loss units per N parts of the batch the pulse falls in "
                          "(operators train --pair-time-bins); 0: one spread over all pairs")
+    ap.add_argument("--ensemble-epochs", type=int, default=TrainConfig.epochs,
+                    help="training epochs per ensemble member (operators train --epochs)")
     ap.add_argument("--ensemble-no-paa-feed", action="store_true",
                     help="the members leave the PAA feed out of their inputs and predict it "
                          "(operators train --no-paa-feed)")
@@ -208,7 +214,7 @@ def main() -> int:
             pulses = ({**PULSES, "pair_event_limit": args.ensemble_event_limit,
                        "pair_time_bins": args.ensemble_pair_time_bins} if args.ensemble_pulses else {})
             cfg = TrainConfig(family=fam, threads=args.ensemble_threads, paa_feed=not args.ensemble_no_paa_feed,
-                              **pulses)
+                              epochs=args.ensemble_epochs, **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, in_model_channels(etest, eds, "test", model.config), name,
@@ -366,7 +372,7 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                   "a state (`--ensemble-no-paa-feed`; on the env plant the loop sets it from the PAA that production "
                   "consumed, so under logged inputs a model that reads it is told about the batch as it rolls out).",
                   "",
-                  "| model | K | pulse pairs | PAA feed | params | trained (s) | test batches | full nRMSE X | P | V | "
+                  "| model | K | pulse pairs | PAA feed | params | trained (s; epochs) | test batches | full nRMSE X | P | V | "
                   "median yield error (%) | "
                   "members' P nRMSE (min-max) | coverage X / P / V | v1 test: P nRMSE, yield error (%) | "
                   "batch-steps/s @1024 | x PenSimPy |",
@@ -381,7 +387,7 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
             feed = "input" if r.get("paa_feed", True) else "predicted"
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {feed} | "
                          f"{r['params']:,} | "
-                         f"{r['train_seconds']:.0f} | {r['test_batches']} of `{r['test_dataset']['id']}` | "
+                         f"{r['train_seconds']:.0f}; {r['epochs_run']} | {r['test_batches']} of `{r['test_dataset']['id']}` | "
                          f"{f['X']:.4f} | {f['P']:.4f} | {f['V']:.4f} | "
                          f"{r['yield_error_pct_median']:.2f} | {min(mp):.4f}-{max(mp):.4f} | "
                          + " / ".join(f"{c[x]:.2f} ({raw[x]:.2f})" for x in ("X", "P", "V"))
