@@ -570,12 +570,13 @@ LOOP_NOTE = (f"*{LOOP_LABEL}*: a model that reads the PAA feed rolls out with th
 
 def _no_worse(a: dict, base: dict) -> str:
     """``a``'s full-rollout X, P, V and median yield error against ``base``'s: met, or the channels worse, with the
-    paired difference of the |yield error| over the batches (percentage points, 95 % t-interval)."""
+    paired difference of the absolute yield error over the batches (percentage points, mean and 95 % t-interval;
+    no "|" in a table cell)."""
     f, b = a["rollout_nrmse"]["full"], base["rollout_nrmse"]["full"]
     worse = [c for c in ("X", "P", "V") if f[c] > b[c]]
     if a["yield_error_pct_median"] > base["yield_error_pct_median"]:
         m, lo, hi = paired_interval(np.abs(a["yield_error_pct"]), np.abs(base["yield_error_pct"]))
-        worse.append(f"yield, |error| {m:+.2f} [{lo:+.2f}, {hi:+.2f}] pp")
+        worse.append(f"yield; abs. error {m:+.2f} [{lo:+.2f}, {hi:+.2f}] pp")
     return "met" if not worse else f"not met (worse: {', '.join(worse)})"
 
 
@@ -746,7 +747,8 @@ CONTROL_RESULTS = (REPO / "results" / "control-v1" / "results.json",
                    REPO / "results" / "control-ensemble-v1" / "results.json",
                    REPO / "results" / "control-loop-v1" / "results.json",
                    REPO / "results" / "control-nofeed-v1" / "results.json",
-                   REPO / "results" / "control-bins-v1" / "results.json")
+                   REPO / "results" / "control-bins-v1" / "results.json",
+                   REPO / "results" / "control-epochs-v1" / "results.json")
 MPC_SEEDS = "101–110"
 
 
@@ -893,7 +895,7 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
     shown = out.relative_to(REPO) if out.is_relative_to(REPO) else out
     L += [f"Command: `python scripts/response.py --models {args.models} --seeds {args.seeds} --grad-seeds "
           f"{args.grad_seeds} --dev-seeds {args.dev_seeds} --ablation {args.ablation or chr(34) * 2} "
-          f"--ablation-seeds {args.ablation_seeds}"
+          f"--ablation-seeds {args.ablation_seeds}" + (f" --threads {args.threads}" if args.threads != 1 else "")
           + (f" --out {shown}" if out != (REPO / "results" / "response-v1").resolve() else "")
           + f"`; torch {torch.__version__}.", ""]
     return "\n".join(L)

@@ -495,6 +495,6 @@ def test_the_open_loop_criterion_names_what_is_worse_and_the_yield_errors_paired
     base = acc(0.06, 0.05, 0.06, [1.0, -2.0, 3.0, -4.0])
     assert script._no_worse(acc(0.05, 0.05, 0.05, [1.0, 2.0, -3.0, 4.0]), base) == "met"    # ties are no worse
     text = script._no_worse(acc(0.05, 0.06, 0.07, [2.0, -3.0, 4.0, -5.0]), base)
-    assert text == "not met (worse: P, V, yield, |error| +1.00 [+1.00, +1.00] pp)"
+    assert text == "not met (worse: P, V, yield; abs. error +1.00 [+1.00, +1.00] pp)"
     text = script._no_worse(acc(0.07, 0.04, 0.05, [1.0, -2.0, 5.0, -6.0]), base)
-    assert text.startswith("not met (worse: X, yield, |error| +1.00 [-0.84, +2.84] pp)")
+    assert text.startswith("not met (worse: X, yield; abs. error +1.00 [-0.84, +2.84] pp)")
