@@ -76,11 +76,6 @@ def _loop(model: WorldModel, tr: Trajectories, h: History, loop: bool):
     return None if pl is None else pl.actions
 
 
-def reads_paa_feed(model: WorldModel) -> bool:
-    """Whether a model takes the PAA feed as an input and has the PAA state the plant's loop reads."""
-    return "Fpaa" in model.config.actions and "PAA" in model.config.states
-
-
 @torch.no_grad()
 def full_rollouts(model: WorldModel, tr: Trajectories, loop: bool = False) -> np.ndarray:
     """Open-loop predictions (B, n, S) of whole batches; the first window is the data.

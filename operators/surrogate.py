@@ -36,6 +36,12 @@ def step_yield_kg(v0, p0, v1, p1, discharge, dt_h: float):
 PAA_FEED_VERSION = 2
 
 
+def reads_paa_feed(config) -> bool:
+    """Whether a model config takes the PAA feed as an input and has the PAA state the plant's loop reads
+    (the models ``PaaLoop`` feeds; one that predicts the feed has no input for it)."""
+    return "PAA" in config.states and "Fpaa" in config.actions
+
+
 class PaaLoop:
     """IndPenSim's PAA loop on a world model's predicted PAA: batched torch, differentiable.
 
@@ -60,7 +66,7 @@ class PaaLoop:
 
     @classmethod
     def for_model(cls, config, history: History, dt_h: float) -> PaaLoop | None:
-        if "PAA" not in config.states or "Fpaa" not in config.actions:
+        if not reads_paa_feed(config):
             return None
         i, j = list(config.states).index("PAA"), list(config.actions).index("Fpaa")
         loop = cls(dt_h, history.states[..., -2, i], history.actions[..., -2, j])

@@ -46,7 +46,7 @@ import torch
 from operators import load_pretrained
 from operators.base import STATES, load
 from operators.data import in_model_channels, load_for_model, load_trajectories
-from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, reads_paa_feed, references, rollout_metrics
+from operators.evaluate import REFERENCE_NOTE, ensemble_metrics, references, rollout_metrics
 from operators.pairs import PULSES
 from operators.response import (
     INPUTS,
@@ -63,7 +63,7 @@ from operators.response import (
     plant_runs,
     response,
 )
-from operators.surrogate import PAA_FEED_VERSION
+from operators.surrogate import PAA_FEED_VERSION, reads_paa_feed
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.parallel import set_threads
@@ -393,7 +393,7 @@ def main() -> int:
         sets[key] = {"tr": ext, "accuracy": acc, "references": refs, "loop": {}}
         if key == "env":    # a model reading the PAA feed, closed on its own PAA as in control (not the logged feed)
             for name, model in models.items():
-                if reads_paa_feed(model):
+                if reads_paa_feed(model.config):
                     sets[key]["loop"][name] = _cached(
                         root, "accuracy-loop", {"model": _fingerprint(folders[name]), "data": ext.source,
                                                 "feed": PAA_FEED_VERSION},

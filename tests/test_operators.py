@@ -331,8 +331,9 @@ def test_whole_batch_rollouts_can_close_the_paa_loop_on_the_models_own_paa(data,
     """``full_rollouts(loop=True)``: after 10 h the feed is the loop's on the model's PAA, whatever was logged."""
     from operators.base import MODEL_INPUTS, STATES
     from operators.data import in_model_channels
-    from operators.evaluate import full_rollouts, metrics_of_rollouts, n_history, reads_paa_feed, rollout_metrics
+    from operators.evaluate import full_rollouts, metrics_of_rollouts, n_history, rollout_metrics
     from operators.registry import MODELS
+    from operators.surrogate import reads_paa_feed
 
     model, _ = trained["fno"]
     tr = load_trajectories(data, "test")
@@ -340,7 +341,7 @@ def test_whole_batch_rollouts_can_close_the_paa_loop_on_the_models_own_paa(data,
     other = load_trajectories(data, "test")
     late = tr.t >= 10.5                                   # the loop acts from 10 h (the commanded feed before)
     other.actions[..., j][late] = 0.0
-    assert reads_paa_feed(model)
+    assert reads_paa_feed(model.config)
     looped, logged = full_rollouts(model, tr, loop=True), full_rollouts(model, tr)
     np.testing.assert_array_equal(full_rollouts(model, other, loop=True), looped)   # the logged feed is not read
     assert not np.allclose(full_rollouts(model, other), logged)                   # open loop it is
@@ -353,7 +354,7 @@ def test_whole_batch_rollouts_can_close_the_paa_loop_on_the_models_own_paa(data,
     torch.manual_seed(0)
     nofeed = MODELS["fno"](cfg).eval()
     t2 = in_model_channels(tr, data, "test", cfg)
-    assert not reads_paa_feed(nofeed)
+    assert not reads_paa_feed(nofeed.config)
     np.testing.assert_array_equal(full_rollouts(nofeed, t2, loop=True), full_rollouts(nofeed, t2))
 
 
