@@ -200,6 +200,16 @@ class History:
                              f"{tuple(self.actions.shape)}, times {tuple(self.t.shape)}")
 
 
+@dataclass
+class Rolling:
+    """Where a stepped rollout stands (``WorldModel.start`` / ``step``): the history window in physical
+    units (its last action slot is the last step's, replaced at the next) and the family's memory of the
+    points before it (None for a model that reads its window only)."""
+
+    history: History
+    memory: object = None
+
+
 class WorldModel(nn.Module):
     """Base class: normalisation, the rate formulation, rollouts, save and load."""
 
@@ -335,13 +345,39 @@ class WorldModel(nn.Module):
 
     def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """The state (B, S) at t_k + dt_next after the history's last point."""
+        return self._next(h, dt_next, self.core)
+
+    def _next(self, h: History, dt_next: torch.Tensor, core) -> torch.Tensor:
+        """``forward`` with the network part ``core(z, dt / 0.2)`` given (a family's stepped variant)."""
         dt = dt_next.reshape(-1, 1).to(h.states.dtype)
         hw = h if self._warp_i is None else History(self.warp(h.states), h.actions, h.t)
         z = self.encode(hw)
-        rate = (self.core(z, dt / 0.2) + self.skip(z[:, -1])) * self.rate_std
+        rate = (core(z, dt / 0.2) + self.skip(z[:, -1])) * self.rate_std
         if self.balances:
             rate = self._balanced(h, rate, dt)
         return self.unwarp(torch.maximum(hw.states[:, -1] + dt * rate, self.lower))
+
+    # -- stepping: every multi-step use of a model (rollouts, imagined batches, the surrogate env) goes
+    # through start / step, so a family that remembers the points before its window (the stateful LSTM)
+    # is the same model in each of them
+    def start(self, h: History) -> Rolling:
+        """A stepped rollout from the history's last point (its last action slot is replaced at each step)."""
+        return Rolling(h)
+
+    def step(self, roll: Rolling, a: torch.Tensor, dt: torch.Tensor) -> tuple[torch.Tensor, Rolling]:
+        """The next state (B, S) under actions a (B, A) held over intervals dt (B), and the rollout after it."""
+        h = roll.history
+        actions = torch.cat([h.actions[:, :-1], a[:, None]], dim=1)
+        nxt, memory = self.advance(History(h.states, actions, h.t), dt, roll.memory)
+        t_next = h.t[:, -1:] + dt.reshape(-1, 1).to(h.t.dtype)
+        return nxt, Rolling(History(torch.cat([h.states[:, 1:], nxt[:, None]], dim=1),
+                                    torch.cat([actions[:, 1:], a[:, None]], dim=1),
+                                    torch.cat([h.t[:, 1:], t_next], dim=1)), memory)
+
+    def advance(self, h: History, dt_next: torch.Tensor, memory=None) -> tuple[torch.Tensor, object]:
+        """``forward`` within a stepped rollout: (next state, the memory the next step reads). A model that
+        reads its window only keeps none."""
+        return self.forward(h, dt_next), None
 
     def rollout(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor, feedback=None) -> torch.Tensor:
         """Predictions (B, T, S) under future_actions (B, T, A) over intervals dts (B, T).
@@ -353,19 +389,14 @@ class WorldModel(nn.Module):
         (a plant loop, ``operators.surrogate.PaaLoop.actions``); else open loop.
         Differentiable with respect to the actions.
         """
-        states, actions, t = h.states, h.actions.clone(), h.t
+        roll = self.start(History(h.states, h.actions.clone(), h.t))
         out = []
         for j in range(future_actions.shape[1]):
             a = future_actions[:, j]
             if feedback is not None:
-                a = feedback(t[:, -1], states[:, -1], a)
-            actions = torch.cat([actions[:, :-1], a[:, None]], dim=1)
-            nxt = self.forward(History(states, actions, t), dts[:, j])
+                a = feedback(roll.history.t[:, -1], roll.history.states[:, -1], a)
+            nxt, roll = self.step(roll, a, dts[:, j])
             out.append(nxt)
-            t_next = t[:, -1:] + dts[:, j:j + 1]
-            states = torch.cat([states[:, 1:], nxt[:, None]], dim=1)
-            actions = torch.cat([actions[:, 1:], a[:, None]], dim=1)
-            t = torch.cat([t[:, 1:], t_next], dim=1)
         return torch.stack(out, dim=1)
 
     def n_params(self) -> int:

@@ -111,6 +111,8 @@ class Ensemble(WorldModel):
         self.hyper = dict(hp)
         self.member_family = hp["family"]
         self.members = nn.ModuleList(FAMILIES[hp["family"]](member_config(config, i)) for i in range(k))
+        #: whether the members carry a memory through a rollout (``operators.lstm``'s stateful option)
+        self.stateful = bool(getattr(self.members[0], "stateful", 0))
         self.register_buffer("spread_scale", torch.tensor(scale, dtype=torch.float32), persistent=False)
         self._cache: tuple | None = None
         #: batch rows per stacked evaluation without autograd (larger batches go in pieces of this size)
@@ -221,17 +223,18 @@ class Ensemble(WorldModel):
         return _lin(P, f"net.{linears[-1]}", x)
 
     def _member_step(self, states: torch.Tensor, actions: torch.Tensor, t: torch.Tensor,
-                     dt_next: torch.Tensor) -> torch.Tensor:
+                     dt_next: torch.Tensor, memory=None) -> tuple[torch.Tensor, object]:
         """Every member's next state (K, B, S) from its own states (K, B, n, S), shared times, and actions
-        shared (B, n, A) or its own (K, B, n, A)."""
+        shared (B, n, A) or its own (K, B, n, A); and, for stateful members (``operators.lstm``), each
+        member's memory after it (``memory``: the memories the step before left, None at a rollout's start)."""
         kk, b = states.shape[:2]
         if actions.dim() == 3:
             actions = actions.expand((kk,) + actions.shape)
-        if b > self.chunk and not torch.is_grad_enabled():     # cache-sized pieces: faster at large batches
+        if b > self.chunk and not torch.is_grad_enabled() and not self.stateful:   # cache-sized pieces
             dt_next = dt_next.reshape(-1).expand(b)
             return torch.cat([self._member_step(states[:, i:i + self.chunk], actions[:, i:i + self.chunk],
-                                                t[i:i + self.chunk], dt_next[i:i + self.chunk])
-                              for i in range(0, b, self.chunk)], dim=1)
+                                                t[i:i + self.chunk], dt_next[i:i + self.chunk])[0]
+                              for i in range(0, b, self.chunk)], dim=1), None
         m0 = self.members[0]
         dt = dt_next.reshape(-1, 1).to(states.dtype)
         physical, states = states, m0.warp(states)          # the members' own units (``WorldModel.warp``)
@@ -242,18 +245,31 @@ class Ensemble(WorldModel):
             core = self._core_fno(P, z, dtk)
         elif self.member_family == "mlp":
             core = self._core_mlp(P, z, dtk)
-        else:                                    # a recurrence: one member at a time
+        elif self.stateful:                      # a recurrence: one member at a time, each with its memory
+            steps = [m.recur(z[i], dt / 0.2, None if memory is None else memory[i])
+                     for i, m in enumerate(self.members)]
+            core, memory = torch.stack([c for c, _ in steps]), [m for _, m in steps]
+        else:
             core = torch.stack([m.core(z[i], dt / 0.2) for i, m in enumerate(self.members)])
         rate = (core + _lin(P, "skip", z[:, :, -1])) * m0.rate_std
         if m0.balances:
             flat = History(physical[:, :, -1].reshape(kk * b, 1, -1), actions[:, :, -1:].reshape(kk * b, 1, -1),
                            t[:, -1:].repeat(kk, 1))
             rate = m0._balanced(flat, rate.reshape(kk * b, -1), dt.repeat(kk, 1)).reshape(kk, b, -1)
-        return m0.unwarp(torch.maximum(states[:, :, -1] + dt * rate, m0.lower))
+        return m0.unwarp(torch.maximum(states[:, :, -1] + dt * rate, m0.lower)), memory
 
     def member_forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """Every member's state (K, B, S) at t_k + dt_next after the history's last point."""
-        return self._member_step(h.states.expand((self.k,) + h.states.shape), h.actions, h.t, dt_next)
+        return self.member_advance(h, dt_next)[0]
+
+    def member_advance(self, h: History, dt_next: torch.Tensor, memory=None) -> tuple[torch.Tensor, object]:
+        """``member_forward`` within a stepped rollout from one shared history (``WorldModel.advance``)."""
+        return self._member_step(h.states.expand((self.k,) + h.states.shape), h.actions, h.t, dt_next, memory)
+
+    def advance(self, h: History, dt_next: torch.Tensor, memory=None) -> tuple[torch.Tensor, object]:
+        """The members' mean next state from a shared history, and their memories."""
+        p, memory = self.member_advance(h, dt_next, memory)
+        return p.mean(dim=0), memory
 
     #: the name policies.hybrid reads
     forward_members = member_forward
@@ -266,13 +282,13 @@ class Ensemble(WorldModel):
         actions, t = h.actions.clone(), h.t            # shared (B, n, A); per member (K, B, n, A) with feedback
         if feedback is not None:
             actions = actions.expand((self.k,) + actions.shape).clone()
-        out = []
+        out, memory = [], None
         for j in range(future_actions.shape[1]):
             a = future_actions[:, j]
             if feedback is not None:
                 a = feedback(t[:, -1], states[:, :, -1], a.expand((self.k,) + a.shape))
             actions = torch.cat([actions[..., :-1, :], a[..., None, :]], dim=-2)
-            nxt = self._member_step(states, actions, t, dts[:, j])
+            nxt, memory = self._member_step(states, actions, t, dts[:, j], memory)
             out.append(nxt)
             states = torch.cat([states[:, :, 1:], nxt[:, :, None]], dim=2)
             actions = torch.cat([actions[..., 1:, :], a[..., None, :]], dim=-2)

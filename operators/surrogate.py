@@ -114,12 +114,18 @@ class SurrogateEnv:
         u = rec[:, :, [RECORD.index(c) for c in cfg.actions]]
         actions = np.concatenate([u[:, 1:], u[:, -1:]], axis=1)
         t = np.tile(np.arange(self.n_hist) * self.dt_h, (len(eng.seeds), 1))
-        self.history = History(torch.tensor(states, dtype=torch.float32), torch.tensor(actions, dtype=torch.float32),
-                               torch.tensor(t, dtype=torch.float32))
+        self.roll = self.model.start(History(torch.tensor(states, dtype=torch.float32),
+                                             torch.tensor(actions, dtype=torch.float32),
+                                             torch.tensor(t, dtype=torch.float32)))
         self.k = k
         self.recipe = tab
         self.loop = PaaLoop.for_model(cfg, self.history, self.dt_h) if self.paa_control else None
         return states[:, -1]
+
+    @property
+    def history(self) -> History:
+        """The window the model reads next (physical units; its last action slot is the last step's)."""
+        return self.roll.history
 
     @torch.no_grad()
     def step(self, u) -> tuple[np.ndarray, np.ndarray]:
@@ -136,15 +142,10 @@ class SurrogateEnv:
         h = self.history
         if self.loop is not None:
             u = self.loop.actions(h.t[:, -1], h.states[:, -1], u)
-        actions = torch.cat([h.actions[:, :-1], u[:, None]], dim=1)
-        dt = torch.full((u.shape[0],), self.dt_h)
-        nxt = self.model(History(h.states, actions, h.t), dt)
+        nxt, self.roll = self.model.step(self.roll, u, torch.full((u.shape[0],), self.dt_h))
         iv, ip = cfg.states.index("V"), cfg.states.index("P")
         reward = step_yield_kg(h.states[:, -1, iv], h.states[:, -1, ip], nxt[:, iv], nxt[:, ip],
                                u[:, cfg.actions.index("discharge")], self.dt_h)
-        self.history = History(torch.cat([h.states[:, 1:], nxt[:, None]], 1),
-                               torch.cat([actions[:, 1:], u[:, None]], 1),
-                               torch.cat([h.t[:, 1:], h.t[:, -1:] + self.dt_h], 1))
         self.k += 1
         self.applied = u.numpy()
         return nxt.numpy(), reward.numpy()

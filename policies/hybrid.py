@@ -190,10 +190,14 @@ class Imagination:
         """Rows of history a rollout starts from: the world model's window."""
         return window_points(model.config.history_hours, dt_h)
 
-    def members(self, h, dt: torch.Tensor) -> torch.Tensor:
-        """Next states of every member (K, B, S): an ensemble's members, or the one model."""
-        per = getattr(self.model, "forward_members", None)
-        return per(h, dt) if per is not None else self.model(h, dt)[None]
+    def members(self, h, dt: torch.Tensor, memory=None) -> tuple[torch.Tensor, object]:
+        """Next states of every member (K, B, S), an ensemble's members or the one model, from one shared
+        window; and the memory the next step reads (``operators.base.WorldModel.advance``)."""
+        per = getattr(self.model, "member_advance", None)
+        if per is not None:
+            return per(h, dt, memory)
+        nxt, memory = self.model.advance(h, dt, memory)
+        return nxt[None], memory
 
     def inputs(self, k: torch.Tensor, a: torch.Tensor, loop, s: torch.Tensor, tk: torch.Tensor) -> torch.Tensor:
         """The plant's inputs (B, 7) at steps k under actions a from states s at times tk: the recipe's
@@ -229,20 +233,17 @@ class Imagination:
         with _frozen(critics):
             s, tk, G = states[:, -1], t[:, -1], torch.zeros(len(k))
             alive, disc = torch.ones(len(k)), 1.0
+            roll = self.model.start(History(states, acts, t))
             for j in range(self.H):
                 a = actor(v.encode(s, tk))
                 u = self.inputs(kk + j, a, loop, s, tk)
                 um = u[:, v.model_inputs]
-                acts = torch.cat([acts[:, :-1], um[:, None]], dim=1)
-                nxt = self.model(History(states, acts, t), dt)
+                nxt, roll = self.model.step(roll, um, dt)
                 r = step_yield_kg(s[:, v.iv], s[:, v.ip], nxt[:, v.iv], nxt[:, v.ip], um[:, v.idis], self.dt_h)
                 G = G + disc * alive * r * self.reward_scale
                 alive = alive * ((kk + j + 1) < self.T).float()
                 disc *= self.gamma
-                states = torch.cat([states[:, 1:], nxt[:, None]], dim=1)
-                acts = torch.cat([acts[:, 1:], um[:, None]], dim=1)
                 tk = tk + self.dt_h
-                t = torch.cat([t[:, 1:], tk[:, None]], dim=1)
                 s = nxt
             z = v.encode(s, tk)
             a = actor(z)
@@ -274,13 +275,14 @@ class Imagination:
         cut_at = np.full(B, -1)
         disagreement = []
         s, tk = states[:, -1], t[:, -1]
+        memory = None
         for k in range(k0, T):
             with torch.no_grad():
                 a = torch.as_tensor(act(v.encode(s, tk), k), dtype=torch.float32)
                 u = self.inputs(torch.full((B,), k), a, loop, s, tk)
                 um = u[:, v.model_inputs]
                 acts = torch.cat([acts[:, :-1], um[:, None]], dim=1)
-                m = self.members(History(states, acts, t), dt)                     # (K, B, S)
+                m, memory = self.members(History(states, acts, t), dt, memory)   # (K, B, S)
                 nxt = m.mean(0)
                 r_m = step_yield_kg(s[:, v.iv], s[:, v.ip], m[..., v.iv], m[..., v.ip], um[:, v.idis], self.dt_h)
                 spread_r = r_m.std(0, unbiased=False) if m.shape[0] > 1 else torch.zeros(B)

@@ -25,7 +25,9 @@ two members at once, the same members as one at a time. v3 is the same with
 the events kept (``--ensemble-event-limit 0``): it was trained before the limit.
 v5 leaves the PAA feed out of the inputs (``--ensemble-no-paa-feed``), v6 adds
 ``--ensemble-pair-time-bins 8``, v7 is v6 trained for ``--ensemble-epochs 20``
-(v6's members were still improving at their 10th and last epoch).
+(v6's members were still improving at their 10th and last epoch). The LSTM
+ensemble (lstm-pensim-v2: v6's config, ``--ensembles lstm --ensemble-hyper
+stateful=1``) carries each member's memory through a rollout (``operators.lstm``).
 
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
@@ -47,8 +49,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from operators.base import STATES, load
+from operators.base import STATES, ModelError, load
 from operators.card import write_model_card
+from operators.cli import parse_hyper
 from operators.data import in_model_channels, load_trajectories
 from operators.evaluate import (
     REFERENCE_NOTE,
@@ -90,6 +93,8 @@ def main() -> int:
                          "(operators train --pair-time-bins); 0: one spread over all pairs")
     ap.add_argument("--ensemble-epochs", type=int, default=TrainConfig.epochs,
                     help="training epochs per ensemble member (operators train --epochs)")
+    ap.add_argument("--ensemble-hyper", action="append", default=[], metavar="KEY=VALUE",
+                    help="a member hyper-parameter, repeatable, as operators train --hyper (e.g. lstm: stateful=1)")
     ap.add_argument("--ensemble-no-paa-feed", action="store_true",
                     help="the members leave the PAA feed out of their inputs and predict it "
                          "(operators train --no-paa-feed)")
@@ -139,6 +144,13 @@ def main() -> int:
         return 2
     families = [f for f in args.families.split(",") if f]
     ensembles = [f for f in args.ensembles.split(",") if f]
+    try:
+        hyper = tuple(parse_hyper(h) for h in args.ensemble_hyper)
+        for fam in ensembles:                   # every ensemble family takes the members' hyper-parameters
+            TrainConfig(family=fam, hyper=hyper)
+    except (ValueError, ModelError) as exc:
+        print(f"build_zoo: --ensemble-hyper: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     root = Path(args.root) if args.root else Path(tempfile.mkdtemp(prefix="zoo-data-"))
@@ -214,7 +226,7 @@ def main() -> int:
             pulses = ({**PULSES, "pair_event_limit": args.ensemble_event_limit,
                        "pair_time_bins": args.ensemble_pair_time_bins} if args.ensemble_pulses else {})
             cfg = TrainConfig(family=fam, threads=args.ensemble_threads, paa_feed=not args.ensemble_no_paa_feed,
-                              epochs=args.ensemble_epochs, **pulses)
+                              epochs=args.ensemble_epochs, hyper=hyper, **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, in_model_channels(etest, eds, "test", model.config), name,

@@ -20,6 +20,9 @@ from pendata.generate import GenerateConfig, generate
 from .inprocess import run_main
 
 FAMS = sorted(FAMILIES)
+#: the ensembles the tests build: each family with its defaults, and the LSTM that carries its memory
+#: through a rollout (``operators.lstm``'s stateful option)
+VARIANTS = {**{f: (f, ()) for f in FAMS}, "lstm-stateful": ("lstm", (("stateful", 1),))}
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,8 @@ def _small(family, **kw):
 
 @pytest.fixture(scope="module")
 def ensembles(data):
-    return {f: train_ensemble(data, _small(f), members=3, log=lambda s: None) for f in FAMS}
+    return {v: train_ensemble(data, _small(f, hyper=hp), members=3, log=lambda s: None)
+            for v, (f, hp) in VARIANTS.items()}
 
 
 def _history(model, batch=4):
@@ -56,10 +60,11 @@ def test_the_ensemble_is_a_loadable_kind():
     assert MODELS["ensemble"] is Ensemble and "ensemble" not in FAMILIES
 
 
-@pytest.mark.parametrize("family", FAMS)
+@pytest.mark.parametrize("family", VARIANTS)
 def test_members_are_the_seeds_and_the_mean_is_the_members_mean(ensembles, family):
     ens, record = ensembles[family]
-    assert ens.k == 3 and ens.member_family == family and len(record["members"]) == 3
+    assert ens.k == 3 and ens.member_family == VARIANTS[family][0] and len(record["members"]) == 3
+    assert ens.stateful == (family == "lstm-stateful")
     assert [ens.config.hyper[f"seed.{k}"] for k in range(3)] == [0, 1, 2]
     h = _history(ens)
     dt = torch.full((4,), 0.2)
@@ -92,7 +97,7 @@ def test_members_are_the_seeds_and_the_mean_is_the_members_mean(ensembles, famil
         assert ens.disagreement(rolls).shape == (4, 6)
 
 
-@pytest.mark.parametrize("family", FAMS)
+@pytest.mark.parametrize("family", VARIANTS)
 def test_an_ensemble_saves_and_loads_bit_identically(ensembles, family, tmp_path):
     ens, _ = ensembles[family]
     ens.save(tmp_path / "e")
@@ -109,7 +114,7 @@ def test_an_ensemble_saves_and_loads_bit_identically(ensembles, family, tmp_path
     assert not any(p.requires_grad for p in frozen.parameters())
 
 
-@pytest.mark.parametrize("family", FAMS)
+@pytest.mark.parametrize("family", VARIANTS)
 def test_ensemble_rollouts_are_differentiable_in_the_actions(ensembles, family):
     ens, _ = ensembles[family]
     h = _history(ens)

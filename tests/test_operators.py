@@ -241,6 +241,43 @@ def test_the_surrogate_env_steps_like_the_engine(trained):
         env.step(np.zeros((3, 7)))
 
 
+@pytest.mark.parametrize("stateful", [0, 1])
+def test_a_stateful_lstm_reads_every_point_since_the_rollouts_start_and_a_windowed_one_the_last_n(data, stateful):
+    model, _ = train(data, _small("lstm", hyper=(("stateful", stateful),)), log=lambda s: None)
+    assert model.stateful == stateful and model.config.hyper["stateful"] == stateful
+    h = _history(model, n=4)             # a short window (any length reads), so the points before it still count
+    n, steps = h.states.shape[1], 6
+    g = torch.Generator().manual_seed(2)
+    fut = torch.randn(3, steps, len(model.config.actions), generator=g) * model.action_std + model.action_mean
+    dts = torch.full((3, steps), 0.2)
+    with torch.no_grad():
+        pred = model.rollout(h, fut, dts)
+        for j in range(steps):
+            # the path so far as one history: the window, the predictions, the actions that acted
+            path = History(torch.cat([h.states, pred[:, :j]], 1),
+                           torch.cat([h.actions[:, :-1], fut[:, :j + 1]], 1),
+                           torch.cat([h.t, h.t[:, -1:] + 0.2 * torch.arange(1, j + 1)], 1))
+            seen = path if stateful else History(path.states[:, -n:], path.actions[:, -n:], path.t[:, -n:])
+            torch.testing.assert_close(pred[:, j], model(seen, dts[:, j]), rtol=1e-5, atol=1e-4)
+        if stateful:       # from the second step on the network reads more than the window model's n points
+            dt = torch.full((3, 1), 1.0)
+            whole = model.core(model.encode(path), dt)
+            last_n = model.core(model.encode(History(path.states[:, -n:], path.actions[:, -n:], path.t[:, -n:])), dt)
+            assert (whole - last_n).abs().max() > 1e-4
+        # the surrogate env steps the same model: its states are the rollout's under the same inputs
+        env = SurrogateEnv(model, paa_control=False)
+        env.reset([1, 2])
+        start = env.history
+        u = start.actions[:, -1:].repeat(1, steps, 1) * torch.linspace(0.9, 1.1, steps)[None, :, None]
+        rolled = model.rollout(start, u, torch.full((2, steps), 0.2))
+        for j in range(steps):
+            nxt, _ = env.step(u[:, j].numpy())
+            np.testing.assert_allclose(nxt, rolled[:, j].numpy(), rtol=1e-5, atol=1e-4)
+    for bad in (2, -1, 0.5):
+        with pytest.raises(ModelError, match="stateful"):
+            _small("lstm", hyper=(("stateful", bad),))
+
+
 def test_the_paa_loop_on_the_plants_own_paa_gives_the_feed_the_plant_applied():
     """``PaaLoop`` is the engine's loop: fed the plant's PAA it reproduces the feed the plant recorded."""
     from operators.surrogate import PaaLoop
