@@ -11,7 +11,10 @@ zero-padded default), for the cost of the mirrored window; and the first FNO
 above rolled out through its autograd code path (gradients on, none needed),
 the baseline of the buffer-reusing path it takes without autograd. Before
 training, a stride-2 training minibatch's windows with the coarse actions
-kept (``Trajectories.coarse_actions``) against computed at every call.
+kept (``Trajectories.coarse_actions``) against computed at every call. The
+LSTM (the first one named) carrying its memory through a rollout
+(``stateful=1``, ``operators.lstm``) beside read window by window: one
+training minibatch's rollout with its backward pass, and its throughput.
 
 Ensembles (``--ensembles``, the zoo's v2 ones where published): the rollout
 of all K members evaluated together (stacked weights) against the same
@@ -42,6 +45,9 @@ from operators import History, load_pretrained
 from operators.evaluate import PENSIMPY_STEPS_PER_S, simulator_steps_per_s, throughput
 from operators.train import TrainConfig, train
 from pendata.generate import GenerateConfig, generate
+
+#: the table's row of the first FNO's autograd code path
+AUTOGRAD = "the first fno, autograd code path (rollout baseline)"
 
 
 def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50, repeats: int = 3, grad: bool = False) -> float:
@@ -175,6 +181,41 @@ def bench_windows(ds, repeats: int = 20) -> None:
           f"actions computed each call, {kept * 1e3:.2f} ms kept ({each / kept:.0f}x)")
 
 
+def _minibatch_seconds(model, batch: int = 256, steps: int = 32, repeats: int = 3) -> float:
+    """One training minibatch's rollout (``operators.train``: 32 steps at batch 256), forward and backward."""
+    n = model.config.n_history
+    g = torch.Generator().manual_seed(0)
+    h = History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
+                torch.zeros(batch, n, len(model.config.actions)) + model.action_mean,
+                torch.arange(n, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h)
+    fut = torch.zeros(batch, steps, len(model.config.actions)) + model.action_mean
+    dts = torch.full((batch, steps), model.config.train_dt_h)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        model.zero_grad()
+        model.rollout(h, fut, dts).square().mean().backward()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def stateful_copy(lstm):
+    """The LSTM with the same weights carrying its memory through a rollout (``operators.lstm``)."""
+    twin = type(lstm)(dataclasses.replace(lstm.config, hyper={**lstm.config.hyper, "stateful": 1}))
+    twin.load_state_dict(lstm.state_dict())
+    return twin.eval()
+
+
+def bench_lstm_minibatch(lstm) -> None:
+    """A training minibatch of the LSTM read window by window (the baseline) against carrying its memory."""
+    windowed = copy.deepcopy(lstm).requires_grad_(True)
+    stateful = stateful_copy(lstm).requires_grad_(True)
+    w, s = _minibatch_seconds(windowed), _minibatch_seconds(stateful)
+    print(f"LSTM training minibatch (32-step rollout at batch 256, forward and backward): {w * 1e3:,.0f} ms "
+          f"reading each window from its first point, {s * 1e3:,.0f} ms carrying the memory (stateful=1): "
+          f"{w / s:.1f}x")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-train", action="store_true", help="only the throughput part")
@@ -214,7 +255,11 @@ def main() -> None:
         models[f"fno with pad={other} (cost only)"] = alt.eval()
         base = copy.deepcopy(fno).requires_grad_(False)
         base.autograd_path = True
-        models["the first fno, autograd code path (rollout baseline)"] = base
+        models[AUTOGRAD] = base
+    lstm = next((m for m in models.values() if m.family == "lstm" and not m.stateful), None)
+    if lstm is not None:
+        bench_lstm_minibatch(lstm)
+        models["lstm with stateful=1 (cost only)"] = stateful_copy(lstm)
     sim = simulator_steps_per_s()
     print(f"our simulator: {sim:,.0f} batch-steps/s (100 batches); PenSimPy: {PENSIMPY_STEPS_PER_S:,.0f}")
     print("| model | params | steps/s b=1 | batch-steps/s b=1024 | rollout b=1024 | x PenSimPy | x our simulator |")
@@ -228,7 +273,7 @@ def main() -> None:
               f"{roll / PENSIMPY_STEPS_PER_S:,.0f} | {roll / sim:.2f} |")
     if fno is not None:
         first = next(k for k, m in models.items() if m is fno)
-        print(f"{first}: rollout without autograd {rolls[first] / rolls[list(rolls)[-1]]:.2f}x its autograd code path")
+        print(f"{first}: rollout without autograd {rolls[first] / rolls[AUTOGRAD]:.2f}x its autograd code path")
 
 
 if __name__ == "__main__":
