@@ -22,7 +22,8 @@ agent needs besides:
 
 Members are evaluated together, not looped: their weights are stacked
 (K, ...) and every layer is one batched matrix product over the members
-(FNO and MLP; the LSTM's recurrence loops over members). One checkpoint
+(FNO and MLP; the LSTM's recurrence loops over members, and stateful LSTM
+members each carry their own memory through a rollout). One checkpoint
 folder (``config.json`` naming ``family: "ensemble"`` and, in scalar
 ``hyper`` entries, the members' family, hyper-parameters and seeds; ``model.safetensors`` holding
 ``members.<k>.<name>``) loads with ``operators.load`` / ``load_pretrained``.

@@ -54,6 +54,7 @@ from pendata.store import atomic_folder
 from policies.metrics import paired_interval
 
 REPO = Path(__file__).resolve().parent.parent
+DEFAULT_OUT = REPO / "results" / "identify-v1"
 #: the rows that score a prediction: the key channels' full nRMSE and the median |yield error|
 METRICS = (*KEY, "yield")
 
@@ -111,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="batches of the disjoint held-out dataset (pendata generate --seed 1)")
     ap.add_argument("--epochs", type=int, help="override the default training epochs (a quick check)")
     ap.add_argument("--root", help="datasets and trained checkpoints (default: a temporary folder)")
-    ap.add_argument("--out", default=str(REPO / "results" / "identify-v1"))
+    ap.add_argument("--out", default=str(DEFAULT_OUT))
     args = ap.parse_args(argv)
     try:
         windows = parse_windows(args.windows)
@@ -333,8 +334,17 @@ def readme(args, families, windows, seeds, ext, ds, summary, refs, runs) -> str:
     L += ["", f"Training times (2 threads): {secs}.", "",
           f"Command: `python scripts/identify.py --families {args.families} --windows {args.windows} "
           f"--seeds {args.seeds} --external-batches {args.external_batches}"
-          + (f" --epochs {args.epochs}" if args.epochs else "") + f"`; torch {torch.__version__}.", ""]
+          + (f" --epochs {args.epochs}" if args.epochs else "") + _out_flag(args.out)
+          + f"`; torch {torch.__version__}.", ""]
     return "\n".join(L)
+
+
+def _out_flag(out: str) -> str:
+    """`` --out DIR`` (relative to the repository where it lies inside) unless it is the default folder."""
+    path = Path(out).resolve()
+    if path == DEFAULT_OUT:
+        return ""
+    return f" --out {path.relative_to(REPO) if path.is_relative_to(REPO) else path}"
 
 
 if __name__ == "__main__":
