@@ -630,3 +630,44 @@ def test_the_equations_warm_up_is_the_mean_plant_under_the_actor_and_keeps_its_s
     plant = TorchPlant.unpack(buf.plant[:1, k], np.array([k]), 6)
     y = [float(plant.step(torch.as_tensor(u[k + j][None]))[0]) for j in range(3)]
     assert y == pytest.approx(rows[0, k:k + 3, RECORD.index("yield_kg")], rel=5e-3)
+
+
+def test_imagined_batches_and_the_model_based_loss_step_a_stateful_model_as_its_rollout(world):
+    """A world model that carries a memory (the stateful LSTM) is the same model in the warm-up's imagined
+    batches, in L_WM's rollouts and in ``rollout``: each advances it through start / step."""
+    from operators import History
+    from operators.data import load_trajectories
+    from operators.train import TrainConfig, train
+
+    # a short window (1 h), so what the memory holds from before the window still moves the predictions
+    model, _ = train(world["dataset"], TrainConfig(family="lstm", epochs=1, samples_per_epoch=256, val_samples=128,
+                                                   rollout_steps=2, batch_size=64, history_hours=1.0,
+                                                   hyper=(("hidden", 16), ("stateful", 1))), log=lambda s: None)
+    model.requires_grad_(False)
+    agent, imag, buf = _imagination({**world, "model": model}, horizon=4, batch=8)
+    tr = load_trajectories(world["dataset"], "train", states=model.config.states, actions=model.config.actions)
+    n, k0 = imag.n_hist, imag.T - 8                       # the batches' last 8 steps
+    h = History(*(torch.from_numpy(np.ascontiguousarray(x[:2, k0 - n + 1:k0 + 1]).astype(np.float32))
+                  for x in (tr.states, tr.actions, tr.t)))
+    rng = np.random.default_rng(0)
+    steps = []
+    imag.episodes(h, k0, lambda z, k: rng.uniform(-1, 1, (2, 6)).astype(np.float32), 0.0, 0.0,
+                  on_step=lambda k, step: steps.append(step))
+    assert len(steps) == 8
+    u = torch.from_numpy(np.stack([s["inputs"] for s in steps[:8]], 1))[..., imag.view.model_inputs]
+    rolled = model.rollout(h, u, torch.full(u.shape[:2], 0.2))
+    np.testing.assert_allclose(np.stack([s["states_next"] for s in steps[:8]], 1), rolled.numpy(),
+                               rtol=1e-5, atol=1e-4)
+    # L_WM through the same rollouts: its gradient still matches a finite difference
+    loss, _ = imag.loss(buf, np.random.default_rng(1), agent.actor, (agent.critic1, agent.critic2))
+    loss.backward()
+    bias = agent.actor.net[-1].bias
+    grad, eps, vals = float(bias.grad[0]), 1e-2, []
+    for sgn in (1, -1):
+        with torch.no_grad():
+            bias[0] += sgn * eps
+        vals.append(float(imag.loss(buf, np.random.default_rng(1), agent.actor,
+                                    (agent.critic1, agent.critic2))[0].detach()))
+        with torch.no_grad():
+            bias[0] -= sgn * eps
+    assert grad != 0.0 and (vals[0] - vals[1]) / (2 * eps) == pytest.approx(grad, rel=0.05, abs=1e-4)

@@ -243,9 +243,10 @@ def test_the_surrogate_env_steps_like_the_engine(trained):
 
 @pytest.mark.parametrize("stateful", [0, 1])
 def test_a_stateful_lstm_reads_every_point_since_the_rollouts_start_and_a_windowed_one_the_last_n(data, stateful):
-    model, _ = train(data, _small("lstm", hyper=(("stateful", stateful),)), log=lambda s: None)
+    # a short window (1 h, 6 points), so the points before it still count
+    model, _ = train(data, _small("lstm", history_hours=1.0, hyper=(("stateful", stateful),)), log=lambda s: None)
     assert model.stateful == stateful and model.config.hyper["stateful"] == stateful
-    h = _history(model, n=4)             # a short window (any length reads), so the points before it still count
+    h = _history(model, n=4)             # any window length reads
     n, steps = h.states.shape[1], 6
     g = torch.Generator().manual_seed(2)
     fut = torch.randn(3, steps, len(model.config.actions), generator=g) * model.action_std + model.action_mean
