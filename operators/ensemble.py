@@ -9,7 +9,8 @@ the members' own open-loop rollouts (each member feeds back its own
 predictions), both differentiable in the actions. What an uncertainty-aware
 agent needs besides:
 
-- ``member_forward(h, dt) -> (K, B, S)`` (alias ``forward_members``) and ``member_rollouts(h, a, dts) ->
+- ``member_forward(h, dt) -> (K, B, S)`` (``member_advance(h, dt, memory)`` within a stepped rollout,
+  ``WorldModel.advance``) and ``member_rollouts(h, a, dts) ->
   (K, B, T, S)``: every member, evaluated together;
 - ``spread(preds) -> (..., S)``: the members' standard deviation times the
   per-channel ``spread_scale`` calibrated on the validation batches (so
@@ -271,9 +272,6 @@ class Ensemble(WorldModel):
         """The members' mean next state from a shared history, and their memories."""
         p, memory = self.member_advance(h, dt_next, memory)
         return p.mean(dim=0), memory
-
-    #: the name policies.hybrid reads
-    forward_members = member_forward
 
     def member_rollouts(self, h: History, future_actions: torch.Tensor, dts: torch.Tensor,
                         feedback=None) -> torch.Tensor:

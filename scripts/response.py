@@ -107,7 +107,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-pulses-nofeed": ("excite1000env", {**PULSES, "paa_feed": False}),
             # the same with the pairs' loss units per eighth of the batch the pulse falls in (operators.pairs)
             "excite1000env-pulses-nofeed-bins8": ("excite1000env", {**PULSES, "paa_feed": False,
-                                                                    "pair_time_bins": 8})}
+                                                                    "pair_time_bins": 8}),
+            # fno-pensim-v6's members without the material balances (the MLP's and the LSTM's default, whose
+            # ensembles answer Fg more than v6 does in results/response-families-v1)
+            "excite1000env-pulses-nofeed-bins8-nobal": ("excite1000env", {**PULSES, "paa_feed": False,
+                                                                          "pair_time_bins": 8,
+                                                                          "hyper": (("balances", 0),)})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)

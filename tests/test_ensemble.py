@@ -72,7 +72,10 @@ def test_members_are_the_seeds_and_the_mean_is_the_members_mean(ensembles, famil
         each = ens.member_forward(h, dt)
         assert each.shape == (3, 4, ens.n_states)
         assert torch.equal(ens(h, dt), each.mean(dim=0))
-        assert torch.equal(ens.forward_members(h, dt), each)
+        stepped, memory = ens.member_advance(h, dt)
+        assert torch.equal(stepped, each) and (memory is None) != ens.stateful
+        if ens.stateful:                          # each member's (h, c) after the window's last point
+            assert len(memory) == 3 and all(len(m) == 2 for m in memory)
         # every member evaluated together is that member evaluated alone
         for k, m in enumerate(ens.members):
             torch.testing.assert_close(each[k], m(h, dt), rtol=1e-5, atol=1e-4)
