@@ -272,3 +272,25 @@ def test_the_published_ensembles_load_as_one_model_and_predict(name, family, dat
     assert f"{metrics['ensemble']['coverage']['full']['P']:.3f}" in card
     err = one_step(ens, load_trajectories(data, "test"))
     assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
+
+
+def test_the_published_lstm_ensemble_is_v6s_training_with_stateful_members(data):
+    from operators.data import load_for_model
+    from operators.evaluate import one_step
+
+    ens, v6 = load_pretrained("lstm-pensim-v2"), load_pretrained("fno-pensim-v6")
+    assert ens.k == 5 and ens.member_family == "lstm" and ens.stateful and all(m.stateful == 1 for m in ens.members)
+    assert ens.config.hyper["member.stateful"] == 1 and ens.config.dataset == v6.config.dataset
+    assert ({k: v for k, v in ens.config.training.items() if k not in ("family", "hyper")}
+            == {k: v for k, v in v6.config.training.items() if k not in ("family", "hyper")})
+    assert "Fpaa" in ens.config.states and "Fpaa" not in ens.config.actions      # the feed predicted, not read
+    te = load_for_model(data, "test", ens.config)
+    err = one_step(ens, te)
+    assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
+    # each member carries its own memory through the ensemble's rollout: the members' own rollouts
+    h = _history(ens)
+    fut, dts = _future(ens)
+    with torch.no_grad():
+        rolls = ens.member_rollouts(h, fut, dts)
+        for k in (0, 4):
+            torch.testing.assert_close(rolls[k], ens.members[k].rollout(h, fut, dts), rtol=1e-5, atol=1e-3)
