@@ -50,19 +50,24 @@ from pendata.generate import GenerateConfig, generate
 AUTOGRAD = "the first fno, autograd code path (rollout baseline)"
 
 
-def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50, repeats: int = 3, grad: bool = False) -> float:
-    """Batch-steps per second of model.rollout (window shifting included) at this batch size, median of repeats.
-
-    ``grad=True`` runs the rollout with autograd on but nothing requiring a
-    gradient: the FNO's autograd code path, the baseline of its in-place one.
-    """
+def _rollout_inputs(model, batch: int, steps: int):
+    """A seeded history window, the training mean actions and intervals for a ``steps``-step rollout."""
     n = model.config.n_history
     g = torch.Generator().manual_seed(0)
     h = History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
                 torch.zeros(batch, n, len(model.config.actions)) + model.action_mean,
                 torch.arange(n, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h)
     fut = torch.zeros(batch, steps, len(model.config.actions)) + model.action_mean
-    dts = torch.full((batch, steps), model.config.train_dt_h)
+    return h, fut, torch.full((batch, steps), model.config.train_dt_h)
+
+
+def rollout_steps_per_s(model, batch: int = 1024, steps: int = 50, repeats: int = 3, grad: bool = False) -> float:
+    """Batch-steps per second of model.rollout (window shifting included) at this batch size, median of repeats.
+
+    ``grad=True`` runs the rollout with autograd on but nothing requiring a
+    gradient: the FNO's autograd code path, the baseline of its in-place one.
+    """
+    h, fut, dts = _rollout_inputs(model, batch, steps)
     with torch.set_grad_enabled(grad):
         model.rollout(h, fut[:, :2], dts[:, :2])
         rates = []
@@ -183,13 +188,7 @@ def bench_windows(ds, repeats: int = 20) -> None:
 
 def _minibatch_seconds(model, batch: int = 256, steps: int = 32, repeats: int = 3) -> float:
     """One training minibatch's rollout (``operators.train``: 32 steps at batch 256), forward and backward."""
-    n = model.config.n_history
-    g = torch.Generator().manual_seed(0)
-    h = History(torch.randn(batch, n, model.n_states, generator=g).abs() * model.state_std + model.state_mean,
-                torch.zeros(batch, n, len(model.config.actions)) + model.action_mean,
-                torch.arange(n, dtype=torch.float32).repeat(batch, 1) * model.config.train_dt_h)
-    fut = torch.zeros(batch, steps, len(model.config.actions)) + model.action_mean
-    dts = torch.full((batch, steps), model.config.train_dt_h)
+    h, fut, dts = _rollout_inputs(model, batch, steps)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
