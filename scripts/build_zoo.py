@@ -27,7 +27,8 @@ v5 leaves the PAA feed out of the inputs (``--ensemble-no-paa-feed``), v6 adds
 ``--ensemble-pair-time-bins 8``, v7 is v6 trained for ``--ensemble-epochs 20``
 (v6's members were still improving at their 10th and last epoch). The LSTM
 ensemble (lstm-pensim-v2: v6's config, ``--ensembles lstm --ensemble-hyper
-stateful=1``) carries each member's memory through a rollout (``operators.lstm``).
+stateful=1``) carries each member's memory through a rollout (``operators.lstm``);
+lstm-pensim-v3 is the same trained for ``--ensemble-epochs 20``.
 
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep

@@ -274,11 +274,12 @@ def test_the_published_ensembles_load_as_one_model_and_predict(name, family, dat
     assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
 
 
-def test_the_published_lstm_ensemble_is_v6s_training_with_stateful_members(data):
+@pytest.mark.parametrize("name,fno", [("lstm-pensim-v2", "fno-pensim-v6"), ("lstm-pensim-v3", "fno-pensim-v7")])
+def test_the_published_lstm_ensembles_are_the_fnos_training_with_stateful_members(data, name, fno):
     from operators.data import load_for_model
     from operators.evaluate import one_step
 
-    ens, v6 = load_pretrained("lstm-pensim-v2"), load_pretrained("fno-pensim-v6")
+    ens, v6 = load_pretrained(name), load_pretrained(fno)
     assert ens.k == 5 and ens.member_family == "lstm" and ens.stateful and all(m.stateful == 1 for m in ens.members)
     assert ens.config.hyper["member.stateful"] == 1 and ens.config.dataset == v6.config.dataset
     assert ({k: v for k, v in ens.config.training.items() if k not in ("family", "hyper")}
