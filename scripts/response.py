@@ -754,7 +754,8 @@ CONTROL_RESULTS = (REPO / "results" / "control-v1" / "results.json",
                    REPO / "results" / "control-nofeed-v1" / "results.json",
                    REPO / "results" / "control-bins-v1" / "results.json",
                    REPO / "results" / "control-epochs-v1" / "results.json",
-                   REPO / "results" / "control-families-v1" / "results.json")
+                   REPO / "results" / "control-families-v1" / "results.json",
+                   REPO / "results" / "control-lstm-epochs-v1" / "results.json")
 MPC_SEEDS = "101–110"
 
 
