@@ -95,7 +95,7 @@ CQL_SETTINGS = {"ours": ({}, {}), "d3rlpy": D3RLPY}
 def method_configs(online_batches: int, envs: int, updates_per_step: float, eval_seeds: tuple[int, ...],
                    world_fno: str, world_mlp: str, dataset: str, root: str | None,
                    cql_fields: dict | None = None, hybrid_fields: dict | None = None,
-                   cql_settings: str = "ours") -> dict[str, AgentConfig]:
+                   cql_settings: str = "ours", world_lstm: str = "lstm-pensim-v3") -> dict[str, AgentConfig]:
     """Every method's training config (seed 0); a run's seed replaces it. ``cql_fields`` and
     ``hybrid_fields`` override CQLConfig's and HybridConfig's defaults (None values ignored);
     ``cql_settings="d3rlpy"`` gives cql and cql-td3 d3rlpy's CQL (``policies.cql.D3RLPY``: SAC's actor and
@@ -119,6 +119,9 @@ def method_configs(online_batches: int, envs: int, updates_per_step: float, eval
         "hybrid-fno": AgentConfig(algo="hybrid", obs="estimated", start_steps=0, hybrid=hyb, **common),
         "hybrid-mlp": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
                                   hybrid=replace(hyb, model=world_mlp), **common),
+        # the third family: the stateful LSTM ensemble, its memory carried along every imagined rollout
+        "hybrid-lstm": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
+                                   hybrid=replace(hyb, model=world_lstm), **common),
         "hybrid-fno-no-warmup": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
                                             hybrid=replace(hyb, warmup_batches=0), **common),
         "hybrid-fno-no-penalty": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
@@ -139,8 +142,8 @@ def method_configs(online_batches: int, envs: int, updates_per_step: float, eval
 EQUATION_PAIRS = (("hybrid-equations-warmup", "hybrid-equations"), ("hybrid-equations", "td3"),
                   ("hybrid-equations-warmup", "td3"), ("hybrid-equations", "hybrid-fno-no-warmup"),
                   ("hybrid-equations-warmup", "hybrid-fno"))
-#: the hybrids whose targets (issue 16's acceptance) the README checks
-TARGETED = ("hybrid-fno", "hybrid-equations", "hybrid-equations-warmup")
+#: the hybrids whose targets (issue 16's acceptance, set for hybrid-fno) the README checks: every world model's
+TARGETED = ("hybrid-fno", "hybrid-mlp", "hybrid-lstm", "hybrid-equations", "hybrid-equations-warmup")
 
 
 def _key(cfg: AgentConfig) -> str:
@@ -590,15 +593,16 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         p = paired[name]
         return f"hybrid-fno {_how(p)} {name} ({_said(p)})"
 
-    said = [verdict(n) for n in ("td3", "cql-td3", "hybrid-mlp") if n in paired]
+    said = [verdict(n) for n in ("td3", "cql-td3", "hybrid-mlp", "hybrid-lstm") if n in paired]
     if said:
         lines += ["", "Verdict (a difference counts where its interval over the held-out seeds excludes 0 and every "
                   "shared training seed gives it the same sign): " + "; ".join(said) + "."]
-        if "hybrid-mlp" in paired:
-            how = _how(paired["hybrid-mlp"])
-            lines.append("Does the FNO matter? " + ("yes, for the better" if how == "beats" else
-                                                     "yes, for the worse: the MLP world model does better"
-                                                     if how == "loses to" else "not resolved at these seeds") + ".")
+        against = [(n, fam) for n, fam in (("hybrid-mlp", "MLP"), ("hybrid-lstm", "LSTM")) if n in paired]
+        if against:
+            lines.append("Does the FNO matter? " + "; ".join(
+                f"against the {fam} world model: " + {"beats": "yes, for the better",
+                                                      "loses to": f"yes, for the worse (the {fam} does better)"}.get(
+                    _how(paired[n]), "not resolved at these seeds") for n, fam in against) + ".")
     eq = res["analysis"].get("paired_hybrid_equations", [])
     if eq:
         lines += ["", "## The hybrid through IndPenSim's own equations", "",
@@ -817,6 +821,7 @@ def parser() -> argparse.ArgumentParser:
                     "where settings are chosen (e.g. 201-220; default none)")
     ap.add_argument("--world-fno", default="fno-pensim-v6", help="the hybrid's FNO world model (zoo name or folder)")
     ap.add_argument("--world-mlp", default="mlp-pensim-v4", help="the MLP ablation's world model")
+    ap.add_argument("--world-lstm", default="lstm-pensim-v3", help="the LSTM ablation's world model (hybrid-lstm)")
     ap.add_argument("--dataset", default="pensim/indpensim-excite-env",
                     help="CQL's offline data (the world models name their own)")
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
@@ -861,7 +866,7 @@ def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[s
                           {"horizon": args.horizon, "wm_batch": args.wm_batch, "penalty": args.penalty,
                            "cut": args.cut,
                            "warmup_batches": args.warmup_batches, "select": args.select},
-                          cql_settings=args.cql_settings)
+                          cql_settings=args.cql_settings, world_lstm=args.world_lstm)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,8 +4,9 @@ One TD3 actor update (the critic's value of the actor's action, backward, an
 Adam step) against one hybrid actor update (the same plus L_WM: an H-step
 imagined rollout of the world model from buffer windows, the critics' value
 at its end, backward through all of it), at the same batch. The world
-model's share: its forward passes inside the rollout and the backward pass
-through them, timed apart. Medians of repeated runs in one process.
+model's share: its H steps inside the rollout (start, then step, as any
+family is stepped) and the backward pass through them, timed apart.
+Medians of repeated runs in one process.
 
     python scripts/bench_agents.py [--model fno-pensim-v1] [--batch 256] [--horizon 10] [--repeat 5]
 """
@@ -112,14 +113,22 @@ def main() -> int:
     h = History(torch.from_numpy(buf.states[e[:, None], rows]), torch.from_numpy(buf.inputs[e[:, None], rows]),
                 torch.from_numpy(buf.t[e[:, None], rows]))
     dt = torch.full((args.batch,), 0.2)
-    t_model = timed(lambda: model(h, dt)) * args.horizon
+    a = h.actions[:, -1]
+
+    def model_steps():
+        """H steps through the stepping contract, as the imagined rollout takes them (a stateful model
+        reads its window once, then carries its memory)."""
+        roll = model.start(h)
+        for _ in range(args.horizon):
+            _, roll = model.step(roll, a, dt)
+    t_model = timed(model_steps)
     print(f"model {args.model}, batch {args.batch}, H {args.horizon}, {torch.get_num_threads()} thread(s), "
           f"median of {args.repeat}")
     print(f"TD3 actor update:            {t_td3 * 1e3:9.1f} ms")
     print(f"hybrid actor update:         {t_hyb * 1e3:9.1f} ms  ({t_hyb / t_td3:.1f}x TD3's)")
     print(f"  L_WM forward (rollout):    {f * 1e3:9.1f} ms  ({f / t_hyb:.0%} of the update)")
     print(f"  L_WM backward:             {b * 1e3:9.1f} ms  ({b / t_hyb:.0%})")
-    print(f"  world model forwards alone:{t_model * 1e3:9.1f} ms  ({t_model / t_hyb:.0%}; H calls at batch "
+    print(f"  world model steps alone:   {t_model * 1e3:9.1f} ms  ({t_model / t_hyb:.0%}; H steps at batch "
           f"{args.batch})")
     return 0
 

@@ -138,6 +138,21 @@ def test_the_comparison_gives_the_offline_methods_d3rlpys_cql_on_request():
         agents.method_configs(*args, cql_settings="corl")
 
 
+def test_the_three_hybrids_differ_only_in_their_world_model():
+    """hybrid-fno, hybrid-mlp and hybrid-lstm are like for like: one config but the world model each family's
+    flag names (--world-fno / --world-mlp / --world-lstm), so a paired difference between them is the family's."""
+    agents = _script("agents")
+    args = agents.parser().parse_args(["--world-fno", "fno-pensim-v7", "--world-mlp", "mlp-pensim-v2",
+                                       "--world-lstm", "lstm-pensim-v2"])
+    cfgs = agents.configs_from_args(args, [101, 102])
+    models = {m: cfgs[m].hybrid.model for m in ("hybrid-fno", "hybrid-mlp", "hybrid-lstm")}
+    assert models == {"hybrid-fno": "fno-pensim-v7", "hybrid-mlp": "mlp-pensim-v2", "hybrid-lstm": "lstm-pensim-v2"}
+    for m in ("hybrid-mlp", "hybrid-lstm"):
+        assert replace(cfgs[m], hybrid=replace(cfgs[m].hybrid, model="fno-pensim-v7")) == cfgs["hybrid-fno"]
+    assert agents.configs_from_args(agents.parser().parse_args([]), [101])["hybrid-lstm"].hybrid.model == \
+        "lstm-pensim-v3"
+
+
 @pytest.mark.parametrize("script", ["agents", "compare_families"])
 def test_the_scripts_refuse_a_bad_backend_in_one_line(script):
     for args, msg in ((["--backend", "dask"], "invalid choice: 'dask'"),
