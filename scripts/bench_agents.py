@@ -64,6 +64,7 @@ def main() -> int:
 
     model = load_pretrained(args.model)
     buf, view, tab = _buffer(model)
+    torch.set_num_threads(args.threads)     # the simulator's numba start can reset the OpenMP pool torch reads
     cfg = TD3Config(batch_size=args.batch)
     rng = np.random.default_rng(0)
     agent = HybridTD3(len(view.names), 6, cfg, HybridConfig(horizon=args.horizon, wm_batch=args.batch), seed=0)
@@ -110,7 +111,8 @@ def main() -> int:
 
     e, k = buf.sample_steps(args.batch, rng, first=imag.n_hist - 1)
     rows = k[:, None] + np.arange(-imag.n_hist + 1, 1)[None]
-    h = History(torch.from_numpy(buf.states[e[:, None], rows]), torch.from_numpy(buf.inputs[e[:, None], rows]),
+    h = History(torch.from_numpy(buf.states[e[:, None], rows]),
+                torch.from_numpy(buf.inputs[e[:, None], rows][..., view.model_inputs]),   # the model's inputs
                 torch.from_numpy(buf.t[e[:, None], rows]))
     dt = torch.full((args.batch,), 0.2)
     a = h.actions[:, -1]
