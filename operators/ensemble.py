@@ -39,7 +39,7 @@ from torch import nn
 
 from pendata.schema import BATCH_HOURS
 
-from .base import History, ModelConfig, ModelError, WorldModel
+from .base import History, ModelConfig, ModelError, Rolling, WorldModel
 
 FAMILY = "ensemble"
 
@@ -237,6 +237,8 @@ class Ensemble(WorldModel):
             return torch.cat([self._member_step(states[:, i:i + self.chunk], actions[:, i:i + self.chunk],
                                                 t[i:i + self.chunk], dt_next[i:i + self.chunk])[0]
                               for i in range(0, b, self.chunk)], dim=1), None
+        if self.stateful and memory is not None:      # only the last point is read: encode it from the last two
+            states, actions, t = states[..., -2:, :], actions[..., -2:, :], t[:, -2:]
         m0 = self.members[0]
         dt = dt_next.reshape(-1, 1).to(states.dtype)
         physical, states = states, m0.warp(states)          # the members' own units (``WorldModel.warp``)
@@ -263,6 +265,15 @@ class Ensemble(WorldModel):
     def member_forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """Every member's state (K, B, S) at t_k + dt_next after the history's last point."""
         return self.member_advance(h, dt_next)[0]
+
+    def start(self, h: History) -> Rolling:
+        """Stateful members read the window's points before its last here, each member once (``LSTM.start``)."""
+        if not self.stateful:
+            return super().start(h)
+        states = self.members[0].warp(h.states.expand((self.k,) + h.states.shape))
+        z = self._encode(states, h.actions.expand((self.k,) + h.actions.shape), h.t)
+        prefix = [m.prefix(z[i]) for i, m in enumerate(self.members)]
+        return Rolling(h, None if prefix[0] is None else prefix)
 
     def member_advance(self, h: History, dt_next: torch.Tensor, memory=None) -> tuple[torch.Tensor, object]:
         """``member_forward`` within a stepped rollout from one shared history (``WorldModel.advance``)."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .base import COMMON, History, ModelConfig, WorldModel, n_inputs
+from .base import COMMON, History, ModelConfig, Rolling, WorldModel, n_inputs
 
 DEFAULTS = {"hidden": 64, "layers": 2, "stateful": 0}
 
@@ -40,14 +40,31 @@ class LSTM(WorldModel):
     def recur(self, z: torch.Tensor, dt_next: torch.Tensor, memory) -> tuple[torch.Tensor, tuple]:
         """``core`` from the memory (h, c) of the points before the window's last (None: the window's own
         points before it), and the memory after the last point."""
-        if memory is None and z.shape[1] > 1:
-            _, memory = self.lstm(z[:, :-1])
+        if memory is None:
+            memory = self.prefix(z)
         out, memory = self.lstm(z[:, -1:], memory)
         return self.head(torch.cat([out[:, -1], dt_next], dim=-1)), memory
+
+    def prefix(self, z: torch.Tensor):
+        """The memory (h, c) after a window's points before its last (z: (B, n, C) encoded), or None for a
+        one-point window: what ``recur`` starts from when it is given no memory."""
+        return self.lstm(z[:, :-1])[1] if z.shape[1] > 1 else None
+
+    def start(self, h: History) -> Rolling:
+        """A stateful model reads the window's points before its last here, once: their actions are the
+        history's, not the ones the steps try, so a gradient through the steps' actions does not pass through
+        this read (the whole window is one tensor, and would take it along). The same numbers as reading it
+        at the first step."""
+        if not self.stateful:
+            return super().start(h)
+        hw = h if self._warp_i is None else History(self.warp(h.states), h.actions, h.t)
+        return Rolling(h, self.prefix(self.encode(hw)))
 
     def advance(self, h: History, dt_next: torch.Tensor, memory=None):
         if not self.stateful:
             return super().advance(h, dt_next, memory)
+        if memory is not None:              # only the last point is read: encode it from the last two
+            h = History(h.states[:, -2:], h.actions[:, -2:], h.t[:, -2:])
         kept = []
 
         def core(z, dt):

@@ -76,6 +76,12 @@ def test_members_are_the_seeds_and_the_mean_is_the_members_mean(ensembles, famil
         assert torch.equal(stepped, each) and (memory is None) != ens.stateful
         if ens.stateful:                          # each member's (h, c) after the window's last point
             assert len(memory) == 3 and all(len(m) == 2 for m in memory)
+            # the members read the points before the window's last at the start (LSTM.start), each once
+            roll = ens.start(h)
+            assert len(roll.memory) == 3
+            nxt, after = ens.step(roll, h.actions[:, -1], dt)
+            torch.testing.assert_close(nxt, ens(h, dt), rtol=1e-5, atol=1e-4)
+            torch.testing.assert_close(after.memory[1][0], memory[1][0], rtol=1e-5, atol=1e-5)
         # every member evaluated together is that member evaluated alone
         for k, m in enumerate(ens.members):
             torch.testing.assert_close(each[k], m(h, dt), rtol=1e-5, atol=1e-4)

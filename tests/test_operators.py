@@ -274,6 +274,21 @@ def test_a_stateful_lstm_reads_every_point_since_the_rollouts_start_and_a_window
         for j in range(steps):
             nxt, _ = env.step(u[:, j].numpy())
             np.testing.assert_allclose(nxt, rolled[:, j].numpy(), rtol=1e-5, atol=1e-4)
+    if stateful:
+        # the window's points before its last are read once, at the start, from the history alone: a gradient
+        # through the steps' actions (the hybrid's, through a frozen model) leaves that read out, and is the
+        # gradient of the model reading the whole window at the first step
+        model.requires_grad_(False)
+        roll = model.start(h)
+        assert all(not m.requires_grad for m in roll.memory)
+        a = fut[:, 0].clone().requires_grad_(True)
+        nxt, _ = model.step(roll, a, dts[:, 0])
+        (ga,) = torch.autograd.grad(nxt.sum(), a)
+        b = fut[:, 0].clone().requires_grad_(True)
+        whole = model(History(h.states, torch.cat([h.actions[:, :-1], b[:, None]], 1), h.t), dts[:, 0])
+        (gb,) = torch.autograd.grad(whole.sum(), b)
+        torch.testing.assert_close(nxt, whole.detach(), rtol=1e-5, atol=1e-4)  # one read or two: rounding
+        torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-6)
     for bad in (2, -1, 0.5):
         with pytest.raises(ModelError, match="stateful"):
             _small("lstm", hyper=(("stateful", bad),))
