@@ -292,7 +292,7 @@ class Ensemble(WorldModel):
         actions, t = h.actions.clone(), h.t            # shared (B, n, A); per member (K, B, n, A) with feedback
         if feedback is not None:
             actions = actions.expand((self.k,) + actions.shape).clone()
-        out, memory = [], None
+        out, memory = [], self.start(h).memory      # stateful members read the window here (``start``)
         for j in range(future_actions.shape[1]):
             a = future_actions[:, j]
             if feedback is not None:

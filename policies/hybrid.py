@@ -275,7 +275,8 @@ class Imagination:
         cut_at = np.full(B, -1)
         disagreement = []
         s, tk = states[:, -1], t[:, -1]
-        memory = None
+        with torch.no_grad():
+            memory = self.model.start(history).memory       # a stateful model's read of the window (else None)
         for k in range(k0, T):
             with torch.no_grad():
                 a = torch.as_tensor(act(v.encode(s, tk), k), dtype=torch.float32)
