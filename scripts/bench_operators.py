@@ -111,6 +111,10 @@ def roofline(ens, rate: float) -> None:
     the 100x PenSimPy target needs."""
     from torch.utils.flop_counter import FlopCounterMode
 
+    if ens.member_family == "lstm":
+        print("matrix products: not counted for LSTM members (torch's flop counter does not see the fused "
+              "recurrence), no ceiling given")
+        return
     h, fut, dts = _inputs(ens, 64, 1)
     counter = FlopCounterMode(display=False)
     with torch.no_grad(), counter:
