@@ -71,6 +71,9 @@ class HybridConfig:
         "help": "root of the world model's training dataset, where the warm-up takes its logged windows from "
                 "(default $PENDATA_HOME, else ./datasets)"})
     lam: float = field(default=0.5, metadata={"help": "weight of L_TD3 in the actor loss (1: TD3 exactly)"})
+    lam_online: float | None = field(default=None, metadata={
+        "help": "weight of L_TD3 from the first plant batch on (default: lam; 1: the warmed-up agent goes on as "
+                "TD3, its critics fitted to the plant's batches, the world model still rating its snapshots)"})
     horizon: int = field(default=10, metadata={"help": "imagined steps H of the model-based actor loss"})
     wm_batch: int = field(default=64, metadata={"help": "start points of each model-based actor loss"})
     warmup_batches: int = field(default=32, metadata={"help": "imagined batches before any plant batch (0: none)"})
@@ -107,8 +110,10 @@ class HybridConfig:
                 "equations' runs keep the last actor)"})
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.lam <= 1.0):
-            raise ValueError(f"lam must be in [0, 1] (got {self.lam})")
+        for name in ("lam", "lam_online"):
+            v = getattr(self, name)
+            if v is not None and not (0.0 <= v <= 1.0):
+                raise ValueError(f"{name} must be in [0, 1] (got {v})")
         for name in ("horizon", "wm_batch", "warmup_envs", "refit_epochs"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -370,6 +375,8 @@ class HybridTD3(TD3):
         self.buffer = None
         self.rng: np.random.Generator | None = None
         self.last = {}
+        #: the actor loss's weight of L_TD3 now: lam, lam_online once the plant batches begin (``online``)
+        self.lam = hyb.lam
         if hyb.zero_init:
             with torch.no_grad():
                 last = self.actor.net[-1]
@@ -382,9 +389,14 @@ class HybridTD3(TD3):
         """Where the model-based term draws its windows and its randomness from."""
         self.imagination, self.buffer, self.rng = imagination, buffer, rng
 
+    def online(self) -> None:
+        """The plant's batches begin: the actor loss takes ``lam_online`` from here on (if set)."""
+        if self.hyb.lam_online is not None:
+            self.lam = self.hyb.lam_online
+
     def hybrid_actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
         l_td3 = self.actor_loss(obs)
-        lam = self.hyb.lam
+        lam = self.lam
         if lam == 1.0 or self.imagination is None:
             return l_td3
         l_wm, g_abs = self.imagination.loss(self.buffer, self.rng, self.actor, (self.critic1, self.critic2))
@@ -639,6 +651,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     if hyb.warmup_batches:
         snapshot("warm-up")
     # -- the online stage: plant batches
+    agent.online()
     t1 = time.perf_counter()
     done_steps, episode, returns, batch_yields = 0, 0, [], []
     plant_rows, refits = [], []            # the plant batches so far (the refit's new data), the refit models

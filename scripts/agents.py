@@ -148,6 +148,8 @@ TARGETED = ("hybrid-fno", "hybrid-mlp", "hybrid-lstm", "hybrid-equations", "hybr
 
 def _key(cfg: AgentConfig) -> str:
     d = asdict(cfg)
+    if cfg.hybrid is not None and cfg.hybrid.lam_online is None:   # a field added later: cached runs keep their keys
+        del d["hybrid"]["lam_online"]
     if cfg.hybrid is not None and cfg.hybrid.model != EQUATIONS:   # how imagination feeds a world model is code
         d["imagination"] = PAA_FEED_VERSION
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
@@ -179,7 +181,8 @@ def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
         return cfg
     if cfg.hybrid is None:
         raise ValueError(f"{name}: only a hybrid's settings can be varied")
-    types = {f.name: f.type if isinstance(f.type, str) else f.type.__name__ for f in fields(HybridConfig)}
+    types = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__).removesuffix(" | None")
+             for f in fields(HybridConfig)}
     changes = {}
     for item in sets:
         key, eq, value = item.partition("=")
@@ -256,6 +259,48 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], d
             _beside(folder, "imagined"),
             lambda: imagined_gain(load_pretrained(folder), load_world_model(cfg.hybrid.model), eval_seeds))}
     return {**rec, "eval": ev, "job_seconds": time.perf_counter() - t0}
+
+
+def cross_ratings(plan: list[tuple[str, AgentConfig]], done: list[dict], work: Path, eval_seeds: list[int],
+                  log=print) -> dict:
+    """How each world model of the comparison's hybrids rates each hybrid's final policy: its imagined gain over
+    the recipe on the held-out seeds (``policies.hybrid.imagined_gain``, as each run's own ``imagined``), per
+    (method, training seed); ``{"models": [...], "methods": {method: {model: [gain per seed]}}}``. Cached beside
+    each run. A model that ranks policies as the plant does can steer an agent toward the better one; one that
+    does not cannot, whatever the optimiser."""
+    from operators import load_pretrained as load_world_model
+    from policies import load_pretrained
+    from policies.hybrid import imagined_gain
+
+    hybrids = [(n, c, r) for (n, c), r in zip(plan, done) if c.algo == "hybrid" and c.hybrid.model != EQUATIONS]
+    models = list(dict.fromkeys(c.hybrid.model for _, c, _ in hybrids))
+    out: dict = {"models": models, "methods": {}}
+    if len(models) < 2:
+        return out
+    set_threads(1)
+    loaded = {}
+    for name, cfg, rec in hybrids:
+        folder = run_folder(work, name, cfg)
+        row = out["methods"].setdefault(name, {m: [] for m in models})
+        for m in models:
+            if m == cfg.hybrid.model:
+                row[m].append(rec["imagined"]["gain_kg"])
+                continue
+            if m not in loaded:
+                loaded[m] = load_world_model(m)
+            path = _beside(folder, f"rated-{_tag([m, list(eval_seeds)])}")
+            row[m].append(_json_cached(path, lambda f=folder, w=loaded[m]: imagined_gain(
+                load_pretrained(f), w, eval_seeds))["gain_kg"])
+        log(f"[{name} s{cfg.seed}] rated by " + ", ".join(f"{m} {row[m][-1]:+.0f} kg" for m in models))
+    return out
+
+
+def concordance(pred, true) -> float:
+    """The fraction of pairs of policies a model orders as the plant does (ties in either count half)."""
+    pred, true = np.asarray(pred, float), np.asarray(true, float)
+    i, j = np.triu_indices(len(pred), 1)
+    agree = np.sign(pred[i] - pred[j]) * np.sign(true[i] - true[j])
+    return float(np.mean(np.where(agree == 0, 0.5, agree > 0))) if len(i) else float("nan")
 
 
 def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int], dev_seeds: list[int] = ()) -> dict:
@@ -670,6 +715,30 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         for name, r in hyb.items():
             lines.append(f"| {name} | `{res['configs'][name]['hybrid']['model']}` | "
                          f"{_ms(r['imagined_gain_kg'], '+.1f')} | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} |")
+    rated = {n: r for n, r in res.get("ratings", {}).get("methods", {}).items() if n in m}
+    if rated:
+        models = res["ratings"]["models"]
+        lines += ["", "## How each world model rates each hybrid's policy", "",
+                  "Every hybrid's final policy (each training seed's) as each of the comparison's world models "
+                  "predicts its gain over the recipe on the held-out seeds (the same measure as above; the own "
+                  "model's column is the table above's), beside the plant's. An agent can only be steered toward a "
+                  "better policy by a model that rates it higher.", "",
+                  "| method | plant gain kg | " + " | ".join(f"`{x}` kg" for x in models) + " |",
+                  "|---|---:|" + "---:|" * len(models)]
+        pol, plant = [], []
+        for name, r in rated.items():
+            g = np.array(m[name]["final_yield_kg"]) - rec
+            lines.append(f"| {name} | {_ms(g, '+.1f')} | " + " | ".join(_ms(r[x], "+.1f") for x in models) + " |")
+            pol += [(name, s_) for s_ in seeds[name]]
+            plant += list(g)
+        lines += ["", f"Over the {len(pol)} policies (method x training seed), the pairs each model orders as the "
+                  "plant does, and the policy it rates best:", ""]
+        for x in models:
+            pred = [v for r in rated.values() for v in r[x]]
+            b = int(np.argmax(pred))
+            lines.append(f"- `{x}`: {100 * concordance(pred, plant):.0f} % of pairs; best-rated {pol[b][0]} "
+                         f"seed {pol[b][1]} ({pred[b]:+.0f} kg predicted, {plant[b]:+.0f} kg on the plant; the "
+                         f"plant's best {max(plant):+.0f} kg)")
     picked = {n: r for n, r in m.items() if r.get("selection")}
     if picked:
         lines += ["", "## The snapshot each hybrid kept", "",
@@ -729,7 +798,8 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                      f"offline ratio {q['offline_ratio']}")
         elif c["algo"] == "hybrid":
             h = c["hybrid"]
-            extra = (f"; world model `{h['model']}`, lambda {h['lam']}, H {h['horizon']}, {h['wm_batch']} start "
+            online = f" ({h['lam_online']} from the first plant batch)" if h.get("lam_online") is not None else ""
+            extra = (f"; world model `{h['model']}`, lambda {h['lam']}{online}, H {h['horizon']}, {h['wm_batch']} start "
                      f"points, {h['warmup_batches']} warm-up batches, penalty {h['penalty']}, cut {h['cut']}, "
                      + (f"refit every {h['refit_every']} plant batches, {h['refit_epochs']} epoch(s) each, "
                         if h["refit_every"] else "refit every never, ")
@@ -958,9 +1028,12 @@ def main(argv: list[str] | None = None) -> int:
         methods[name].append(rec)
     runs = {n: taken[n][1]["runs"][n] if n in taken else [{k: v for k, v in r.items() if k not in ("eval", "dev")} for r in rs]
             for n, rs in methods.items()}
+    ratings = cross_ratings(waves[0] + waves[1], done, work, eval_seeds, log)
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused, seeds),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
            "runs": runs, "reused": {n: f for n, (f, _) in taken.items()}}
+    if ratings["methods"]:
+        res["ratings"] = ratings
     if dev_recipe is not None:
         res["development"] = development(methods, dev_recipe, seeds, res["configs"])
     out = Path(args.out)

@@ -77,13 +77,14 @@ def test_cql_config_refuses_bad_values():
                     ({"temperature": 0.0}, "temperature"), ({"target_noise": -0.1}, "target_noise")):
         with pytest.raises(ValueError, match=msg):
             CQLConfig(**kw)
-    for kw, msg in (({"lam": 1.5}, "lam"), ({"lam": -0.1}, "lam"), ({"horizon": 0}, "horizon"),
+    for kw, msg in (({"lam": 1.5}, "lam"), ({"lam": -0.1}, "lam"), ({"lam_online": 1.5}, "lam_online"),
+                    ({"horizon": 0}, "horizon"),
                     ({"penalty": float("nan")}, "penalty")):
         with pytest.raises(ValueError, match=msg):
             HybridConfig(**kw)
 
 
-def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0, actor_start=0):
+def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0, actor_start=0, lam_online=None):
     """A hybrid agent with a buffer of two logged batches (the dataset's), ready for L_WM."""
     from operators.data import load_trajectories
     from pendata.env import INPUTS
@@ -106,7 +107,8 @@ def _imagination(world, lam=0.5, horizon=3, batch=16, zero_init=False, seed=0, a
     imag = Imagination(model, view, Recipe().table(0.2, T), 0.2, 0.995, 0.1, horizon, batch)
     agent = HybridTD3(len(view.names), 6, TD3Config(hidden=32), HybridConfig(lam=lam, horizon=horizon,
                                                                               zero_init=zero_init,
-                                                                              actor_start=actor_start), seed=seed)
+                                                                              actor_start=actor_start,
+                                                                              lam_online=lam_online), seed=seed)
     agent.attach(imag, buf, np.random.default_rng(seed))
     return agent, imag, buf
 
@@ -122,6 +124,28 @@ def test_lam_1_is_td3_update_for_update(world):
     for m1, m2 in ((agent.actor, td3.actor), (agent.critic1, td3.critic1), (agent.critic2_t, td3.critic2_t)):
         assert torch.equal(_params(m1), _params(m2))
     assert agent.imagination.model_steps == 0          # L_WM was not computed
+
+
+def test_lam_online_takes_over_when_the_plant_batches_begin(world):
+    agent, imag, buf = _imagination(world, lam=0.5, lam_online=1.0)
+    rng = np.random.default_rng(5)
+    for _ in range(2):                                   # TD3's delayed actor update
+        agent.update(buf.sample(64, rng))
+    steps = imag.model_steps
+    assert steps > 0 and agent.lam == 0.5                # the warm-up's loss: L_WM through the model
+    agent.online()
+    td3 = TD3(agent.actor.net[0].in_features, 6, TD3Config(hidden=32), seed=1)
+    td3.load_training_state(*agent.training_state())     # the same networks, optimisers, noise and count
+    for _ in range(4):                                   # from here on TD3's updates exactly, no model step
+        b = buf.sample(64, rng)
+        agent.update(b)
+        td3.update(b)
+    assert agent.lam == 1.0 and imag.model_steps == steps
+    for m1, m2 in ((agent.actor, td3.actor), (agent.critic1, td3.critic1), (agent.critic2_t, td3.critic2_t)):
+        assert torch.equal(_params(m1), _params(m2))
+    same, _, _ = _imagination(world, lam=0.5)
+    same.online()
+    assert same.lam == 0.5                               # unset: lam throughout
 
 
 def test_the_actor_waits_for_actor_start_critic_updates(world):

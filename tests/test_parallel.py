@@ -237,9 +237,20 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     names = list(methods)
     out = {"analysis": res, "references": refs, "configs": {k: agents.asdict(cfg[k]) for k in names},
            "runs": {k: [{"train_seconds": 1.0}] * 2 for k in names}}
+    # two world models rate both hybrids' policies: "a" orders them as the plant (+210 against +190 kg), "b" not
+    out["ratings"] = {"models": ["a", "b"], "methods": {
+        "hybrid-equations-warmup": {"a": [300.0, 250.0], "b": [50.0, 60.0]},
+        "hybrid-equations": {"a": [100.0, 120.0], "b": [200.0, 100.0]}}}
     args = types.SimpleNamespace(online_batches=n, envs=envs, argv=["--methods", ",".join(names)])
     agents.write_readme(tmp_path / "README.md", out, args, {k: [0, 1] for k in names}, [101, 102, 103], {})
     text = (tmp_path / "README.md").read_text()
+    assert "| hybrid-equations-warmup | +210.0 ± +0.0 | +275.0 ± +35.4 | +55.0 ± +7.1 |" in text
+    # pairs within a method tie on the plant (half each): a 5 of 6, b 1 of 6
+    assert ("- `a`: 83 % of pairs; best-rated hybrid-equations-warmup seed 0 (+300 kg predicted, +210 kg on the "
+            "plant; the plant's best +210 kg)") in text
+    assert "- `b`: 17 % of pairs; best-rated hybrid-equations seed 0 (+200 kg predicted, +190 kg" in text
+    assert agents.concordance([3, 2, 1], [30, 20, 10]) == 1.0 and agents.concordance([1, 2, 3], [30, 20, 10]) == 0.0
+    assert agents.cross_ratings([("td3", cfg["td3"])], [{}], tmp_path, [101]) == {"models": [], "methods": {}}
     assert "per training seed +20.0, +30.0 kg. At least the recipe: **met**." in text
     assert "gamma 0.995 for every agent." in text
     assert ("| hybrid-equations-warmup | **met** (+120.0 kg) | **met** (+210.0 against +200.0 kg, 4 batches) | "
@@ -379,6 +390,13 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     assert (v.hybrid.penalty, v.hybrid.cut) == (1.0, 0.5) and (base.hybrid.penalty, base.hybrid.cut) == (0.25, 0.25)
     assert replace(v, hybrid=replace(v.hybrid, penalty=0.25, cut=0.25)) == base
     assert agents.variant(cfgs, "td3") is cfgs["td3"]
+    online = agents.variant(cfgs, "hybrid-fno:lam_online=1")     # an optional number (None: lam throughout)
+    assert online.hybrid.lam_online == 1.0 and replace(online, hybrid=replace(online.hybrid, lam_online=None)) == base
+    assert agents._key(online) != agents._key(base)
+    d = agents.asdict(base)
+    del d["hybrid"]["lam_online"]                # added after runs were cached: unset, the key is the one before
+    assert agents._key(base) == agents.hashlib.sha256(json.dumps(
+        {**d, "imagination": agents.PAA_FEED_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
                      ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
                      ("hybrid-fno:horizon=2.5", "horizon takes an integer"), ("hybrid-fnoo", "unknown hybrid-fnoo")):
