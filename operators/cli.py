@@ -48,7 +48,8 @@ def _cmd_train(args) -> int:
                       threads=args.threads, response_pairs=args.response_pairs, pair_moves=args.pair_moves,
                       pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight,
                       pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit,
-                      pair_time_bins=args.pair_time_bins, paa_feed=not args.no_paa_feed)
+                      pair_time_bins=args.pair_time_bins, paa_feed=not args.no_paa_feed,
+                      extra_states=tuple(c for c in args.extra_states.split(",") if c))
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -200,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even); "
                         "default: the family's own")
     t.add_argument("--threads", type=int, default=TrainConfig.threads, help="torch threads for training")
+    t.add_argument("--extra-states", default="", metavar="CHANNELS",
+                   help="dataset channels added to the model's state, comma-separated (e.g. CO2_d, the dissolved "
+                        "CO2 the plant's inhibition switch reads); default none")
     t.add_argument("--response-pairs", type=int, default=TrainConfig.response_pairs, metavar="N",
                    help="also train on the plant's response: N base batches simulated on the dataset's plant, each "
                         "run again with one input moved (operators.pairs); 0: off")

@@ -89,6 +89,11 @@ class TrainConfig:
     #: ``operators.pairs.pair_scale``), so an early move's smaller response weighs as much as a late one's; 0: one
     #: spread over all pairs
     pair_time_bins: int = 0
+    #: dataset channels added to the model's state after ``STATES`` (e.g. ``("CO2_d",)``, the dissolved CO2: the
+    #: plant's growth and production switch off where it nears 7570 mg/L, and more aeration strips it while more
+    #: back pressure holds it, so the yield's response to Fg and pressure passes through it); a dissolved-CO2
+    #: probe measures it online in a real plant. Empty: ``STATES``
+    extra_states: tuple = ()
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -116,6 +121,14 @@ class TrainConfig:
                 raise ModelError(f"{name} must be a finite number >= 0 (got {v})")
         if self.history_hours > BATCH_HOURS:
             raise ModelError(f"history_hours must be at most {BATCH_HOURS:g} (got {self.history_hours})")
+        from pendata.schema import BY_NAME
+
+        object.__setattr__(self, "extra_states", tuple(self.extra_states))
+        for c in self.extra_states:
+            if not isinstance(c, str) or c not in BY_NAME or BY_NAME[c].kind not in ("state", "measured"):
+                raise ModelError(f"extra_states: {c!r} is not a state or measured channel of the dataset schema")
+            if c in STATES or c == "Fpaa" or self.extra_states.count(c) > 1:
+                raise ModelError(f"extra_states: {c} is already a state")
         for name in ("known_parameters", "paa_feed"):
             v = getattr(self, name)
             if type(v) is int and v in (0, 1):    # KEY=1 on a command line
@@ -172,7 +185,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     rng = np.random.default_rng(cfg.seed)
     # without the PAA feed as an input the model predicts it, as it predicts the acid and base flows of the pH loop
-    states = STATES if cfg.paa_feed else (*STATES, "Fpaa")
+    states = (*STATES, *cfg.extra_states) if cfg.paa_feed else (*STATES, *cfg.extra_states, "Fpaa")
     inputs = MODEL_INPUTS if cfg.paa_feed else tuple(c for c in MODEL_INPUTS if c != "Fpaa")
     actions = (*inputs, *PARAMETERS) if cfg.known_parameters else inputs
     tr = load_trajectories(dataset, "train", states=states, actions=actions, root=root)

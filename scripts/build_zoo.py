@@ -25,7 +25,10 @@ two members at once, the same members as one at a time. v3 is the same with
 the events kept (``--ensemble-event-limit 0``): it was trained before the limit.
 v5 leaves the PAA feed out of the inputs (``--ensemble-no-paa-feed``), v6 adds
 ``--ensemble-pair-time-bins 8``, v7 is v6 trained for ``--ensemble-epochs 20``
-(v6's members were still improving at their 10th and last epoch). The LSTM
+(v6's members were still improving at their 10th and last epoch), v8 is v6 with
+the dissolved CO2 in the members' state (``--ensemble-extra-states CO2_d``: the
+plant's response to aeration and back pressure passes through its inhibition
+switch; results/response-ablation-v5). The LSTM
 ensemble (lstm-pensim-v2: v6's config, ``--ensembles lstm --ensemble-hyper
 stateful=1``) carries each member's memory through a rollout (``operators.lstm``);
 lstm-pensim-v3 is the same trained for ``--ensemble-epochs 20``.
@@ -99,6 +102,9 @@ def main() -> int:
     ap.add_argument("--ensemble-no-paa-feed", action="store_true",
                     help="the members leave the PAA feed out of their inputs and predict it "
                          "(operators train --no-paa-feed)")
+    ap.add_argument("--ensemble-extra-states", default="", metavar="CHANNELS",
+                    help="dataset channels added to the members' state, comma-separated (operators train "
+                         "--extra-states; e.g. CO2_d)")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -227,7 +233,8 @@ def main() -> int:
             pulses = ({**PULSES, "pair_event_limit": args.ensemble_event_limit,
                        "pair_time_bins": args.ensemble_pair_time_bins} if args.ensemble_pulses else {})
             cfg = TrainConfig(family=fam, threads=args.ensemble_threads, paa_feed=not args.ensemble_no_paa_feed,
-                              epochs=args.ensemble_epochs, hyper=hyper, **pulses)
+                              epochs=args.ensemble_epochs, hyper=hyper,
+                              extra_states=tuple(c for c in args.ensemble_extra_states.split(",") if c), **pulses)
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, in_model_channels(etest, eds, "test", model.config), name,
@@ -246,6 +253,7 @@ def main() -> int:
                         "train_seconds": record["train_seconds"], "epochs_run": record["epochs_run"],
                         "training_dataset": model.config.dataset,
                         "paa_feed": bool(model.config.training.get("paa_feed", True)),
+                        "extra_states": list(model.config.training.get("extra_states", [])),
                         **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
                                                                    "pair_event_limit", "pair_time_bins")},
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
@@ -397,7 +405,8 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                      + (f", events > {r['pair_event_limit']:g} out" if r.get("pair_event_limit") else "")
                      + (f", units per {r['pair_time_bins']} switch-time bins" if r.get("pair_time_bins") else "")
                      if r.get("response_pairs") and r.get("pair_pulse") else "–")
-            feed = "input" if r.get("paa_feed", True) else "predicted"
+            feed = ("input" if r.get("paa_feed", True) else "predicted") + "".join(
+                f"; {c} a state" for c in r.get("extra_states", []))
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {feed} | "
                          f"{r['params']:,} | "
                          f"{r['train_seconds']:.0f}; {r['epochs_run']} | {r['test_batches']} of `{r['test_dataset']['id']}` | "

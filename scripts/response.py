@@ -112,7 +112,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # ensembles answer Fg more than v6 does in results/response-families-v1)
             "excite1000env-pulses-nofeed-bins8-nobal": ("excite1000env", {**PULSES, "paa_feed": False,
                                                                           "pair_time_bins": 8,
-                                                                          "hyper": (("balances", 0),)})}
+                                                                          "hyper": (("balances", 0),)}),
+            # fno-pensim-v6's members with the dissolved CO2 in their state (TrainConfig.extra_states): the plant's
+            # response to Fg and pressure passes through its inhibition switch
+            "excite1000env-pulses-nofeed-bins8-co2d": ("excite1000env", {**PULSES, "paa_feed": False,
+                                                                         "pair_time_bins": 8,
+                                                                         "extra_states": ("CO2_d",)})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)

@@ -428,6 +428,28 @@ def test_a_model_without_the_paa_feed_reads_the_six_inputs_an_agent_moves(data):
         TrainConfig(paa_feed="no")
 
 
+def test_a_model_can_carry_more_of_the_datasets_channels_in_its_state(data):
+    """``extra_states``: the dissolved CO2 (a state channel of every dataset) joins the model's state after
+    ``STATES``; the model reads it from the window, predicts it, and the surrogate rolls it; a channel that is
+    not a state or measured channel of the schema, or is one already, is a one-line ModelError."""
+    from operators.base import STATES
+
+    model, _ = train(data, _small("fno", paa_feed=False, extra_states=("CO2_d",)), log=lambda s: None)
+    assert model.config.states == (*STATES, "CO2_d", "Fpaa")
+    assert model.config.training["extra_states"] == ["CO2_d"]
+    tr = load_trajectories(data, "test", states=model.config.states, actions=model.config.actions)
+    assert tr.states.shape[2] == len(STATES) + 2 and (tr.states[:, 1:, len(STATES)] > 0).all()
+    env = SurrogateEnv(model)
+    env.reset([1])
+    nxt, reward = env.step(np.array([[80.0, 30, 60, 0.9, 0, 100]], np.float32))
+    assert nxt.shape[-1] == len(STATES) + 2 and np.all(np.isfinite(nxt)) and np.isfinite(reward).all()
+    assert TrainConfig(extra_states=["CO2_d"]).extra_states == ("CO2_d",)
+    for bad, msg in ((("Fs",), "not a state or measured"), (("nope",), "not a state or measured"),
+                     (("X",), "already a state"), (("CO2_d", "CO2_d"), "already a state")):
+        with pytest.raises(ModelError, match=msg):
+            TrainConfig(extra_states=bad)
+
+
 def run(*args):
     return subprocess.run([sys.executable, "-m", "operators.cli", *args], capture_output=True, text=True)
 
