@@ -9,8 +9,9 @@ defaults, so the recipe policy reproduces ``pendata simulate`` exactly.
 
 Observations (``obs``): ``online`` is what a plant measures online (time, pH,
 T, DO2, V, Wt, off-gas O2 and CO2, OUR, CER and the flows); ``estimated``
-adds a UKF's estimates and standard deviations of X, P, S, PAA, NH3 and
-viscosity from those measurements and the plant's delayed assays;
+adds a UKF's estimates and standard deviations of X, P, S, PAA, NH3,
+viscosity and the dissolved CO2 from those measurements and the plant's
+delayed assays;
 ``oracle`` adds the simulator's state. Reward: penicillin gained in the step
 (kg). One episode is one batch; reset by seed is reproducible. A NaN or
 out-of-bounds action is clipped and counted in ``info["constraint_violations"]``
@@ -61,7 +62,7 @@ DEVIATION = 0.10
 ONLINE = ("t_h", "pH", "T", "DO2", "V", "Wt", "O2", "CO2outgas", "OUR", "CER",
           "Fs", "Foil", "Fg", "pressure", "discharge", "Fw", "Fpaa", "Fa", "Fb", "Fc", "Fh")
 HIDDEN = ("S", "X", "P", "PAA", "NH3", "viscosity", "a0", "a1", "a3", "a4", "CO2_d", "culture_age", "mu_p", "mu_x")
-_EST_CHANNELS = ("X", "P", "S", "PAA", "NH3", "viscosity")        # pendata.estimation.OUTPUTS, in its order
+_EST_CHANNELS = ("X", "P", "S", "PAA", "NH3", "viscosity", "CO2_d")   # pendata.estimation.OUTPUTS, in its order
 ESTIMATED = tuple(f"{c}_{k}" for c in _EST_CHANNELS for k in ("hat", "std"))
 #: column of each estimate in the filter's output: all estimates, then all standard deviations
 _EST_COL = {f"{c}_{k}": j * len(_EST_CHANNELS) + i for i, c in enumerate(_EST_CHANNELS)

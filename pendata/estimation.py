@@ -55,7 +55,9 @@ _LOG_MAX = math.log(1e7)
 S_MAX = 600.0
 
 #: channels the filter estimates (with _hat and _std columns)
-OUTPUTS = ("X", "P", "S", "PAA", "NH3", "viscosity")
+#: the dissolved CO2 last: the plant's growth and production switch off where it nears 7570 mg/L, so a model of
+#: the response to aeration and back pressure reads it (``operators.train.TrainConfig.extra_states``)
+OUTPUTS = ("X", "P", "S", "PAA", "NH3", "viscosity", "CO2_d")
 ONLINE = ("DO2", "O2", "CO2outgas")
 OFFLINE = ("X", "P", "PAA", "NH3", "viscosity")
 
@@ -108,8 +110,8 @@ def outputs(x: np.ndarray) -> np.ndarray:
     """Estimated channels (k x len(OUTPUTS)) of filter points x (k x N_X)."""
     v, _ = to_model(x)
     g = {n: v[:, i] for i, (n, _, _) in enumerate(STATE)}
-    return np.stack([g["a0"] + g["a1"] + g["a3"] + g["a4"], g["P"], g["S"], g["PAA"], g["NH3"], g["viscosity"]],
-                    axis=1)
+    return np.stack([g["a0"] + g["a1"] + g["a3"] + g["a4"], g["P"], g["S"], g["PAA"], g["NH3"], g["viscosity"],
+                     g["CO2_d"]], axis=1)
 
 
 # ---------------------------------------------------------------- process model

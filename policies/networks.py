@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 import math
 import numbers
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -199,7 +199,16 @@ class ActorPolicy(BasePolicy):
 
     def reset(self, env) -> None:
         super().reset(env)
-        if tuple(env.obs_names) != self.config.obs_names:
+        names = tuple(env.obs_names)
+        if names == self.config.obs_names:
+            self._cols = self.config.input_columns()
+        elif self.config.inputs:        # an actor that names its channels finds them by name (a set that grew)
+            try:
+                self._cols = replace(self.config, obs_names=names).input_columns()
+            except PolicyError:
+                raise PolicyError(f"policy {self.name!r} reads channels the environment's observation set does "
+                                  f"not hold (it was trained on {self.config.obs!r})") from None
+        else:
             raise PolicyError(f"policy {self.name!r} reads observation set {self.config.obs!r}, the environment "
                               "gives another")
 

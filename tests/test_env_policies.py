@@ -204,11 +204,35 @@ def test_the_estimated_observations_track_the_hidden_states():
     for _ in range(400):                                          # 80 h, past several assays
         o, *_ = env.step(np.zeros((1, len(ENV_ACTIONS)), np.float32))
     row = env.rows[0]
-    for c, rel in (("X", 0.05), ("P", 0.15), ("PAA", 0.15), ("NH3", 0.15), ("viscosity", 0.3)):
+    for c, rel in (("X", 0.05), ("P", 0.15), ("PAA", 0.15), ("NH3", 0.15), ("viscosity", 0.3), ("CO2_d", 0.05)):
         truth = row[RECORD.index(c)]
         assert abs(o[0, names.index(f"{c}_hat")] - truth) < rel * truth, c
         assert 0 < o[0, names.index(f"{c}_std")] < 0.5 * truth, c
     assert abs(o[0, names.index("S_hat")] - row[RECORD.index("S")]) < 0.5     # g/L; S sits near zero when fed
+
+
+def test_a_policy_that_names_its_channels_reads_them_by_name_from_a_set_that_grew():
+    """hybrid-fno-pensim-v4 was trained before the estimated set held the dissolved CO2: it finds its channels
+    by name in today's set and acts as on its own; an actor that reads a whole set refuses another one."""
+    from dataclasses import replace
+
+    from policies import load_pretrained
+    from policies.networks import ActorPolicy, PolicyError
+
+    pol = load_pretrained("hybrid-fno-pensim-v4")
+    env = PenSimVectorEnv(1, obs="estimated")
+    assert "CO2_d_hat" in env.obs_names and "CO2_d_hat" not in pol.config.obs_names
+    o, _ = env.reset(seed=[201])
+    pol.reset(env)
+    mine = [pol.config.obs_names.index(c if c in pol.config.obs_names else f"{c}_hat") for c in pol.config.inputs]
+    theirs = [env.obs_names.index(c if c in env.obs_names else f"{c}_hat") for c in pol.config.inputs]
+    old = np.zeros((1, len(pol.config.obs_names)), np.float32)
+    old[:, mine] = o[:, theirs]
+    assert np.array_equal(pol.act(o, env), ActorPolicy(pol.config, pol.actor).act(old))
+    whole = ActorPolicy(replace(pol.config, inputs=(), obs_mean=(0.0,) * len(pol.config.obs_names),
+                                obs_std=(1.0,) * len(pol.config.obs_names)), pol.actor)
+    with pytest.raises(PolicyError, match="gives another"):
+        whole.reset(env)
 
 
 def test_the_estimated_plant_is_the_filters_state_and_parameters_and_replays_offline():
