@@ -819,21 +819,39 @@ def imagined_gain(policy, model, seeds) -> dict:
     history window to the batch's end, the policy's actions against zero deviations, in the model's
     rollouts from the simulator's first hours under the recipe (``operators.surrogate.SurrogateEnv``).
 
-    ``policy``: an ActorPolicy whose inputs are the model's view (a hybrid agent's); returns the
-    per-seed imagined yields and the mean predicted gain (kg). Compare with the plant's gain on the
-    same seeds to see how far an agent exploits its model's errors.
+    ``policy``: an ActorPolicy that names its inputs (a hybrid agent's), read by name from the model's
+    view and normalised as the policy was (so another world model can rate it, if it predicts every
+    channel the policy reads; else a ValueError); returns the per-seed imagined yields and the mean
+    predicted gain (kg). Compare with the plant's gain on the same seeds to see how far an agent exploits
+    its model's errors.
     """
     from operators.surrogate import SurrogateEnv
     from pendata.env import PenSimVectorEnv
 
     view = ModelView(model)
+    inputs = tuple(policy.config.inputs) or view.names
+    missing = [c for c in inputs if c not in view.names]
+    if missing:
+        raise ValueError(f"the world model does not predict {', '.join(missing)}, which the policy reads")
+    cols = [view.names.index(c) for c in inputs]
+    p_mean, p_std = (torch.tensor(policy.config.obs_mean, dtype=torch.float32),
+                     torch.tensor(policy.config.obs_std, dtype=torch.float32))
+
+    same = inputs == view.names and torch.equal(p_mean, view._mean_t) and torch.equal(p_std, view._std_t)
+
+    def actor_on(z: torch.Tensor) -> np.ndarray:
+        if same:                                                            # its own model's view
+            return policy.actor(z).numpy()
+        x = z * view._std_t + view._mean_t                                  # the view's physical channels
+        return policy.actor((x[:, cols] - p_mean) / p_std).numpy()
+
     seeds = [int(s) for s in seeds]
     env = PenSimVectorEnv(1)
     sur = SurrogateEnv(model)
     sur.reset(seeds)
     imag = Imagination(model, view, env.recipe, env.dt_h, 1.0, 1.0, 1, 1)
     with torch.no_grad():
-        pol = _imagined_yield(imag, sur.history, sur.k, lambda z, k: policy.actor(z).numpy(), 0.0)
+        pol = _imagined_yield(imag, sur.history, sur.k, lambda z, k: actor_on(z), 0.0)
         rec = _imagined_yield(imag, sur.history, sur.k,
                               lambda z, k: np.zeros((z.shape[0], len(ENV_ACTIONS)), np.float32), 0.0)
     return {"seeds": seeds, "from_h": sur.k * env.dt_h, "policy_kg": pol.tolist(), "recipe_kg": rec.tolist(),

@@ -289,8 +289,11 @@ def cross_ratings(plan: list[tuple[str, AgentConfig]], done: list[dict], work: P
             if m not in loaded:
                 loaded[m] = load_world_model(m)
             path = _beside(folder, f"rated-{_tag([m, list(eval_seeds)])}")
-            row[m].append(_json_cached(path, lambda f=folder, w=loaded[m]: imagined_gain(
-                load_pretrained(f), w, eval_seeds))["gain_kg"])
+            try:
+                row[m].append(_json_cached(path, lambda f=folder, w=loaded[m]: imagined_gain(
+                    load_pretrained(f), w, eval_seeds))["gain_kg"])
+            except ValueError:              # the model does not predict a channel the policy reads
+                row[m].append(float("nan"))
         log(f"[{name} s{cfg.seed}] rated by " + ", ".join(f"{m} {row[m][-1]:+.0f} kg" for m in models))
     return out
 
@@ -728,17 +731,21 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         pol, plant = [], []
         for name, r in rated.items():
             g = np.array(m[name]["final_yield_kg"]) - rec
-            lines.append(f"| {name} | {_ms(g, '+.1f')} | " + " | ".join(_ms(r[x], "+.1f") for x in models) + " |")
+            lines.append(f"| {name} | {_ms(g, '+.1f')} | "
+                         + " | ".join(_ms(r[x], "+.1f") if np.isfinite(r[x]).all() else "–" for x in models) + " |")
             pol += [(name, s_) for s_ in seeds[name]]
             plant += list(g)
         lines += ["", f"Over the {len(pol)} policies (method x training seed), the pairs each model orders as the "
                   "plant does, and the policy it rates best:", ""]
         for x in models:
-            pred = [v for r in rated.values() for v in r[x]]
-            b = int(np.argmax(pred))
-            lines.append(f"- `{x}`: {100 * concordance(pred, plant):.0f} % of pairs; best-rated {pol[b][0]} "
-                         f"seed {pol[b][1]} ({pred[b]:+.0f} kg predicted, {plant[b]:+.0f} kg on the plant; the "
-                         f"plant's best {max(plant):+.0f} kg)")
+            pred = np.array([v for r in rated.values() for v in r[x]])
+            ok = np.flatnonzero(np.isfinite(pred))
+            b = int(ok[np.argmax(pred[ok])])
+            which = "" if ok.size == len(pred) else f" (the {ok.size} whose channels it predicts)"
+            lines.append(f"- `{x}`{which}: {100 * concordance(pred[ok], np.array(plant)[ok]):.0f} % of pairs; "
+                         f"best-rated {pol[b][0]} seed {pol[b][1]} ({pred[b]:+.0f} kg predicted, {plant[b]:+.0f} "
+                         f"kg on the plant; the plant's best {max(plant[i] for i in ok):+.0f} kg)")
+        lines += ["", "A model that does not predict a channel a policy reads cannot rate it (–)."]
     picked = {n: r for n, r in m.items() if r.get("selection")}
     if picked:
         lines += ["", "## The snapshot each hybrid kept", "",

@@ -524,6 +524,24 @@ def test_imagined_gain_is_zero_for_the_recipe_and_moves_with_the_actions(world):
         agent.actor.net[-1].bias[0] = 3.0               # the sugar feed held near +10 %
     moved = imagined_gain(pol, model, [201, 202])
     assert moved["recipe_kg"] == r["recipe_kg"] and moved["gain_kg"] != 0.0 and np.isfinite(moved["gain_kg"])
+    # the same actor reading its channels in another order and normalised otherwise (another model's view):
+    # read by name and normalised as the policy was, it acts and is rated as before
+    import copy
+    from dataclasses import replace
+
+    perm = list(range(len(view.names)))[::-1]
+    d = np.linspace(-1.0, 1.0, len(perm))
+    other = copy.deepcopy(agent.actor)
+    first = agent.actor.net[0]
+    with torch.no_grad():
+        other.net[0].weight.copy_(2.0 * first.weight[:, perm])
+        other.net[0].bias.copy_(first.bias + first.weight[:, perm] @ torch.tensor(d / view.std[perm], dtype=torch.float32))
+    cfg2 = replace(pcfg, inputs=tuple(view.names[i] for i in perm), obs_mean=tuple(map(float, view.mean[perm] + d)),
+                   obs_std=tuple(map(float, 2.0 * view.std[perm])))
+    again = imagined_gain(ActorPolicy(cfg2, other), model, [201, 202])
+    assert again["gain_kg"] == pytest.approx(moved["gain_kg"], abs=0.05)
+    with pytest.raises(ValueError, match="does not predict CO2_d"):
+        imagined_gain(ActorPolicy(replace(pcfg, inputs=(*view.names[:-1], "CO2_d")), agent.actor), model, [201])
 
 
 def test_the_cql_ablation_refuses_the_held_out_seeds_and_unknown_variants(tmp_path):
