@@ -93,7 +93,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[st
     """One ``--flag`` per field of a config dataclass that has help metadata: its default, type and help.
 
     A field whose metadata has ``seeds`` takes a seed list (``101-103``); a field whose default is None
-    takes a string, or the number its annotation names (``float | None``). ``defaults`` overrides some defaults (e.g. an algorithm's own). Returns the fields
+    takes a string, or the number its annotation names (``float | None``). ``defaults`` overrides some
+    defaults (e.g. an algorithm's own). Returns the fields
     added; ``config_values`` reads them back. The dataclass stays the one place of every default.
     """
     import dataclasses
