@@ -28,7 +28,8 @@ v5 leaves the PAA feed out of the inputs (``--ensemble-no-paa-feed``), v6 adds
 (v6's members were still improving at their 10th and last epoch), v8 is v6 with
 the dissolved CO2 in the members' state (``--ensemble-extra-states CO2_d``: the
 plant's response to aeration and back pressure passes through its inhibition
-switch; results/response-ablation-v5). The LSTM
+switch; results/response-ablation-v5); mlp-pensim-v5 is the MLP ensemble so trained (v8's
+flags, ``--ensembles mlp --ensemble-version v5``). The LSTM
 ensemble (lstm-pensim-v2: v6's config, ``--ensembles lstm --ensemble-hyper
 stateful=1``) carries each member's memory through a rollout (``operators.lstm``);
 lstm-pensim-v3 is the same trained for ``--ensemble-epochs 20``.
