@@ -94,8 +94,8 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls, exclude: tuple[st
 
     A field whose metadata has ``seeds`` takes a seed list (``101-103``); a field whose default is None
     takes a string, or the number its annotation names (``float | None``). ``defaults`` overrides some
-    defaults (e.g. an algorithm's own). Returns the fields
-    added; ``config_values`` reads them back. The dataclass stays the one place of every default.
+    defaults (e.g. an algorithm's own). Returns the fields added; ``config_values`` reads them back. The
+    dataclass stays the one place of every default.
     """
     import dataclasses
 
