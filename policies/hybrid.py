@@ -108,6 +108,13 @@ class HybridConfig:
                 "actor's snapshots (the start, after the warm-up, after each plant episode) by the penalised "
                 "gain over the recipe; the final policy is the best-rated one (0: the last actor; the "
                 "equations' runs keep the last actor)"})
+    #: in results/agents-warmup-v1 fno-pensim-v8 rated every snapshot of one actor (held in a corner of the box,
+    #: aeration down) +162 kg, the plant gave -482 kg; mlp-pensim-v5 rated the three final policies in the
+    #: plant's order: a model of another family does not share the own model's miss
+    judges: str = field(default="", metadata={
+        "help": "comma-separated world models (zoo names or folders) that also rate the snapshots, each on its "
+                "own training data's windows; the kept snapshot is the one whose lowest rating over the own model "
+                "and the judges is highest (pessimism across models; empty: the own model alone)"})
 
     def __post_init__(self) -> None:
         for name in ("lam", "lam_online"):
@@ -122,6 +129,12 @@ class HybridConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name} must be a whole number >= 0 (got {v!r})")
+        if not isinstance(self.judges, str) or any(not j.strip() for j in self.judges.split(",") if self.judges):
+            raise ValueError(f"judges must be comma-separated world-model names (got {self.judges!r})")
+
+    def judge_names(self) -> list[str]:
+        """The judges, in order, without repeats."""
+        return list(dict.fromkeys(j.strip() for j in self.judges.split(","))) if self.judges else []
         for name in ("penalty", "cut", "warmup_updates_per_step"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
@@ -552,6 +565,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         view.columns(OBS_SETS[cfg.obs])
     except ValueError as exc:
         raise PolicyError(f"--obs {cfg.obs}: {exc}") from None
+    judges = _load_judges(hyb, view, equations)
     set_threads(cfg.threads)
     rng = np.random.default_rng([cfg.seed, 7])
     env = PenSimVectorEnv(cfg.envs, obs=cfg.obs)
@@ -712,7 +726,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         bar.close()
     seeds = list(cfg.eval_seeds)
     if select:
-        sel = record["selection"] = _select(agent.actor, snapshots, imag, hyb, cfg.seed, log)
+        sel = record["selection"] = _select(agent.actor, snapshots, imag, hyb, cfg.seed, log, judges)
     train_s = time.perf_counter() - t0
     if select and sel["chosen"] != snapshots[-1][0]:     # the last actor's held-out yield, beside the chosen one's
         sel["last_eval_yield_kg"] = run_policy(policy, seeds, obs=cfg.obs)["summary"]["yield_kg"]["mean"]
@@ -765,33 +779,87 @@ def _refit(model, plant_rows, hyb: HybridConfig, seed: int, log):
     return refit
 
 
-def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: HybridConfig, seed: int,
-            log) -> dict:
-    """The snapshot the world model (its latest refit) rates best: the mean over ``hyb.select`` logged
-    windows of its training data (drawn by their own generator: training is the same with or without this)
-    of the imagined yield to the batch's end, MOPO-penalised, minus the recipe's on the same windows.
-    Leaves ``actor`` as it found it; the record names every snapshot's rating and the chosen one."""
-    import time
+def _load_judges(hyb: HybridConfig, view: ModelView, equations: bool) -> list[tuple[str, object]]:
+    """The judges' world models, each checked to predict every channel the actor reads; PolicyError else."""
+    from operators import load_pretrained
+    from operators.base import ModelError
 
-    t0 = time.perf_counter()
+    from .networks import PolicyError
+
+    names = hyb.judge_names()
+    if names and (equations or not hyb.select):
+        raise PolicyError("--judges rate the snapshots the selection keeps: they need --select > 0 and a world "
+                          "model other than the equations")
+    out = []
+    for name in names:
+        try:
+            judge = load_pretrained(name)
+        except ModelError as exc:
+            raise PolicyError(f"--judges {exc}") from None
+        missing = [c for c in view.names if c not in ModelView(judge).names]
+        if missing:
+            raise PolicyError(f"--judges {name}: it does not predict {', '.join(missing)}, which the actor reads")
+        out.append((name, judge))
+    return out
+
+
+def _ratings(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: HybridConfig, seed: int,
+             to_actor=None) -> tuple[list[float], dict, int]:
+    """Every snapshot's mean penalised imagined gain over the recipe on ``hyb.select`` windows of ``imag``'s
+    model's training data; ``to_actor`` maps that model's view to the actor's (None: the same view)."""
     hist, k0, source = _warmup_windows(imag.model, hyb.select, imag.n_hist, np.random.default_rng([seed, 11]),
                                        Path(hyb.root) if hyb.root else None)
-    keep = {k: v.clone() for k, v in actor.state_dict().items()}
     n_act = len(ENV_ACTIONS)
     recipe = _imagined_yield(imag, hist, k0, lambda z, k: np.zeros((z.shape[0], n_act), np.float32), hyb.penalty)
     gains = []
     for _, sd in snapshots:
         actor.load_state_dict(sd)
         with torch.no_grad():
-            gains.append(float(np.mean(_imagined_yield(imag, hist, k0, lambda z, k: actor(z).numpy(), hyb.penalty)
-                                       - recipe)))
-    actor.load_state_dict(keep)
-    best = int(np.argmax(gains))
+            gains.append(float(np.mean(_imagined_yield(
+                imag, hist, k0, lambda z, k: actor(z if to_actor is None else to_actor(z)).numpy(), hyb.penalty)
+                - recipe)))
+    return gains, source, k0
+
+
+def _view_map(src: ModelView, dst: ModelView):
+    """z in ``src``'s normalised channels -> z in ``dst``'s (every channel of dst in src)."""
+    cols = [src.names.index(c) for c in dst.names]
+    return lambda z: ((z * src._std_t + src._mean_t)[:, cols] - dst._mean_t) / dst._std_t
+
+
+def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: HybridConfig, seed: int,
+            log, judges: list[tuple[str, object]] = ()) -> dict:
+    """The snapshot the world model (its latest refit) rates best: the mean over ``hyb.select`` logged
+    windows of its training data (drawn by their own generator: training is the same with or without this)
+    of the imagined yield to the batch's end, MOPO-penalised, minus the recipe's on the same windows.
+    With ``judges`` (name, world model) each also rates every snapshot so, on its own training data's
+    windows, reading its predictions through the actor's view; the kept snapshot maximises the lowest
+    rating over the own model and the judges. Leaves ``actor`` as it found it; the record names every
+    snapshot's ratings and the chosen one."""
+    import time
+
+    t0 = time.perf_counter()
+    keep = {k: v.clone() for k, v in actor.state_dict().items()}
+    gains, source, k0 = _ratings(actor, snapshots, imag, hyb, seed)
     names = [n for n, _ in snapshots]
     log("snapshots rated by the world model (penalised imagined gain, kg): "
-        + ", ".join(f"{n} {g:+.0f}" for n, g in zip(names, gains)) + f"; keeping {names[best]}")
-    return {"windows": {**source, "n": hyb.select}, "from_h": k0 * imag.dt_h, "snapshots": names,
-            "gain_kg": gains, "chosen": names[best], "seconds": time.perf_counter() - t0}
+        + ", ".join(f"{n} {g:+.0f}" for n, g in zip(names, gains)))
+    rated = {}
+    for name, judge in judges:
+        jview = ModelView(judge)
+        jimag = Imagination(judge, jview, imag.recipe.numpy(), imag.dt_h, imag.gamma, imag.reward_scale, 1, 1)
+        rated[name], _, _ = _ratings(actor, snapshots, jimag, hyb, seed, _view_map(jview, imag.view))
+        log(f"snapshots rated by the judge {name}: "
+            + ", ".join(f"{n} {g:+.0f}" for n, g in zip(names, rated[name])))
+    actor.load_state_dict(keep)
+    score = np.min([gains, *rated.values()], axis=0)
+    best = int(np.argmax(score))
+    log(f"keeping {names[best]}" + (f" (its lowest rating {score[best]:+.0f} kg)" if rated else ""))
+    out = {"windows": {**source, "n": hyb.select}, "from_h": k0 * imag.dt_h, "snapshots": names,
+           "gain_kg": gains, "chosen": names[best], "seconds": time.perf_counter() - t0}
+    if rated:
+        out.update({"judges": rated, "score_kg": score.tolist()})
+    return out
 
 
 def _imagined_yield(imag: Imagination, history, k0: int, act, penalty: float) -> np.ndarray:

@@ -449,7 +449,10 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
              *([f"- The deployed actor is the snapshot `{sel['chosen']}`, the one the world model rated best "
                 f"(penalised imagined gain over the recipe on {sel['windows']['n']} logged windows of its training "
                 "data, kg: " + ", ".join(f"{n} {g:+.0f}" for n, g in zip(sel["snapshots"], sel["gain_kg"]))
-                + f"); the last actor gave {sel['last_eval_yield_kg']:.1f} kg on the evaluation seeds."]
+                + ")" + "".join(f"; the judge `{j}` (on its own training data's windows): "
+                                + ", ".join(f"{g:+.0f}" for g in gains) for j, gains in sel.get("judges", {}).items())
+                + (", the kept snapshot the one whose lowest rating is highest" if sel.get("judges") else "")
+                + f"; the last actor gave {sel['last_eval_yield_kg']:.1f} kg on the evaluation seeds."]
                if (sel := record.get("selection")) else []), "",
              "## Evaluation (`policies evaluate` protocol)", "",
              f"Seeds {', '.join(map(str, record['eval_seeds']))}: mean yield {record['eval_yield_kg']:.1f} kg against "

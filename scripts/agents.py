@@ -150,6 +150,8 @@ def _key(cfg: AgentConfig) -> str:
     d = asdict(cfg)
     if cfg.hybrid is not None and cfg.hybrid.lam_online is None:   # a field added later: cached runs keep their keys
         del d["hybrid"]["lam_online"]
+    if cfg.hybrid is not None and not cfg.hybrid.judges:           # so too
+        del d["hybrid"]["judges"]
     if cfg.hybrid is not None and cfg.hybrid.model != EQUATIONS:   # how imagination feeds a world model is code
         d["imagination"] = PAA_FEED_VERSION
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
@@ -465,7 +467,9 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
             out[name]["imagined_gain_kg"] = [r["imagined"]["gain_kg"] for r in runs]
         if all("selection" in r for r in runs):
             out[name]["selection"] = [{k: r["selection"][k] for k in ("snapshots", "gain_kg", "chosen",
-                                                                      "last_eval_yield_kg", "seconds")} for r in runs]
+                                                                      "last_eval_yield_kg", "seconds", "judges",
+                                                                      "score_kg") if k in r["selection"]}
+                                      for r in runs]
     for name in out:
         if seeds and name in seeds:
             out[name]["training_seeds"] = [int(x) for x in seeds[name]]
@@ -752,13 +756,18 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                   "Each hybrid rates its actor's snapshots (the start, which is the recipe; after the warm-up; after "
                   "each plant episode) by its world model's MOPO-penalised imagined gain over the recipe on logged "
                   "windows of the model's training data (`HybridConfig.select`; no held-out seed is used), and "
-                  "deploys the best-rated one. The held-out gains of the kept and of the last actor:", "",
+                  "deploys the best-rated one (with judges, `HybridConfig.judges`: world models that rate the same "
+                  "snapshots on their own training data's windows, the one whose lowest rating is highest; their "
+                  "ratings in the rows below the run's). The held-out gains of the kept and of the last actor:", "",
                   "| method | seed | ratings kg (start, warm-up, episodes ...) | kept | kept's gain kg | "
                   "last actor's gain kg |", "|---|---:|---|---|---:|---:|"]
         for name, r in picked.items():
             for seed, sel, y in zip(seeds[name], r["selection"], r["final_yield_kg"]):
                 lines.append(f"| {name} | {seed} | {' / '.join(f'{g:+.0f}' for g in sel['gain_kg'])} | "
                              f"{sel['chosen']} | {y - rec:+.1f} | {sel['last_eval_yield_kg'] - rec:+.1f} |")
+                for judge, gains in sel.get("judges", {}).items():
+                    lines.append(f"| {name} | {seed}, judge `{judge}` | "
+                                 f"{' / '.join(f'{g:+.0f}' for g in gains)} | | | |")
             last = np.array([sel["last_eval_yield_kg"] for sel in r["selection"]]) - rec
             lines.append(f"| {name} | mean | | | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} | "
                          f"{_ms(last, '+.1f')} |")
@@ -810,7 +819,9 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                      f"points, {h['warmup_batches']} warm-up batches, penalty {h['penalty']}, cut {h['cut']}, "
                      + (f"refit every {h['refit_every']} plant batches, {h['refit_epochs']} epoch(s) each, "
                         if h["refit_every"] else "refit every never, ")
-                     + (f"the best of its snapshots on {h['select']} windows" if h.get("select") else "the last actor"))
+                     + (f"the best of its snapshots on {h['select']} windows" if h.get("select") else "the last actor")
+                     + (" by the lowest rating of its own model and the judges "
+                        + ", ".join(f"`{j}`" for j in h["judges"].split(",")) if h.get("judges") else ""))
         lines.append(f"- {name}: obs `{c['obs']}`, {c['updates_per_step']} updates per transition, "
                      f"{c['start_steps']:,} random-action steps" + extra)
     lines += ["", f"Command: `python scripts/agents.py {' '.join(args.argv)}`; torch {torch.__version__}.", ""]
@@ -921,6 +932,8 @@ def parser() -> argparse.ArgumentParser:
                     help="the hybrid's imagined warm-up batches")
     ap.add_argument("--select", type=int, help="logged windows that rate the hybrid's snapshots (0: keep the last "
                                                "actor; default HybridConfig's)")
+    ap.add_argument("--judges", help="world models that also rate the hybrids' snapshots, the kept one the best by "
+                                     "its lowest rating (HybridConfig.judges; default none)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
     ap.add_argument("--reuse", action="append", default=[], metavar="RESULTS_JSON",
                     help="an earlier comparison's results.json: its methods whose configs, training seeds, held-out "
@@ -942,7 +955,8 @@ def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[s
                            "drop_clipped": args.drop_clipped, "target_gap": args.target_gap},
                           {"horizon": args.horizon, "wm_batch": args.wm_batch, "penalty": args.penalty,
                            "cut": args.cut,
-                           "warmup_batches": args.warmup_batches, "select": args.select},
+                           "warmup_batches": args.warmup_batches, "select": args.select,
+                           "judges": args.judges},
                           cql_settings=args.cql_settings, world_lstm=args.world_lstm)
 
 

@@ -307,6 +307,53 @@ def test_the_world_model_picks_the_snapshot_it_rates_best_and_training_is_unchan
     assert same == (sel["chosen"] == eps[-1])
 
 
+
+def test_judges_rate_the_snapshots_through_the_actors_view_and_the_lowest_rating_picks(world, no_feed_world,
+                                                                                       tmp_path):
+    """HybridConfig.judges: each judge rates every snapshot on its own training data's windows, reading its
+    predictions through the actor's view (the own model as a judge rates exactly as the own model); the kept
+    snapshot maximises the lowest rating; a judge that cannot feed the actor, or judges without selection,
+    are refused before any training."""
+    from dataclasses import replace
+
+    from pendata.env import PenSimVectorEnv
+    from policies.hybrid import _load_judges, _select
+    from policies.networks import PolicyError
+
+    model, judge = world["model"], no_feed_world["model"]
+    view = ModelView(model)
+    assert set(view.names) < set(ModelView(judge).names)            # the judge also predicts the PAA feed
+    imag = Imagination(model, view, PenSimVectorEnv(1).recipe, 0.2, 0.99, 1.0, 2, 8)
+    actor = HybridTD3(len(view.names), 6, TD3Config(hidden=32), HybridConfig(zero_init=True), seed=0).actor
+    g = torch.Generator().manual_seed(3)
+    snaps = [("start", {k: v.clone() for k, v in actor.state_dict().items()})]
+    for i in range(3):                                               # actors away from the recipe
+        snaps.append((f"episode {i}", {k: v + 0.3 * torch.randn(v.shape, generator=g)
+                                       for k, v in actor.state_dict().items()}))
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    hyb = HybridConfig(root=str(world["root"] / "datasets"), select=3)
+    alone = _select(actor, snaps, imag, hyb, 0, lambda s: None)
+    assert "judges" not in alone
+    both = _select(actor, snaps, imag, hyb, 0, lambda s: None, [("own", model), ("no-feed", judge)])
+    assert all(torch.equal(before[k], v) for k, v in actor.state_dict().items())        # left as found
+    assert both["gain_kg"] == alone["gain_kg"]
+    assert both["judges"]["own"] == pytest.approx(alone["gain_kg"], abs=1e-4)            # the view map is exact
+    j = both["judges"]["no-feed"]
+    assert j[0] == 0.0 and len(j) == 4 and max(abs(a - b) for a, b in zip(j, alone["gain_kg"])) > 1.0
+    score = np.minimum(alone["gain_kg"], j)
+    assert both["score_kg"] == pytest.approx(score.tolist(), abs=1e-4)
+    assert both["chosen"] == both["snapshots"][int(np.argmax(score))]
+    # refused before training
+    with pytest.raises(PolicyError, match="need --select > 0"):
+        _load_judges(replace(hyb, judges=str(no_feed_world["model_dir"]), select=0), view, False)
+    with pytest.raises(PolicyError, match="does not predict Fpaa"):
+        _load_judges(replace(hyb, judges=str(world["model_dir"])), ModelView(judge), False)
+    with pytest.raises(PolicyError, match="--judges"):
+        _load_judges(replace(hyb, judges=str(tmp_path / "nowhere")), view, False)
+    with pytest.raises(ValueError, match="judges must be"):
+        HybridConfig(judges="a,,b")
+    assert HybridConfig(judges="a, b,a").judge_names() == ["a", "b"]
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "policies.cli", *args], capture_output=True, text=True, cwd=cwd)
 
