@@ -131,14 +131,14 @@ class HybridConfig:
                 raise ValueError(f"{name} must be a whole number >= 0 (got {v!r})")
         if not isinstance(self.judges, str) or any(not j.strip() for j in self.judges.split(",") if self.judges):
             raise ValueError(f"judges must be comma-separated world-model names (got {self.judges!r})")
-
-    def judge_names(self) -> list[str]:
-        """The judges, in order, without repeats."""
-        return list(dict.fromkeys(j.strip() for j in self.judges.split(","))) if self.judges else []
         for name in ("penalty", "cut", "warmup_updates_per_step"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a finite number >= 0 (got {v})")
+
+    def judge_names(self) -> list[str]:
+        """The judges, in order, without repeats."""
+        return list(dict.fromkeys(j.strip() for j in self.judges.split(","))) if self.judges else []
 
 
 class ModelView:
