@@ -393,8 +393,10 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     online = agents.variant(cfgs, "hybrid-fno:lam_online=1")     # an optional number (None: lam throughout)
     assert online.hybrid.lam_online == 1.0 and replace(online, hybrid=replace(online.hybrid, lam_online=None)) == base
     assert agents._key(online) != agents._key(base)
+    assert agents._key(replace(base, hybrid=replace(base.hybrid, judges="mlp-pensim-v5"))) != agents._key(base)
     d = agents.asdict(base)
     del d["hybrid"]["lam_online"]                # added after runs were cached: unset, the key is the one before
+    del d["hybrid"]["judges"]                    # so too
     assert agents._key(base) == agents.hashlib.sha256(json.dumps(
         {**d, "imagination": agents.PAA_FEED_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
