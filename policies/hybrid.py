@@ -731,6 +731,13 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     if select and sel["chosen"] != snapshots[-1][0]:     # the last actor's held-out yield, beside the chosen one's
         sel["last_eval_yield_kg"] = run_policy(policy, seeds, obs=cfg.obs)["summary"]["yield_kg"]["mean"]
         agent.actor.load_state_dict(dict(snapshots)[sel["chosen"]])
+    if judges and sel["own_choice"] != sel["chosen"]:     # what the judges changed: the own model's pick's yield
+        if sel["own_choice"] == snapshots[-1][0]:
+            sel["own_eval_yield_kg"] = sel["last_eval_yield_kg"]
+        else:
+            agent.actor.load_state_dict(dict(snapshots)[sel["own_choice"]])
+            sel["own_eval_yield_kg"] = run_policy(policy, seeds, obs=cfg.obs)["summary"]["yield_kg"]["mean"]
+            agent.actor.load_state_dict(dict(snapshots)[sel["chosen"]])
     ev = run_policy(policy, seeds, obs=cfg.obs)
     rec = run_policy(RecipePolicy(), seeds, obs=cfg.obs)
     if select:
@@ -858,7 +865,7 @@ def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: Hy
     out = {"windows": {**source, "n": hyb.select}, "from_h": k0 * imag.dt_h, "snapshots": names,
            "gain_kg": gains, "chosen": names[best], "seconds": time.perf_counter() - t0}
     if rated:
-        out.update({"judges": rated, "score_kg": score.tolist()})
+        out.update({"judges": rated, "score_kg": score.tolist(), "own_choice": names[int(np.argmax(gains))]})
     return out
 
 

@@ -468,7 +468,8 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
         if all("selection" in r for r in runs):
             out[name]["selection"] = [{k: r["selection"][k] for k in ("snapshots", "gain_kg", "chosen",
                                                                       "last_eval_yield_kg", "seconds", "judges",
-                                                                      "score_kg") if k in r["selection"]}
+                                                                      "score_kg", "own_choice", "own_eval_yield_kg")
+                                                   if k in r["selection"]}
                                       for r in runs]
     for name in out:
         if seeds and name in seeds:
@@ -766,8 +767,11 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                 lines.append(f"| {name} | {seed} | {' / '.join(f'{g:+.0f}' for g in sel['gain_kg'])} | "
                              f"{sel['chosen']} | {y - rec:+.1f} | {sel['last_eval_yield_kg'] - rec:+.1f} |")
                 for judge, gains in sel.get("judges", {}).items():
+                    own = sel.get("own_choice") or sel["snapshots"][int(np.argmax(sel["gain_kg"]))]
+                    mine = ("the same" if own == sel["chosen"] else f"{own} without judges"
+                            + (f": {sel['own_eval_yield_kg'] - rec:+.1f}" if "own_eval_yield_kg" in sel else ""))
                     lines.append(f"| {name} | {seed}, judge `{judge}` | "
-                                 f"{' / '.join(f'{g:+.0f}' for g in gains)} | | | |")
+                                 f"{' / '.join(f'{g:+.0f}' for g in gains)} | {mine} | | |")
             last = np.array([sel["last_eval_yield_kg"] for sel in r["selection"]]) - rec
             lines.append(f"| {name} | mean | | | {_ms(np.array(r['final_yield_kg']) - rec, '+.1f')} | "
                          f"{_ms(last, '+.1f')} |")

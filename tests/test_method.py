@@ -342,7 +342,21 @@ def test_judges_rate_the_snapshots_through_the_actors_view_and_the_lowest_rating
     assert j[0] == 0.0 and len(j) == 4 and max(abs(a - b) for a, b in zip(j, alone["gain_kg"])) > 1.0
     score = np.minimum(alone["gain_kg"], j)
     assert both["score_kg"] == pytest.approx(score.tolist(), abs=1e-4)
-    assert both["chosen"] == both["snapshots"][int(np.argmax(score))]
+    assert both["chosen"] == both["snapshots"][int(np.argmax(score))] and both["own_choice"] == alone["chosen"]
+    # a training run with a judge: what the judge changed is in the record, the own pick's held-out yield with it
+    from policies.train import AgentConfig, train_agent
+
+    hyb_run = HybridConfig(model=str(world["model_dir"]), root=str(world["root"] / "datasets"), warmup_batches=2,
+                           warmup_envs=2, warmup_updates_per_step=0.05, horizon=2, wm_batch=8, actor_start=4,
+                           select=3, judges=str(no_feed_world["model_dir"]))
+    _, rec = train_agent(AgentConfig(algo="hybrid", obs="estimated", steps=600, envs=1, start_steps=0,
+                                     updates_per_step=0.1, eval_seeds=(101,), buffer=5000, hybrid=hyb_run),
+                         tmp_path / "judged", log=lambda s: None)
+    sel = rec["selection"]
+    assert list(sel["judges"]) == [str(no_feed_world["model_dir"])]
+    assert sel["own_choice"] == sel["snapshots"][int(np.argmax(sel["gain_kg"]))]
+    assert sel["chosen"] == sel["snapshots"][int(np.argmax(sel["score_kg"]))]
+    assert ("own_eval_yield_kg" in sel) == (sel["own_choice"] != sel["chosen"])
     # refused before training
     with pytest.raises(PolicyError, match="need --select > 0"):
         _load_judges(replace(hyb, judges=str(no_feed_world["model_dir"]), select=0), view, False)
