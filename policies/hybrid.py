@@ -429,7 +429,7 @@ def describe() -> str:
             "the PAA feed set by the plant's PAA loop run on the model's own PAA")
 
 
-def _warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):
+def warmup_windows(model, n: int, n_hist: int, rng: np.random.Generator, root):
     """n logged windows (the first n_hist points of batches of the model's own training data): History, k0."""
     from operators.base import History
     from operators.data import load_for_model
@@ -625,7 +625,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         record["warmup_windows"] = {"id": EQUATIONS, "seeds": warm.pop("seeds")}
         warm["seconds"] = time.perf_counter() - t0
     elif hyb.warmup_batches:
-        hist, k0, source = _warmup_windows(model, hyb.warmup_batches, imag.n_hist, rng,
+        hist, k0, source = warmup_windows(model, hyb.warmup_batches, imag.n_hist, rng,
                                            Path(hyb.root) if hyb.root else None)
         record["warmup_windows"] = source
         for c0 in range(0, hyb.warmup_batches, hyb.warmup_envs):
@@ -814,15 +814,15 @@ def _ratings(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: H
              to_actor=None) -> tuple[list[float], dict, int]:
     """Every snapshot's mean penalised imagined gain over the recipe on ``hyb.select`` windows of ``imag``'s
     model's training data; ``to_actor`` maps that model's view to the actor's (None: the same view)."""
-    hist, k0, source = _warmup_windows(imag.model, hyb.select, imag.n_hist, np.random.default_rng([seed, 11]),
+    hist, k0, source = warmup_windows(imag.model, hyb.select, imag.n_hist, np.random.default_rng([seed, 11]),
                                        Path(hyb.root) if hyb.root else None)
     n_act = len(ENV_ACTIONS)
-    recipe = _imagined_yield(imag, hist, k0, lambda z, k: np.zeros((z.shape[0], n_act), np.float32), hyb.penalty)
+    recipe = imagined_yield(imag, hist, k0, lambda z, k: np.zeros((z.shape[0], n_act), np.float32), hyb.penalty)
     gains = []
     for _, sd in snapshots:
         actor.load_state_dict(sd)
         with torch.no_grad():
-            gains.append(float(np.mean(_imagined_yield(
+            gains.append(float(np.mean(imagined_yield(
                 imag, hist, k0, lambda z, k: actor(z if to_actor is None else to_actor(z)).numpy(), hyb.penalty)
                 - recipe)))
     return gains, source, k0
@@ -869,7 +869,7 @@ def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: Hy
     return out
 
 
-def _imagined_yield(imag: Imagination, history, k0: int, act, penalty: float) -> np.ndarray:
+def imagined_yield(imag: Imagination, history, k0: int, act, penalty: float) -> np.ndarray:
     """Each window's imagined yield (kg) from row k0 to the batch's end under ``act``, uncut."""
     total = np.zeros(history.states.shape[0])
 
@@ -926,8 +926,8 @@ def imagined_gain(policy, model, seeds) -> dict:
     sur.reset(seeds)
     imag = Imagination(model, view, env.recipe, env.dt_h, 1.0, 1.0, 1, 1)
     with torch.no_grad():
-        pol = _imagined_yield(imag, sur.history, sur.k, lambda z, k: actor_on(z), 0.0)
-        rec = _imagined_yield(imag, sur.history, sur.k,
+        pol = imagined_yield(imag, sur.history, sur.k, lambda z, k: actor_on(z), 0.0)
+        rec = imagined_yield(imag, sur.history, sur.k,
                               lambda z, k: np.zeros((z.shape[0], len(ENV_ACTIONS)), np.float32), 0.0)
     return {"seeds": seeds, "from_h": sur.k * env.dt_h, "policy_kg": pol.tolist(), "recipe_kg": rec.tolist(),
             "gain_kg": float(np.mean(pol - rec))}

@@ -68,22 +68,6 @@ def rollout(imag, judge, hist, k0: int, a: np.ndarray) -> dict:
     return out
 
 
-def windows(model, n: int, n_hist: int, seed: int, root):
-    """n logged windows (the first n_hist points of batches of the model's own training data, checked by its
-    fingerprint), as the warm-up draws them: History, the last window row, the dataset's source."""
-    from operators.base import History
-    from operators.data import load_for_model
-
-    tr = load_for_model(model.config.dataset["id"], "train", model.config, root)
-    fp = model.config.dataset.get("fingerprint")
-    if fp and tr.source.get("fingerprint") != fp:
-        raise ValueError(f"{model.config.dataset['id']} under the root is not the data the model was trained on")
-    b = np.random.default_rng(seed).integers(0, tr.n_batches, n)
-    hist = History(torch.from_numpy(tr.states[b, :n_hist]), torch.from_numpy(tr.actions[b, :n_hist]),
-                   torch.from_numpy(tr.t[b, :n_hist].astype(np.float32)))
-    return hist, n_hist - 1, tr.source
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="fno-pensim-v8")
@@ -95,7 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     from operators import load_pretrained
     from operators.base import ModelError
     from pendata.env import PenSimVectorEnv
-    from policies.hybrid import Imagination, ModelView
+    from policies.hybrid import Imagination, ModelView, imagined_yield, warmup_windows
+    from policies.networks import PolicyError
 
     torch.set_num_threads(1)
     try:
@@ -109,9 +94,10 @@ def main(argv: list[str] | None = None) -> int:
     imag = Imagination(model, ModelView(model), env.recipe, env.dt_h, 1.0, 1.0, 1, 1)
     jimag = Imagination(judge, ModelView(judge), env.recipe, env.dt_h, 1.0, 1.0, 1, 1)
     try:
-        hist, k0, source = windows(model, args.windows, imag.n_hist, args.seed, args.root)
-    except ValueError as exc:          # operators' ModelError: the dataset is not under the root; or not its data
-        ap.error(" ".join(str(exc).split()))
+        hist, k0, source = warmup_windows(model, args.windows, imag.n_hist, np.random.default_rng(args.seed),
+                                          args.root)
+    except PolicyError as exc:
+        ap.error(str(exc))
     print(f"{args.windows} windows of {source.get('id')} (the first {k0 * env.dt_h:g} h), {args.model} rolled to "
           f"the end, {args.judge} stepped from its history; kg per batch, mean over the windows")
     print(f"{'action':<36} {'own gain':>9} {'judge gain':>10} {'own std sum':>12} {'union std sum':>14} "
@@ -119,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     base = None
     for name, a in ACTIONS.items():
         r = rollout(imag, judge, hist, k0, np.asarray(a, np.float32))
-        jy = rollout(jimag, judge, hist, k0, np.asarray(a, np.float32))["yield"]     # the judge's own rollout
+        jy = imagined_yield(jimag, hist, k0, lambda z, k, a=a: np.tile(np.asarray(a, np.float32),
+                                                                       (z.shape[0], 1)), 0.0)
         if base is None:
             base = (r, jy)
         gain, jgain = (r["yield"] - base[0]["yield"]).mean(), (jy - base[1]).mean()
