@@ -534,7 +534,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     from .evaluate import run_policy, versus, write_evaluation
     from .networks import ActorPolicy, PolicyConfig, PolicyError, save_policy
     from .registry import agent_spec
-    from .train import TRAIN_SEED0, policy_card
+    from .train import TRAIN_SEED0, code_fingerprint, policy_card
 
     if resume:
         raise PolicyError("--resume: the hybrid agent does not resume mid-run (scripts/agents.py caches whole runs)")
@@ -750,6 +750,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
                    "eval_summary": ev["summary"],
                    "constraint_violations": ev["summary"]["constraint_violations"]["mean"]})
     record["refits"] = [dict(m.config.dataset.get("refit", {})) for m in refits]
+    record["code"] = code_fingerprint()
     pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
 
     def save_refits(tmp):

@@ -17,6 +17,8 @@ the current step from the episode's seeds and actions: it is deterministic).
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import shutil
 import time
@@ -46,6 +48,25 @@ TRAIN_SEED0 = 1_000_000
 MAX_ENVS = 1024
 #: config fields a resumed run may change: the step budget and the seeds the card reports
 RESUMABLE = ("steps", "eval_seeds", "threads")
+#: the packages whose source a training run's result depends on (the simulator, the world models, the agents)
+CODE_PACKAGES = ("pendata", "operators", "policies")
+
+
+@functools.cache
+def code_fingerprint() -> str:
+    """A short hash of the Python source of ``CODE_PACKAGES`` (every ``.py`` file, by path and content): the code
+    a training run ran, recorded as its record's ``code``. Any edit changes it, comments included; a run whose
+    fingerprint differs from today's may not be what today's code would train (RL training follows every bit)."""
+    import importlib.util
+
+    h = hashlib.sha256()
+    for pkg in CODE_PACKAGES:
+        root = Path(importlib.util.find_spec(pkg).origin).parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(f"{pkg}/{f.relative_to(root).as_posix()}\0".encode())
+            h.update(f.read_bytes())
+            h.update(b"\0")
+    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -389,7 +410,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
               "eval_yield_kg": ev["summary"]["yield_kg"]["mean"],
               "recipe_yield_kg": rec["summary"]["yield_kg"]["mean"], "versus_recipe": versus(ev, rec),
               "eval_summary": ev["summary"], "constraint_violations": ev["summary"]["constraint_violations"]["mean"],
-              "batch_yields_kg": prog.batch_yields, **offline_record}
+              "batch_yields_kg": prog.batch_yields, **offline_record, "code": code_fingerprint()}
     pcfg = PolicyConfig(**{**asdict(pcfg), "training": {**asdict(cfg), "record": record}})
     def extra(tmp: Path) -> None:
         _save_state(tmp, cfg, pcfg, agent, buf, rng, prog)
@@ -443,7 +464,8 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
                 f"`{lineage['world_model']['dataset'].get('fingerprint')}`).", ""] if "world_model" in lineage else []),
              "## Training", "",
              f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
-             f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}.",
+             f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}"
+             + (f"; code `{record['code']}` (`policies.train.code_fingerprint`)." if record.get("code") else "."),
              "- Mean batch yield per episode (kg): " + ", ".join(f"{x:.0f}" for x in record["episode_mean_yield_kg"])
              + ".",
              *([f"- The deployed actor is the snapshot `{sel['chosen']}`, the one the world model rated best "

@@ -22,7 +22,10 @@ held-out seed, with 95 % t-intervals.
 
 Each (method, seed) run is cached under ``--work`` by a hash of its config,
 so an interrupted comparison continues where it stopped and a rerun with the
-same settings trains nothing. ``--backend ray [--address ...]`` runs the
+same settings trains nothing. A run records the code that trained it
+(``policies.train.code_fingerprint``); one cached under other code is trained
+again (RL training follows every bit of it), unless ``--keep-stale``: then the
+README names the runs other code trained. ``--backend ray [--address ...]`` runs the
 independent runs (and the reference rows) as Ray tasks, cql-td3 after the
 cql runs it starts from; results are those of the local run. ``--reuse
 RESULTS_JSON`` takes the methods an earlier comparison already ran with the
@@ -58,6 +61,7 @@ trained on (``pendata generate --batches 1000 --strategy mix-excite --plant env
 from __future__ import annotations
 
 import argparse
+import glob
 import hashlib
 import json
 import re
@@ -80,7 +84,7 @@ from policies.cql import D3RLPY, CQLConfig
 from policies.hybrid import HybridConfig
 from policies.metrics import paired_interval
 from policies.td3 import TD3Config
-from policies.train import TRAIN_SEED0, AgentConfig, train_agent
+from policies.train import TRAIN_SEED0, AgentConfig, code_fingerprint, train_agent
 
 REPO = Path(__file__).resolve().parent.parent
 STEPS_PER_BATCH = batch_steps(0.2)
@@ -209,11 +213,19 @@ def _json_cached(path: Path, compute):
     return value
 
 
-def run(method: str, cfg: AgentConfig, work: Path, log) -> dict:
-    """Train one (method, seed) run, or read it back from the cache; its record."""
+def run(method: str, cfg: AgentConfig, work: Path, log, keep_stale: bool = False) -> dict:
+    """Train one (method, seed) run, or read it back from the cache; its record. A cached run that today's code
+    did not train (its record's ``code`` is not ``code_fingerprint()``, or it has none) is trained again, and what
+    was cached beside it dropped, unless ``keep_stale``: then it is read back as it is (the README names it)."""
     folder = run_folder(work, method, cfg)
     if (folder / "config.json").is_file():
-        return json.loads((folder / "config.json").read_text())["training"]["record"]
+        rec = json.loads((folder / "config.json").read_text())["training"]["record"]
+        if keep_stale or rec.get("code") == code_fingerprint():
+            return rec
+        log(f"[{method} s{cfg.seed}] cached under code {rec.get('code', 'unrecorded')}, today's is "
+            f"{code_fingerprint()}: training it again")
+        for f in folder.parent.glob(f"{glob.escape(folder.name)}.*.json"):
+            f.unlink()
     shutil.rmtree(folder, ignore_errors=True)
     t0 = time.perf_counter()
     _, record = train_agent(cfg, folder, log=lambda s: log(f"[{method} s{cfg.seed}] {s}"))
@@ -231,7 +243,8 @@ def job(kind: str, *args):
     return references_job(*args) if kind == "references" else method_job(*args)
 
 
-def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], dev_seeds: list[int] = ()) -> dict:
+def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], dev_seeds: list[int] = (),
+               keep_stale: bool = False) -> dict:
     """One (method, seed) run end to end, each step cached under ``work``: trained, evaluated on
     ``eval_seeds`` (and on the development seeds ``dev_seeds``, if any) and, for a hybrid, what its world model
     promises; its record with ``eval`` (``dev``, ``imagined``) and the seconds this call took. A job of
@@ -243,7 +256,7 @@ def method_job(name: str, cfg: AgentConfig, work: Path, eval_seeds: list[int], d
 
     set_threads(1)            # evaluation as the driver runs it (training sets cfg.threads)
     t0 = time.perf_counter()
-    rec = run(name, cfg, work, log)
+    rec = run(name, cfg, work, log, keep_stale)
     folder = run_folder(work, name, cfg)
 
     def evaluate(seeds):
@@ -584,6 +597,17 @@ def _gammas(configs: dict) -> str:
     return f"gamma {GAMMA} for every agent but " + ", ".join(f"{n} ({g})" for n, g in other.items())
 
 
+def stale_runs(runs: dict[str, list[dict]], seeds: dict[str, list[int]], code: str) -> dict[str, list[tuple[int, str]]]:
+    """The runs of a comparison that other code trained: method -> [(training seed, its record's code
+    fingerprint, or "unrecorded")], for every run whose ``code`` is not ``code``, the comparison's own."""
+    out = {}
+    for n, rs in runs.items():
+        v = [(s, r.get("code", "unrecorded")) for s, r in zip(seeds[n], rs) if r.get("code") != code]
+        if v:
+            out[n] = v
+    return out
+
+
 def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) -> None:
     m, refs = res["analysis"]["methods"], res["references"]["eval"]
     rec = refs["recipe"]["summary"]["yield_kg"]["mean"]
@@ -598,6 +622,12 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         which = [n for n, g in res["reused"].items() if g == f]
         lines += [f"{', '.join(which)}: taken from `{f}`, the same config (dataset roots aside), training seeds, "
                   "held-out seeds and reference rows; not trained again here.", ""]
+    stale = stale_runs(res["runs"], seeds, res.get("code"))
+    if stale:
+        lines += [f"Trained by other code than this comparison's (`{res['code']}`, `policies.train.code_fingerprint`"
+                  "), read back from the cache or an earlier comparison: "
+                  + "; ".join(f"{n} seed {', '.join(f'{s} ({c})' for s, c in v)}" for n, v in stale.items())
+                  + ". Today's code may train them otherwise.", ""]
     lines += ["## Final policies on the held-out seeds", "",
               "| method | plant batches | yield kg | gain vs recipe kg | final P g/L | X MAE | P MAE | P ITAE | "
               "violations/batch | viscosity max cP | updates | train s |",
@@ -890,7 +920,8 @@ def publish(configs: dict[str, AgentConfig], work: Path, cards: Path, log,
         rows.append({"model": name, "method": method, "algo": cfg.algo, "eval_seeds": rec["eval_seeds"],
                      "yield_kg": rec["eval_yield_kg"], "gain_kg": v["gain_kg"], "gain_pct": v["gain_pct"],
                      "wins": v["wins"], "n": v["n"], "plant_batches": rec["plant_steps"] // STEPS_PER_BATCH,
-                     "lineage": {k: rec.get(k) for k in ("offline_dataset", "world_model") if rec.get(k)}})
+                     "lineage": {k: rec.get(k) for k in ("offline_dataset", "world_model") if rec.get(k)},
+                     "code": rec.get("code")})
         log(f"[publish] {name}: {rec['eval_yield_kg']:.1f} kg ({v['gain_kg']:+.1f} vs recipe)")
     return rows
 
@@ -939,6 +970,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--judges", help="world models that also rate the hybrids' snapshots, the kept one the best by "
                                      "its lowest rating (HybridConfig.judges; default none)")
     ap.add_argument("--work", default="agents-work", help="cache of the trained runs")
+    ap.add_argument("--keep-stale", action="store_true",
+                    help="read back cached runs that other code trained (their record's code fingerprint is not "
+                         "today's) instead of training them again; the README names them")
     ap.add_argument("--reuse", action="append", default=[], metavar="RESULTS_JSON",
                     help="an earlier comparison's results.json: its methods whose configs, training seeds, held-out "
                          "seeds and reference rows are this one's are taken from it, not trained again (repeatable)")
@@ -1040,12 +1074,12 @@ def main(argv: list[str] | None = None) -> int:
     waves = [[p for p in plan if p[1].cql is None or not p[1].cql.init],
              [p for p in plan if p[1].cql is not None and p[1].cql.init]]
     first = [] if prevs else [("references", refs_file, eval_seeds, train_seeds, dev_seeds)]
-    done = run_jobs(job, first + [("method", n, c, work, eval_seeds, dev_seeds) for n, c in waves[0]], args.backend, args.address)
+    done = run_jobs(job, first + [("method", n, c, work, eval_seeds, dev_seeds, args.keep_stale) for n, c in waves[0]], args.backend, args.address)
     if not prevs:
         refs, *done = done
         timings["references"] = refs.pop("job_seconds", 0.0)
         dev_recipe = refs.pop("dev_recipe", None)
-    done += run_jobs(job, [("method", n, c, work, eval_seeds, dev_seeds) for n, c in waves[1]], args.backend, args.address)
+    done += run_jobs(job, [("method", n, c, work, eval_seeds, dev_seeds, args.keep_stale) for n, c in waves[1]], args.backend, args.address)
     log(f"all runs in {time.perf_counter() - t0:.0f} s ({args.backend})")
     methods = {name: [] for name in names}
     for (name, _), rec in sorted(zip(waves[0] + waves[1], done), key=lambda x: plan.index(x[0])):
@@ -1056,7 +1090,7 @@ def main(argv: list[str] | None = None) -> int:
     ratings = cross_ratings(waves[0] + waves[1], done, work, eval_seeds, log)
     res = {"references": refs, "analysis": analyse(methods, refs, args.envs, reused, seeds),
            "configs": {n: asdict(configs[n]) for n in names}, "seeds": seeds, "eval_seeds": eval_seeds,
-           "runs": runs, "reused": {n: f for n, (f, _) in taken.items()}}
+           "runs": runs, "reused": {n: f for n, (f, _) in taken.items()}, "code": code_fingerprint()}
     if ratings["methods"]:
         res["ratings"] = ratings
     if dev_recipe is not None:

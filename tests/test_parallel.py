@@ -119,6 +119,31 @@ def test_an_agents_run_as_a_ray_task_is_the_local_run(ray_instance, tmp_path):
     assert strip(local) == strip(remote)
 
 
+def test_a_cached_run_other_code_trained_is_trained_again_unless_kept(tmp_path):
+    """scripts/agents.py's cache: a run records the code that trained it; one cached under other code (or none
+    recorded) is trained again and what was cached beside it dropped; ``keep_stale`` reads it back as it is."""
+    from policies.train import code_fingerprint
+
+    agents = _script("agents")
+    cfg = agents.method_configs(1, 1, 0.25, (101,), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim", None)["td3"]
+    cfg = replace(cfg, steps=400, start_steps=200)
+    rec = agents.run("td3", cfg, tmp_path, print)
+    assert rec["code"] == code_fingerprint() and len(code_fingerprint()) == 16
+    folder = agents.run_folder(tmp_path, "td3", cfg)
+    assert f"code `{code_fingerprint()}`" in (folder / "README.md").read_text()
+    conf = json.loads((folder / "config.json").read_text())
+    conf["training"]["record"]["code"] = "older"
+    (folder / "config.json").write_text(json.dumps(conf))
+    beside = agents._beside(folder, "eval")
+    beside.write_text("{}")
+    assert agents.run("td3", cfg, tmp_path, print, keep_stale=True)["code"] == "older" and beside.is_file()
+    said = []
+    again = agents.run("td3", cfg, tmp_path, said.append)
+    assert again["code"] == code_fingerprint() and not beside.exists()
+    assert "cached under code older" in said[0] and again["updates"] == rec["updates"]
+    assert (folder / "model.safetensors").is_file()
+
+
 def test_the_comparison_gives_the_offline_methods_d3rlpys_cql_on_request():
     """--cql-settings d3rlpy: cql and cql-td3 get policies.cql.D3RLPY (the Gaussian actor, its own gamma and
     rates); every other method keeps the comparison's settings, and ours stays the default."""
@@ -236,7 +261,8 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
                                 "pensim/indpensim", None)
     names = list(methods)
     out = {"analysis": res, "references": refs, "configs": {k: agents.asdict(cfg[k]) for k in names},
-           "runs": {k: [{"train_seconds": 1.0}] * 2 for k in names}}
+           "runs": {k: [{"train_seconds": 1.0, "code": "today"}] * 2 for k in names}, "code": "today"}
+    out["runs"]["hybrid-equations"] = [{"train_seconds": 1.0, "code": "today"}, {"train_seconds": 1.0, "code": "older"}]
     # two world models rate both hybrids' policies: "a" orders them as the plant (+210 against +190 kg), "b" not
     out["ratings"] = {"models": ["a", "b"], "methods": {
         "hybrid-equations-warmup": {"a": [300.0, 250.0], "b": [50.0, 60.0]},
@@ -253,6 +279,9 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert agents.cross_ratings([("td3", cfg["td3"])], [{}], tmp_path, [101]) == {"models": [], "methods": {}}
     assert "per training seed +20.0, +30.0 kg. At least the recipe: **met**." in text
     assert "gamma 0.995 for every agent." in text
+    assert ("Trained by other code than this comparison's (`today`, `policies.train.code_fingerprint`), read back "
+            "from the cache or an earlier comparison: hybrid-equations seed 1 (older).") in text
+    assert agents.stale_runs({"td3": [{}, {"code": "x"}]}, {"td3": [0, 1]}, "x") == {"td3": [(0, "unrecorded")]}
     assert ("| hybrid-equations-warmup | **met** (+120.0 kg) | **met** (+210.0 against +200.0 kg, 4 batches) | "
             "**met** (2 batches; TD3 +100.0 kg in 4, half 2) | **met** (2 batches; TD3 +100.0 kg in 4, half 2) |"
             ) in text
