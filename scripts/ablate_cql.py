@@ -11,7 +11,9 @@ actor every ``--every`` updates and runs it on the development seeds
 
 Writes ``results/cql-ablation-v1``: ``results.json``, ``README.md`` (written
 here), ``curves.png``. Each variant's run is cached under ``--work`` by a
-hash of its config, so an interrupted ablation continues where it stopped.
+hash of its config, so an interrupted ablation continues where it stopped;
+a run other code trained (``policies.train.code_fingerprint``) is trained
+again unless ``--keep-stale``.
 ``--backend ray`` runs the variants in parallel (one CPU each).
 
     python scripts/ablate_cql.py [--variants base,gamma,alpha,...] [--updates 15000] [--every 2500]
@@ -23,6 +25,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from dataclasses import asdict, replace
@@ -36,7 +39,7 @@ from pendata.store import StoreError, atomic_folder, atomic_path, resolve
 from policies.cql import D3RLPY, CQLConfig
 from policies.metrics import paired_interval as paired
 from policies.td3 import TD3Config
-from policies.train import AgentConfig, train_agent
+from policies.train import AgentConfig, code_fingerprint, train_agent
 
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = set(range(101, 121))
@@ -99,14 +102,21 @@ def run_folder(work: Path, name: str, cfg: AgentConfig, every: int, seeds: list[
     return work / f"{name}-{_key(cfg, every, seeds)}"
 
 
-def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work: Path) -> dict:
-    """Train one variant, its actor run on ``seeds`` after every ``every`` updates; cached under ``work``."""
+def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work: Path,
+                keep_stale: bool = False) -> dict:
+    """Train one variant, its actor run on ``seeds`` after every ``every`` updates; cached under ``work`` (trained
+    again where other code trained the cached one, unless ``keep_stale``)."""
     from policies.evaluate import run_policy
 
     folder = run_folder(work, name, cfg, every, seeds)
     cache = folder.with_name(folder.name + ".json")
     if cache.is_file():
-        return json.loads(cache.read_text())
+        out = json.loads(cache.read_text())
+        if keep_stale or out.get("code") == code_fingerprint():
+            return out
+        log(f"[{name}] cached under code {out.get('code', 'unrecorded')}, today's is {code_fingerprint()}: "
+            "training it again")
+        shutil.rmtree(folder, ignore_errors=True)
     set_threads(cfg.threads)
     curve: list[dict] = []
 
@@ -120,7 +130,8 @@ def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work:
     t0 = time.perf_counter()
     _, record = train_agent(replace(cfg, eval_seeds=tuple(seeds)), folder, log=lambda s: log(f"[{name}] {s}"), on_offline_update=snapshot)
     out = {"name": name, "curve": curve, "seconds": time.perf_counter() - t0,
-           "offline_seconds": record["offline_seconds"], "config": asdict(cfg)}
+           "offline_seconds": record["offline_seconds"], "config": asdict(cfg),
+           "code": record["code"]}
     with atomic_path(cache) as tmp:
         tmp.write_text(json.dumps(out))
     return out
@@ -222,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--root", default=None, help="dataset root")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per run")
     ap.add_argument("--work", default="cql-ablation-work", help="cache of the runs")
+    ap.add_argument("--keep-stale", action="store_true",
+                    help="read back cached runs that other code trained instead of training them again")
     ap.add_argument("--out", default=str(REPO / "results" / "cql-ablation-v1"))
     ap.add_argument("--backend", default="local", choices=BACKENDS)
     ap.add_argument("--address", default=None, help="Ray cluster address (--backend ray)")
@@ -252,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     configs = {n: variant_config(base, n) for n in names}
-    recipe, *runs = run_jobs(_job, [("recipe", seeds)] + [("variant", n, c, args.every, seeds, work)
+    recipe, *runs = run_jobs(_job, [("recipe", seeds)] + [("variant", n, c, args.every, seeds, work, args.keep_stale)
                                                           for n, c in configs.items()],
                              args.backend, args.address, num_cpus=args.threads)
     log(f"all variants in {time.perf_counter() - t0:.0f} s")
