@@ -435,9 +435,10 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                   "each row), evaluated on the held-out seeds "
                   f"{policies[0]['eval_seeds'][0]}–{policies[0]['eval_seeds'][-1]} against the recipe on the same "
                   "seeds; lineage: the offline dataset or the world model (and its dataset) it was trained from. "
-                  "Load one with `policies.load_pretrained(NAME)`.", "",
+                  "Code: the fingerprint of the source that trained it (`policies.train.code_fingerprint`; – for the "
+                  "runs trained before it was recorded). Load one with `policies.load_pretrained(NAME)`.", "",
                   "| policy | method | comparison | plant batches | yield kg | vs recipe kg (%) | better than recipe on | "
-                  "trained from |", "|---|---|---|---:|---:|---:|---:|---|"]
+                  "trained from | code |", "|---|---|---|---:|---:|---:|---:|---|---|"]
         for r in policies:
             comp = Path(r["comparison"]).parent
             lin = r["lineage"]
@@ -448,10 +449,11 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
             if "world_model" in lin:
                 w = lin["world_model"]
                 src.append(f"`{w['name']}` on `{w['dataset'].get('id')}` ({str(w['dataset'].get('fingerprint', ''))[:12]})")
+            code = f"`{r['code']}`" if r.get("code") else "–"
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['method']} | "
                          f"[{comp.name}]({Path('..') / comp}/README.md) | {r['plant_batches']} | "
                          f"{r['yield_kg']:.1f} | {r['gain_kg']:+.1f} ({r['gain_pct']:+.2f} %) | {r['wins']}/{r['n']} | "
-                         f"{', '.join(src) or 'the plant only'} |")
+                         f"{', '.join(src) or 'the plant only'} | {code} |")
     lines += ["", f"Our compiled simulator on the same machine: {sim:,.0f} batch-steps/s (100 batches, 2 cores).",
               "", "Load one with `operators.load_pretrained(\"fno-pensim-v1\")`.", ""]
     (out / "README.md").write_text("\n".join(lines))
