@@ -80,11 +80,12 @@ from pendata.cli import UsageError, parse_seeds
 from pendata.parallel import BACKENDS, BackendError, check_backend, run_jobs, set_threads
 from pendata.schema import batch_steps
 from pendata.store import atomic_folder, atomic_path
+from policies.checkpoint import has_state
 from policies.cql import D3RLPY, CQLConfig
 from policies.hybrid import HybridConfig
 from policies.metrics import paired_interval
 from policies.td3 import TD3Config
-from policies.train import TRAIN_SEED0, AgentConfig, code_fingerprint, train_agent
+from policies.train import TRAIN_SEED0, AgentConfig, code_fingerprint, resume_folder, train_agent
 
 REPO = Path(__file__).resolve().parent.parent
 STEPS_PER_BATCH = batch_steps(0.2)
@@ -226,9 +227,15 @@ def run(method: str, cfg: AgentConfig, work: Path, log, keep_stale: bool = False
             f"{code_fingerprint()}: training it again")
         for f in folder.parent.glob(f"{glob.escape(folder.name)}.*.json"):
             f.unlink()
+        shutil.rmtree(resume_folder(folder), ignore_errors=True)
     shutil.rmtree(folder, ignore_errors=True)
+    # an interrupted td3 / cql / cql-td3 run continues from its last finished episode, bit for bit as if never
+    # stopped; a hybrid's, which does not resume mid-run, starts again
+    resume = cfg.algo != "hybrid" and has_state(resume_folder(folder))
+    if not resume:
+        shutil.rmtree(resume_folder(folder), ignore_errors=True)
     t0 = time.perf_counter()
-    _, record = train_agent(cfg, folder, log=lambda s: log(f"[{method} s{cfg.seed}] {s}"))
+    _, record = train_agent(cfg, folder, log=lambda s: log(f"[{method} s{cfg.seed}] {s}"), resume=resume)
     log(f"[{method} s{cfg.seed}] done in {time.perf_counter() - t0:.0f} s")
     return record
 

@@ -144,6 +144,29 @@ def test_a_cached_run_other_code_trained_is_trained_again_unless_kept(tmp_path):
     assert (folder / "model.safetensors").is_file()
 
 
+def test_an_interrupted_comparison_run_continues_where_it_stopped(tmp_path):
+    """scripts/agents.py's run interrupted after its first episode: the next invocation resumes it (no "--resume"
+    error) and ends with the weights of a run never stopped."""
+    from policies.train import resume_folder
+
+    agents = _script("agents")
+    cfg = agents.method_configs(2, 1, 0.25, (101,), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim", None)["td3"]
+    cfg = replace(cfg, steps=1600, start_steps=200, td3=replace(cfg.td3, hidden=64))
+
+    def stop(line):
+        if "] episode 1" in line:
+            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        agents.run("td3", cfg, tmp_path / "a", stop)
+    assert (resume_folder(agents.run_folder(tmp_path / "a", "td3", cfg)) / "state.json").is_file()
+    resumed = agents.run("td3", cfg, tmp_path / "a", print)
+    whole = agents.run("td3", cfg, tmp_path / "b", print)
+    assert resumed["updates"] == whole["updates"] and resumed["eval_yield_kg"] == whole["eval_yield_kg"]
+    assert [(agents.run_folder(tmp_path / w, "td3", cfg) / "model.safetensors").read_bytes() for w in "ab"] == \
+        [(agents.run_folder(tmp_path / "b", "td3", cfg) / "model.safetensors").read_bytes()] * 2
+    assert not resume_folder(agents.run_folder(tmp_path / "a", "td3", cfg)).exists()
+
+
 def test_the_comparison_gives_the_offline_methods_d3rlpys_cql_on_request():
     """--cql-settings d3rlpy: cql and cql-td3 get policies.cql.D3RLPY (the Gaussian actor, its own gamma and
     rates); every other method keeps the comparison's settings, and ours stays the default."""
