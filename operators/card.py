@@ -56,7 +56,8 @@ def write_model_card(folder: Path, model: WorldModel, record: dict, metrics: dic
              f"parameters): from {cfg.history_hours:g} h of (state, action) history it predicts the state "
              f"after the next interval. Trained on `{cfg.dataset.get('id')}` (fingerprint "
              f"`{cfg.dataset.get('fingerprint')}`), {record['epochs_run']} epochs in "
-             f"{record['train_seconds']:.0f} s, best validation loss {record['best_val_loss']:.5f}.", "",
+             f"{record['train_seconds']:.0f} s, best validation loss {record['best_val_loss']:.5f}"
+             + (f"; code `{record['code']}` (`pendata.store.source_fingerprint`)." if record.get("code") else "."), "",
              "## Test-split metrics", "", "nRMSE = RMSE / range of the channel in the test batches. Rollouts are "
              "open loop over whole batches from their first hours, under the logged actions.", "",
              "| channel | one-step | 1 h | 10 h | full batch |", "|---|---:|---:|---:|---:|"]

@@ -19,6 +19,7 @@ import torch
 
 from pendata.parallel import set_threads
 from pendata.schema import window_points
+from pendata.store import source_fingerprint
 
 from .base import (
     BATCH_HOURS,
@@ -35,6 +36,9 @@ from .base import (
 )
 from .data import PARAMETERS, all_starts, load_for_model, load_trajectories, windows
 from .registry import FAMILIES
+
+#: the packages whose source a trained model depends on (its record's ``code``: ``pendata.store.source_fingerprint``)
+CODE_PACKAGES = ("pendata", "operators")
 
 #: the stream tag of a member's bootstrap resample
 _STREAM_BOOTSTRAP = 0x424F4F54  # "BOOT"
@@ -299,7 +303,8 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
                 break
     model.load_state_dict(best_state)
     record = {"epochs_run": len(history), "best_epoch": best_epoch, "best_val_loss": best, "history": history,
-              "train_seconds": time.perf_counter() - t0, "n_params": model.n_params()}
+              "train_seconds": time.perf_counter() - t0, "n_params": model.n_params(),
+              "code": source_fingerprint(*CODE_PACKAGES)}
     if pairs is not None and cfg.pair_event_limit:
         record["pair_events"] = pair_events                 # left out: training, validation
     return model.eval(), record
@@ -365,7 +370,7 @@ def train_ensemble(dataset: str | Path, cfg: TrainConfig, members: int = 5, boot
     record = {"members": records, "epochs_run": max(r["epochs_run"] for r in records),
               "best_val_loss": float(np.mean([r["best_val_loss"] for r in records])),
               "train_seconds": time.perf_counter() - t0, "n_params": ens.n_params(),
-              "spread_scale": None if scale is None else list(scale)}
+              "spread_scale": None if scale is None else list(scale), "code": source_fingerprint(*CODE_PACKAGES)}
     return ens, record
 
 

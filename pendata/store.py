@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import functools
 import hashlib
 import json
 import os
@@ -261,6 +262,23 @@ def verify(folder: Path) -> dict:
         raise StoreError(f"{folder}: the content fingerprint of its files ({actual[:16]}...) does not match the "
                          f"manifest's ({str(recorded)[:16]}...): the data changed after the build")
     return manifest
+
+
+@functools.cache
+def source_fingerprint(*packages: str) -> str:
+    """A short hash of the Python source of the importable ``packages`` (every ``.py`` file, by path and content):
+    the code a cached result ran, so that a cache can tell a result of other code. Any edit changes it, comments
+    included."""
+    import importlib.util
+
+    h = hashlib.sha256()
+    for pkg in packages:
+        root = Path(importlib.util.find_spec(pkg).origin).parent
+        for f in sorted(root.rglob("*.py")):
+            h.update(f"{pkg}/{f.relative_to(root).as_posix()}\0".encode())
+            h.update(f.read_bytes())
+            h.update(b"\0")
+    return h.hexdigest()[:16]
 
 
 def content_fingerprint(folder: Path, manifest: dict | None = None) -> str:

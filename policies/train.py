@@ -17,8 +17,6 @@ the current step from the episode's seeds and actions: it is deterministic).
 """
 from __future__ import annotations
 
-import functools
-import hashlib
 import json
 import shutil
 import time
@@ -52,21 +50,11 @@ RESUMABLE = ("steps", "eval_seeds", "threads")
 CODE_PACKAGES = ("pendata", "operators", "policies")
 
 
-@functools.cache
 def code_fingerprint() -> str:
-    """A short hash of the Python source of ``CODE_PACKAGES`` (every ``.py`` file, by path and content): the code
-    a training run ran, recorded as its record's ``code``. Any edit changes it, comments included; a run whose
+    """A short hash of the Python source of ``CODE_PACKAGES`` (``pendata.store.source_fingerprint``): the code a
+    training run ran, recorded as its record's ``code``. Any edit changes it, comments included; a run whose
     fingerprint differs from today's may not be what today's code would train (RL training follows every bit)."""
-    import importlib.util
-
-    h = hashlib.sha256()
-    for pkg in CODE_PACKAGES:
-        root = Path(importlib.util.find_spec(pkg).origin).parent
-        for f in sorted(root.rglob("*.py")):
-            h.update(f"{pkg}/{f.relative_to(root).as_posix()}\0".encode())
-            h.update(f.read_bytes())
-            h.update(b"\0")
-    return h.hexdigest()[:16]
+    return store.source_fingerprint(*CODE_PACKAGES)
 
 
 @dataclass(frozen=True)

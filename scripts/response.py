@@ -25,7 +25,10 @@ computed here:
   made on. ``--ablation-ensemble`` also scores each variant's models as one ensemble.
 
 Trained models, datasets and evaluations are cached under ``--root`` and reused
-by a rerun with the same root.
+by a rerun with the same root. Each records the code that made it
+(``pendata.store.source_fingerprint``); one other code made is made again,
+unless ``--keep-stale`` (the published zoo members the ablation reuses are
+taken as they are).
 
     python scripts/response.py [--models fno-pensim-v1,...] [--seeds 101-110] [--dev-seeds 201-210]
                                [--ablation default,mix1000,excite1000,excite1000env] [--root DIR] [--out results/response-v1]
@@ -64,10 +67,11 @@ from operators.response import (
     response,
 )
 from operators.surrogate import PAA_FEED_VERSION, reads_paa_feed
+from operators.train import CODE_PACKAGES as TRAIN_CODE
 from operators.train import TrainConfig, same_training, train
 from pendata.generate import GenerateConfig, generate
 from pendata.parallel import set_threads
-from pendata.store import atomic_folder
+from pendata.store import atomic_folder, source_fingerprint
 from policies.metrics import paired_interval
 
 REPO = Path(__file__).resolve().parent.parent
@@ -142,15 +146,25 @@ def _fingerprint(folder: Path) -> str:
     return hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()[:16]
 
 
+#: the packages whose source an evaluation depends on; ``--keep-stale`` reads back what other code cached
+EVAL_CODE = ("pendata", "operators", "policies")
+KEEP_STALE = False
+
+
 def _cached(root: Path, kind: str, key: dict, compute):
-    """A JSON result cached under root/evals by its key."""
+    """A JSON result cached under root/evals by its key, with the code that computed it: a result other code
+    computed (or one cached before the code was recorded) is computed again unless ``KEEP_STALE``."""
     path = root / "evals" / f"{kind}-{hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]}.json"
+    code = source_fingerprint(*EVAL_CODE)
     if path.exists():
-        return json.loads(path.read_text())
+        got = json.loads(path.read_text())
+        recorded = isinstance(got, dict) and set(got) == {"code", "value"}
+        if KEEP_STALE or (recorded and got["code"] == code):
+            return got["value"] if recorded else got
     out = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out))
+    tmp.write_text(json.dumps({"code": code, "value": out}))
     tmp.rename(path)
     return out
 
@@ -159,12 +173,16 @@ def trained_model(root: Path, variant: str, family: str, seed: int) -> tuple[Pat
     """An FNO (or other family) of the default training config on a data variant, trained once and cached."""
     folder = root / "models" / f"{variant}-{family}-s{seed}"
     if (folder / "record.json").exists():
-        return folder, json.loads((folder / "record.json").read_text())["train_seconds"]
+        rec = json.loads((folder / "record.json").read_text())
+        if KEEP_STALE or rec.get("zoo") or rec.get("code") == source_fingerprint(*TRAIN_CODE):
+            return folder, rec["train_seconds"]
     data, fields = TRAINING.get(variant, (variant, {}))
     ds = generate(DATA[data], root / "datasets", name=NAMES[data], workers=1).path
     cfg = TrainConfig(family=family, seed=seed, threads=1, **fields)
     model, record = _zoo_member(ds, cfg)
-    if model is None:
+    if model is not None:
+        record = {**record, "zoo": True}          # a published member, reused as it is
+    else:
         model, record = train(ds, cfg, log=lambda s: print(f"[{variant} {family} s{seed}] {s}", file=sys.stderr,
                                                            flush=True))
     with atomic_folder(folder, replace=True) as tmp:
@@ -188,7 +206,8 @@ def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -
     folder = root / "models" / f"{variant}-{family}-ensemble-{'-'.join(map(str, seeds))}"
     trained = [trained_model(root, variant, family, s) for s in seeds]
     secs = float(sum(t for _, t in trained))
-    if (folder / "record.json").exists():
+    if (folder / "record.json").exists() and (
+            KEEP_STALE or json.loads((folder / "record.json").read_text()).get("code") == source_fingerprint(*TRAIN_CODE)):
         return folder, secs
     members = [load(f) for f, _ in trained]
     data, _ = TRAINING.get(variant, (variant, {}))
@@ -198,7 +217,8 @@ def ablation_ensemble(root: Path, variant: str, family: str, seeds: list[int]) -
     ens = Ensemble.from_members(members, spread_scale=scale)
     with atomic_folder(folder, replace=True) as tmp:
         ens.save(tmp)
-        (tmp / "record.json").write_text(json.dumps({"train_seconds": secs, "seeds": seeds}, indent=2) + "\n")
+        (tmp / "record.json").write_text(json.dumps({"train_seconds": secs, "seeds": seeds,
+                                                     "code": source_fingerprint(*TRAIN_CODE)}, indent=2) + "\n")
     return folder, secs
 
 
@@ -267,12 +287,16 @@ def main() -> int:
                     help="the simulator kernels' threads (the plant's runs, the equations); torch keeps 1, as every "
                          "figure here was measured (run alone on the machine: its CPU count)")
     ap.add_argument("--root", default=str(Path("/tmp") / "response-root"))
+    ap.add_argument("--keep-stale", action="store_true",
+                    help="read back the models and evaluations other code cached under --root instead of redoing them")
     ap.add_argument("--out", default=str(REPO / "results" / "response-v1"))
     ap.add_argument("--ablation-only", action="store_true",
                     help="only the ablation (no zoo models): printed, and written to --ablation-out if given")
     ap.add_argument("--ablation-out", help="with --ablation-only: a folder for the ablation's README.md and "
                                            "results.json (e.g. results/response-ablation-v1)")
     args = ap.parse_args()
+    global KEEP_STALE
+    KEEP_STALE = args.keep_stale
     set_threads(1, kernels=args.threads)
     root = Path(args.root)
     try:

@@ -15,6 +15,7 @@ from operators.registry import FAMILIES
 from operators.surrogate import SurrogateEnv
 from operators.train import TrainConfig, _loss, train
 from pendata.generate import GenerateConfig, generate
+from pendata.store import source_fingerprint
 
 from .inprocess import run_main
 
@@ -76,7 +77,8 @@ def test_save_and_load_give_bit_identical_outputs(trained, family, tmp_path):
 @pytest.mark.parametrize("family", FAMS)
 def test_training_is_deterministic_under_a_seed(data, trained, family):
     again, _ = train(data, _small(family), log=lambda s: None)
-    first, _ = trained[family]
+    first, rec = trained[family]
+    assert rec["code"] == source_fingerprint("pendata", "operators")     # the code that trained it, recorded
     for (k, a), b in zip(first.state_dict().items(), again.state_dict().values()):
         assert torch.equal(a, b), k
     other, _ = train(data, _small(family, seed=1), log=lambda s: None)

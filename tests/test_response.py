@@ -498,3 +498,33 @@ def test_the_open_loop_criterion_names_what_is_worse_and_the_yield_errors_paired
     assert text == "not met (worse: P, V, yield; abs. error +1.00 [+1.00, +1.00] pp)"
     text = script._no_worse(acc(0.07, 0.04, 0.05, [1.0, -2.0, 5.0, -6.0]), base)
     assert text.startswith("not met (worse: X, yield; abs. error +1.00 [-0.84, +2.84] pp)")
+
+
+def test_the_response_scripts_cache_redoes_what_other_code_computed(tmp_path, monkeypatch):
+    """scripts/response.py's evaluation cache records the code that computed each result: one computed by other
+    code, or cached before the code was recorded, is computed again, unless --keep-stale reads it back."""
+    import json
+    from pathlib import Path
+
+    from pendata.store import source_fingerprint
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import response as script
+
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"x": len(calls)}
+    ask = lambda: script._cached(tmp_path, "k", {"a": 1}, compute)
+    assert ask() == {"x": 1} and ask() == {"x": 1} and len(calls) == 1
+    (path,) = (tmp_path / "evals").glob("k-*.json")
+    assert json.loads(path.read_text())["code"] == source_fingerprint(*script.EVAL_CODE)
+    path.write_text(json.dumps({"code": "older", "value": {"x": 0}}))
+    monkeypatch.setattr(script, "KEEP_STALE", True)
+    assert ask() == {"x": 0}
+    path.write_text(json.dumps({"x": -1}))                  # cached before the code was recorded
+    assert ask() == {"x": -1} and len(calls) == 1
+    monkeypatch.setattr(script, "KEEP_STALE", False)
+    assert ask() == {"x": 2} and json.loads(path.read_text()) == {"code": source_fingerprint(*script.EVAL_CODE),
+                                                                 "value": {"x": 2}}
