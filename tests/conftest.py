@@ -7,6 +7,13 @@ import numpy as np
 import pytest
 
 DATA = Path(__file__).parent / "data"
+# the suite runs in two pytest-xdist workers (pyproject's addopts): each worker, and each process it starts,
+# takes one thread, and idle OpenMP threads sleep instead of spinning. The simulator's kernels and torch keep
+# OpenMP workers that spin between parallel regions, a whole core each: two workers spinning on two cores slowed
+# single tests up to 6x (a torch rollout test beside a UKF test: 128 s against 17 s)
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for var, value in (("OMP_NUM_THREADS", "1"), ("MKL_NUM_THREADS", "1"), ("OMP_WAIT_POLICY", "PASSIVE")):
+        os.environ.setdefault(var, value)
 # keep Hugging Face's dataset cache out of the user's home and apart between runs
 os.environ["HF_DATASETS_CACHE"] = tempfile.mkdtemp(prefix="pendata-hf-cache-")
 os.environ.setdefault("HF_DATASETS_OFFLINE", "1")

@@ -172,7 +172,8 @@ def test_roots_that_cannot_hold_datasets_are_refused(tmp_path):
 
 def test_a_killed_build_leaves_a_resumable_partial_and_resume_finishes_it(tmp_path):
     root = tmp_path / "root"
-    args = ["generate", "--batches", "200", "--out", str(root), "--workers", "1", "--quiet", "--strategy", "recipe"]
+    # two units (50 and 10 batches): killed as the first is done, the second (seconds of work) is not
+    args = ["generate", "--batches", "60", "--out", str(root), "--workers", "1", "--quiet", "--strategy", "recipe"]
     proc = subprocess.Popen([sys.executable, "-m", "pendata.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE)
     marker = root / ".indpensim-v1.partial" / "parts" / "unit-000000.done"
@@ -194,7 +195,7 @@ def test_a_killed_build_leaves_a_resumable_partial_and_resume_finishes_it(tmp_pa
     assert r.returncode == 0, r.stderr
     assert sorted(p.name for p in root.iterdir()) == [".indpensim.lock", "indpensim-v1"]
     resumed = store.verify(root / "indpensim-v1")
-    clean = generate(GenerateConfig(batches=200, strategy="recipe"), tmp_path / "clean", workers=1)
+    clean = generate(GenerateConfig(batches=60, strategy="recipe"), tmp_path / "clean", workers=1)
     assert resumed["fingerprint"] == clean.manifest["fingerprint"]
 
 
