@@ -44,6 +44,15 @@ def run_policy(policy, seeds: list[int], obs: str = "online", targets: dict | No
             "model_steps_per_batch": policy.model_steps / len(seeds), "traces": traces}
 
 
+def recipe_run(seeds: list[int]) -> dict:
+    """``run_policy`` of the recipe on ``seeds``. The recipe reads no observation, so its batches are the same on
+    every observation set: it runs on the online set, which needs no estimator (the estimated set's UKF is most
+    of an evaluation's time)."""
+    from .baselines import RecipePolicy
+
+    return run_policy(RecipePolicy(), seeds, obs="online")
+
+
 def versus(result: dict, base: dict) -> dict:
     """A policy's yield against a reference run on the same seeds: mean and std of the paired gain (kg), wins."""
     if result["seeds"] != base["seeds"]:

@@ -529,9 +529,8 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     from operators.mechanistic import EQUATIONS, EquationsWorld, TorchPlant
     from pendata.env import OBS_SETS, PenSimVectorEnv
 
-    from .baselines import RecipePolicy
     from .buffer import EpisodeBuffer
-    from .evaluate import run_policy, versus, write_evaluation
+    from .evaluate import recipe_run, run_policy, versus, write_evaluation
     from .networks import ActorPolicy, PolicyConfig, PolicyError, save_policy
     from .registry import agent_spec
     from .train import TRAIN_SEED0, code_fingerprint, policy_card
@@ -739,7 +738,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             sel["own_eval_yield_kg"] = run_policy(policy, seeds, obs=cfg.obs)["summary"]["yield_kg"]["mean"]
             agent.actor.load_state_dict(dict(snapshots)[sel["chosen"]])
     ev = run_policy(policy, seeds, obs=cfg.obs)
-    rec = run_policy(RecipePolicy(), seeds, obs=cfg.obs)
+    rec = recipe_run(seeds)
     if select:
         sel.setdefault("last_eval_yield_kg", ev["summary"]["yield_kg"]["mean"])
     record.update({"train_seconds": train_s, "online_seconds": time.perf_counter() - t1, "plant_steps": done_steps,

@@ -230,8 +230,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     offline stage, then online TD3 fine-tuning with the offline transitions kept in the buffer.
     hybrid: see ``policies.hybrid.train_hybrid``.
     """
-    from .baselines import RecipePolicy
-    from .evaluate import run_policy, versus
+    from .evaluate import recipe_run, run_policy, versus
 
     if cfg.algo == "hybrid":
         from .hybrid import train_hybrid
@@ -391,7 +390,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     prog.seconds = train_s = time.perf_counter() - t0
     seeds = list(cfg.eval_seeds)
     ev = run_policy(policy, seeds, obs=cfg.obs)
-    rec = run_policy(RecipePolicy(), seeds, obs=cfg.obs)
+    rec = recipe_run(seeds)
     returns = prog.returns + ([open_return] if open_return is not None else [])
     record = {"train_seconds": train_s, "plant_steps": prog.done_steps, "episodes": prog.episode,
               "updates": agent.updates, "episode_mean_yield_kg": returns, "eval_seeds": seeds,

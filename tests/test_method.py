@@ -262,6 +262,13 @@ def test_the_hybrid_trains_warms_up_and_its_folder_loads_to_the_same_actions(wor
     same = ("seeds", "obs", "per_batch", "summary", "model_steps_per_batch")          # not its name or wall time
     assert saved is not None and json.dumps({k: saved[k] for k in same}) == json.dumps({k: fresh[k] for k in same})
     assert saved["summary"]["yield_kg"]["mean"] == rec["eval_yield_kg"]
+    # the recipe's reference runs on the online set (no estimator): its batches are the estimated set's
+    from policies.baselines import RecipePolicy
+    from policies.evaluate import recipe_run
+
+    ref = recipe_run([101])
+    assert ref["obs"] == "online" and ref["summary"]["yield_kg"]["mean"] == rec["recipe_yield_kg"]
+    assert json.dumps(run_policy(RecipePolicy(), [101], obs="estimated")["per_batch"]) == json.dumps(ref["per_batch"])
     assert saved_evaluation(folder, [102], "estimated") is None and saved_evaluation(folder, [101], "oracle") is None
     assert saved_evaluation(tmp_path, [101], "estimated") is None
     with pytest.raises(PolicyError, match="reads 'S'"):
