@@ -781,3 +781,45 @@ def test_imagined_batches_and_the_model_based_loss_step_a_stateful_model_as_its_
         with torch.no_grad():
             bias[0] -= sgn * eps
     assert grad != 0.0 and (vals[0] - vals[1]) / (2 * eps) == pytest.approx(grad, rel=0.05, abs=1e-4)
+
+
+def test_data_response_reads_each_inputs_credit_from_the_batches_that_move_it(tmp_path):
+    """scripts/data_response.py: within the operator batches, the returns regressed on the batch-mean actions give
+    each input's credit (exact on noise-free returns, inside its interval with noise); batches that move no
+    input by design (recipe, fault) are not read; held-out seeds are refused before any work."""
+    import importlib.util
+    import types
+    from pathlib import Path
+
+    from pendata.env import ENV_ACTIONS
+
+    spec = importlib.util.spec_from_file_location("data_response_script",
+                                                  Path(__file__).parents[1] / "scripts" / "data_response.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    n_ep, steps = 60, 10
+    strategy = np.array(["operator"] * 40 + ["recipe"] * 10 + ["fault"] * 10)
+    act = np.where((strategy == "operator")[:, None], rng.uniform(-1, 1, (n_ep, 6)), 0.0)
+    act[strategy == "fault", 0] = -0.5                                 # a fault moves an input with its outcome
+    true = np.array([100.0, 50.0, 0.0, -30.0, 0.0, 10.0])
+
+    def fake(noise):
+        ret = 3000.0 + act @ true + noise * rng.standard_normal(n_ep)
+        ret[strategy == "fault"] -= 2000.0
+        per_step = np.repeat(act, steps, axis=0).astype(np.float32)
+        starts = np.arange(n_ep) * steps
+        return types.SimpleNamespace(
+            actions=per_step, rewards=np.repeat(ret / steps, steps), episode_ids=np.arange(n_ep),
+            episode_lengths=np.full(n_ep, steps), episode_info={"strategy": strategy},
+            episode_slice=lambda i: slice(int(starts[i]), int(starts[i]) + steps))
+
+    exact = mod.batch_regression(fake(0.0))
+    assert list(exact) == ["operator"] and exact["operator"]["batches"] == 40
+    got = [exact["operator"]["inputs"][a]["kg"] for a in ENV_ACTIONS]
+    np.testing.assert_allclose(got, true, atol=1e-3)
+    noisy = mod.batch_regression(fake(200.0))["operator"]["inputs"]
+    assert all(noisy[a]["lo"] < t < noisy[a]["hi"] for a, t in zip(ENV_ACTIONS, true))
+    assert noisy["Fs"]["hi"] - noisy["Fs"]["lo"] > 50.0                  # noise widens the interval
+    out = tmp_path / "out"
+    assert mod.main(["--dev-seeds", "110-112", "--out", str(out)]) == 2 and not out.exists()
