@@ -12,6 +12,11 @@ its 95 % t-interval. Beside it, the plant's own answer: each input held at
 +10 % for the whole batch against the recipe on the development seeds
 (default 201-210; the held-out seeds 101-120 are refused), paired by seed.
 
+And where in the batch the data moves the inputs: per phase, the share of a
+dataset's transitions (without those the env's actions cannot make, as
+``--drop-clipped`` trains on) with any input off the recipe, beside the
+plant's gain from the sugar feed at +10 % up to the end of each phase only.
+
 Writes ``results/data-response-v1``: ``results.json`` and ``README.md``
 (written here).
 
@@ -39,6 +44,8 @@ REPO = Path(__file__).resolve().parents[1]
 HELD_OUT = set(range(101, 121))
 #: the strategies whose batches move the inputs by design (IndPenSim's operator batches, plant trials)
 MOVING = ("operator", "excite")
+#: phases of the batch (h): IndPenSim's operator batches hold their feeds from 95 h and step them from 120 h
+PHASES_H = ((0.0, 50.0), (50.0, 95.0), (95.0, 150.0), (150.0, 230.0))
 
 
 def batch_regression(tr) -> dict:
@@ -79,6 +86,39 @@ def plant_effects(seeds: list[int]) -> dict:
     return out
 
 
+def moved_by_phase(tr) -> list[float]:
+    """Per phase of ``PHASES_H``: the share of the transitions the env's actions can make with an input moved."""
+    keep = ~tr.clipped_step
+    t = tr.step[keep] * tr.dt_minutes / 60.0
+    moved = np.abs(tr.actions[keep]).max(1) > 0
+    return [float(moved[(t >= lo) & (t < hi)].mean()) for lo, hi in PHASES_H]
+
+
+def sugar_until(seeds: list[int]) -> list[dict]:
+    """The sugar feed at +10 % from the start to the end of each phase (the recipe after), against the recipe."""
+    from pendata.env import PenSimVectorEnv
+
+    def run(until_h: float) -> np.ndarray:
+        env = PenSimVectorEnv(len(seeds), obs="online")
+        env.reset(seed=list(seeds))
+        y, done, k = np.zeros(len(seeds)), np.zeros(len(seeds), bool), 0
+        while not done.all():
+            a = np.zeros((len(seeds), len(ENV_ACTIONS)), np.float32)
+            a[:, ENV_ACTIONS.index("Fs")] = 1.0 if k * env.dt_h < until_h - 1e-9 else 0.0
+            _, r, term, _, _ = env.step(a)
+            y += r * ~done
+            done |= term
+            k += 1
+        return y
+
+    base = run(0.0)
+    out = []
+    for _, hi in PHASES_H:
+        m, lo_, hi_ = paired_interval(run(hi), base)
+        out.append({"until_h": hi, "kg": m, "lo": lo_, "hi": hi_})
+    return out
+
+
 def readme(res: dict, argv: list[str]) -> str:
     plant = res["plant"]
     lines = ["# What the datasets' batches say about each input (written by `scripts/data_response.py`)", "",
@@ -108,6 +148,16 @@ def readme(res: dict, argv: list[str]) -> str:
                                                     np.sign(plant['Fs']['kg']) else " and is the plant's opposite")
                               if told else "its sign is not told")
                            + f" (the plant's: {plant['Fs']['kg']:+.1f} kg; the credit {fs['kg'] / plant['Fs']['kg']:.1f} times it).")
+    lines += ["", "## Where the data moves the inputs, and where the plant pays", "",
+              "Share of each dataset's transitions (train split, without those the env's actions cannot make) with "
+              "an input off the recipe, by phase of the batch; last row: the plant's gain from the sugar feed at "
+              "+10 % from the start to the end of the phase (the recipe after), paired by seed.", "",
+              "| | " + " | ".join(f"{lo:g}-{hi:g} h" for lo, hi in PHASES_H) + " |",
+              "|---|" + "---:|" * len(PHASES_H)]
+    for d in res["datasets"]:
+        lines.append(f"| `{d['id']}` | " + " | ".join(f"{100 * v:.1f} %" for v in d["moved_by_phase"]) + " |")
+    lines.append("| plant: Fs +10 % to the phase's end, kg | " + " | ".join(
+        f"{c['kg']:+.1f} [{c['lo']:+.1f}, {c['hi']:+.1f}]" for c in res["sugar_until"]) + " |")
     lines += ["", "## Reading", "", *reading, "",
               "A coefficient is what a model-free learner could read from the batches' outcomes alone; a learner "
               "that models the steps (a world model) reads the inputs' effect on the states within each batch "
@@ -132,11 +182,11 @@ def main(argv: list[str] | None = None) -> int:
         for ds in [d.strip() for d in args.datasets.split(",") if d.strip()]:
             tr = pendata.transitions(ds, split="train", root=Path(args.root) if args.root else None)
             datasets.append({"id": tr.source["id"], "fingerprint": tr.source["fingerprint"],
-                             "strategies": batch_regression(tr)})
+                             "strategies": batch_regression(tr), "moved_by_phase": moved_by_phase(tr)})
     except (UsageError, StoreError, ValueError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    res = {"dev_seeds": seeds, "plant": plant_effects(seeds), "datasets": datasets}
+    res = {"dev_seeds": seeds, "plant": plant_effects(seeds), "sugar_until": sugar_until(seeds), "datasets": datasets}
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(res, indent=1))

@@ -812,7 +812,9 @@ def test_data_response_reads_each_inputs_credit_from_the_batches_that_move_it(tm
         return types.SimpleNamespace(
             actions=per_step, rewards=np.repeat(ret / steps, steps), episode_ids=np.arange(n_ep),
             episode_lengths=np.full(n_ep, steps), episode_info={"strategy": strategy},
-            episode_slice=lambda i: slice(int(starts[i]), int(starts[i]) + steps))
+            episode_slice=lambda i: slice(int(starts[i]), int(starts[i]) + steps),
+            step=np.tile(np.arange(steps), n_ep), dt_minutes=25 * 60.0,          # steps at 0, 25, ..., 225 h
+            clipped_step=np.zeros(n_ep * steps, bool))
 
     exact = mod.batch_regression(fake(0.0))
     assert list(exact) == ["operator"] and exact["operator"]["batches"] == 40
@@ -821,5 +823,11 @@ def test_data_response_reads_each_inputs_credit_from_the_batches_that_move_it(tm
     noisy = mod.batch_regression(fake(200.0))["operator"]["inputs"]
     assert all(noisy[a]["lo"] < t < noisy[a]["hi"] for a, t in zip(ENV_ACTIONS, true))
     assert noisy["Fs"]["hi"] - noisy["Fs"]["lo"] > 50.0                  # noise widens the interval
+    # where the data moves: 50 of the 60 batches move an input at every step; without the operator batches'
+    # transitions after 150 h (as if clipped), half of what is left there moves
+    tr = fake(0.0)
+    assert mod.moved_by_phase(tr) == pytest.approx([50 / 60] * 4)
+    tr.clipped_step = (np.repeat(strategy == "operator", steps)) & (tr.step * 25.0 >= 150.0)
+    assert mod.moved_by_phase(tr) == pytest.approx([50 / 60] * 3 + [0.5])
     out = tmp_path / "out"
     assert mod.main(["--dev-seeds", "110-112", "--out", str(out)]) == 2 and not out.exists()
