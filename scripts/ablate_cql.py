@@ -138,10 +138,9 @@ def variant_job(name: str, cfg: AgentConfig, every: int, seeds: list[int], work:
 
 
 def recipe_job(seeds: list[int]) -> list[float]:
-    from policies.baselines import RecipePolicy
-    from policies.evaluate import run_policy
+    from policies.evaluate import recipe_run
 
-    return [b["yield_kg"] for b in run_policy(RecipePolicy(), seeds, obs="online")["per_batch"]]
+    return [b["yield_kg"] for b in recipe_run(seeds)["per_batch"]]
 
 
 def readme(res: dict, command: str) -> str:

@@ -331,15 +331,14 @@ def concordance(pred, true) -> float:
 def references_job(path: Path, eval_seeds: list[int], train_seeds: list[int], dev_seeds: list[int] = ()) -> dict:
     """The reference rows (cached at ``path``; the recipe on the development seeds ``dev_seeds``, if any, beside
     it) and the seconds this call took; a job like method_job."""
-    from policies.baselines import RecipePolicy
-    from policies.evaluate import run_policy
+    from policies.evaluate import recipe_run
 
     set_threads(1)
     t0 = time.perf_counter()
     refs = _json_cached(path, lambda: references(eval_seeds, train_seeds, log))
     if dev_seeds:
         def recipe():
-            r = run_policy(RecipePolicy(), dev_seeds, obs="online")
+            r = recipe_run(dev_seeds)
             return {"seeds": list(dev_seeds), "yield_kg": [b["yield_kg"] for b in r["per_batch"]]}
 
         refs = {**refs, "dev_recipe": _json_cached(path.parent / f"recipe-dev-{_tag(list(dev_seeds))}.json", recipe)}

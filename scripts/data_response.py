@@ -75,9 +75,9 @@ def batch_regression(tr) -> dict:
     return out
 
 
-def plant_effects(seeds: list[int]) -> dict:
-    """Each input at +10 % for the whole batch against the recipe on ``seeds``: paired mean and 95 % interval."""
-    base = [b["yield_kg"] for b in recipe_run(seeds)["per_batch"]]
+def plant_effects(seeds: list[int], base: list[float]) -> dict:
+    """Each input at +10 % for the whole batch against the recipe's yields ``base`` on ``seeds``: paired mean and
+    95 % interval."""
     out = {}
     for a in ENV_ACTIONS:
         y = [b["yield_kg"] for b in run_policy(ConstantPolicy({a: 1.0}), seeds, obs="online")["per_batch"]]
@@ -94,27 +94,24 @@ def moved_by_phase(tr) -> list[float]:
     return [float(moved[(t >= lo) & (t < hi)].mean()) for lo, hi in PHASES_H]
 
 
-def sugar_until(seeds: list[int]) -> list[dict]:
-    """The sugar feed at +10 % from the start to the end of each phase (the recipe after), against the recipe."""
-    from pendata.env import PenSimVectorEnv
+class SugarUntil(ConstantPolicy):
+    """The sugar feed at +10 % until ``until_h``, the recipe after."""
 
-    def run(until_h: float) -> np.ndarray:
-        env = PenSimVectorEnv(len(seeds), obs="online")
-        env.reset(seed=list(seeds))
-        y, done, k = np.zeros(len(seeds)), np.zeros(len(seeds), bool), 0
-        while not done.all():
-            a = np.zeros((len(seeds), len(ENV_ACTIONS)), np.float32)
-            a[:, ENV_ACTIONS.index("Fs")] = 1.0 if k * env.dt_h < until_h - 1e-9 else 0.0
-            _, r, term, _, _ = env.step(a)
-            y += r * ~done
-            done |= term
-            k += 1
-        return y
+    def __init__(self, until_h: float) -> None:
+        super().__init__({"Fs": 1.0})
+        self.until_h = float(until_h)
 
-    base = run(0.0)
+    def act(self, obs: np.ndarray, env) -> np.ndarray:
+        return super().act(obs, env) * np.float32(env.t_h < self.until_h - 1e-9)
+
+
+def sugar_until(seeds: list[int], base: list[float]) -> list[dict]:
+    """The sugar feed at +10 % from the start to the end of each phase (the recipe after), against the recipe's
+    yields ``base``."""
     out = []
     for _, hi in PHASES_H:
-        m, lo_, hi_ = paired_interval(run(hi), base)
+        y = [b["yield_kg"] for b in run_policy(SugarUntil(hi), seeds, obs="online")["per_batch"]]
+        m, lo_, hi_ = paired_interval(y, base)
         out.append({"until_h": hi, "kg": m, "lo": lo_, "hi": hi_})
     return out
 
@@ -186,7 +183,9 @@ def main(argv: list[str] | None = None) -> int:
     except (UsageError, StoreError, ValueError) as exc:
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    res = {"dev_seeds": seeds, "plant": plant_effects(seeds), "sugar_until": sugar_until(seeds), "datasets": datasets}
+    base = [b["yield_kg"] for b in recipe_run(seeds)["per_batch"]]
+    res = {"dev_seeds": seeds, "plant": plant_effects(seeds, base), "sugar_until": sugar_until(seeds, base),
+           "datasets": datasets}
     out = Path(args.out)
     with atomic_folder(out, replace=True) as tmp:
         (tmp / "results.json").write_text(json.dumps(res, indent=1))
