@@ -96,6 +96,20 @@ class CQLConfig:
         "help": "drop the dataset's transitions whose logged inputs the env's actions cannot reproduce"})
     offline_ratio: float = field(default=0.5, metadata={
         "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
+    #: COMBO (Yu et al. 2021): a world model learned from the same dataset adds short rollouts of the actor
+    #: from the data's states; the critics' TD loss reads both, and the penalty pushes Q down on the
+    #: rollouts' states (a logsumexp over sampled actions there) and up on the data's own (s, a), so the
+    #: model's knowledge reaches the policy where the data supports it (``policies.combo``)
+    model: str | None = field(default=None, metadata={
+        "help": "COMBO: a world model (zoo name or folder) trained on --dataset whose short rollouts of the actor "
+                "from the data's states join the offline stage (needs --obs estimated or oracle; none: CQL alone)"})
+    model_ratio: float = field(default=0.5, metadata={
+        "help": "COMBO: fraction of each offline mini-batch drawn from the model's rollouts (COMBO's 1 - f, 0.5)"})
+    rollout_length: int = field(default=5, metadata={"help": "COMBO: steps of each model rollout (COMBO's 5)"})
+    rollout_starts: int = field(default=1000, metadata={
+        "help": "COMBO: rollouts started from the data's states each round"})
+    rollout_every: int = field(default=1000, metadata={"help": "COMBO: offline updates between rollout rounds"})
+    rollout_retain: int = field(default=5, metadata={"help": "COMBO: rounds of rollouts the model buffer keeps"})
 
     def __post_init__(self) -> None:
         if self.actor not in ACTORS:
@@ -110,6 +124,14 @@ class CQLConfig:
                 raise ValueError(f"{name} must be a positive number (got {v})")
         if not 0.0 <= self.offline_ratio <= 1.0:
             raise ValueError(f"offline_ratio must be in [0, 1] (got {self.offline_ratio})")
+        if not 0.0 <= self.model_ratio < 1.0:
+            raise ValueError(f"model_ratio must be in [0, 1) (got {self.model_ratio})")
+        if self.model is not None and (not isinstance(self.model, str) or not self.model.strip()):
+            raise ValueError(f"model must be a world-model name or folder (got {self.model!r})")
+        for name in ("rollout_length", "rollout_starts", "rollout_every", "rollout_retain"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name} must be a positive integer (got {v!r})")
         if isinstance(self.penalty_batch, bool) or not isinstance(self.penalty_batch, int) or self.penalty_batch < 0:
             raise ValueError(f"penalty_batch must be a whole number >= 0 (got {self.penalty_batch!r})")
         for name in ("samples", "updates"):
@@ -138,6 +160,8 @@ class CQL(TD3):
         self.opt_temp = torch.optim.Adam([self.log_temp], lr=cfg.lr_actor)
         self.target_entropy = -float(n_act)
         self.last_temp = cql.entropy_temperature
+        #: COMBO: rows of each mini-batch that are the dataset's (the rest are a world model's rollouts; 0: all)
+        self.split = 0
 
     def _proposal(self, obs: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
         """n actions per state (B, n, A) around the actor and their log density: the Gaussian actor's own
@@ -154,10 +178,19 @@ class CQL(TD3):
         return a, logp
 
     def penalty(self, obs, act, nxt) -> torch.Tensor:
-        """The CQL(H) penalty of both critics (a scalar; its gradient reaches the critics only)."""
+        """The CQL(H) penalty of both critics (a scalar; its gradient reaches the critics only).
+
+        With ``split`` > 0 (COMBO) the mini-batch's first ``split`` rows are the dataset's and the rest a world
+        model's rollouts: the logsumexp is taken at the rollouts' states, Q is pushed up at the data's (s, a)."""
+        up_obs, up_act = obs, act
+        if 0 < self.split < obs.shape[0]:
+            up_obs, up_act = obs[:self.split], act[:self.split]
+            obs, act, nxt = obs[self.split:], act[self.split:], nxt[self.split:]
         if 0 < self.cql.penalty_batch < obs.shape[0]:
             m = self.cql.penalty_batch
             obs, act, nxt = obs[:m], act[:m], nxt[:m]
+        if 0 < self.cql.penalty_batch < up_obs.shape[0]:
+            up_obs, up_act = up_obs[:self.cql.penalty_batch], up_act[:self.cql.penalty_batch]
         b, n, d = obs.shape[0], self.cql.samples, act.shape[-1]
         rand = torch.rand((b, n, d), generator=self.gen) * 2.0 - 1.0
         logp_rand = torch.full((b, n), -d * math.log(2.0))
@@ -171,7 +204,10 @@ class CQL(TD3):
         for critic in (self.critic1, self.critic2):
             q = critic(o, acts)                                               # (B, 3n)
             lse = t * torch.logsumexp(q / t - logp, dim=1)
-            total = total + (lse - critic(obs, act)).mean()
+            if self.split:
+                total = total + lse.mean() - critic(up_obs, up_act).mean()
+            else:
+                total = total + (lse - critic(obs, act)).mean()
         return total
 
     def critic_loss(self, obs, act, rew, nxt, done) -> torch.Tensor:

@@ -270,8 +270,10 @@ class Imagination:
         self.model_steps += self.H * len(k)
         return -G.mean(), G.detach().abs().mean()
 
-    def episodes(self, history, k0: int, act, penalty: float, cut: float, on_step=None) -> dict:
-        """Imagined batches from logged windows ending at row k0 to the batch's end (or their cut).
+    def episodes(self, history, k0: int, act, penalty: float, cut: float, on_step=None,
+                 until: int | None = None) -> dict:
+        """Imagined batches from logged windows ending at row k0 to the batch's end (or their cut; or short
+        rollouts: to step ``until``, the last transition not done).
 
         ``history``: operators.base.History of the windows (B, n_hist, .), physical units, the
         inputs after each point (the last one's is the first imagined step's and is replaced);
@@ -295,7 +297,7 @@ class Imagination:
         s, tk = states[:, -1], t[:, -1]
         with torch.no_grad():
             memory = self.model.start(history).memory       # a stateful model's read of the window (else None)
-        for k in range(k0, T):
+        for k in range(k0, T if until is None else min(T, until)):
             with torch.no_grad():
                 a = torch.as_tensor(act(v.encode(s, tk), k), dtype=torch.float32)
                 u = self.inputs(torch.full((B,), k), a, loop, s, tk)

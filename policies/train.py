@@ -192,13 +192,14 @@ def offline_transitions(cfg: AgentConfig):
     """The dataset's transitions in the env's encoding for this run's observation set (CQL's data)."""
     import pendata
 
+    obs = "oracle" if cfg.cql.model else cfg.obs          # COMBO reads the world model's states from the data's
     try:
-        tr = pendata.transitions(cfg.cql.dataset, split="train", obs=cfg.obs,
+        tr = pendata.transitions(cfg.cql.dataset, split="train", obs=obs,
                                  root=Path(cfg.cql.root) if cfg.cql.root else None)
     except (store.StoreError, ValueError, KeyError) as exc:
         raise PolicyError(f"--dataset {cfg.cql.dataset}: {' '.join(str(exc).split())}") from None
-    if tuple(tr.obs_names) != tuple(OBS_SETS[cfg.obs]):
-        raise PolicyError(f"--dataset {cfg.cql.dataset}: its observations are not the env's {cfg.obs!r} set")
+    if tuple(tr.obs_names) != tuple(OBS_SETS[obs]):
+        raise PolicyError(f"--dataset {cfg.cql.dataset}: its observations are not the env's {obs!r} set")
     return tr.select(~tr.clipped_step) if cfg.cql.drop_clipped else tr
 
 
@@ -247,11 +248,22 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     n_act = len(ENV_ACTIONS)
     spec = agent_spec(cfg.algo)
 
+    combo = None
+    if offline and cfg.cql.model:          # COMBO: the world model's view and its rollouts (policies.combo)
+        from .combo import ModelRollouts
+
+        combo = ModelRollouts(cfg.cql, cfg.obs, env.recipe, env.dt_h, cfg.td3.gamma, cfg.td3.reward_scale,
+                              data.source, log)
     init = _cql_init(cfg) if saved is None and cfg.algo == "cql-td3" and cfg.cql.init else None
     if saved is not None:
         pcfg = replace(PolicyConfig.from_json(saved[1]["policy_config"]), training=asdict(cfg))
     elif init is not None:                 # the offline stage of a cql run: its normaliser and networks
         pcfg = replace(PolicyConfig.from_json(init[1]["policy_config"]), algo=cfg.algo, training=asdict(cfg))
+    elif combo is not None:                # the world model's view: its channels and statistics
+        v = combo.view
+        pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
+                            hidden=cfg.td3.hidden, obs_mean=tuple(map(float, v.mean)),
+                            obs_std=tuple(map(float, v.std)), training=asdict(cfg), inputs=v.names)
     elif offline:                          # the normaliser, fixed from the data itself: no plant batch
         mean, std = normaliser(data.observations)
         pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
@@ -273,8 +285,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     if offline:
         off_buf = ReplayBuffer(n_obs, n_act, len(data.rewards))
         nrm = lambda x: policy.normalise(x).numpy()
-        off_buf.add_arrays(nrm(data.observations), data.actions, data.rewards, nrm(data.next_observations),
-                           data.terminations.astype(np.float32))
+        o, o2 = combo.real(data) if combo is not None else (nrm(data.observations), nrm(data.next_observations))
+        off_buf.add_arrays(o, data.actions, data.rewards, o2, data.terminations.astype(np.float32))
     prog = _Progress()
     offline_record = {}
     if init is not None:                   # exactly where the cql run's offline stage ended
@@ -299,8 +311,19 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
 
     t0 = time.perf_counter() - prog.seconds
     if offline and prog.offline_updates < cfg.cql.updates:      # the offline stage: the dataset alone
+        n_model = int(round(cfg.cql.model_ratio * cfg.td3.batch_size)) if combo is not None else 0
         for i in range(prog.offline_updates, cfg.cql.updates):
-            info = agent.update(off_buf.sample(cfg.td3.batch_size, rng))
+            if n_model:
+                if i % cfg.cql.rollout_every == 0:
+                    r = combo.rollout(agent.actor, cfg.td3.exploration_noise, rng)
+                    if i == 0 or (i // cfg.cql.rollout_every) % 5 == 0:
+                        log(f"model rollouts, round {combo.rounds}: {r['transitions']:,} transitions, mean "
+                            f"imagined reward {r['mean_reward_kg']:.3f} kg/step")
+                parts = (off_buf.sample(cfg.td3.batch_size - n_model, rng), combo.buffer.sample(n_model, rng))
+                agent.split = cfg.td3.batch_size - n_model
+                info = agent.update(tuple(torch.cat(x) for x in zip(*parts)))
+            else:
+                info = agent.update(off_buf.sample(cfg.td3.batch_size, rng))
             prog.losses.append(info["critic_loss"])
             if (i + 1) % max(1, cfg.cql.updates // 10) == 0:
                 log(f"offline update {i + 1:,}/{cfg.cql.updates:,}: critic loss {np.mean(prog.losses[-200:]):.4g}, "
@@ -315,7 +338,13 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                           "offline_transitions": int(len(data.rewards)), "offline_dataset": data.source,
                           "clipped_actions": data.clipped,
                           "offline_dropped_clipped": data.clipped_steps if cfg.cql.drop_clipped else 0}
+        if combo is not None:
+            offline_record["offline_model"] = {"name": cfg.cql.model, "family": combo.model.config.family,
+                                               "dataset": dict(combo.model.config.dataset), "rounds": combo.rounds,
+                                               "imagined_transitions": combo.steps,
+                                               "model_steps": combo.imag.model_steps}
     if offline:                            # online fine-tuning is TD3's (unless asked otherwise)
+        agent.split = 0
         agent.alpha, agent.target_noise, agent.soft = cfg.cql.online_alpha, cfg.td3.policy_noise, False
     online_steps = 0 if cfg.algo == "cql" else cfg.steps
 

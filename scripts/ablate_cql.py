@@ -77,6 +77,12 @@ VARIANTS = {
                                {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}),
     "sac-fixed2-drop-clipped": ("sac-drop-clipped at a fixed alpha 2.0 (no CQL-Lagrange)", D3RLPY[0],
                                 {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True}),
+    # COMBO (policies.combo): the same CQL with a world model trained on the same dataset; its actor reads the
+    # model's view of the state, on the plant from the UKF's estimates (the hybrid agent's observation)
+    "combo": ("sac-fixed-drop-clipped with COMBO: 5-step rollouts of fno-pensim-v1 (trained on the default "
+              "dataset) as half of each mini-batch, the penalty's logsumexp at their states; obs estimated",
+              D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1"},
+              {"obs": "estimated"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
@@ -88,8 +94,8 @@ def log(s: str) -> None:
 
 
 def variant_config(base: AgentConfig, name: str) -> AgentConfig:
-    _, td3, cql = VARIANTS[name]
-    return replace(base, td3=replace(base.td3, **td3), cql=replace(base.cql, **cql))
+    _, td3, cql, *run = VARIANTS[name]          # a fourth entry changes the run's own fields (its obs)
+    return replace(base, td3=replace(base.td3, **td3), cql=replace(base.cql, **cql), **(run[0] if run else {}))
 
 
 def _key(cfg: AgentConfig, every: int, seeds: list[int]) -> str:
