@@ -445,8 +445,8 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
     lineage = {}
     if record.get("offline_dataset"):
         lineage["dataset"] = {k: record["offline_dataset"].get(k) for k in ("id", "fingerprint")}
-    if record.get("world_model"):
-        wm = record["world_model"]
+    if record.get("world_model") or record.get("offline_model"):     # the hybrid's, or COMBO's
+        wm = record.get("world_model") or record["offline_model"]
         lineage["world_model"] = {"name": wm["name"], "family": wm["family"], "dataset": wm["dataset"]}
     front = {
         "library_name": "pendata",
@@ -477,7 +477,12 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
                if (t.get("cql") or {}).get("actor") == "gaussian" else []),
              *([f"World model: `{lineage['world_model']['name']}` ({lineage['world_model']['family']}), trained on "
                 f"`{lineage['world_model']['dataset'].get('id')}` (fingerprint "
-                f"`{lineage['world_model']['dataset'].get('fingerprint')}`).", ""] if "world_model" in lineage else []),
+                f"`{lineage['world_model']['dataset'].get('fingerprint')}`)"
+                + (f"; COMBO (`--model`): {m['rounds']} rounds of {t['cql']['rollout_starts']:,} rollouts of "
+                   f"{t['cql']['rollout_length']} steps from the data's states, {m['imagined_transitions']:,} "
+                   f"imagined transitions, {t['cql']['model_ratio']:.0%} of each offline mini-batch; the actor reads "
+                   "the time and the model's state channels (on the plant from this observation set)"
+                   if (m := record.get("offline_model")) else "") + ".", ""] if "world_model" in lineage else []),
              "## Training", "",
              f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
              f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}"

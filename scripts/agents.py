@@ -100,7 +100,8 @@ CQL_SETTINGS = {"ours": ({}, {}), "d3rlpy": D3RLPY}
 def method_configs(online_batches: int, envs: int, updates_per_step: float, eval_seeds: tuple[int, ...],
                    world_fno: str, world_mlp: str, dataset: str, root: str | None,
                    cql_fields: dict | None = None, hybrid_fields: dict | None = None,
-                   cql_settings: str = "ours", world_lstm: str = "lstm-pensim-v3") -> dict[str, AgentConfig]:
+                   cql_settings: str = "ours", world_lstm: str = "lstm-pensim-v3",
+                   world_combo: str = "fno-pensim-v1") -> dict[str, AgentConfig]:
     """Every method's training config (seed 0); a run's seed replaces it. ``cql_fields`` and
     ``hybrid_fields`` override CQLConfig's and HybridConfig's defaults (None values ignored);
     ``cql_settings="d3rlpy"`` gives cql and cql-td3 d3rlpy's CQL (``policies.cql.D3RLPY``: SAC's actor and
@@ -120,6 +121,9 @@ def method_configs(online_batches: int, envs: int, updates_per_step: float, eval
         # TD3 as its authors run it: the first episode acts at random
         "td3": AgentConfig(algo="td3", obs="online", start_steps=envs * STEPS_PER_BATCH, **common),
         "cql": AgentConfig(algo="cql", obs="online", cql=cql, **offline),
+        # COMBO (policies.combo): the same CQL with short rollouts of a world model trained on the same dataset;
+        # its actor reads the model's view, on the plant from the UKF's estimates (the hybrids' observation)
+        "combo": AgentConfig(algo="cql", obs="estimated", cql=replace(cql, model=world_combo), **offline),
         "cql-td3": AgentConfig(algo="cql-td3", obs="online", start_steps=0, cql=cql, **offline),
         "hybrid-fno": AgentConfig(algo="hybrid", obs="estimated", start_steps=0, hybrid=hyb, **common),
         "hybrid-mlp": AgentConfig(algo="hybrid", obs="estimated", start_steps=0,
@@ -527,12 +531,12 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
     # issue 16's offline target: cql from its dataset alone at least the recipe on the held-out seeds, paired by
     # seed (each seed's yield averaged over the training seeds)
     offline = {}
-    if "cql" in out:
+    for name in (n for n in ("cql", "combo") if n in out):     # CQL alone, and with its dataset's world model
         rec_seed = np.array([b["yield_kg"] for b in refs["eval"]["recipe"]["per_batch"]])
-        d = np.array(out["cql"]["final_yield_per_seed"]) - rec_seed
+        d = np.array(out[name]["final_yield_per_seed"]) - rec_seed
         m, lo, hi = _t_interval(d)
-        offline["cql"] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
-                          "per_training_seed_kg": [float(y) - rec_eval for y in out["cql"]["final_yield_kg"]]}
+        offline[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
+                         "per_training_seed_kg": [float(y) - rec_eval for y in out[name]["final_yield_kg"]]}
     return {"methods": out, "paired_vs_hybrid_fno": paired, "paired_hybrid_equations": right, "targets": targets,
             "offline_target": offline, "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
@@ -707,15 +711,20 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                          f"| {p['wins']}/{p['n']} | {_seeds_said(p)} | {_per_train_said(p)} |")
         for p in eq:
             lines.append(f"{p['a']} {_how(p)} {p['b']} ({_said(p)}).")
-    off = res["analysis"].get("offline_target", {}).get("cql")
-    if off:
+    offs = res["analysis"].get("offline_target", {})
+    if offs:
+        lines += ["", "## CQL from its dataset alone", ""]
+    for name, off in offs.items():
         met = "**met**" if off["mean_kg"] >= 0 else "not met"
-        lines += ["", "## CQL from its dataset alone", "",
-                  f"`cql` (no plant batch) against the recipe on the held-out seeds, paired by seed (each seed's "
+        what = ("no plant batch" if name == "cql" else
+                "COMBO: the same CQL with rollouts of a world model trained on the same dataset; no plant batch")
+        lines += [f"`{name}` ({what}) against the recipe on the held-out seeds, paired by seed (each seed's "
                   f"yield averaged over the training seeds): {off['mean_kg']:+.1f} kg, 95 % [{off['lo_kg']:+.1f}, "
                   f"{off['hi_kg']:+.1f}], better on {off['wins']}/{off['n']} seeds; per training seed "
                   + ", ".join(f"{g:+.1f}" for g in off["per_training_seed_kg"])
-                  + f" kg. At least the recipe: {met}."]
+                  + f" kg. At least the recipe: {met}.", ""]
+    if offs:
+        lines.pop()
     tg = res["analysis"].get("targets", {})
     if tg:
         lines += ["", "## The hybrid's targets", "",
@@ -851,7 +860,11 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
             extra = (f"; offline data `{q['dataset']}`{dropped}, {q.get('actor', 'deterministic')} actor, gamma "
                      f"{c['td3']['gamma']}, alpha {q['alpha']}{lagrange}, {q['samples']} samples, "
                      f"{q['updates']:,} offline updates, penalty batch {q['penalty_batch'] or 'all'}, "
-                     f"offline ratio {q['offline_ratio']}")
+                     f"offline ratio {q['offline_ratio']}"
+                     + (f"; COMBO with world model `{q['model']}`: {q['rollout_starts']:,} rollouts of "
+                        f"{q['rollout_length']} steps every {q['rollout_every']:,} updates, the last "
+                        f"{q['rollout_retain']} rounds kept, {q['model_ratio']:.0%} of each mini-batch"
+                        if q.get("model") else ""))
         elif c["algo"] == "hybrid":
             h = c["hybrid"]
             online = f" ({h['lam_online']} from the first plant batch)" if h.get("lam_online") is not None else ""
@@ -951,6 +964,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--world-fno", default="fno-pensim-v6", help="the hybrid's FNO world model (zoo name or folder)")
     ap.add_argument("--world-mlp", default="mlp-pensim-v4", help="the MLP ablation's world model")
     ap.add_argument("--world-lstm", default="lstm-pensim-v3", help="the LSTM ablation's world model (hybrid-lstm)")
+    ap.add_argument("--world-combo", default="fno-pensim-v1",
+                    help="combo's world model: one trained on --dataset (fno-pensim-v1: on pensim/indpensim)")
     ap.add_argument("--dataset", default="pensim/indpensim-excite-env",
                     help="CQL's offline data (the world models name their own)")
     ap.add_argument("--root", help="dataset root (default $PENDATA_HOME, else ./datasets)")
@@ -1001,7 +1016,8 @@ def configs_from_args(args: argparse.Namespace, eval_seeds: list[int]) -> dict[s
                            "cut": args.cut,
                            "warmup_batches": args.warmup_batches, "select": args.select,
                            "judges": args.judges},
-                          cql_settings=args.cql_settings, world_lstm=args.world_lstm)
+                          cql_settings=args.cql_settings, world_lstm=args.world_lstm,
+                          world_combo=args.world_combo)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,7 @@
 """The method's agents: CQL, the hybrid world-model TD3 (its loss, its stages), their checkpoints and CLI."""
 import json
 import subprocess
+from dataclasses import replace
 import sys
 
 import numpy as np
@@ -72,9 +73,75 @@ def test_cql_with_alpha_0_is_td3_and_its_penalty_pushes_unseen_actions_down():
     assert np.isfinite(cql.last_penalty)
 
 
+def test_combos_penalty_takes_the_logsumexp_at_the_rollouts_states_and_pushes_up_the_datas_actions():
+    """With ``split`` the mini-batch's first rows are the data's: their (s, a) are pushed up, the rest (a
+    model's rollouts) carry the logsumexp; it is CQL's penalty on the rollouts' rows plus the mean Q there
+    minus the mean Q at the data's, and the rollouts' own actions do not enter it."""
+    buf, _ = _synthetic()
+    obs, act, _, nxt, _ = buf.sample(16, np.random.default_rng(1))
+    agent = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=1.0), seed=2)
+
+    def pen(o, a, n, split):
+        agent.split = split
+        agent.gen.manual_seed(5)
+        with torch.no_grad():
+            return float(agent.penalty(o, a, n))
+
+    combo = pen(obs, act, nxt, 6)
+    plain = pen(obs[6:], act[6:], nxt[6:], 0)
+    with torch.no_grad():
+        q = lambda o, a: float(agent.critic1(o, a).mean() + agent.critic2(o, a).mean())
+        expect = plain + q(obs[6:], act[6:]) - q(obs[:6], act[:6])
+    assert combo == pytest.approx(expect, abs=1e-5) and abs(combo - plain) > 1e-3
+    other = act.clone()
+    other[6:] = -other[6:]
+    assert pen(obs, other, nxt, 6) == combo                 # the rollouts' actions: not in the penalty
+    other = act.clone()
+    other[:6] = 0.5
+    assert pen(obs, other, nxt, 6) != combo                 # the data's: pushed up
+
+
+def test_combo_trains_on_the_dataset_and_its_own_models_rollouts_from_the_datas_states(world, tmp_path):
+    """cql --model: the rollouts start at the dataset's states in the actor's view (the first step of each
+    is a dataset row), the record names the model and its rounds, and the folder acts as it trained."""
+    from pendata.env import PenSimVectorEnv
+    from policies import load_pretrained
+    from policies.combo import ModelRollouts
+    from policies.train import AgentConfig, offline_transitions, train_agent
+
+    cql = CQLConfig(dataset=str(world["dataset"]), model=str(world["model_dir"]), updates=30, rollout_every=10,
+                    rollout_starts=20, rollout_length=3)
+    cfg = AgentConfig(algo="cql", obs="oracle", eval_seeds=(101,), td3=TD3Config(batch_size=32, hidden=32), cql=cql)
+    data = offline_transitions(cfg)
+    assert data.obs == "oracle"
+    env = PenSimVectorEnv(1, obs="oracle")
+    ro = ModelRollouts(replace(cql, rollout_length=1), "oracle", env.recipe, env.dt_h, 0.99, 0.1, data.source,
+                       log=lambda s: None)
+    real, _ = ro.real(data)
+    zero = lambda z: torch.zeros((z.shape[0], 6))
+    out = ro.rollout(zero, 0.0, np.random.default_rng(0))
+    assert out["transitions"] == 20 == ro.buffer.size
+    first = ro.buffer.obs[:20]
+    gap = np.abs(first[:, None, :] - real[None]).max(-1).min(1)          # each to its nearest dataset row
+    assert gap.max() < 1e-4
+    assert np.all(ro.buffer.act[:20] == 0) and np.isfinite(ro.buffer.rew[:20]).all()
+    folder, rec = train_agent(cfg, tmp_path / "combo", log=lambda s: None)
+    m = rec["offline_model"]
+    assert m["name"] == str(world["model_dir"]) and m["rounds"] == 3 and 0 < m["imagined_transitions"] <= 3 * 20 * 3
+    assert m["dataset"]["fingerprint"] == data.source["fingerprint"]
+    pol = load_pretrained(folder)
+    assert pol.config.inputs == ModelView(world["model"]).names
+    o = np.random.default_rng(0).standard_normal((3, len(env.obs_names))).astype(np.float32)
+    v = ModelView(world["model"])                 # the actor reads the view's channels of the plant's observation
+    assert torch.allclose(pol.normalise(o), torch.from_numpy((o[:, v.columns(env.obs_names)] - v.mean) / v.std))
+    assert np.isfinite(rec["eval_yield_kg"]) and rec["plant_steps"] == 0
+
+
 def test_cql_config_refuses_bad_values():
     for kw, msg in (({"alpha": -1.0}, "alpha"), ({"samples": 0}, "samples"), ({"offline_ratio": 1.5}, "offline"),
-                    ({"temperature": 0.0}, "temperature"), ({"target_noise": -0.1}, "target_noise")):
+                    ({"temperature": 0.0}, "temperature"), ({"target_noise": -0.1}, "target_noise"),
+                    ({"model_ratio": 1.0}, "model_ratio"), ({"rollout_length": 0}, "rollout_length"),
+                    ({"model": " "}, "model must be")):
         with pytest.raises(ValueError, match=msg):
             CQLConfig(**kw)
     for kw, msg in (({"lam": 1.5}, "lam"), ({"lam": -0.1}, "lam"), ({"lam_online": 1.5}, "lam_online"),
@@ -434,10 +501,13 @@ def load_pretrained_actions(folder, obs):
     (["hybrid", "--model", "pensim-equations", "--warmup-batches", "0", "--obs", "online"], "use --obs estimated"),
     (["cql", "--obs", "estimated", "--dataset", "{dataset}"], "_hat"),
     (["cql", "--dataset", "{tmp}/nothing"], "neither a dataset folder"),
+    (["cql", "--dataset", "{dataset}", "--model", "{model}"], "--obs online: the world model's state"),
+    (["cql", "--dataset", "{dataset}", "--model", "fno-pensim-v1", "--obs", "oracle"],
+     "COMBO's model learns from the offline data itself"),
     (["ppo"], "invalid choice"),
 ])
 def test_the_method_cli_refuses_bad_input(world, tmp_path, args, msg):
-    args = [a.format(dataset=world["dataset"], tmp=tmp_path) for a in args]
+    args = [a.format(dataset=world["dataset"], tmp=tmp_path, model=world["model_dir"]) for a in args]
     r = run_main("policies.cli", "train", *args, "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and msg in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert not (tmp_path / "x").exists()
