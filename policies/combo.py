@@ -1,13 +1,18 @@
 """COMBO (Yu et al. 2021): CQL whose offline stage also learns from a world model's short rollouts.
 
-A world model trained on the same dataset steps the actor (with TD3's exploration noise) for
+A world model trained on the same dataset steps the actor (its own samples, SAC's actor; the deterministic
+one with TD3's exploration noise) for
 ``rollout_length`` steps from logged windows of the data, every ``rollout_every`` offline updates; a
 model buffer keeps the last ``rollout_retain`` rounds. Each offline mini-batch draws ``model_ratio`` of
 its rows from it, the rest from the dataset. The critics' TD loss reads both; the conservative penalty
-(``policies.cql.CQL.penalty`` with ``split``) takes its logsumexp over sampled actions at the rollouts'
-states and pushes Q up at the data's own (s, a): values the model alone promises are held down, those
-the data shows are kept, and what the model knows of the inputs' effect reaches the actor through the
-critics. Nothing but the dataset is used: the model must have been trained on it (its fingerprint).
+(``policies.cql.CQL.penalty`` with ``split``) takes its logsumexp over sampled actions at the states of the
+mixed batch (COMBO's rho "mix", OfflineRL-Kit's default) and pushes Q up at the data's own (s, a) alone:
+values the model alone promises are held down, those the data shows are kept, and what the model knows of
+the inputs' effect reaches the actor through the critics. The logsumexp at the rollouts' states alone (rho
+"model") diverged on the development seeds (the critic loss from -2 to +222 and the actor -350 kg against
+the recipe on seeds 201-210 by 10,000 updates, ``scripts/ablate_cql.py --variants combo``): at the data's
+states nothing then held down the actions the data does not show. Nothing but the dataset is used: the
+model must have been trained on it (its fingerprint).
 
 What the actor sees is the hybrid agent's (``policies.hybrid.ModelView``): the time and the world model's
 state channels, normalised by its statistics; the dataset's rows give them from its true states (the
@@ -86,6 +91,7 @@ class ModelRollouts:
         if self.buffer.pos + cql.rollout_starts * cql.rollout_length > self.buffer.capacity:
             self.buffer.pos = 0                                   # the ring's oldest round goes
         per = -(-cql.rollout_starts // groups)
+        gen = torch.Generator().manual_seed(int(rng.integers(2 ** 31)))
         rewards, added = [], 0
         for g in range(groups):
             m = min(per, cql.rollout_starts - g * per)
@@ -103,6 +109,8 @@ class ModelRollouts:
 
             def act(zz, k):
                 with torch.no_grad():
+                    if hasattr(actor, "sample"):        # SAC's actor acts by its own samples, as COMBO's does
+                        return actor.sample(zz, None, gen)[0].numpy()
                     a = actor(zz).numpy()
                 return np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
 

@@ -181,16 +181,18 @@ class CQL(TD3):
         """The CQL(H) penalty of both critics (a scalar; its gradient reaches the critics only).
 
         With ``split`` > 0 (COMBO) the mini-batch's first ``split`` rows are the dataset's and the rest a world
-        model's rollouts: the logsumexp is taken at the rollouts' states, Q is pushed up at the data's (s, a)."""
+        model's rollouts: the logsumexp is taken at the states of the whole mixed batch (COMBO's rho "mix",
+        OfflineRL-Kit's default), Q is pushed up at the data's own (s, a) alone."""
         up_obs, up_act = obs, act
-        if 0 < self.split < obs.shape[0]:
+        B, m = obs.shape[0], self.cql.penalty_batch
+        if 0 < self.split < B:
             up_obs, up_act = obs[:self.split], act[:self.split]
-            obs, act, nxt = obs[self.split:], act[self.split:], nxt[self.split:]
-        if 0 < self.cql.penalty_batch < obs.shape[0]:
-            m = self.cql.penalty_batch
+            if 0 < m < B:                  # the penalty's states: the data's and the rollouts' in their shares
+                r = int(round(m * self.split / B))
+                pick = torch.cat([torch.arange(r), torch.arange(self.split, self.split + m - r)])
+                obs, act, nxt = obs[pick], act[pick], nxt[pick]
+        elif 0 < m < B:
             obs, act, nxt = obs[:m], act[:m], nxt[:m]
-        if 0 < self.cql.penalty_batch < up_obs.shape[0]:
-            up_obs, up_act = up_obs[:self.cql.penalty_batch], up_act[:self.cql.penalty_batch]
         b, n, d = obs.shape[0], self.cql.samples, act.shape[-1]
         rand = torch.rand((b, n, d), generator=self.gen) * 2.0 - 1.0
         logp_rand = torch.full((b, n), -d * math.log(2.0))

@@ -73,10 +73,10 @@ def test_cql_with_alpha_0_is_td3_and_its_penalty_pushes_unseen_actions_down():
     assert np.isfinite(cql.last_penalty)
 
 
-def test_combos_penalty_takes_the_logsumexp_at_the_rollouts_states_and_pushes_up_the_datas_actions():
-    """With ``split`` the mini-batch's first rows are the data's: their (s, a) are pushed up, the rest (a
-    model's rollouts) carry the logsumexp; it is CQL's penalty on the rollouts' rows plus the mean Q there
-    minus the mean Q at the data's, and the rollouts' own actions do not enter it."""
+def test_combos_penalty_takes_the_logsumexp_at_the_mixed_states_and_pushes_up_the_datas_actions():
+    """With ``split`` the mini-batch's first rows are the data's: their (s, a) alone are pushed up, the
+    logsumexp is over the whole mixed batch (COMBO's rho "mix"); it is CQL's penalty on all rows plus the mean Q
+    there minus the mean Q at the data's, and the rollouts' own actions do not enter it."""
     buf, _ = _synthetic()
     obs, act, _, nxt, _ = buf.sample(16, np.random.default_rng(1))
     agent = CQL(5, 6, TD3Config(hidden=32), CQLConfig(alpha=1.0), seed=2)
@@ -88,10 +88,10 @@ def test_combos_penalty_takes_the_logsumexp_at_the_rollouts_states_and_pushes_up
             return float(agent.penalty(o, a, n))
 
     combo = pen(obs, act, nxt, 6)
-    plain = pen(obs[6:], act[6:], nxt[6:], 0)
+    plain = pen(obs, act, nxt, 0)
     with torch.no_grad():
         q = lambda o, a: float(agent.critic1(o, a).mean() + agent.critic2(o, a).mean())
-        expect = plain + q(obs[6:], act[6:]) - q(obs[:6], act[:6])
+        expect = plain + q(obs, act) - q(obs[:6], act[:6])
     assert combo == pytest.approx(expect, abs=1e-5) and abs(combo - plain) > 1e-3
     other = act.clone()
     other[6:] = -other[6:]
@@ -99,6 +99,14 @@ def test_combos_penalty_takes_the_logsumexp_at_the_rollouts_states_and_pushes_up
     other = act.clone()
     other[:6] = 0.5
     assert pen(obs, other, nxt, 6) != combo                 # the data's: pushed up
+    # a penalty mini-batch takes the data's and the rollouts' states in their shares (4 of 16 rows: 2 and 2)
+    agent.cql = replace(agent.cql, penalty_batch=4)
+    sub = pen(obs, act, nxt, 8)
+    pick = torch.tensor([0, 1, 8, 9])
+    agent.cql = replace(agent.cql, penalty_batch=0)
+    lse_only = pen(obs[pick], act[pick], nxt[pick], 0)
+    with torch.no_grad():
+        assert sub == pytest.approx(lse_only + q(obs[pick], act[pick]) - q(obs[:8], act[:8]), abs=1e-5)
 
 
 def test_combo_trains_on_the_dataset_and_its_own_models_rollouts_from_the_datas_states(world, tmp_path):
