@@ -80,9 +80,13 @@ VARIANTS = {
     # COMBO (policies.combo): the same CQL with a world model trained on the same dataset; its actor reads the
     # model's view of the state, on the plant from the UKF's estimates (the hybrid agent's observation)
     "combo": ("sac-fixed-drop-clipped with COMBO: 5-step rollouts of fno-pensim-v1 (trained on the default "
-              "dataset) as half of each mini-batch, the penalty's logsumexp at their states; obs estimated",
+              "dataset) as half of each mini-batch, the penalty's logsumexp at the mixed batch's states; obs "
+              "estimated",
               D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1"},
               {"obs": "estimated"}),
+    "combo-alpha2": ("combo at four times the penalty's weight (alpha 2.0, sac-fixed2-drop-clipped's)", D3RLPY[0],
+                     {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True, "model": "fno-pensim-v1"},
+                     {"obs": "estimated"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
