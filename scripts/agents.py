@@ -182,30 +182,32 @@ def _tag(obj) -> str:
 
 
 def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
-    """The config a ``--methods`` entry names: a method, or a hybrid's variant ``METHOD:field=value[:...]`` with
-    those HybridConfig fields changed (e.g. ``hybrid-fno:penalty=0.25``); ValueError for what it cannot be."""
+    """The config a ``--methods`` entry names: a method, or a variant ``METHOD:field=value[:...]`` with those
+    numeric fields of its own settings changed: HybridConfig's for a hybrid (e.g. ``hybrid-fno:penalty=0.25``),
+    CQLConfig's for cql, cql-td3 and combo (e.g. ``combo:alpha=2.0``); ValueError for what it cannot be."""
     base, *sets = name.split(":")
     if base not in configs:
         raise ValueError(f"unknown {base} (choose {', '.join(configs)})")
     cfg = configs[base]
     if not sets:
         return cfg
-    if cfg.hybrid is None:
-        raise ValueError(f"{name}: only a hybrid's settings can be varied")
+    section, kind = ("hybrid", HybridConfig) if cfg.hybrid is not None else ("cql", CQLConfig)
+    if getattr(cfg, section) is None:
+        raise ValueError(f"{name}: only a hybrid's or a CQL method's settings can be varied")
     types = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__).removesuffix(" | None")
-             for f in fields(HybridConfig)}
+             for f in fields(kind)}
     changes = {}
     for item in sets:
         key, eq, value = item.partition("=")
         if not eq or key not in types or types[key] not in ("int", "float"):
-            raise ValueError(f"{name}: {item!r} is not FIELD=NUMBER for a numeric HybridConfig field "
+            raise ValueError(f"{name}: {item!r} is not FIELD=NUMBER for a numeric {kind.__name__} field "
                              f"({', '.join(k for k, t in types.items() if t in ('int', 'float'))})")
         try:
             changes[key] = int(value) if types[key] == "int" else float(value)
         except ValueError:
             raise ValueError(f"{name}: {key} takes {'an integer' if types[key] == 'int' else 'a number'} "
                              f"(got {value!r})") from None
-    return replace(cfg, hybrid=replace(cfg.hybrid, **changes))
+    return replace(cfg, **{section: replace(getattr(cfg, section), **changes)})
 
 
 def _json_cached(path: Path, compute):

@@ -119,7 +119,7 @@ def test_combo_trains_on_the_dataset_and_its_own_models_rollouts_from_the_datas_
 
     cql = CQLConfig(dataset=str(world["dataset"]), model=str(world["model_dir"]), updates=30, rollout_every=10,
                     rollout_starts=20, rollout_length=3)
-    cfg = AgentConfig(algo="cql", obs="oracle", eval_seeds=(101,), td3=TD3Config(batch_size=32, hidden=32), cql=cql)
+    cfg = AgentConfig(algo="cql", obs="oracle", eval_seeds=(201,), td3=TD3Config(batch_size=32, hidden=32), cql=cql)
     data = offline_transitions(cfg)
     assert data.obs == "oracle"
     env = PenSimVectorEnv(1, obs="oracle")
@@ -143,6 +143,24 @@ def test_combo_trains_on_the_dataset_and_its_own_models_rollouts_from_the_datas_
     v = ModelView(world["model"])                 # the actor reads the view's channels of the plant's observation
     assert torch.allclose(pol.normalise(o), torch.from_numpy((o[:, v.columns(env.obs_names)] - v.mean) / v.std))
     assert np.isfinite(rec["eval_yield_kg"]) and rec["plant_steps"] == 0
+    # scripts/offline_promise.py reads the same folder: the plant's gain is the run's own, the actions in the box
+    import importlib.util
+    from pathlib import Path
+
+    from policies.evaluate import recipe_run
+
+    spec = importlib.util.spec_from_file_location("offline_promise_script",
+                                                  Path(__file__).parents[1] / "scripts" / "offline_promise.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = mod.assess("combo", folder, world["model"], [201], recipe_run([201]))
+    assert out["plant_gain_kg"] == pytest.approx(rec["versus_recipe"]["gain_kg"], abs=1e-9)
+    acts = np.array(out["mean_action_by_phase"])
+    assert acts.shape == (4, 6) and np.abs(acts).max() <= 1 and np.abs(acts).max() > 0
+    assert np.isfinite(out["imagined_gain_kg"])
+    r = subprocess.run([sys.executable, spec.origin, "--policies", f"c={folder}", "--dev-seeds", "110-111",
+                        "--out", str(tmp_path / "p")], capture_output=True, text=True)
+    assert r.returncode == 2 and "held-out" in r.stderr and not (tmp_path / "p").exists()
 
 
 def test_cql_config_refuses_bad_values():

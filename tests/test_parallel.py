@@ -451,7 +451,11 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     del d["hybrid"]["judges"]                    # so too
     assert agents._key(base) == agents.hashlib.sha256(json.dumps(
         {**d, "imagination": agents.PAA_FEED_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
+    combo = agents.variant(cfgs, "combo:alpha=2.0")             # a CQL method's settings: CQLConfig's fields
+    assert combo.cql.alpha == 2.0 and combo.cql.model == "fno-pensim-v1" and combo.obs == "estimated"
+    assert replace(combo, cql=replace(combo.cql, alpha=cfgs["combo"].cql.alpha)) == cfgs["combo"]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
+                     ("cql:lam=0.5", "numeric CQLConfig field"),
                      ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
                      ("hybrid-fno:horizon=2.5", "horizon takes an integer"), ("hybrid-fnoo", "unknown hybrid-fnoo")):
         with pytest.raises(ValueError, match=msg):
