@@ -533,7 +533,7 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
     # issue 16's offline target: cql from its dataset alone at least the recipe on the held-out seeds, paired by
     # seed (each seed's yield averaged over the training seeds)
     offline = {}
-    for name in (n for n in ("cql", "combo") if n in out):     # CQL alone, and with its dataset's world model
+    for name in (n for n in out if n.split(":")[0] in ("cql", "combo")):   # CQL alone, with its data's model
         rec_seed = np.array([b["yield_kg"] for b in refs["eval"]["recipe"]["per_batch"]])
         d = np.array(out[name]["final_yield_per_seed"]) - rec_seed
         m, lo, hi = _t_interval(d)
@@ -718,7 +718,7 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
         lines += ["", "## CQL from its dataset alone", ""]
     for name, off in offs.items():
         met = "**met**" if off["mean_kg"] >= 0 else "not met"
-        what = ("no plant batch" if name == "cql" else
+        what = ("no plant batch" if name.split(":")[0] == "cql" else
                 "COMBO: the same CQL with rollouts of a world model trained on the same dataset; no plant batch")
         lines += [f"`{name}` ({what}) against the recipe on the held-out seeds, paired by seed (each seed's "
                   f"yield averaged over the training seeds): {off['mean_kg']:+.1f} kg, 95 % [{off['lo_kg']:+.1f}, "

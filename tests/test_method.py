@@ -1,8 +1,8 @@
 """The method's agents: CQL, the hybrid world-model TD3 (its loss, its stages), their checkpoints and CLI."""
 import json
 import subprocess
-from dataclasses import replace
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest

@@ -247,7 +247,13 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     methods["cql"] = [{"train_seconds": 1.0, "updates": 10, "eval": {
         "per_batch": [{"yield_kg": y + d + extra} for y, d in zip(recipe_eval, (30, -10, 40))],
         "summary": {"yield_kg": {"mean": 0.0}}}} for extra in (0, 10)]
+    # COMBO's variant (a CQL method, no plant batch either): 10 kg below the recipe on every seed
+    methods["combo:alpha=2.0"] = [{"train_seconds": 1.0, "updates": 10, "eval": {
+        "per_batch": [{"yield_kg": y - 10} for y in recipe_eval], "summary": {"yield_kg": {"mean": 0.0}}}}]
     res = agents.analyse(methods, refs, envs)
+    combo = res["offline_target"]["combo:alpha=2.0"]
+    assert combo["mean_kg"] == pytest.approx(-10.0) and combo["wins"] == 0 and set(res["offline_target"]) == {
+        "cql", "combo:alpha=2.0"}
     off = res["offline_target"]["cql"]
     assert abs(off["mean_kg"] - 25.0) < 1e-9 and off["wins"] == 2 and off["n"] == 3 and off["lo_kg"] < 0 < off["hi_kg"]
     assert [round(g, 6) for g in off["per_training_seed_kg"]] == [20.0, 30.0]
@@ -283,6 +289,7 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     cfg = agents.method_configs(2, envs, 0.25, (101, 102, 103), "fno-pensim-v1", "mlp-pensim-v1",
                                 "pensim/indpensim", None)
     names = list(methods)
+    cfg["combo:alpha=2.0"] = agents.variant(cfg, "combo:alpha=2.0")
     out = {"analysis": res, "references": refs, "configs": {k: agents.asdict(cfg[k]) for k in names},
            "runs": {k: [{"train_seconds": 1.0, "code": "today"}] * 2 for k in names}, "code": "today"}
     out["runs"]["hybrid-equations"] = [{"train_seconds": 1.0, "code": "today"}, {"train_seconds": 1.0, "code": "older"}]
@@ -301,6 +308,9 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert agents.concordance([3, 2, 1], [30, 20, 10]) == 1.0 and agents.concordance([1, 2, 3], [30, 20, 10]) == 0.0
     assert agents.cross_ratings([("td3", cfg["td3"])], [{}], tmp_path, [101]) == {"models": [], "methods": {}}
     assert "per training seed +20.0, +30.0 kg. At least the recipe: **met**." in text
+    assert ("`combo:alpha=2.0` (COMBO: the same CQL with rollouts of a world model trained on the same dataset; no "
+            "plant batch) against the recipe on the held-out seeds") in text and "At least the recipe: not met." in text
+    assert "COMBO with world model `fno-pensim-v1`: 1,000 rollouts of 5 steps every 1,000 updates" in text
     assert "gamma 0.995 for every agent." in text
     assert ("Trained by other code than this comparison's (`today`, `policies.train.code_fingerprint`), read back "
             "from the cache or an earlier comparison: hybrid-equations seed 1 (older).") in text
