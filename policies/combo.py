@@ -36,7 +36,7 @@ class ModelRollouts:
     """The COMBO side of an offline stage: the dataset in the world model's view, and its rollouts."""
 
     def __init__(self, cql, obs: str, recipe: np.ndarray, dt_h: float, gamma: float, reward_scale: float,
-                 dataset_source: dict, log=print) -> None:
+                 dataset_source: dict) -> None:
         from operators import load_pretrained
         from operators.base import ModelError
         from operators.data import load_for_model
@@ -54,9 +54,10 @@ class ModelRollouts:
             raise PolicyError(f"--obs {obs}: {exc}") from None
         fp = model.config.dataset.get("fingerprint")
         if not fp or fp != dataset_source.get("fingerprint"):
+            mine = dataset_source.get("fingerprint") or ""
             raise PolicyError(f"--model {cql.model}: trained on {model.config.dataset.get('id', '?')} (fingerprint "
-                              f"{(fp or '')[:12]}), not on --dataset {cql.dataset} ({dataset_source.get('fingerprint', '')[:12]}): "
-                              "COMBO's model learns from the offline data itself")
+                              f"{(fp or '')[:12]}), not on --dataset {cql.dataset} ({mine[:12]}): COMBO's model "
+                              "learns from the offline data itself")
         self.model, self.cql = model, cql
         self.imag = Imagination(model, view, recipe, dt_h, gamma, reward_scale, horizon=1, batch=1)
         tr = load_for_model(dataset_source.get("path") or cql.dataset, "train", model.config,
@@ -74,8 +75,9 @@ class ModelRollouts:
         self.ends = np.argwhere(ok)                             # (M, 2): batch, k0
         if not len(self.ends):
             raise PolicyError(f"--dataset {cql.dataset}: no {n}-point window to start the model's rollouts from")
-        self.buffer = ReplayBuffer(len(view.names), len(ENV_ACTIONS), cql.rollout_starts * cql.rollout_length * cql.rollout_retain)
-        self.rounds, self.steps, self.log = 0, 0, log
+        self.buffer = ReplayBuffer(len(view.names), len(ENV_ACTIONS),
+                                   cql.rollout_starts * cql.rollout_length * cql.rollout_retain)
+        self.rounds, self.steps = 0, 0
 
     def real(self, data) -> tuple[np.ndarray, np.ndarray]:
         """The dataset's observations and next observations (``oracle`` set) in the view's encoding."""
@@ -114,7 +116,7 @@ class ModelRollouts:
                     a = actor(zz).numpy()
                 return np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
 
-            def on_step(k, st):
+            def on_step(k, st, out=out, z=z):
                 live = st["live"]
                 out["obs"].append(z[-1][live])
                 for key, src in (("act", "act"), ("rew", "rew"), ("nxt", "z_next"), ("done", "done")):

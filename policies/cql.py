@@ -97,9 +97,9 @@ class CQLConfig:
     offline_ratio: float = field(default=0.5, metadata={
         "help": "fraction of each online mini-batch drawn from the offline data (cql-td3; Cal-QL uses 0.5)"})
     #: COMBO (Yu et al. 2021): a world model learned from the same dataset adds short rollouts of the actor
-    #: from the data's states; the critics' TD loss reads both, and the penalty pushes Q down on the
-    #: rollouts' states (a logsumexp over sampled actions there) and up on the data's own (s, a), so the
-    #: model's knowledge reaches the policy where the data supports it (``policies.combo``)
+    #: from the data's states; the critics' TD loss reads both, and the penalty pushes Q down at the mixed
+    #: batch's states (a logsumexp over sampled actions there) and up at the data's own (s, a) alone
+    #: (``policies.combo``; from the default dataset it did worse than CQL alone, results/agents-combo-v1)
     model: str | None = field(default=None, metadata={
         "help": "COMBO: a world model (zoo name or folder) trained on --dataset whose short rollouts of the actor "
                 "from the data's states join the offline stage (needs --obs estimated or oracle; none: CQL alone)"})

@@ -253,7 +253,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         from .combo import ModelRollouts
 
         combo = ModelRollouts(cfg.cql, cfg.obs, env.recipe, env.dt_h, cfg.td3.gamma, cfg.td3.reward_scale,
-                              data.source, log)
+                              data.source)
     init = _cql_init(cfg) if saved is None and cfg.algo == "cql-td3" and cfg.cql.init else None
     if saved is not None:
         pcfg = replace(PolicyConfig.from_json(saved[1]["policy_config"]), training=asdict(cfg))

@@ -123,8 +123,7 @@ def test_combo_trains_on_the_dataset_and_its_own_models_rollouts_from_the_datas_
     data = offline_transitions(cfg)
     assert data.obs == "oracle"
     env = PenSimVectorEnv(1, obs="oracle")
-    ro = ModelRollouts(replace(cql, rollout_length=1), "oracle", env.recipe, env.dt_h, 0.99, 0.1, data.source,
-                       log=lambda s: None)
+    ro = ModelRollouts(replace(cql, rollout_length=1), "oracle", env.recipe, env.dt_h, 0.99, 0.1, data.source)
     real, _ = ro.real(data)
     zero = lambda z: torch.zeros((z.shape[0], 6))
     out = ro.rollout(zero, 0.0, np.random.default_rng(0))

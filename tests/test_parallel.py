@@ -176,12 +176,14 @@ def test_the_comparison_gives_the_offline_methods_d3rlpys_cql_on_request():
     args = (2, 1, 0.25, (101,), "fno-pensim-v1", "mlp-pensim-v1", "pensim/indpensim", None, {"updates": 7})
     ours = agents.method_configs(*args)
     theirs = agents.method_configs(*args, cql_settings="d3rlpy")
-    for m in ("cql", "cql-td3"):
+    for m in ("cql", "cql-td3", "combo"):
         c = theirs[m]
         assert c.cql.actor == "gaussian" and c.cql.target_gap == D3RLPY[1]["target_gap"] and c.cql.updates == 7
         assert (c.td3.gamma, c.td3.lr_actor, c.td3.policy_delay) == (0.99, 1e-4, 1)
         assert ours[m].cql.actor == "deterministic" and ours[m].td3.gamma == agents.GAMMA
-    assert all(theirs[m] == ours[m] for m in ours if m not in ("cql", "cql-td3"))
+    # combo is cql with the world model (and the hybrids' observation set)
+    assert replace(theirs["combo"], obs="online", cql=replace(theirs["combo"].cql, model=None)) == theirs["cql"]
+    assert all(theirs[m] == ours[m] for m in ours if m not in ("cql", "cql-td3", "combo"))
     with pytest.raises(ValueError, match="cql settings"):
         agents.method_configs(*args, cql_settings="corl")
 
@@ -391,13 +393,15 @@ def test_the_comparisons_defaults_are_the_published_comparisons_settings():
     text = (REPO / "results" / "agents-v3" / "README.md").read_text()
     for n, seeds in res["seeds"].items():
         assert seeds == default_seeds or f"{n}={','.join(map(str, seeds))}" in text, n
-    # the offline stage's flags reach cql and cql-td3 (and only them)
+    # the offline stage's flags reach cql, cql-td3 and combo (and only them)
     args = agents.parser().parse_args(["--target-gap", "0", "--drop-clipped"])
     moved = agents.configs_from_args(args, res["eval_seeds"])
+    assert moved["combo"].cql.target_gap == 0.0 and moved["combo"].cql.drop_clipped
     for n in ("cql", "cql-td3"):
         assert moved[n].cql.target_gap == 0.0 and moved[n].cql.drop_clipped, n
         assert agents.asdict(moved[n].td3) == ours[n]["td3"] and moved[n].cql.alpha == ours[n]["cql"]["alpha"]
-    assert all(json.loads(json.dumps(agents.asdict(moved[n]))) == ours[n] for n in ours if n not in ("cql", "cql-td3"))
+    assert all(json.loads(json.dumps(agents.asdict(moved[n]))) == ours[n] for n in ours
+               if n not in ("cql", "cql-td3", "combo"))
 
 
 def test_an_earlier_comparisons_methods_are_reused_only_as_this_one_would_make_them(tmp_path):
