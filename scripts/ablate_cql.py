@@ -87,6 +87,16 @@ VARIANTS = {
     "combo-alpha2": ("combo at four times the penalty's weight (alpha 2.0, sac-fixed2-drop-clipped's)", D3RLPY[0],
                      {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True, "model": "fno-pensim-v1"},
                      {"obs": "estimated"}),
+    # combo's policy moved Fg down and pressure up, which its own world model rated -243 kg over the batch
+    # (results/combo-promise-v1): the critic, not the model, misled; 5 steps are an hour of a 230-h batch, so
+    # the critics saw the model's answer only through their own bootstrapped values. 50 steps (10 h) each,
+    # from a tenth as many starts (the same transitions per round)
+    "combo-long": ("combo with 50-step rollouts from 100 starts a round (10 h each, the same transitions)",
+                   D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1",
+                               "rollout_length": 50, "rollout_starts": 100}, {"obs": "estimated"}),
+    "combo-long-alpha2": ("combo-long at alpha 2.0", D3RLPY[0],
+                          {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True, "model": "fno-pensim-v1",
+                           "rollout_length": 50, "rollout_starts": 100}, {"obs": "estimated"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
