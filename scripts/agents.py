@@ -539,6 +539,8 @@ def analyse(methods: dict[str, list[dict]], refs: dict, envs: int, reused: dict[
         m, lo, hi = _t_interval(d)
         offline[name] = {"mean_kg": m, "lo_kg": lo, "hi_kg": hi, "wins": int((d > 0).sum()), "n": int(d.size),
                          "per_training_seed_kg": [float(y) - rec_eval for y in out[name]["final_yield_kg"]]}
+        if name != "cql" and "cql" in out:          # against CQL alone, paired by held-out seed
+            offline[name]["vs_cql"] = _paired(out[name], out["cql"])
     return {"methods": out, "paired_vs_hybrid_fno": paired, "paired_hybrid_equations": right, "targets": targets,
             "offline_target": offline, "mpc_gain_on_train_seeds_kg": float((mpc_train - rec_train).mean())}
 
@@ -724,7 +726,10 @@ def write_readme(path: Path, res: dict, args, seeds, eval_seeds, timings: dict) 
                   f"yield averaged over the training seeds): {off['mean_kg']:+.1f} kg, 95 % [{off['lo_kg']:+.1f}, "
                   f"{off['hi_kg']:+.1f}], better on {off['wins']}/{off['n']} seeds; per training seed "
                   + ", ".join(f"{g:+.1f}" for g in off["per_training_seed_kg"])
-                  + f" kg. At least the recipe: {met}.", ""]
+                  + f" kg. At least the recipe: {met}."
+                  + (f" Against `cql`, paired the same way: {v['mean_kg']:+.1f} kg, 95 % [{v['lo_kg']:+.1f}, "
+                     f"{v['hi_kg']:+.1f}], better on {v['wins']}/{v['n']} seeds." if (v := off.get("vs_cql")) else ""),
+                  ""]
     if offs:
         lines.pop()
     tg = res["analysis"].get("targets", {})

@@ -256,6 +256,9 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     combo = res["offline_target"]["combo:alpha=2.0"]
     assert combo["mean_kg"] == pytest.approx(-10.0) and combo["wins"] == 0 and set(res["offline_target"]) == {
         "cql", "combo:alpha=2.0"}
+    # against cql (+35, -5, +45 kg per seed over its two training seeds): -45, -5, -55
+    assert combo["vs_cql"]["mean_kg"] == pytest.approx(-35.0) and combo["vs_cql"]["wins"] == 0
+    assert "vs_cql" not in res["offline_target"]["cql"]
     off = res["offline_target"]["cql"]
     assert abs(off["mean_kg"] - 25.0) < 1e-9 and off["wins"] == 2 and off["n"] == 3 and off["lo_kg"] < 0 < off["hi_kg"]
     assert [round(g, 6) for g in off["per_training_seed_kg"]] == [20.0, 30.0]
@@ -313,6 +316,7 @@ def test_the_comparison_checks_the_targets_and_pairs_the_equations_from_the_runs
     assert ("`combo:alpha=2.0` (COMBO: the same CQL with rollouts of a world model trained on the same dataset; no "
             "plant batch) against the recipe on the held-out seeds") in text and "At least the recipe: not met." in text
     assert "COMBO with world model `fno-pensim-v1`: 1,000 rollouts of 5 steps every 1,000 updates" in text
+    assert "At least the recipe: not met. Against `cql`, paired the same way: -35.0 kg, 95 % [" in text
     assert "gamma 0.995 for every agent." in text
     assert ("Trained by other code than this comparison's (`today`, `policies.train.code_fingerprint`), read back "
             "from the cache or an earlier comparison: hybrid-equations seed 1 (older).") in text
