@@ -312,6 +312,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
     t0 = time.perf_counter() - prog.seconds
     if offline and prog.offline_updates < cfg.cql.updates:      # the offline stage: the dataset alone
         n_model = int(round(cfg.cql.model_ratio * cfg.td3.batch_size)) if combo is not None else 0
+        agent.split = cfg.td3.batch_size - n_model if n_model else 0      # the data's rows lead each mini-batch
         for i in range(prog.offline_updates, cfg.cql.updates):
             if n_model:
                 if i % cfg.cql.rollout_every == 0:
@@ -319,8 +320,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
                     if i == 0 or (i // cfg.cql.rollout_every) % 5 == 0:
                         log(f"model rollouts, round {combo.rounds}: {r['transitions']:,} transitions, mean "
                             f"imagined reward {r['mean_reward_kg']:.3f} kg/step")
-                parts = (off_buf.sample(cfg.td3.batch_size - n_model, rng), combo.buffer.sample(n_model, rng))
-                agent.split = cfg.td3.batch_size - n_model
+                parts = (off_buf.sample(agent.split, rng), combo.buffer.sample(n_model, rng))
                 info = agent.update(tuple(torch.cat(x) for x in zip(*parts)))
             else:
                 info = agent.update(off_buf.sample(cfg.td3.batch_size, rng))

@@ -44,6 +44,11 @@ from policies.train import AgentConfig, code_fingerprint, train_agent
 REPO = Path(__file__).resolve().parent.parent
 HELD_OUT = set(range(101, 121))
 
+#: COMBO's variants: sac-fixed-drop-clipped's CQL with the default dataset's own world model, read through the
+#: world model's view from the UKF's estimates (a fourth entry: the run's own fields)
+_COMBO = {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1"}
+_LONG = {"rollout_length": 50, "rollout_starts": 100}
+_ESTIMATED = {"obs": "estimated"}
 #: each variant: (what it moves toward d3rlpy's CQLConfig defaults, TD3Config changes, CQLConfig changes).
 #: d3rlpy's conservative_weight 5 is on raw rewards; ours act on rewards x 0.1 (TD3's reward scale). Scaling
 #: the weight alone (alpha 0.5) leaves the logsumexp's temperature at 1 on Q values ten times smaller:
@@ -81,22 +86,16 @@ VARIANTS = {
     # model's view of the state, on the plant from the UKF's estimates (the hybrid agent's observation)
     "combo": ("sac-fixed-drop-clipped with COMBO: 5-step rollouts of fno-pensim-v1 (trained on the default "
               "dataset) as half of each mini-batch, the penalty's logsumexp at the mixed batch's states; obs "
-              "estimated",
-              D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1"},
-              {"obs": "estimated"}),
+              "estimated", D3RLPY[0], _COMBO, _ESTIMATED),
     "combo-alpha2": ("combo at four times the penalty's weight (alpha 2.0, sac-fixed2-drop-clipped's)", D3RLPY[0],
-                     {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True, "model": "fno-pensim-v1"},
-                     {"obs": "estimated"}),
+                     {**_COMBO, "alpha": 2.0}, _ESTIMATED),
     # combo's policy moved Fg down and pressure up, which its own world model rated -243 kg over the batch
     # (results/combo-promise-v1): the critic, not the model, misled; 5 steps are an hour of a 230-h batch, so
     # the critics saw the model's answer only through their own bootstrapped values. 50 steps (10 h) each,
     # from a tenth as many starts (the same transitions per round)
     "combo-long": ("combo with 50-step rollouts from 100 starts a round (10 h each, the same transitions)",
-                   D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1",
-                               "rollout_length": 50, "rollout_starts": 100}, {"obs": "estimated"}),
-    "combo-long-alpha2": ("combo-long at alpha 2.0", D3RLPY[0],
-                          {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True, "model": "fno-pensim-v1",
-                           "rollout_length": 50, "rollout_starts": 100}, {"obs": "estimated"}),
+                   D3RLPY[0], {**_COMBO, **_LONG}, _ESTIMATED),
+    "combo-long-alpha2": ("combo-long at alpha 2.0", D3RLPY[0], {**_COMBO, **_LONG, "alpha": 2.0}, _ESTIMATED),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request

@@ -30,8 +30,8 @@ from policies.metrics import paired_interval
 
 REPO = Path(__file__).resolve().parents[1]
 HELD_OUT = set(range(101, 121))
-#: phases of the batch (h), as scripts/data_response.py reports the data's moves
-PHASES_H = ((0.0, 50.0), (50.0, 95.0), (95.0, 150.0), (150.0, 230.0))
+sys.path.insert(0, str(REPO / "scripts"))
+from data_response import PHASES_H  # noqa: E402  (the phases the data's moves are reported by)
 
 
 class Recording:
@@ -62,7 +62,7 @@ def assess(name: str, folder: str, model, seeds: list[int], recipe: dict) -> dic
     d = y - y0
     m, lo, hi = paired_interval(y, y0)
     acts = np.stack(rec.actions)                                # (steps, B, 6)
-    t_h = np.arange(acts.shape[0]) * 0.2
+    t_h = ev["traces"][0]["t_h"][:acts.shape[0]]               # the time of each action's step
     phases = []
     for a, b in PHASES_H:
         sel = (t_h >= a) & (t_h < b)
