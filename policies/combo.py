@@ -29,7 +29,7 @@ import torch
 from pendata.env import ENV_ACTIONS, OBS_SETS
 
 from .buffer import ReplayBuffer
-from .networks import PolicyError
+from .networks import PolicyError, explore
 
 
 class ModelRollouts:
@@ -114,7 +114,7 @@ class ModelRollouts:
                     if hasattr(actor, "sample"):        # SAC's actor acts by its own samples, as COMBO's does
                         return actor.sample(zz, None, gen)[0].numpy()
                     a = actor(zz).numpy()
-                return np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+                return explore(actor, a, noise, rng)
 
             def on_step(k, st, out=out, z=z):
                 live = st["live"]

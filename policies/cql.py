@@ -143,12 +143,13 @@ class CQLConfig:
 class CQL(TD3):
     """TD3 whose critics carry the CQL(H) penalty (weight ``alpha``, settable between stages)."""
 
-    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, cql: CQLConfig, seed: int = 0) -> None:
+    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, cql: CQLConfig, seed: int = 0,
+                 mask: torch.Tensor | None = None) -> None:
         #: SAC's actor and losses (the offline stage of ``--actor gaussian``; online fine-tuning is TD3's)
         self.soft = cql.actor == "gaussian"
         if self.soft:
             self.actor_class = GaussianActor
-        super().__init__(n_obs, n_act, cfg, seed=seed)
+        super().__init__(n_obs, n_act, cfg, seed=seed, mask=mask)
         self.cql = cql
         self.alpha = cql.alpha
         self.target_noise = cql.target_noise
@@ -158,7 +159,7 @@ class CQL(TD3):
         self.lagrange = cql.target_gap > 0
         self.log_temp = torch.tensor(math.log(cql.entropy_temperature), requires_grad=True)
         self.opt_temp = torch.optim.Adam([self.log_temp], lr=cfg.lr_actor)
-        self.target_entropy = -float(n_act)
+        self.target_entropy = -float(self.mask.sum())        # SAC's -|A|, over the actions it moves
         self.last_temp = cql.entropy_temperature
         #: COMBO: rows of each mini-batch that are the dataset's (the rest are a world model's rollouts; 0: all)
         self.split = 0
@@ -173,8 +174,9 @@ class CQL(TD3):
         with torch.no_grad():
             mean = self.actor(obs)
         eps = torch.randn((obs.shape[0], n, mean.shape[-1]), generator=self.gen)
-        a = (mean[:, None] + s * eps).clamp(-1.0, 1.0)
-        logp = (-0.5 * eps ** 2 - math.log(s * math.sqrt(2 * math.pi))).sum(-1) if s > 0 else torch.zeros(eps.shape[:2])
+        a = (mean[:, None] + s * eps).clamp(-1.0, 1.0) * self.mask
+        logp = (((-0.5 * eps ** 2 - math.log(s * math.sqrt(2 * math.pi))) * self.mask).sum(-1) if s > 0
+                else torch.zeros(eps.shape[:2]))
         return a, logp
 
     def penalty(self, obs, act, nxt) -> torch.Tensor:
@@ -194,8 +196,9 @@ class CQL(TD3):
         elif 0 < m < B:
             obs, act, nxt = obs[:m], act[:m], nxt[:m]
         b, n, d = obs.shape[0], self.cql.samples, act.shape[-1]
-        rand = torch.rand((b, n, d), generator=self.gen) * 2.0 - 1.0
-        logp_rand = torch.full((b, n), -d * math.log(2.0))
+        # uniform on the box of the actions the agent moves (the others at the recipe's 0)
+        rand = (torch.rand((b, n, d), generator=self.gen) * 2.0 - 1.0) * self.mask
+        logp_rand = torch.full((b, n), -float(self.mask.sum()) * math.log(2.0))
         a_pi, logp_pi = self._proposal(obs, n)
         a_nx, logp_nx = self._proposal(nxt, n)
         acts = torch.cat([rand, a_pi, a_nx], dim=1)                         # (B, 3n, A)

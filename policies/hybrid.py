@@ -383,8 +383,9 @@ class EquationsImagination(Imagination):
 class HybridTD3(TD3):
     """TD3 whose actor loss blends in the model-based term; lam = 1 is TD3 update for update."""
 
-    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, hyb: HybridConfig, seed: int = 0) -> None:
-        super().__init__(n_obs, n_act, cfg, seed=seed)
+    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, hyb: HybridConfig, seed: int = 0,
+                 mask: torch.Tensor | None = None) -> None:
+        super().__init__(n_obs, n_act, cfg, seed=seed, mask=mask)
         self.hyb = hyb
         self.imagination: Imagination | None = None
         self.buffer = None
@@ -533,7 +534,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
 
     from .buffer import EpisodeBuffer
     from .evaluate import recipe_run, run_policy, versus, write_evaluation
-    from .networks import ActorPolicy, PolicyConfig, PolicyError, save_policy
+    from .networks import ActorPolicy, PolicyConfig, PolicyError, explore, save_policy
     from .registry import agent_spec
     from .train import TRAIN_SEED0, code_fingerprint, policy_card
 
@@ -591,7 +592,8 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
     agent.attach(imag, buf, rng)
     pcfg = PolicyConfig(algo="hybrid", obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
                         hidden=cfg.td3.hidden, obs_mean=tuple(map(float, view.mean)),
-                        obs_std=tuple(map(float, view.std)), training=asdict(cfg), inputs=view.names)
+                        obs_std=tuple(map(float, view.std)), training=asdict(cfg), inputs=view.names,
+                        moves=cfg.moved())
     policy = ActorPolicy(pcfg, agent.actor)
     losses: list[float] = []
     debt = [0.0]
@@ -605,7 +607,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
         del losses[:-200]
 
     def noisy(a: np.ndarray) -> np.ndarray:
-        return np.clip(a + cfg.td3.exploration_noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+        return explore(agent.actor, a, cfg.td3.exploration_noise, rng)
 
     t0 = time.perf_counter()
     record: dict = {"world_model": {"name": str(hyb.model), "family": model.config.family,
@@ -690,7 +692,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             k = env.k
             z = policy.normalise(o)
             if done_steps < cfg.start_steps:
-                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32)
+                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32) * agent.actor.mask.numpy()
             else:
                 with torch.no_grad():
                     a = noisy(agent.actor(z).numpy())

@@ -38,15 +38,45 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int = 2) -> nn.Sequential:
     return nn.Sequential(*mods)
 
 
-class Actor(nn.Module):
-    """Deterministic policy: normalised observation -> action in [-1, 1]."""
+def action_mask(moves: tuple[str, ...] | str, n_act: int | None = None) -> torch.Tensor:
+    """1 for each of the env's actions (``pendata.env.ENV_ACTIONS``) an agent moves, 0 for those it leaves at
+    the recipe; ``moves`` empty: all of them. ValueError naming the choices for a name that is not an action."""
+    from pendata.env import ENV_ACTIONS
 
-    def __init__(self, n_obs: int, n_act: int, hidden: int) -> None:
+    names = tuple(m.strip() for m in moves.split(",")) if isinstance(moves, str) else tuple(moves)
+    names = tuple(m for m in names if m)
+    bad = [m for m in names if m not in ENV_ACTIONS]
+    if bad or len(set(names)) < len(names):
+        raise ValueError(f"moves must be distinct inputs of {', '.join(ENV_ACTIONS)} (got {', '.join(names)})")
+    n = len(ENV_ACTIONS) if n_act is None else n_act
+    if not names:
+        return torch.ones(n)
+    if n != len(ENV_ACTIONS):
+        raise ValueError(f"moves needs the env's {len(ENV_ACTIONS)} actions (the actor has {n})")
+    return torch.tensor([1.0 if a in names else 0.0 for a in ENV_ACTIONS])
+
+
+def explore(actor: Actor, a: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
+    """The actor's actions with Gaussian exploration noise of std ``noise``, clipped to [-1, 1]; the inputs the
+    actor does not move stay at the recipe (0)."""
+    a = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+    return a * actor.mask.numpy()
+
+
+class Actor(nn.Module):
+    """Deterministic policy: normalised observation -> action in [-1, 1].
+
+    ``mask`` (1 per action it moves, 0 per action held at the recipe; ``action_mask``) multiplies the output,
+    so an agent that moves some inputs only acts, explores, imagines and is judged with the others at 0. It is
+    not stored with the weights: the policy config names the moves (``PolicyConfig.moves``)."""
+
+    def __init__(self, n_obs: int, n_act: int, hidden: int, mask: torch.Tensor | None = None) -> None:
         super().__init__()
         self.net = mlp(n_obs, n_act, hidden)
+        self.register_buffer("mask", torch.ones(n_act) if mask is None else mask.float().clone(), persistent=False)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs))
+        return torch.tanh(self.net(obs)) * self.mask
 
 
 class GaussianActor(Actor):
@@ -58,13 +88,14 @@ class GaussianActor(Actor):
 
     LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
-    def __init__(self, n_obs: int, n_act: int, hidden: int) -> None:
-        super().__init__(n_obs, n_act, hidden)
+    def __init__(self, n_obs: int, n_act: int, hidden: int, mask: torch.Tensor | None = None) -> None:
+        super().__init__(n_obs, n_act, hidden, mask)
         self.log_std = nn.Linear(hidden, n_act)
 
     def sample(self, obs: torch.Tensor, n: int | None = None, generator: torch.Generator | None = None
                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Actions (..., [n,] A) in (-1, 1) drawn from the policy at ``obs`` and their log-densities (..., [n])."""
+        """Actions (..., [n,] A) in (-1, 1) drawn from the policy at ``obs`` and their log-densities (..., [n]);
+        the actions it does not move are 0 and take no part in the density."""
         h = self.net[:-1](obs)
         mu = self.net[-1](h)
         log_std = self.log_std(h).clamp(self.LOG_STD_MIN, self.LOG_STD_MAX)
@@ -73,9 +104,10 @@ class GaussianActor(Actor):
         eps = torch.randn(mu.shape, generator=generator)
         u = mu + log_std.exp() * eps
         # log N(u; mu, std) - sum log(1 - tanh(u)^2), the latter in the stable form 2 (log 2 - u - softplus(-2u))
-        logp = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        logp = logp - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
-        return torch.tanh(u), logp
+        m = self.mask
+        logp = ((-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)) * m).sum(-1)
+        logp = logp - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u)) * m).sum(-1)
+        return torch.tanh(u) * m, logp
 
 
 class Critic(nn.Module):
@@ -105,20 +137,22 @@ class PolicyConfig:
     #: the channels the actor reads, in order (empty: the whole observation); a name missing from the
     #: observation is read from its estimate ``<name>_hat`` (the hybrid agent reads a world model's states)
     inputs: tuple[str, ...] = ()
+    #: the env's actions the actor moves (empty: all of them); the others it leaves at the recipe
+    moves: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _check_config(self)
 
     def to_json(self) -> str:
         d = asdict(self)
-        for k in ("obs_names", "obs_mean", "obs_std", "inputs"):
+        for k in ("obs_names", "obs_mean", "obs_std", "inputs", "moves"):
             d[k] = list(d[k])
         return json.dumps(d, indent=2, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> PolicyConfig:
         d = json.loads(text)
-        for k in ("obs_names", "obs_mean", "obs_std", "inputs"):
+        for k in ("obs_names", "obs_mean", "obs_std", "inputs", "moves"):
             if isinstance(d.get(k), list):      # anything else is refused by the checks, not coerced
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -153,10 +187,21 @@ def _check_config(c: PolicyConfig) -> None:
         return isinstance(x, numbers.Integral) or bool(np.isfinite(x))
 
     inputs = getattr(c, "inputs", ())              # the channels the actor reads, where the config names them
+    moves = getattr(c, "moves", ())
+
+    def actions(v) -> bool:
+        if not names(v):
+            return False
+        try:
+            action_mask(tuple(v), c.n_act if count(c.n_act) else None)
+        except ValueError:
+            return False
+        return True
     checks = [("algo", isinstance(c.algo, str) and c.algo, "an agent name"),
               ("obs", isinstance(c.obs, str) and c.obs, "an observation set name"),
               ("obs_names", names(c.obs_names) and c.obs_names, "a list of channel names"),
               ("inputs", names(inputs), "a list of channel names"),
+              ("moves", actions(moves), "a list of distinct action names"),
               ("n_act", count(c.n_act), "a positive integer"), ("hidden", count(c.hidden), "a positive integer"),
               ("training", isinstance(c.training, dict), "a mapping"),
               ("schema_version", isinstance(c.schema_version, int) and not isinstance(c.schema_version, bool),
@@ -272,7 +317,7 @@ def actor_policy(config: PolicyConfig, weights: dict[str, dict[str, torch.Tensor
     """The frozen actor of a checkpoint (every TD3-family agent acts through its actor; a tanh-Gaussian
     actor, CQL's ``--actor gaussian``, acts by its mean)."""
     cls = GaussianActor if "log_std.weight" in weights.get("actor", {}) else Actor
-    actor = cls(len(config.obs_mean), config.n_act, config.hidden)
+    actor = cls(len(config.obs_mean), config.n_act, config.hidden, action_mask(config.moves, config.n_act))
     try:
         actor.load_state_dict(weights.get("actor", {}), strict=True)
     except RuntimeError as exc:

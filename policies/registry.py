@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from .cql import CQL, CQLConfig
 from .hybrid import HybridConfig, HybridTD3
-from .networks import actor_policy
+from .networks import action_mask, actor_policy
 from .td3 import TD3, TD3Config
 
 
@@ -30,19 +30,28 @@ class AgentSpec:
     defaults: dict = field(default_factory=dict)
 
 
+def _td3(n_obs: int, n_act: int, cfg, seed: int) -> TD3:
+    return TD3(n_obs, n_act, cfg.td3, seed=seed, mask=action_mask(cfg.moves))
+
+
+def _cql(n_obs: int, n_act: int, cfg, seed: int) -> CQL:
+    return CQL(n_obs, n_act, cfg.td3, cfg.cql, seed=seed, mask=action_mask(cfg.moves))
+
+
+def _hybrid(n_obs: int, n_act: int, cfg, seed: int) -> HybridTD3:
+    return HybridTD3(n_obs, n_act, cfg.td3, cfg.hybrid, seed=seed, mask=action_mask(cfg.moves))
+
+
 AGENTS: dict[str, AgentSpec] = {
     "td3": AgentSpec("td3", "TD3 on the plant (twin critics, delayed actor, target smoothing)", TD3Config, "td3",
-                     lambda n_obs, n_act, cfg, seed: TD3(n_obs, n_act, cfg.td3, seed=seed), actor_policy),
+                     _td3, actor_policy),
     "cql": AgentSpec("cql", "CQL on a dataset alone (TD3's twin critics with the conservative penalty; no plant "
-                     "batch)", CQLConfig, "cql",
-                     lambda n_obs, n_act, cfg, seed: CQL(n_obs, n_act, cfg.td3, cfg.cql, seed=seed), actor_policy),
+                     "batch)", CQLConfig, "cql", _cql, actor_policy),
     "cql-td3": AgentSpec("cql-td3", "CQL on a dataset, then TD3 fine-tuning on the plant with the offline "
-                         "transitions kept in the buffer", CQLConfig, "cql",
-                         lambda n_obs, n_act, cfg, seed: CQL(n_obs, n_act, cfg.td3, cfg.cql, seed=seed),
-                         actor_policy, defaults={"start_steps": 0}),
+                         "transitions kept in the buffer", CQLConfig, "cql", _cql, actor_policy,
+                         defaults={"start_steps": 0}),
     "hybrid": AgentSpec("hybrid", "the hybrid world-model TD3: lam * L_TD3 + (1 - lam) * L_WM through a frozen "
-                        "world model, warmed up in it, then on the plant", HybridConfig, "hybrid",
-                        lambda n_obs, n_act, cfg, seed: HybridTD3(n_obs, n_act, cfg.td3, cfg.hybrid, seed=seed),
+                        "world model, warmed up in it, then on the plant", HybridConfig, "hybrid", _hybrid,
                         actor_policy, defaults={"obs": "estimated", "start_steps": 0}),
 }
 

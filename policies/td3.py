@@ -58,11 +58,14 @@ class TD3:
     #: the actor network (CQL's Gaussian variant sets its own before calling this)
     actor_class: type = Actor
 
-    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, seed: int = 0) -> None:
+    def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, seed: int = 0, mask: torch.Tensor | None = None
+                 ) -> None:
         self.cfg = cfg
+        #: 1 per action the agent moves, 0 per action it leaves at the recipe (``networks.action_mask``)
+        self.mask = torch.ones(n_act) if mask is None else mask.float().clone()
         with torch.random.fork_rng():     # seeded initialisation that leaves the global stream alone
             torch.manual_seed(seed)
-            self.actor = self.actor_class(n_obs, n_act, cfg.hidden)
+            self.actor = self.actor_class(n_obs, n_act, cfg.hidden, self.mask)
             self.critic1, self.critic2 = Critic(n_obs, n_act, cfg.hidden), Critic(n_obs, n_act, cfg.hidden)
         self.actor_t = copy.deepcopy(self.actor)
         self.critic1_t, self.critic2_t = copy.deepcopy(self.critic1), copy.deepcopy(self.critic2)
@@ -112,7 +115,7 @@ class TD3:
         with torch.no_grad():
             noise = (torch.randn(act.shape, generator=self.gen) * self.target_noise).clamp(-cfg.noise_clip,
                                                                                         cfg.noise_clip)
-            a2 = (self.actor_t(nxt) + noise).clamp(-1.0, 1.0)
+            a2 = (self.actor_t(nxt) + noise).clamp(-1.0, 1.0) * self.mask
             q_t = torch.min(self.critic1_t(nxt, a2), self.critic2_t(nxt, a2))
             target = rew * cfg.reward_scale + cfg.gamma * (1.0 - done) * q_t
         return F.mse_loss(self.critic1(obs, act), target) + F.mse_loss(self.critic2(obs, act), target)

@@ -37,7 +37,7 @@ from .checkpoint import has_state, read_state, rng_state, set_rng_state, write_s
 from .cql import CQLConfig
 from .evaluate import write_evaluation
 from .hybrid import HybridConfig
-from .networks import ActorPolicy, PolicyConfig, PolicyError, normaliser, save_policy
+from .networks import ActorPolicy, PolicyConfig, PolicyError, action_mask, explore, normaliser, save_policy
 from .registry import AGENTS, agent_spec
 from .td3 import TD3Config
 
@@ -72,6 +72,11 @@ class AgentConfig:
     seed: int = field(default=0, metadata={"help": "seed of the networks, the exploration and the sampling"})
     eval_seeds: tuple[int, ...] = field(default=(101, 102, 103),
                                         metadata={"help": "held-out seeds the card reports", "seeds": True})
+    #: an agent that may move some inputs only (e.g. the sugar feed alone, where the data or a model cannot
+    #: tell what the others do); the rest stay at the recipe in acting, exploring, imagining and the penalty
+    moves: str = field(default="", metadata={
+        "help": "inputs the agent moves, comma-separated from " + ",".join(ENV_ACTIONS)
+                + " (default: all six); the others stay at the recipe"})
     #: small networks: a second thread costs more than it gives
     threads: int = field(default=1, metadata={"help": "torch threads"})
     td3: TD3Config = field(default_factory=TD3Config)
@@ -94,6 +99,16 @@ class AgentConfig:
             raise ValueError(f"envs must be at most {MAX_ENVS} (got {self.envs})")
         if not 0 <= self.seed < 2**32:
             raise ValueError(f"seed must be in 0 .. 2^32 - 1 (got {self.seed})")
+        if not isinstance(self.moves, str):
+            raise ValueError(f"moves must be comma-separated input names (got {self.moves!r})")
+        mask = action_mask(self.moves)          # ValueError naming the choices
+        # one spelling per set of moves (the env's order; all six is the default's empty string)
+        moved = [a for a, m in zip(ENV_ACTIONS, mask.tolist()) if m]
+        object.__setattr__(self, "moves", "" if len(moved) == len(ENV_ACTIONS) else ",".join(moved))
+
+    def moved(self) -> tuple[str, ...]:
+        """The inputs the agent moves (empty: all of them)."""
+        return tuple(self.moves.split(",")) if self.moves else ()
 
     @classmethod
     def from_dict(cls, d: dict) -> AgentConfig:
@@ -208,7 +223,7 @@ def _cql_init(cfg: AgentConfig):
     folder = Path(cfg.cql.init)
     tensors, meta = read_state(folder, PolicyError)
     other = AgentConfig.from_dict(meta["config"])
-    same = ("obs", "seed", "buffer", "threads")
+    same = ("obs", "seed", "buffer", "threads", "moves")
     mine, theirs = asdict(cfg), asdict(other)
     offline_keys = [k for k in asdict(cfg.cql) if k not in ("init", "online_alpha", "offline_ratio")]
     differ = [k for k in same if mine[k] != theirs[k]] + [k for k in ("td3",) if mine[k] != theirs[k]]
@@ -263,11 +278,13 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
         v = combo.view
         pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
                             hidden=cfg.td3.hidden, obs_mean=tuple(map(float, v.mean)),
-                            obs_std=tuple(map(float, v.std)), training=asdict(cfg), inputs=v.names)
+                            obs_std=tuple(map(float, v.std)), training=asdict(cfg), inputs=v.names,
+                            moves=cfg.moved())
     elif offline:                          # the normaliser, fixed from the data itself: no plant batch
         mean, std = normaliser(data.observations)
         pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
-                            hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg))
+                            hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg),
+                            moves=cfg.moved())
     else:                                  # the normaliser, fixed from one round of recipe batches
         o, _ = env.reset(seed=[TRAIN_SEED0 - 1 - i for i in range(cfg.envs)])
         seen = [o]
@@ -276,7 +293,8 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             seen.append(o)
         mean, std = normaliser(np.concatenate(seen))
         pcfg = PolicyConfig(algo=cfg.algo, obs=cfg.obs, obs_names=tuple(env.obs_names), n_act=n_act,
-                            hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg))
+                            hidden=cfg.td3.hidden, obs_mean=mean, obs_std=std, training=asdict(cfg),
+                            moves=cfg.moved())
     n_obs = len(pcfg.obs_mean)
     agent = spec.make(n_obs, n_act, cfg, cfg.seed)
     policy = ActorPolicy(pcfg, agent.actor)
@@ -378,11 +396,11 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             prog.episode += 1
         while not env.done and prog.done_steps < online_steps:
             if prog.done_steps < cfg.start_steps:
-                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32)
+                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32) * agent.actor.mask.numpy()
             else:
                 with torch.no_grad():
                     a = agent.actor(policy.normalise(o)).numpy()
-                a = np.clip(a + cfg.td3.exploration_noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
+                a = explore(agent.actor, a, cfg.td3.exploration_noise, rng)
             prog.ep_actions.append(a)
             o2, r, term, _, _ = env.step(a)
             n_o, n_o2 = policy.normalise(o).numpy(), policy.normalise(o2).numpy()

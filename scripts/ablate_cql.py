@@ -96,6 +96,14 @@ VARIANTS = {
     "combo-long": ("combo with 50-step rollouts from 100 starts a round (10 h each, the same transitions)",
                    D3RLPY[0], {**_COMBO, **_LONG}, _ESTIMATED),
     "combo-long-alpha2": ("combo-long at alpha 2.0", D3RLPY[0], {**_COMBO, **_LONG, "alpha": 2.0}, _ESTIMATED),
+    # the default dataset cannot tell the sign of any input's credit (results/data-response-v1), and the
+    # actors above spend their freedom on the inputs whose effect is smallest (Fg, pressure; combo-promise-v1):
+    # the same CQL free to move the sugar feed alone, the input with the largest effect late in the batch, and
+    # with the oil feed beside it (the second largest), the other inputs at the recipe
+    "sac-fixed-fs": ("sac-fixed-drop-clipped moving the sugar feed Fs alone (the other inputs at the recipe)",
+                     D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}, {"moves": "Fs"}),
+    "sac-fixed-fs-foil": ("sac-fixed-drop-clipped moving the sugar and oil feeds Fs and Foil alone", D3RLPY[0],
+                          {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}, {"moves": "Fs,Foil"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
@@ -107,12 +115,15 @@ def log(s: str) -> None:
 
 
 def variant_config(base: AgentConfig, name: str) -> AgentConfig:
-    _, td3, cql, *run = VARIANTS[name]          # a fourth entry changes the run's own fields (its obs)
+    _, td3, cql, *run = VARIANTS[name]          # a fourth entry changes the run's own fields (obs, moves)
     return replace(base, td3=replace(base.td3, **td3), cql=replace(base.cql, **cql), **(run[0] if run else {}))
 
 
 def _key(cfg: AgentConfig, every: int, seeds: list[int]) -> str:
-    blob = json.dumps({"cfg": asdict(cfg), "every": every, "seeds": seeds}, sort_keys=True)
+    d = asdict(cfg)
+    if not cfg.moves:                      # a field added later: cached runs keep their keys
+        del d["moves"]
+    blob = json.dumps({"cfg": d, "every": every, "seeds": seeds}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 

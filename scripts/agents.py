@@ -157,6 +157,8 @@ TARGETED = ("hybrid-fno", "hybrid-mlp", "hybrid-lstm", "hybrid-equations", "hybr
 
 def _key(cfg: AgentConfig) -> str:
     d = asdict(cfg)
+    if not cfg.moves:                                              # a field added later: cached runs keep their keys
+        del d["moves"]
     if cfg.hybrid is not None and cfg.hybrid.lam_online is None:   # a field added later: cached runs keep their keys
         del d["hybrid"]["lam_online"]
     if cfg.hybrid is not None and not cfg.hybrid.judges:           # so too
