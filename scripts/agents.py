@@ -186,13 +186,19 @@ def _tag(obj) -> str:
 def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
     """The config a ``--methods`` entry names: a method, or a variant ``METHOD:field=value[:...]`` with those
     numeric fields of its own settings changed: HybridConfig's for a hybrid (e.g. ``hybrid-fno:penalty=0.25``),
-    CQLConfig's for cql, cql-td3 and combo (e.g. ``combo:alpha=2.0``); ValueError for what it cannot be."""
+    CQLConfig's for cql, cql-td3 and combo (e.g. ``combo:alpha=2.0``), or the inputs it moves
+    (``cql:moves=Fs+Foil``, AgentConfig's ``moves``); ValueError for what it cannot be."""
     base, *sets = name.split(":")
     if base not in configs:
         raise ValueError(f"unknown {base} (choose {', '.join(configs)})")
     cfg = configs[base]
+    # the inputs moved, any method's ("," separates --methods' entries, so "+" separates the inputs)
+    run = {}
+    for item in (item for item in sets if item.startswith("moves=")):
+        run["moves"] = item[6:].replace("+", ",")
+    sets = [item for item in sets if not item.startswith("moves=")]
     if not sets:
-        return cfg
+        return replace(cfg, **run) if run else cfg
     section, kind = ("hybrid", HybridConfig) if cfg.hybrid is not None else ("cql", CQLConfig)
     if getattr(cfg, section) is None:
         raise ValueError(f"{name}: only a hybrid's or a CQL method's settings can be varied")
@@ -209,7 +215,7 @@ def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
         except ValueError:
             raise ValueError(f"{name}: {key} takes {'an integer' if types[key] == 'int' else 'a number'} "
                              f"(got {value!r})") from None
-    return replace(cfg, **{section: replace(getattr(cfg, section), **changes)})
+    return replace(cfg, **{section: replace(getattr(cfg, section), **changes)}, **run)
 
 
 def _json_cached(path: Path, compute):

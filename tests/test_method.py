@@ -529,6 +529,7 @@ def load_pretrained_actions(folder, obs):
     (["cql", "--dataset", "{dataset}", "--model", "{model}"], "--obs online: the world model's state"),
     (["cql", "--dataset", "{dataset}", "--model", "fno-pensim-v1", "--obs", "oracle"],
      "COMBO's model learns from the offline data itself"),
+    (["cql", "--dataset", "{dataset}", "--moves", "Fs,Fq"], "moves must be distinct inputs of Fs, Foil"),
     (["ppo"], "invalid choice"),
 ])
 def test_the_method_cli_refuses_bad_input(world, tmp_path, args, msg):
@@ -644,6 +645,77 @@ def test_cql_with_the_gaussian_actor_trains_sac_and_keeps_its_state():
         CQLConfig(actor="stochastic")
     with pytest.raises(ValueError, match="entropy_temperature"):
         CQLConfig(entropy_temperature=0.0)
+
+
+def test_an_agent_that_moves_some_inputs_leaves_the_others_at_the_recipe_everywhere():
+    """``moves``: the actor's output, TD3's target smoothing, the penalty's proposals and SAC's density all keep
+    the unmoved inputs at the recipe (0); all six moved is the agent without a mask, bit for bit."""
+    from torch.distributions import Normal, TransformedDistribution
+    from torch.distributions.transforms import TanhTransform
+
+    from policies.networks import action_mask
+
+    assert action_mask("Foil, Fs").tolist() == [1, 1, 0, 0, 0, 0] and action_mask("").tolist() == [1] * 6
+    for bad in ("Fs,Fq", "Fs,Fs", ("pressure", "PAA")):
+        with pytest.raises(ValueError, match="moves must be distinct inputs of Fs, Foil, Fg"):
+            action_mask(bad)
+    buf, rng = _synthetic()
+    mask = action_mask("Fs,Fw")
+    free = mask.bool()
+    for actor in ("deterministic", "gaussian"):
+        td3 = TD3Config(hidden=32, policy_delay=1 if actor == "gaussian" else 2)
+        cfg = CQLConfig(alpha=2.0, actor=actor)
+        cql = CQL(5, 6, td3, cfg, seed=3, mask=mask)
+        for _ in range(40):
+            cql.update(buf.sample(64, rng))
+        obs = torch.randn(16, 5)
+        a = cql.actor(obs)
+        assert torch.equal(a[:, ~free], torch.zeros(16, 4)) and bool((a[:, free] != 0).all())
+        props, logp = cql._proposal(obs, 5)
+        assert torch.equal(props[..., ~free], torch.zeros(16, 5, 4)) and torch.isfinite(logp).all()
+        if actor == "gaussian":       # the density of the moved inputs alone; the entropy target -|moved|
+            h = cql.actor.net[:-1](obs)
+            mu, std = cql.actor.net[-1](h), cql.actor.log_std(h).clamp(-20, 2).exp()
+            ref = TransformedDistribution(Normal(mu[:, None, free], std[:, None, free]), [TanhTransform()])
+            assert torch.allclose(logp, ref.log_prob(props[..., free]).sum(-1), atol=1e-3)
+            assert cql.target_entropy == -2.0
+        plain = CQL(5, 6, td3, cfg, seed=3)
+        every = CQL(5, 6, td3, cfg, seed=3, mask=action_mask("Fs,Foil,Fg,pressure,discharge,Fw"))
+        for i in range(10):
+            b = buf.sample(64, np.random.default_rng(i))
+            plain.update(b)
+            every.update(b)
+        assert torch.equal(_params(plain.actor), _params(every.actor))
+        assert torch.equal(_params(plain.critic1), _params(every.critic1))
+
+
+def test_a_run_that_moves_the_sugar_feed_alone_explores_trains_and_loads_with_the_others_at_the_recipe(
+        world, tmp_path):
+    from policies import load_pretrained
+    from policies.checkpoint import read_state
+    from policies.networks import PolicyConfig, PolicyError
+
+    r = _cli("train", "cql", "--dataset", str(world["dataset"]), "--updates", "20", "--batch-size", "64",
+             "--eval-seeds", "101", "--moves", "Fs", "--out", str(tmp_path / "c"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    config = json.loads((tmp_path / "c" / "config.json").read_text())
+    assert config["moves"] == ["Fs"] and config["training"]["moves"] == "Fs"
+    card = (tmp_path / "c" / "README.md").read_text()
+    assert "deviations in [-1, 1] of Fs (±10 % of the recipe); Foil, Fg, pressure, discharge, Fw held at the " \
+        "recipe" in card
+    policy = load_pretrained(tmp_path / "c")
+    a = policy.act(np.random.default_rng(0).standard_normal((8, 21)).astype(np.float32), None)
+    assert np.all(a[:, 1:] == 0) and np.all(a[:, 0] != 0)
+    # online: the random first steps and the exploration noise move the sugar feed alone
+    r = _cli("train", "td3", "--steps", "60", "--envs", "2", "--start-steps", "30", "--batch-size", "16",
+             "--hidden", "16", "--eval-seeds", "101", "--moves", "Fs", "--out", str(tmp_path / "t"), "--quiet")
+    assert r.returncode == 0, r.stderr
+    acts = read_state(tmp_path / "t", PolicyError)[0]["buffer.act"].numpy()
+    assert len(acts) == 60 and np.all(acts[:, 1:] == 0) and np.unique(acts[:, 0]).size == 60
+    # a config.json naming an input the env has not is refused with one line
+    with pytest.raises(PolicyError, match="config moves must be a list of distinct action names"):
+        PolicyConfig.from_json(json.dumps({k: v for k, v in config.items() if k != "weights_sha256"}
+                                          | {"moves": ["Fs", "PAA"]}))
 
 
 def test_a_gaussian_cql_run_saves_loads_and_fine_tunes_as_td3(world, tmp_path):

@@ -467,12 +467,21 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     d = agents.asdict(base)
     del d["hybrid"]["lam_online"]                # added after runs were cached: unset, the key is the one before
     del d["hybrid"]["judges"]                    # so too
+    del d["moves"]                               # so too (all six moved)
     assert agents._key(base) == agents.hashlib.sha256(json.dumps(
         {**d, "imagination": agents.PAA_FEED_VERSION}, sort_keys=True).encode()).hexdigest()[:12]
     combo = agents.variant(cfgs, "combo:alpha=2.0")             # a CQL method's settings: CQLConfig's fields
     assert combo.cql.alpha == 2.0 and combo.cql.model == "fno-pensim-v1" and combo.obs == "estimated"
     assert replace(combo, cql=replace(combo.cql, alpha=cfgs["combo"].cql.alpha)) == cfgs["combo"]
+    fs = agents.variant(cfgs, "cql:moves=Fs+Foil")             # any method's moves: AgentConfig's field
+    assert fs.moves == "Fs,Foil" and replace(fs, moves="") == cfgs["cql"] and agents._key(fs) != agents._key(cfgs["cql"])
+    assert agents.variant(cfgs, "td3:moves=Fs").moves == "Fs"
+    assert agents.variant(cfgs, "combo:moves=Fs:alpha=2.0") == replace(combo, moves="Fs")
+    d = agents.asdict(cfgs["cql"])
+    del d["moves"]
+    assert agents._key(cfgs["cql"]) == agents.hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
+                     ("cql:moves=Fs+Fq", "moves must be distinct inputs"),
                      ("cql:lam=0.5", "numeric CQLConfig field"),
                      ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
                      ("hybrid-fno:horizon=2.5", "horizon takes an integer"), ("hybrid-fnoo", "unknown hybrid-fnoo")):
