@@ -104,6 +104,13 @@ VARIANTS = {
                      D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}, {"moves": "Fs"}),
     "sac-fixed-fs-foil": ("sac-fixed-drop-clipped moving the sugar and oil feeds Fs and Foil alone", D3RLPY[0],
                           {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}, {"moves": "Fs,Foil"}),
+    # both stayed at the recipe (mean |Fs| below 0.05 in every phase): the penalty holds the actor on the
+    # data's mode, the recipe's 0 (70 % of the transitions); a fifth and a twenty-fifth of its weight
+    "sac-fixed-fs-alpha0.1": ("sac-fixed-fs at alpha 0.1", D3RLPY[0],
+                              {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.1, "drop_clipped": True}, {"moves": "Fs"}),
+    "sac-fixed-fs-alpha0.02": ("sac-fixed-fs at alpha 0.02", D3RLPY[0],
+                               {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.02, "drop_clipped": True},
+                               {"moves": "Fs"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
