@@ -795,6 +795,34 @@ def test_the_cql_ablation_refuses_the_held_out_seeds_and_unknown_variants(tmp_pa
     assert not (tmp_path / "w").exists() and not (tmp_path / "o").exists()
 
 
+def test_the_cql_ablations_variants_change_their_own_fields_and_keep_the_cached_keys():
+    """A variant is the baseline with its TD3Config, CQLConfig and run fields changed; a run moving all six
+    inputs keeps the cache key it had before ``moves`` existed."""
+    import hashlib
+    import importlib.util
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from policies.train import AgentConfig
+
+    path = Path(__file__).resolve().parent.parent / "scripts" / "ablate_cql.py"
+    spec = importlib.util.spec_from_file_location("ablate_cql_script", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    base = AgentConfig(algo="cql", cql=CQLConfig(dataset="pensim/indpensim"))
+    fs = mod.variant_config(base, "sac-fixed-fs-alpha0.1")
+    fixed = mod.variant_config(base, "sac-fixed-drop-clipped")
+    assert fs.moves == "Fs" and fs.cql.alpha == 0.1 and fixed.moves == "" and fixed.cql.alpha == 0.5
+    assert replace(fs, moves="", cql=replace(fs.cql, alpha=0.5)) == fixed
+    assert mod.variant_config(base, "sac-fixed-fs-foil").moves == "Fs,Foil"
+    assert mod.variant_config(base, "combo").obs == "estimated"
+    d = asdict(fixed)
+    del d["moves"]
+    blob = json.dumps({"cfg": d, "every": 10, "seeds": [201]}, sort_keys=True)
+    assert mod._key(fixed, 10, [201]) == hashlib.sha256(blob.encode()).hexdigest()[:12]
+    assert mod._key(fs, 10, [201]) != mod._key(replace(fs, moves=""), 10, [201])
+
+
 @pytest.fixture(scope="module")
 def equations_buffer():
     """One env batch (observation set ``estimated``) under the recipe for 40 steps, with the UKF's estimate
