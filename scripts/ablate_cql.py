@@ -111,6 +111,15 @@ VARIANTS = {
     "sac-fixed-fs-alpha0.02": ("sac-fixed-fs at alpha 0.02", D3RLPY[0],
                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.02, "drop_clipped": True},
                                {"moves": "Fs"}),
+    # at either weight the actor stayed at the recipe too: at gamma 0.99 the critics look 20 h ahead, where a
+    # sugar-feed move has gained little yet (the plant's gain from Fs comes late, results/data-response-v1);
+    # the comparison's gamma (0.995, 40 h) and 0.999 (about the batch)
+    "sac-fixed-fs-gamma0.995": ("sac-fixed-fs-alpha0.1 at gamma 0.995", {**D3RLPY[0], "gamma": 0.995},
+                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.1, "drop_clipped": True},
+                                {"moves": "Fs"}),
+    "sac-fixed-fs-gamma0.999": ("sac-fixed-fs-alpha0.1 at gamma 0.999", {**D3RLPY[0], "gamma": 0.999},
+                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.1, "drop_clipped": True},
+                                {"moves": "Fs"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
 #: 15,000 updates; the 64-state subsample is an unbiased estimate of the same mean, so it runs on request
