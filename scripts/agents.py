@@ -183,39 +183,47 @@ def _tag(obj) -> str:
     return hashlib.sha256(json.dumps(obj).encode()).hexdigest()[:12]
 
 
-def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
-    """The config a ``--methods`` entry names: a method, or a variant ``METHOD:field=value[:...]`` with those
-    numeric fields of its own settings changed: HybridConfig's for a hybrid (e.g. ``hybrid-fno:penalty=0.25``),
-    CQLConfig's for cql, cql-td3 and combo (e.g. ``combo:alpha=2.0``), or the inputs it moves
-    (``cql:moves=Fs+Foil``, AgentConfig's ``moves``); ValueError for what it cannot be."""
-    base, *sets = name.split(":")
-    if base not in configs:
-        raise ValueError(f"unknown {base} (choose {', '.join(configs)})")
-    cfg = configs[base]
-    # the inputs moved, any method's ("," separates --methods' entries, so "+" separates the inputs)
-    run = {}
-    for item in (item for item in sets if item.startswith("moves=")):
-        run["moves"] = item[6:].replace("+", ",")
-    sets = [item for item in sets if not item.startswith("moves=")]
-    if not sets:
-        return replace(cfg, **run) if run else cfg
-    section, kind = ("hybrid", HybridConfig) if cfg.hybrid is not None else ("cql", CQLConfig)
-    if getattr(cfg, section) is None:
-        raise ValueError(f"{name}: only a hybrid's or a CQL method's settings can be varied")
+def _numbers(name: str, items: list[str], kind: type, prefix: str = "") -> dict:
+    """``FIELD=NUMBER`` items as changes to the numeric fields of the config dataclass ``kind``."""
     types = {f.name: (f.type if isinstance(f.type, str) else f.type.__name__).removesuffix(" | None")
              for f in fields(kind)}
     changes = {}
-    for item in sets:
-        key, eq, value = item.partition("=")
+    for item in items:
+        key, eq, value = item.removeprefix(prefix).partition("=")
         if not eq or key not in types or types[key] not in ("int", "float"):
-            raise ValueError(f"{name}: {item!r} is not FIELD=NUMBER for a numeric {kind.__name__} field "
+            raise ValueError(f"{name}: {item!r} is not {prefix}FIELD=NUMBER for a numeric {kind.__name__} field "
                              f"({', '.join(k for k, t in types.items() if t in ('int', 'float'))})")
         try:
             changes[key] = int(value) if types[key] == "int" else float(value)
         except ValueError:
             raise ValueError(f"{name}: {key} takes {'an integer' if types[key] == 'int' else 'a number'} "
                              f"(got {value!r})") from None
-    return replace(cfg, **{section: replace(getattr(cfg, section), **changes)}, **run)
+    return changes
+
+
+def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
+    """The config a ``--methods`` entry names: a method, or a variant ``METHOD:field=value[:...]`` with those
+    numeric fields of its own settings changed: HybridConfig's for a hybrid (e.g. ``hybrid-fno:penalty=0.25``),
+    CQLConfig's for cql, cql-td3 and combo (e.g. ``combo:alpha=2.0``); any method's TD3Config fields as
+    ``td3.FIELD`` (``cql:td3.gamma=0.999``) and the inputs it moves (``cql:moves=Fs+Foil``, AgentConfig's
+    ``moves``); ValueError for what it cannot be."""
+    base, *sets = name.split(":")
+    if base not in configs:
+        raise ValueError(f"unknown {base} (choose {', '.join(configs)})")
+    cfg = configs[base]
+    run = {}
+    for item in (item for item in sets if item.startswith("moves=")):
+        run["moves"] = item[6:].replace("+", ",")       # "," separates --methods' entries, "+" the inputs
+    td3 = _numbers(name, [item for item in sets if item.startswith("td3.")], TD3Config, "td3.")
+    if td3:
+        run["td3"] = replace(cfg.td3, **td3)
+    sets = [item for item in sets if not item.startswith(("moves=", "td3."))]
+    if not sets:
+        return replace(cfg, **run) if run else cfg
+    section, kind = ("hybrid", HybridConfig) if cfg.hybrid is not None else ("cql", CQLConfig)
+    if getattr(cfg, section) is None:
+        raise ValueError(f"{name}: only a hybrid's or a CQL method's settings can be varied")
+    return replace(cfg, **{section: replace(getattr(cfg, section), **_numbers(name, sets, kind))}, **run)
 
 
 def _json_cached(path: Path, compute):

@@ -476,12 +476,16 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     fs = agents.variant(cfgs, "cql:moves=Fs+Foil")             # any method's moves: AgentConfig's field
     assert fs.moves == "Fs,Foil" and replace(fs, moves="") == cfgs["cql"] and agents._key(fs) != agents._key(cfgs["cql"])
     assert agents.variant(cfgs, "td3:moves=Fs").moves == "Fs"
+    slow = agents.variant(cfgs, "cql:moves=Fs:alpha=0.1:td3.gamma=0.999")    # any method's TD3Config: td3.FIELD
+    assert (slow.td3.gamma, slow.cql.alpha, slow.moves) == (0.999, 0.1, "Fs")
+    assert replace(slow, td3=cfgs["cql"].td3, cql=cfgs["cql"].cql, moves="") == cfgs["cql"]
     assert agents.variant(cfgs, "combo:moves=Fs:alpha=2.0") == replace(combo, moves="Fs")
     d = agents.asdict(cfgs["cql"])
     del d["moves"]
     assert agents._key(cfgs["cql"]) == agents.hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
-                     ("cql:moves=Fs+Fq", "moves must be distinct inputs"),
+                     ("cql:moves=Fs+Fq", "moves must be distinct inputs"), ("td3:td3.lam=1", "numeric TD3Config"),
+                     ("cql:td3.gamma=1.5", "gamma must be in"),
                      ("cql:lam=0.5", "numeric CQLConfig field"),
                      ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
                      ("hybrid-fno:horizon=2.5", "horizon takes an integer"), ("hybrid-fnoo", "unknown hybrid-fnoo")):
