@@ -908,7 +908,7 @@ def imagined_gain(policy, model, seeds) -> dict:
     from pendata.env import PenSimVectorEnv
 
     view = ModelView(model)
-    inputs = tuple(policy.config.inputs) or view.names
+    inputs = tuple(policy.config.inputs) or tuple(policy.config.obs_names)   # none named: its whole observation
     missing = [c for c in inputs if c not in view.names]
     if missing:
         raise ValueError(f"the world model does not predict {', '.join(missing)}, which the policy reads")

@@ -67,7 +67,10 @@ def assess(name: str, folder: str, model, seeds: list[int], recipe: dict) -> dic
     for a, b in PHASES_H:
         sel = (t_h >= a) & (t_h < b)
         phases.append(acts[sel].mean((0, 1)).tolist())
-    promise = imagined_gain(pol, model, seeds)
+    try:
+        promise = imagined_gain(pol, model, seeds)
+    except ValueError:                 # it reads channels the model does not predict (the plant's measurements)
+        promise = {"gain_kg": None, "from_h": None}
     return {"name": name, "folder": str(folder), "plant_gain_kg": float(m), "plant_lo_kg": float(lo),
             "plant_hi_kg": float(hi), "wins": int((d > 0).sum()), "n": int(d.size), "per_seed_gain_kg": d.tolist(),
             "imagined_gain_kg": promise["gain_kg"], "imagined_from_h": promise["from_h"],
@@ -80,12 +83,17 @@ def readme(res: dict, command: str) -> str:
              f"Development seeds {res['seeds'][0]}-{res['seeds'][-1]} ({len(res['seeds'])} batches; the held-out "
              f"seeds 101-120 are not used). World model: `{res['model']}`. Plant gain: the policy's yield minus the "
              "recipe's, paired by seed (mean, 95 % t-interval, seeds better). Promised: the gain the world model "
-             f"predicts for the policy from {res['policies'][0]['imagined_from_h']:g} h to the batch's end "
-             "(`policies.hybrid.imagined_gain`).", "",
+             "predicts for the policy" + (f" from {min(f):g} h" if (f := [p["imagined_from_h"] for p in res["policies"]
+                                                                     if p["imagined_from_h"] is not None]) else "")
+             + " to the batch's end (`policies.hybrid.imagined_gain`"
+             + ("; – where the policy reads channels the model does not predict, e.g. the plant's measurements "
+                "under `--obs online`" if any(p["imagined_gain_kg"] is None for p in res["policies"]) else "")
+             + ").", "",
              "| policy | plant gain kg | 95 % interval | better on | promised gain kg |", "|---|---:|---|---:|---:|"]
     for p in res["policies"]:
         lines.append(f"| {p['name']} | {p['plant_gain_kg']:+.1f} | [{p['plant_lo_kg']:+.1f}, {p['plant_hi_kg']:+.1f}] "
-                     f"| {p['wins']}/{p['n']} | {p['imagined_gain_kg']:+.1f} |")
+                     f"| {p['wins']}/{p['n']} | "
+                     + ("–" if p["imagined_gain_kg"] is None else f"{p['imagined_gain_kg']:+.1f}") + " |")
     lines += ["", "Mean action on the plant per phase of the batch (1 = +10 % of the recipe):", "",
               "| policy | phase h | " + " | ".join(ENV_ACTIONS) + " |", "|---|---|" + "---:|" * len(ENV_ACTIONS)]
     for p in res["policies"]:

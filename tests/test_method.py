@@ -777,6 +777,13 @@ def test_imagined_gain_is_zero_for_the_recipe_and_moves_with_the_actions(world):
     assert again["gain_kg"] == pytest.approx(moved["gain_kg"], abs=0.05)
     with pytest.raises(ValueError, match="does not predict CO2_d"):
         imagined_gain(ActorPolicy(replace(pcfg, inputs=(*view.names[:-1], "CO2_d")), agent.actor), model, [201])
+    # a policy that names no channels reads its whole observation: the plant's measurements, not the model's
+    online = PolicyConfig(algo="cql", obs="online", obs_names=tuple(OBS_SETS["online"]), n_act=6, hidden=16,
+                          obs_mean=(0.0,) * 21, obs_std=(1.0,) * 21)
+    from policies.networks import Actor
+
+    with pytest.raises(ValueError, match="does not predict Wt"):
+        imagined_gain(ActorPolicy(online, Actor(21, 6, 16)), model, [201])
 
 
 def test_the_cql_ablation_refuses_the_held_out_seeds_and_unknown_variants(tmp_path):
