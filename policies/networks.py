@@ -56,11 +56,12 @@ def action_mask(moves: tuple[str, ...] | str, n_act: int | None = None) -> torch
     return torch.tensor([1.0 if a in names else 0.0 for a in ENV_ACTIONS])
 
 
-def explore(actor: Actor, a: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
-    """The actor's actions with Gaussian exploration noise of std ``noise``, clipped to [-1, 1]; the inputs the
-    actor does not move stay at the recipe (0)."""
+def explore(actor, a: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
+    """The actor's actions with Gaussian exploration noise of std ``noise``, clipped to [-1, 1]; the inputs an
+    ``Actor`` does not move stay at the recipe (0; a plain callable moves them all)."""
     a = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
-    return a * actor.mask.numpy()
+    mask = getattr(actor, "mask", None)
+    return a if mask is None else a * mask.numpy()
 
 
 class Actor(nn.Module):
