@@ -120,7 +120,9 @@ def main() -> int:
                     help="publish the seed-0 policies of --agents-results (their runs read from --agents-work, "
                          "trained there unless cached) as policy cards; no world model is built")
     ap.add_argument("--policy-methods", help="with --policies: the published methods to publish (default all: "
-                                             "td3, cql, hybrid-fno, hybrid-mlp), others' cards kept")
+                                             "td3, cql, hybrid-fno, hybrid-mlp), or a variant of one as "
+                                             "--agents-results names it (cql:moves=Fs:alpha=0.1); others' cards "
+                                             "kept")
     ap.add_argument("--policy-version", default="v1", help="with --policies: the cards' version, e.g. "
                                                            "hybrid-fno-pensim-v2")
     ap.add_argument("--agents-results", default=str(REPO / "results" / "agents-v3" / "results.json"),
@@ -305,7 +307,7 @@ def _publish_policies(args) -> int:
         return 2
     methods = list(agents.PUBLISHED) if args.policy_methods is None else [
         m for m in args.policy_methods.split(",") if m]
-    unknown = [m for m in methods if m not in agents.PUBLISHED]
+    unknown = [m for m in methods if m.split(":")[0] not in agents.PUBLISHED]
     if unknown or not methods:
         print(f"build_zoo: --policy-methods: choose among {', '.join(agents.PUBLISHED)} (got "
               f"{args.policy_methods!r})", file=sys.stderr)
@@ -318,7 +320,7 @@ def _publish_policies(args) -> int:
     if missing:
         print(f"build_zoo: --agents-results holds no {', '.join(missing)} run", file=sys.stderr)
         return 2
-    names = {m: agents.PUBLISHED[m].rsplit("-v", 1)[0] + f"-{args.policy_version}" for m in methods}
+    names = {m: agents.PUBLISHED[m.split(":")[0]].rsplit("-v", 1)[0] + f"-{args.policy_version}" for m in methods}
     configs = {m: AgentConfig.from_dict(res["configs"][m]) for m in methods}
     rows = agents.publish(configs, Path(args.agents_work), out, lambda s: print(s, flush=True), names)
     for r in rows:
