@@ -504,11 +504,12 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
                    "the time and the model's state channels (on the plant from this observation set)"
                    if (m := record.get("offline_model")) else "") + ".", ""] if "world_model" in lineage else []),
              "## Training", "",
-             f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
-             f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}"
+             (f"- {record['plant_steps']:,} plant batch-steps ({record['episodes']} episodes of {t['envs']} batches), "
+              if record["plant_steps"] else "- No plant batch: ")
+             + f"{record['updates']:,} gradient updates, {record['train_seconds']:.0f} s; seed {t['seed']}"
              + (f"; code `{record['code']}` (`policies.train.code_fingerprint`)." if record.get("code") else "."),
-             "- Mean batch yield per episode (kg): " + ", ".join(f"{x:.0f}" for x in record["episode_mean_yield_kg"])
-             + ".",
+             *(["- Mean batch yield per episode (kg): " + ", ".join(f"{x:.0f}" for x in record["episode_mean_yield_kg"])
+                + "."] if record["episode_mean_yield_kg"] else []),
              *([f"- The deployed actor is the snapshot `{sel['chosen']}`, the one the world model rated best "
                 f"(penalised imagined gain over the recipe on {sel['windows']['n']} logged windows of its training "
                 "data, kg: " + ", ".join(f"{n} {g:+.0f}" for n, g in zip(sel["snapshots"], sel["gain_kg"]))

@@ -703,6 +703,7 @@ def test_a_run_that_moves_the_sugar_feed_alone_explores_trains_and_loads_with_th
     card = (tmp_path / "c" / "README.md").read_text()
     assert "deviations in [-1, 1] of Fs (±10 % of the recipe); Foil, Fg, pressure, discharge, Fw held at the " \
         "recipe" in card
+    assert "- No plant batch: 20 gradient updates" in card and "per episode" not in card
     policy = load_pretrained(tmp_path / "c")
     a = policy.act(np.random.default_rng(0).standard_normal((8, 21)).astype(np.float32), None)
     assert np.all(a[:, 1:] == 0) and np.all(a[:, 0] != 0)
@@ -712,6 +713,11 @@ def test_a_run_that_moves_the_sugar_feed_alone_explores_trains_and_loads_with_th
     assert r.returncode == 0, r.stderr
     acts = read_state(tmp_path / "t", PolicyError)[0]["buffer.act"].numpy()
     assert len(acts) == 60 and np.all(acts[:, 1:] == 0) and np.unique(acts[:, 0]).size == 60
+    # the published one: the default dataset's CQL moving the sugar feed alone
+    zoo = load_pretrained("cql-pensim-v3")
+    assert zoo.config.moves == ("Fs",) and zoo.obs == "online"
+    za = zoo.act(np.random.default_rng(1).standard_normal((4, 21)).astype(np.float32), None)
+    assert np.all(za[:, 1:] == 0) and np.all(np.abs(za[:, 0]) <= 1)
     # a config.json naming an input the env has not is refused with one line
     with pytest.raises(PolicyError, match="config moves must be a list of distinct action names"):
         PolicyConfig.from_json(json.dumps({k: v for k, v in config.items() if k != "weights_sha256"}
