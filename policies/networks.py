@@ -43,8 +43,10 @@ def action_mask(moves: tuple[str, ...] | str, n_act: int | None = None) -> torch
     the recipe; ``moves`` empty: all of them. ValueError naming the choices for a name that is not an action."""
     from pendata.env import ENV_ACTIONS
 
-    names = tuple(m.strip() for m in moves.split(",")) if isinstance(moves, str) else tuple(moves)
-    names = tuple(m for m in names if m)
+    if isinstance(moves, str):                          # a flag's spelling: "Fs, Foil" (empty: all six)
+        names = tuple(m for m in (m.strip() for m in moves.split(",")) if m)
+    else:                                               # a config's list: exact names
+        names = tuple(moves)
     bad = [m for m in names if m not in ENV_ACTIONS]
     if bad or len(set(names)) < len(names):
         raise ValueError(f"moves must be distinct inputs of {', '.join(ENV_ACTIONS)} (got {', '.join(names)})")

@@ -481,8 +481,8 @@ def policy_card(name: str, config: PolicyConfig, record: dict) -> str:
              f"A {config.algo.upper()} agent for IndPenSim (`policies train {config.algo}`), observations "
              f"`{config.obs}` ({len(config.obs_names)} channels), actions: deviations in [-1, 1] of "
              + ", ".join(config.moves or ENV_ACTIONS) + " (±10 % of the recipe)"
-             + (f"; {', '.join(a for a in ENV_ACTIONS if a not in config.moves)} held at the recipe (`--moves`)"
-                if config.moves else "") + ".", "",
+             + (f"; {', '.join(held)} held at the recipe (`--moves`)"
+                if (held := [a for a in ENV_ACTIONS if config.moves and a not in config.moves]) else "") + ".", "",
              *([f"Offline data: `{lineage['dataset']['id']}` (fingerprint `{lineage['dataset']['fingerprint']}`), "
                 f"{record['offline_transitions']:,} transitions, {record['offline_updates']:,} offline updates; actions "
                 "the encoding could not reproduce (clipped): "

@@ -212,8 +212,11 @@ def variant(configs: dict[str, AgentConfig], name: str) -> AgentConfig:
         raise ValueError(f"unknown {base} (choose {', '.join(configs)})")
     cfg = configs[base]
     run = {}
-    for item in (item for item in sets if item.startswith("moves=")):
-        run["moves"] = item[6:].replace("+", ",")       # "," separates --methods' entries, "+" the inputs
+    moves = [item[6:] for item in sets if item.startswith("moves=")]
+    if len(moves) > 1 or moves == [""]:
+        raise ValueError(f"{name}: moves= names the inputs moved once, e.g. moves=Fs+Foil")
+    if moves:
+        run["moves"] = moves[0].replace("+", ",")       # "," separates --methods' entries, "+" the inputs
     td3 = _numbers(name, [item for item in sets if item.startswith("td3.")], TD3Config, "td3.")
     if td3:
         run["td3"] = replace(cfg.td3, **td3)

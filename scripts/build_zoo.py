@@ -321,7 +321,16 @@ def _publish_policies(args) -> int:
         print(f"build_zoo: --agents-results holds no {', '.join(missing)} run", file=sys.stderr)
         return 2
     names = {m: agents.PUBLISHED[m.split(":")[0]].rsplit("-v", 1)[0] + f"-{args.policy_version}" for m in methods}
-    configs = {m: AgentConfig.from_dict(res["configs"][m]) for m in methods}
+    if len(set(names.values())) < len(names):
+        print(f"build_zoo: --policy-methods: two of {', '.join(methods)} would be the same card; publish one per "
+              "published method and version", file=sys.stderr)
+        return 2
+    try:
+        configs = {m: AgentConfig.from_dict(res["configs"][m]) for m in methods}
+    except (ValueError, TypeError) as exc:
+        print(f"build_zoo: --agents-results {args.agents_results}: a config it holds is not valid ({exc})",
+              file=sys.stderr)
+        return 2
     rows = agents.publish(configs, Path(args.agents_work), out, lambda s: print(s, flush=True), names)
     for r in rows:
         r["comparison"] = str(Path(args.agents_results).resolve().relative_to(REPO)

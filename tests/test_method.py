@@ -656,7 +656,7 @@ def test_an_agent_that_moves_some_inputs_leaves_the_others_at_the_recipe_everywh
     from policies.networks import action_mask
 
     assert action_mask("Foil, Fs").tolist() == [1, 1, 0, 0, 0, 0] and action_mask("").tolist() == [1] * 6
-    for bad in ("Fs,Fq", "Fs,Fs", ("pressure", "PAA")):
+    for bad in ("Fs,Fq", "Fs,Fs", ("pressure", "PAA"), ("Fs", "")):
         with pytest.raises(ValueError, match="moves must be distinct inputs of Fs, Foil, Fg"):
             action_mask(bad)
     buf, rng = _synthetic()

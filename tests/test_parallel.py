@@ -484,7 +484,8 @@ def test_a_hybrids_variants_are_planned_and_the_development_seeds_choose_between
     del d["moves"]
     assert agents._key(cfgs["cql"]) == agents.hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:12]
     for bad, msg in (("hybrid-fno:penalty=x", "penalty takes a number"), ("td3:lam=0.5", "only a hybrid"),
-                     ("cql:moves=Fs+Fq", "moves must be distinct inputs"), ("td3:td3.lam=1", "numeric TD3Config"),
+                     ("cql:moves=Fs+Fq", "moves must be distinct inputs"), ("cql:moves=", "names the inputs moved once"),
+                     ("cql:moves=Fs:moves=Foil", "names the inputs moved once"), ("td3:td3.lam=1", "numeric TD3Config"),
                      ("cql:td3.gamma=1.5", "gamma must be in"),
                      ("cql:lam=0.5", "numeric CQLConfig field"),
                      ("hybrid-fno:model=1", "not FIELD=NUMBER"), ("hybrid-fno:penalty=-1", "penalty must be"),
