@@ -534,7 +534,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
 
     from .buffer import EpisodeBuffer
     from .evaluate import recipe_run, run_policy, versus, write_evaluation
-    from .networks import ActorPolicy, PolicyConfig, PolicyError, explore, save_policy
+    from .networks import ActorPolicy, PolicyConfig, PolicyError, explore, random_actions, save_policy
     from .registry import agent_spec
     from .train import TRAIN_SEED0, code_fingerprint, policy_card
 
@@ -692,7 +692,7 @@ def train_hybrid(cfg, out, log=print, progress: bool = False, resume: bool = Fal
             k = env.k
             z = policy.normalise(o)
             if done_steps < cfg.start_steps:
-                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32) * agent.actor.mask.numpy()
+                a = random_actions(agent.actor, cfg.envs, rng)
             else:
                 with torch.no_grad():
                     a = noisy(agent.actor(z).numpy())

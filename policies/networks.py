@@ -66,6 +66,11 @@ def explore(actor, a: np.ndarray, noise: float, rng: np.random.Generator) -> np.
     return a if mask is None else a * mask.numpy()
 
 
+def random_actions(actor, n: int, rng: np.random.Generator) -> np.ndarray:
+    """``n`` uniform random actions in [-1, 1] (an agent's first steps); the inputs the actor does not move at 0."""
+    return rng.uniform(-1.0, 1.0, (n, actor.mask.numel())).astype(np.float32) * actor.mask.numpy()
+
+
 class Actor(nn.Module):
     """Deterministic policy: normalised observation -> action in [-1, 1].
 

@@ -61,11 +61,9 @@ class TD3:
     def __init__(self, n_obs: int, n_act: int, cfg: TD3Config, seed: int = 0, mask: torch.Tensor | None = None
                  ) -> None:
         self.cfg = cfg
-        #: 1 per action the agent moves, 0 per action it leaves at the recipe (``networks.action_mask``)
-        self.mask = torch.ones(n_act) if mask is None else mask.float().clone()
         with torch.random.fork_rng():     # seeded initialisation that leaves the global stream alone
             torch.manual_seed(seed)
-            self.actor = self.actor_class(n_obs, n_act, cfg.hidden, self.mask)
+            self.actor = self.actor_class(n_obs, n_act, cfg.hidden, mask)
             self.critic1, self.critic2 = Critic(n_obs, n_act, cfg.hidden), Critic(n_obs, n_act, cfg.hidden)
         self.actor_t = copy.deepcopy(self.actor)
         self.critic1_t, self.critic2_t = copy.deepcopy(self.critic1), copy.deepcopy(self.critic2)
@@ -78,6 +76,11 @@ class TD3:
         self.updates = 0
         #: the target policy smoothing's std (CQL's offline stage sets its own)
         self.target_noise = cfg.policy_noise
+
+    @property
+    def mask(self) -> torch.Tensor:
+        """1 per action the agent moves, 0 per action it leaves at the recipe (the actor's, ``action_mask``)."""
+        return self.actor.mask
 
     def modules(self) -> dict:
         """The modules a checkpoint stores."""

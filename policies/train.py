@@ -37,7 +37,16 @@ from .checkpoint import has_state, read_state, rng_state, set_rng_state, write_s
 from .cql import CQLConfig
 from .evaluate import write_evaluation
 from .hybrid import HybridConfig
-from .networks import ActorPolicy, PolicyConfig, PolicyError, action_mask, explore, normaliser, save_policy
+from .networks import (
+    ActorPolicy,
+    PolicyConfig,
+    PolicyError,
+    action_mask,
+    explore,
+    normaliser,
+    random_actions,
+    save_policy,
+)
 from .registry import AGENTS, agent_spec
 from .td3 import TD3Config
 
@@ -396,7 +405,7 @@ def train_agent(cfg: AgentConfig, out: str | Path, log: Callable[[str], None] = 
             prog.episode += 1
         while not env.done and prog.done_steps < online_steps:
             if prog.done_steps < cfg.start_steps:
-                a = rng.uniform(-1.0, 1.0, (cfg.envs, n_act)).astype(np.float32) * agent.actor.mask.numpy()
+                a = random_actions(agent.actor, cfg.envs, rng)
             else:
                 with torch.no_grad():
                     a = agent.actor(policy.normalise(o)).numpy()

@@ -46,7 +46,9 @@ HELD_OUT = set(range(101, 121))
 
 #: COMBO's variants: sac-fixed-drop-clipped's CQL with the default dataset's own world model, read through the
 #: world model's view from the UKF's estimates (a fourth entry: the run's own fields)
-_COMBO = {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True, "model": "fno-pensim-v1"}
+#: d3rlpy's CQL at a fixed alpha on the data without its clipped transitions (sac-fixed-drop-clipped's)
+_FIXED = {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}
+_COMBO = {**_FIXED, "model": "fno-pensim-v1"}
 _LONG = {"rollout_length": 50, "rollout_starts": 100}
 _ESTIMATED = {"obs": "estimated"}
 #: each variant: (what it moves toward d3rlpy's CQLConfig defaults, TD3Config changes, CQLConfig changes).
@@ -79,9 +81,9 @@ VARIANTS = {
     # under CQL-Lagrange the penalty sits below d3rlpy's threshold on this data and alpha decays (0.5 to 0.12
     # over 15,000 updates on the default dataset): the same at a fixed weight, d3rlpy's 0.5 and four times it
     "sac-fixed-drop-clipped": ("sac-drop-clipped at a fixed alpha 0.5 (no CQL-Lagrange)", D3RLPY[0],
-                               {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}),
+                               _FIXED),
     "sac-fixed2-drop-clipped": ("sac-drop-clipped at a fixed alpha 2.0 (no CQL-Lagrange)", D3RLPY[0],
-                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 2.0, "drop_clipped": True}),
+                                {**_FIXED, "alpha": 2.0}),
     # COMBO (policies.combo): the same CQL with a world model trained on the same dataset; its actor reads the
     # model's view of the state, on the plant from the UKF's estimates (the hybrid agent's observation)
     "combo": ("sac-fixed-drop-clipped with COMBO: 5-step rollouts of fno-pensim-v1 (trained on the default "
@@ -101,24 +103,24 @@ VARIANTS = {
     # the same CQL free to move the sugar feed alone, the input with the largest effect late in the batch, and
     # with the oil feed beside it (the second largest), the other inputs at the recipe
     "sac-fixed-fs": ("sac-fixed-drop-clipped moving the sugar feed Fs alone (the other inputs at the recipe)",
-                     D3RLPY[0], {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}, {"moves": "Fs"}),
+                     D3RLPY[0], _FIXED, {"moves": "Fs"}),
     "sac-fixed-fs-foil": ("sac-fixed-drop-clipped moving the sugar and oil feeds Fs and Foil alone", D3RLPY[0],
-                          {**D3RLPY[1], "target_gap": 0.0, "drop_clipped": True}, {"moves": "Fs,Foil"}),
+                          _FIXED, {"moves": "Fs,Foil"}),
     # both stayed at the recipe (mean |Fs| below 0.05 in every phase): the penalty holds the actor on the
     # data's mode, the recipe's 0 (70 % of the transitions); a fifth and a twenty-fifth of its weight
     "sac-fixed-fs-alpha0.1": ("sac-fixed-fs at alpha 0.1", D3RLPY[0],
-                              {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.1, "drop_clipped": True}, {"moves": "Fs"}),
+                              {**_FIXED, "alpha": 0.1}, {"moves": "Fs"}),
     "sac-fixed-fs-alpha0.02": ("sac-fixed-fs at alpha 0.02", D3RLPY[0],
-                               {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.02, "drop_clipped": True},
+                               {**_FIXED, "alpha": 0.02},
                                {"moves": "Fs"}),
     # at either weight the actor stayed at the recipe too: at gamma 0.99 the critics look 20 h ahead, where a
     # sugar-feed move has gained little yet (the plant's gain from Fs comes late, results/data-response-v1);
     # the comparison's gamma (0.995, 40 h) and 0.999 (about the batch)
     "sac-fixed-fs-gamma0.995": ("sac-fixed-fs-alpha0.1 at gamma 0.995", {**D3RLPY[0], "gamma": 0.995},
-                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.1, "drop_clipped": True},
+                                {**_FIXED, "alpha": 0.1},
                                 {"moves": "Fs"}),
     "sac-fixed-fs-gamma0.999": ("sac-fixed-fs-alpha0.1 at gamma 0.999", {**D3RLPY[0], "gamma": 0.999},
-                                {**D3RLPY[1], "target_gap": 0.0, "alpha": 0.1, "drop_clipped": True},
+                                {**_FIXED, "alpha": 0.1},
                                 {"moves": "Fs"}),
 }
 #: the full-batch penalty costs 3.4x an update (249 against 73 ms on one thread, measured): 62 CPU-min at
