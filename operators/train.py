@@ -98,6 +98,15 @@ class TrainConfig:
     #: back pressure holds it, so the yield's response to Fg and pressure passes through it); a dissolved-CO2
     #: probe measures it online in a real plant. Empty: ``STATES``
     extra_states: tuple = ()
+    #: a second set of pairs (``response_pairs`` base batches, ``pair_moves`` moves each) whose moves are held to the
+    #: end of the batch, trained on rollouts of this many steps from the switch on: the response a planner reads
+    #: over tens of hours (a sustained change of aeration or back pressure moves the yield through the dissolved
+    #: CO2 it lets build up), which the ``rollout_steps`` windows of the pulse pairs do not reach. 0: none
+    hold_steps: int = 0
+    #: start from the weights of this checkpoint (a folder or a zoo name; of an ensemble, its member trained with
+    #: this ``seed``) instead of fresh ones: the same family, hyper-parameters, channels, history and training data,
+    #: whose normalisation the model keeps. Empty: fresh weights
+    init: str = ""
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -141,13 +150,18 @@ class TrainConfig:
                 raise ModelError(f"{name} must be true or false (got {v!r})")
         for name, lowest, what in (("response_pairs", 0, "an integer >= 0"), ("pair_moves", 1, "a positive integer"),
                                    ("pair_pulse", 0, "an integer number of steps >= 0"),
-                                   ("pair_time_bins", 0, "an integer >= 0")):
+                                   ("pair_time_bins", 0, "an integer >= 0"),
+                                   ("hold_steps", 0, "an integer number of steps >= 0")):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lowest:
                 raise ModelError(f"{name} must be {what} (got {v!r})")
         if self.response_pairs and self.known_parameters:
             raise ModelError("response_pairs: simulated pairs carry no seeded-parameter channels "
                              "(known_parameters must be false)")
+        if self.hold_steps and not self.response_pairs:
+            raise ModelError("hold_steps: held-move pairs need response_pairs > 0")
+        if not isinstance(self.init, str):
+            raise ModelError(f"init must be a checkpoint folder or a zoo name (got {self.init!r})")
         if not (self.lr > 0):
             raise ModelError(f"lr must be positive (got {self.lr})")
 
@@ -205,7 +219,12 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     config = ModelConfig(family=cfg.family, hyper=hyper, states=states, actions=actions,
                          history_hours=cfg.history_hours, train_dt_h=tr.dt_h, stats=stats, dataset=tr.source,
                          training=json.loads(json.dumps(asdict(cfg))))
+    start = _init_weights(cfg, config) if cfg.init else None
+    if start is not None:
+        config = replace(config, stats=start.config.stats)        # the normalisation its weights were trained in
     model = FAMILIES[cfg.family](config)
+    if start is not None:
+        model.load_state_dict(start.state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, cfg.samples_per_epoch // cfg.batch_size)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.epochs * steps_per_epoch)
@@ -221,47 +240,28 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     val = windows(va, n_hist, vk[vsel], vb[vsel], cfg.rollout_steps)
 
     t0 = time.perf_counter()
-    pairs = None
+    pairs = hold = None
     if cfg.response_pairs:
-        from . import pairs as pr
-
-        sim = {"n_hist": n_hist, "steps": cfg.rollout_steps, "seed": cfg.seed, "plant": _plant_of(dataset, root),
-               "dt_minutes": tr.dt_h * 60.0, "states": states, "actions": actions, "pulse": cfg.pair_pulse}
-        pairs = pr.simulate_pairs(cfg.response_pairs, cfg.pair_moves, **sim)
+        sim = {"n_hist": n_hist, "seed": cfg.seed, "plant": _plant_of(dataset, root), "dt_minutes": tr.dt_h * 60.0,
+               "states": states, "actions": actions}
         floor = 0.01 * model.rate_std.detach() * float(tr.dt_h)
-        pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, cfg.rollout_steps, floor, seed=cfg.seed,
-                                                       bins=cfg.pair_time_bins)
-        n_rows = pairs.base.t.shape[1]
-
-        def units(p, idx):      # the loss units of p's moved runs idx
-            return pr.scales_at(pairs.scale, pairs.yield_scale, p.switch[idx], n_rows)
-        pair_batch = max(1, cfg.batch_size // 4)
-        # validation pairs on their own base batches; the best epoch is the best of both losses together
-        vpairs = pr.simulate_pairs(max(2, cfg.response_pairs // 8), cfg.pair_moves, part=1, **sim)
-
-        def kept(p):            # the moved runs windows are drawn from: all, or all but the events
-            if not cfg.pair_event_limit:
-                return np.arange(p.of.size)
-            keep = np.flatnonzero(~pr.pair_events(p, n_hist, cfg.rollout_steps, pairs.scale, pairs.yield_scale,
-                                                  cfg.pair_event_limit))
-            if keep.size == 0:
-                raise ModelError(f"pair_event_limit {cfg.pair_event_limit:g}: every pair is an event")
-            return keep
-
-        keep, vkeep = kept(pairs), kept(vpairs)
-        vrng = np.random.default_rng([cfg.seed, 1])
-        vidx = vkeep[vrng.integers(0, vkeep.size, min(cfg.val_samples // 4, 1024))]
-        vpair = pr.pair_windows(vpairs, n_hist, cfg.rollout_steps, vidx, vrng)
-        vunits = units(vpairs, vidx)
-        pair_events = [int(pairs.of.size - keep.size), int(vpairs.of.size - vkeep.size)]
-        log(f"{pairs.of.size} + {vpairs.of.size} response pairs on {cfg.response_pairs} + {vpairs.base.n_batches} "
-            f"base batches ({time.perf_counter() - t0:.0f} s)"
-            + (f"; {pair_events[0]} + {pair_events[1]} events left out" if cfg.pair_event_limit else ""))
+        # validation pairs on their own base batches; the best epoch is the best of all losses together
+        pairs = _PairSet.simulate(cfg, sim, cfg.rollout_steps, cfg.pair_pulse, (0, 1), floor,
+                                  min(cfg.val_samples // 4, 1024), [cfg.seed, 1])
+        if cfg.hold_steps:
+            hold = _PairSet.simulate(cfg, sim, cfg.hold_steps, 0, (2, 3), floor, min(cfg.val_samples // 16, 256),
+                                     [cfg.seed, 2])
+        pair_batch, hold_batch = max(1, cfg.batch_size // 4), max(1, cfg.batch_size // 8)
+        log(f"{pairs.pairs.of.size} + {pairs.val_size} response pairs on {cfg.response_pairs} + "
+            f"{pairs.val_batches} base batches"
+            + (f", {hold.pairs.of.size} + {hold.val_size} held moves over {cfg.hold_steps} steps" if hold else "")
+            + f" ({time.perf_counter() - t0:.0f} s)"
+            + (f"; {pairs.events[0]} + {pairs.events[1]} events left out" if cfg.pair_event_limit else ""))
 
     best, best_epoch, best_state, bad, history = math.inf, 0, None, 0, []
     for epoch in range(cfg.epochs):
         model.train()
-        losses, pair_losses = [], []
+        losses, pair_losses, hold_losses = [], [], []
         for i in range(steps_per_epoch):
             k = cfg.strides[i % len(cfg.strides)]
             tb, tk = starts[k]
@@ -270,11 +270,13 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
             loss = _loss(model, batch, cfg.input_noise, gen)
             losses.append(loss.item())
             if pairs is not None:
-                pidx = keep[rng.integers(0, keep.size, pair_batch)]
-                pb, pm = pr.pair_windows(pairs, n_hist, cfg.rollout_steps, pidx, rng)
-                lp = pr.pair_loss(model, pb, pm, *units(pairs, pidx), cfg.pair_yield_weight)
+                lp = pairs.loss(model, rng, pair_batch, cfg.pair_yield_weight)
                 pair_losses.append(lp.item())
                 loss = loss + cfg.pair_weight * lp
+            if hold is not None:
+                lh = hold.loss(model, rng, hold_batch, cfg.pair_yield_weight)
+                hold_losses.append(lh.item())
+                loss = loss + cfg.pair_weight * lh
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -284,15 +286,20 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         with torch.no_grad():
             v = float(np.mean([_loss(model, {k: x[i:i + 1024] for k, x in val.items()}).item()
                                for i in range(0, len(val["states"]), 1024)]))
-            vp = pr.pair_loss(model, *vpair, *vunits, cfg.pair_yield_weight).item() if pairs is not None else None
+            vp = pairs.val_loss(model, cfg.pair_yield_weight) if pairs is not None else None
+            vh = hold.val_loss(model, cfg.pair_yield_weight) if hold is not None else None
         history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_loss": v,
                         "seconds": time.perf_counter() - t0}
-                       | ({"pair_loss": float(np.mean(pair_losses)), "val_pair_loss": vp} if pairs is not None else {}))
+                       | ({"pair_loss": float(np.mean(pair_losses)), "val_pair_loss": vp} if pairs is not None else {})
+                       | ({"hold_loss": float(np.mean(hold_losses)), "val_hold_loss": vh} if hold is not None else {}))
         log(f"epoch {epoch + 1:>3}  train {np.mean(losses):.5f}  val {v:.5f}"
             + (f"  pairs {np.mean(pair_losses):.4f} val {vp:.4f}" if pairs is not None else "")
+            + (f"  held {np.mean(hold_losses):.4f} val {vh:.4f}" if hold is not None else "")
             + f"  ({time.perf_counter() - t0:.0f} s)")
         if pairs is not None:
             v = v + cfg.pair_weight * vp
+        if hold is not None:
+            v = v + cfg.pair_weight * vh
         if v < best - 1e-6:
             best, best_epoch, bad = v, epoch + 1, 0
             best_state = {k: x.detach().clone() for k, x in model.state_dict().items()}
@@ -306,8 +313,104 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
               "train_seconds": time.perf_counter() - t0, "n_params": model.n_params(),
               "code": source_fingerprint(*CODE_PACKAGES)}
     if pairs is not None and cfg.pair_event_limit:
-        record["pair_events"] = pair_events                 # left out: training, validation
+        record["pair_events"] = pairs.events                # left out: training, validation
+        if hold is not None:
+            record["hold_events"] = hold.events
+    if start is not None:
+        record["init_weights"] = weights_fingerprint(start)
     return model.eval(), record
+
+
+class _PairSet:
+    """A set of interventional pairs (``operators.pairs``) as training draws them: the moved runs kept (the events
+    left out), their loss units, and a fixed sample of validation pairs on their own base batches."""
+
+    def __init__(self, pairs, keep, val, val_units, steps, n_hist, events, val_size, val_batches):
+        self.pairs, self.keep, self.val, self.val_units, self.steps, self.n_hist = (pairs, keep, val, val_units,
+                                                                                    steps, n_hist)
+        self.events, self.val_size, self.val_batches = events, val_size, val_batches
+
+    @classmethod
+    def simulate(cls, cfg: TrainConfig, sim: dict, steps: int, pulse: int, parts: tuple, floor: torch.Tensor,
+                 n_val: int, val_seed: list) -> _PairSet:
+        from . import pairs as pr
+
+        sim = {**sim, "steps": steps, "pulse": pulse}
+        n_hist = sim["n_hist"]
+        pairs = pr.simulate_pairs(cfg.response_pairs, cfg.pair_moves, part=parts[0], **sim)
+        pairs.scale, pairs.yield_scale = pr.pair_scale(pairs, n_hist, steps, floor, seed=cfg.seed,
+                                                       bins=cfg.pair_time_bins)
+        vpairs = pr.simulate_pairs(max(2, cfg.response_pairs // 8), cfg.pair_moves, part=parts[1], **sim)
+
+        def kept(p):            # the moved runs windows are drawn from: all, or all but the events
+            if not cfg.pair_event_limit:
+                return np.arange(p.of.size)
+            keep = np.flatnonzero(~pr.pair_events(p, n_hist, steps, pairs.scale, pairs.yield_scale,
+                                                  cfg.pair_event_limit))
+            if keep.size == 0:
+                raise ModelError(f"pair_event_limit {cfg.pair_event_limit:g}: every pair is an event")
+            return keep
+
+        keep, vkeep = kept(pairs), kept(vpairs)
+        vrng = np.random.default_rng(val_seed)
+        vidx = vkeep[vrng.integers(0, vkeep.size, n_val)]
+        out = cls(pairs, keep, pr.pair_windows(vpairs, n_hist, steps, vidx, vrng), None, steps, n_hist,
+                  [int(pairs.of.size - keep.size), int(vpairs.of.size - vkeep.size)], vpairs.of.size,
+                  vpairs.base.n_batches)
+        out.val_units = out.units(vpairs, vidx)
+        return out
+
+    def units(self, p, idx):
+        """The loss units of ``p``'s moved runs ``idx`` (this set's spreads, by the part of the batch they switch in)."""
+        from . import pairs as pr
+
+        return pr.scales_at(self.pairs.scale, self.pairs.yield_scale, p.switch[idx], self.pairs.base.t.shape[1])
+
+    def loss(self, model: WorldModel, rng: np.random.Generator, n: int, yield_weight: float) -> torch.Tensor:
+        """The pair loss of ``n`` training pairs drawn with ``rng``."""
+        from . import pairs as pr
+
+        idx = self.keep[rng.integers(0, self.keep.size, n)]
+        base, moved = pr.pair_windows(self.pairs, self.n_hist, self.steps, idx, rng)
+        return pr.pair_loss(model, base, moved, *self.units(self.pairs, idx), yield_weight)
+
+    def val_loss(self, model: WorldModel, yield_weight: float) -> float:
+        from . import pairs as pr
+
+        return pr.pair_loss(model, *self.val, *self.val_units, yield_weight).item()
+
+
+def weights_fingerprint(model: WorldModel) -> str:
+    """The first 16 hex digits of the sha256 of a model's tensors (names and bytes, in state-dict order)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, t in model.state_dict().items():
+        h.update(k.encode())
+        h.update(t.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def _init_weights(cfg: TrainConfig, config: ModelConfig) -> WorldModel:
+    """The model ``cfg.init`` names (of an ensemble, its member trained with ``cfg.seed``), checked to be the
+    model ``config`` describes: the same family, hyper-parameters, channels, history and training data."""
+    from .zoo import load_pretrained
+
+    try:
+        start = load_pretrained(cfg.init)
+    except (ValueError, OSError) as exc:
+        raise ModelError(f"init {cfg.init!r}: {str(exc).splitlines()[0]}") from None
+    if hasattr(start, "members"):
+        same = [m for m in start.members if m.config.training.get("seed") == cfg.seed]
+        if not same:
+            raise ModelError(f"init {cfg.init!r}: no member was trained with seed {cfg.seed}")
+        start = same[0]
+    c = start.config
+    for name in ("family", "hyper", "states", "actions", "history_hours", "dataset"):
+        a, b = getattr(c, name), getattr(config, name)
+        if json.loads(json.dumps(a)) != json.loads(json.dumps(b)):
+            raise ModelError(f"init {cfg.init!r} is not this model: its {name} is {a!r}, this training's {b!r}")
+    return start
 
 
 def _plant_of(dataset, root) -> str:

@@ -85,6 +85,11 @@ NAMES = {"default": "indpensim", "mix1000": "indpensim-mix", "excite1000": "indp
          "excite1000env": "indpensim-excite-env"}
 #: the pulse pairs as results/response-ablation-v2 and fno-pensim-v3 trained them: before the event limit
 _PULSES_V2 = {**PULSES, "pair_event_limit": 0.0}
+#: fno-pensim-v8's members: the pulses without the PAA feed input, their loss units per eighth of the batch, the
+#: dissolved CO2 in the state
+_V8 = {**PULSES, "paa_feed": False, "pair_time_bins": 8, "extra_states": ("CO2_d",)}
+#: going on from fno-pensim-v8's member of the same training seed for 3 epochs at a quarter of its learning rate
+_MORE3 = {"init": "fno-pensim-v8", "epochs": 3, "lr": 5e-4}
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
 TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-r128": ("excite1000env", {"rollout_steps": 128}),
@@ -119,9 +124,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
                                                                           "hyper": (("balances", 0),)}),
             # fno-pensim-v6's members with the dissolved CO2 in their state (TrainConfig.extra_states): the plant's
             # response to Fg and pressure passes through its inhibition switch
-            "excite1000env-pulses-nofeed-bins8-co2d": ("excite1000env", {**PULSES, "paa_feed": False,
-                                                                         "pair_time_bins": 8,
-                                                                         "extra_states": ("CO2_d",)})}
+            "excite1000env-pulses-nofeed-bins8-co2d": ("excite1000env", _V8),
+            # fno-pensim-v8's member of the same seed trained 3 epochs more at a quarter of the learning rate, with
+            # (hold250) and without (more3) pairs whose moves are held to the end, trained over 250 steps (50 h)
+            # from the switch (TrainConfig.hold_steps): the sustained response the 32-step windows do not reach
+            "v8-hold250": ("excite1000env", {**_V8, **_MORE3, "hold_steps": 250}),
+            "v8-more3": ("excite1000env", {**_V8, **_MORE3})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
