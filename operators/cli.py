@@ -49,7 +49,8 @@ def _cmd_train(args) -> int:
                       pair_weight=args.pair_weight, pair_yield_weight=args.pair_yield_weight,
                       pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit,
                       pair_time_bins=args.pair_time_bins, paa_feed=not args.no_paa_feed,
-                      extra_states=tuple(c for c in args.extra_states.split(",") if c))
+                      extra_states=tuple(c for c in args.extra_states.split(",") if c), lr=args.lr,
+                      hold_steps=args.hold_steps, init=args.init)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -196,6 +197,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--input-noise", type=float, default=TrainConfig.input_noise,
                    help="history noise in training (channel stds)")
     t.add_argument("--weight-decay", type=float, default=TrainConfig.weight_decay, help="AdamW's decoupled weight decay")
+    t.add_argument("--lr", type=float, default=TrainConfig.lr, help="AdamW's learning rate at the start of its "
+                   "cosine schedule")
+    t.add_argument("--init", default=TrainConfig.init, metavar="MODEL",
+                   help="start from this checkpoint's weights (a folder or zoo name; of an ensemble, the member of "
+                        "the same --seed) instead of fresh ones: the same family, hyper-parameters, channels and data")
     t.add_argument("--seed", type=int, default=TrainConfig.seed, help="seed of the initial weights and the sample order")
     t.add_argument("--hyper", action="append", default=[], metavar="KEY=VALUE",
                    help="a model hyper-parameter, repeatable (e.g. fno: width, modes, layers, pad=zero|even); "
@@ -223,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the pairs' loss units per N equal parts of the batch the move falls in, so an early "
                         "move's smaller response weighs as much as a late one's (with --response-pairs); 0: one "
                         "spread over all pairs")
+    t.add_argument("--hold-steps", type=int, default=TrainConfig.hold_steps, metavar="STEPS",
+                   help="also train on a second set of pairs whose moves are held to the end of the batch, over "
+                        "STEPS-step rollouts from the switch: the sustained response (with --response-pairs); 0: off")
     t.add_argument("--no-paa-feed", action="store_true",
                    help="leave the PAA feed out of the inputs: on the env plant the PAA loop sets it from the "
                         "PAA the production consumed, and a model given it takes it as a cause of that production")

@@ -412,6 +412,50 @@ def test_training_on_response_pairs_learns_the_pairs_differences(tmp_path):
             TrainConfig(family="mlp", **bad)
 
 
+def test_held_move_pairs_and_a_start_from_a_checkpoints_weights(tmp_path):
+    """TrainConfig.hold_steps: a second pair set whose moves are held, over hold_steps-step windows, its loss
+    recorded beside the pulses'; TrainConfig.init: the weights start from the checkpoint (of an ensemble, the
+    member of the same seed), its normalisation kept and its fingerprint recorded; a checkpoint that is not this
+    model, or an ensemble without the seed, is refused."""
+    from operators.base import ModelError, load
+    from operators.ensemble import Ensemble
+    from operators.train import weights_fingerprint
+
+    ds = generate(GenerateConfig(batches=10, split=(0.6, 0.2, 0.2), plant="env"), tmp_path).path
+    base = dict(family="mlp", epochs=1, samples_per_epoch=256, val_samples=256, rollout_steps=4, batch_size=64,
+                threads=1, response_pairs=6, pair_moves=2, pair_weight=5.0, pair_yield_weight=1.0, pair_pulse=1)
+    plain, rec = train(ds, TrainConfig(**base), log=lambda s: None)
+    assert "hold_loss" not in rec["history"][0] and "init_weights" not in rec
+    lines = []
+    held, hrec = train(ds, TrainConfig(**base, hold_steps=20), log=lines.append)
+    assert any("12 + 4 response pairs on 6 + 2 base batches, 12 + 4 held moves over 20 steps" in s for s in lines)
+    e = hrec["history"][0]
+    assert e["hold_loss"] > 0 and e["val_hold_loss"] > 0 and e["val_pair_loss"] > 0
+    assert not all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), held.state_dict().values()))
+    # seeds 0 and 1 as an ensemble; a start from it at a vanishing learning rate keeps the same seed's member
+    other, _ = train(ds, TrainConfig(**{**base, "seed": 1}), log=lambda s: None)
+    Ensemble.from_members([plain, other]).save(tmp_path / "ens")
+    plain.save(tmp_path / "single")
+    for init, seed, want in ((tmp_path / "single", 0, plain), (tmp_path / "ens", 1, other)):
+        m, r = train(ds, TrainConfig(**{**base, "seed": seed}, init=str(init), lr=1e-12, hold_steps=20),
+                     log=lambda s: None)
+        assert r["init_weights"] == weights_fingerprint(want) and m.config.stats == want.config.stats
+        for a, b in zip(m.state_dict().values(), want.state_dict().values()):
+            assert torch.allclose(a, b, atol=1e-6)
+        assert m.config.training["init"] == str(init) and m.config.training["hold_steps"] == 20
+    assert load(tmp_path / "ens").members[1].config.training["seed"] == 1
+    with pytest.raises(ModelError, match="no member was trained with seed 7"):
+        train(ds, TrainConfig(**{**base, "seed": 7}, init=str(tmp_path / "ens")), log=lambda s: None)
+    with pytest.raises(ModelError, match="its hyper is"):
+        train(ds, TrainConfig(**base, init=str(tmp_path / "single"), hyper=(("hidden", 16),)), log=lambda s: None)
+    with pytest.raises(ModelError, match="init 'no-such-model'"):
+        train(ds, TrainConfig(**base, init="no-such-model"), log=lambda s: None)
+    for bad, msg in (({"hold_steps": -1}, "hold_steps must be"), ({"hold_steps": 10}, "need response_pairs"),
+                     ({"init": 3}, "init must be")):
+        with pytest.raises(ModelError, match=msg):
+            TrainConfig(family="mlp", **bad)
+
+
 @pytest.mark.parametrize("argv,msg", [(["--ablation-out", "x"], "--ablation-out goes with --ablation-only"),
                                       (["--ablation", "excite1000env-pairz"], "unknown variant(s) excite1000env-pairz"),
                                       (["--ablation-ensemble", "--ablation-seeds", "0,0"],
