@@ -106,6 +106,14 @@ def main() -> int:
     ap.add_argument("--ensemble-extra-states", default="", metavar="CHANNELS",
                     help="dataset channels added to the members' state, comma-separated (operators train "
                          "--extra-states; e.g. CO2_d)")
+    ap.add_argument("--ensemble-init", default="", metavar="MODEL",
+                    help="each member starts from the weights of this ensemble's member of its seed (operators "
+                         "train --init; e.g. fno-pensim-v8)")
+    ap.add_argument("--ensemble-lr", type=float, default=TrainConfig.lr,
+                    help="the members' learning rate at the start of its cosine schedule (operators train --lr)")
+    ap.add_argument("--ensemble-hold-steps", type=int, default=0, metavar="STEPS",
+                    help="with --ensemble-pulses: also pairs whose moves are held to the end, over STEPS-step "
+                         "rollouts from the switch (operators train --hold-steps)")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -151,6 +159,14 @@ def main() -> int:
     if args.ensemble_pair_time_bins < 0 or (args.ensemble_pair_time_bins and not args.ensemble_pulses):
         print("build_zoo: --ensemble-pair-time-bins takes an integer >= 0 and goes with --ensemble-pulses",
               file=sys.stderr)
+        return 2
+    if args.ensemble_hold_steps and not args.ensemble_pulses:
+        print("build_zoo: --ensemble-hold-steps goes with --ensemble-pulses", file=sys.stderr)
+        return 2
+    try:
+        TrainConfig(**_fine_tuning(args), response_pairs=PULSES["response_pairs"])
+    except ModelError as exc:
+        print(f"build_zoo: {exc}", file=sys.stderr)
         return 2
     families = [f for f in args.families.split(",") if f]
     ensembles = [f for f in args.ensembles.split(",") if f]
@@ -237,7 +253,8 @@ def main() -> int:
                        "pair_time_bins": args.ensemble_pair_time_bins} if args.ensemble_pulses else {})
             cfg = TrainConfig(family=fam, threads=args.ensemble_threads, paa_feed=not args.ensemble_no_paa_feed,
                               epochs=args.ensemble_epochs, hyper=hyper,
-                              extra_states=tuple(c for c in args.ensemble_extra_states.split(",") if c), **pulses)
+                              extra_states=tuple(c for c in args.ensemble_extra_states.split(",") if c), **pulses,
+                              **_fine_tuning(args))
             model, record = train_ensemble(eds, cfg, members=args.members, workers=args.ensemble_workers,
                                            log=lambda s, f=fam: print(f"[{f} ensemble] {s}", flush=True))
             metrics = benchmark(model, in_model_channels(etest, eds, "test", model.config), name,
@@ -258,7 +275,9 @@ def main() -> int:
                         "paa_feed": bool(model.config.training.get("paa_feed", True)),
                         "extra_states": list(model.config.training.get("extra_states", [])),
                         **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
-                                                                   "pair_event_limit", "pair_time_bins")},
+                                                                   "pair_event_limit", "pair_time_bins",
+                                                                   "hold_steps")},
+                        "init": model.config.training.get("init", ""),
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
                         "yield_error_pct_median": metrics["yield_error_pct_median"],
@@ -281,6 +300,11 @@ def main() -> int:
                                               "models": summary, "policies": policies}, indent=2) + "\n")
     _write_readme(out, dataset, summary, refs, sim, policies)
     return 0
+
+
+def _fine_tuning(args) -> dict:
+    """The members' TrainConfig fields of --ensemble-init, --ensemble-lr and --ensemble-hold-steps."""
+    return {"init": args.ensemble_init, "lr": args.ensemble_lr, "hold_steps": args.ensemble_hold_steps}
 
 
 def _published_policies(out: Path) -> list[dict]:
@@ -416,6 +440,8 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
             pairs = (f"{r['response_pairs']} x {r['pair_moves']}"
                      + (f", events > {r['pair_event_limit']:g} out" if r.get("pair_event_limit") else "")
                      + (f", units per {r['pair_time_bins']} switch-time bins" if r.get("pair_time_bins") else "")
+                     + (f"; held moves over {r['hold_steps']} steps" if r.get("hold_steps") else "")
+                     + (f"; from {r['init']}'s members" if r.get("init") else "")
                      if r.get("response_pairs") and r.get("pair_pulse") else "–")
             feed = ("input" if r.get("paa_feed", True) else "predicted") + "".join(
                 f"; {c} a state" for c in r.get("extra_states", []))

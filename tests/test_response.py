@@ -572,3 +572,18 @@ def test_the_response_scripts_cache_redoes_what_other_code_computed(tmp_path, mo
     monkeypatch.setattr(script, "KEEP_STALE", False)
     assert ask() == {"x": 2} and json.loads(path.read_text()) == {"code": source_fingerprint(*script.EVAL_CODE),
                                                                  "value": {"x": 2}}
+
+
+@pytest.mark.parametrize("argv,msg", [(["--ensemble-hold-steps", "250"], "--ensemble-hold-steps goes with --ensemble-pulses"),
+                                      (["--ensemble-pulses", "--ensemble-hold-steps", "-1"], "hold_steps must be"),
+                                      (["--ensemble-lr", "0"], "lr must be positive")])
+def test_the_zoo_build_refuses_bad_fine_tuning_flags_before_any_work(tmp_path, monkeypatch, capsys, argv, msg):
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import build_zoo as script
+
+    monkeypatch.setattr("sys.argv", ["build_zoo.py", "--root", str(tmp_path / "root"), "--out", str(tmp_path / "out"),
+                                     *argv])
+    assert script.main() == 2 and msg in capsys.readouterr().err
+    assert not (tmp_path / "root").exists() and not (tmp_path / "out").exists()
