@@ -50,7 +50,7 @@ def _cmd_train(args) -> int:
                       pair_pulse=args.pair_pulse, pair_event_limit=args.pair_event_limit,
                       pair_time_bins=args.pair_time_bins, paa_feed=not args.no_paa_feed,
                       extra_states=tuple(c for c in args.extra_states.split(",") if c), lr=args.lr,
-                      hold_steps=args.hold_steps, init=args.init)
+                      hold_steps=args.hold_steps, hold_event_limit=args.hold_event_limit, init=args.init)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -232,6 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--hold-steps", type=int, default=TrainConfig.hold_steps, metavar="STEPS",
                    help="also train on a second set of pairs whose moves are held to the end of the batch, over "
                         "STEPS-step rollouts from the switch: the sustained response (with --response-pairs); 0: off")
+    t.add_argument("--hold-event-limit", type=float, default=TrainConfig.hold_event_limit, metavar="SPREADS",
+                   help="as --pair-event-limit, for the held moves (with --hold-steps); 0: keep all")
     t.add_argument("--no-paa-feed", action="store_true",
                    help="leave the PAA feed out of the inputs: on the env plant the PAA loop sets it from the "
                         "PAA the production consumed, and a model given it takes it as a cause of that production")

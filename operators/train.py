@@ -103,6 +103,10 @@ class TrainConfig:
     #: over tens of hours (a sustained change of aeration or back pressure moves the yield through the dissolved
     #: CO2 it lets build up), which the ``rollout_steps`` windows of the pulse pairs do not reach. 0: none
     hold_steps: int = 0
+    #: the held moves' events (as ``pair_event_limit``; 0: all kept). A held change of aeration or back pressure that
+    #: lets the dissolved CO2 reach its inhibition switch answers by tens of spreads over 50 h, as a discrete event
+    #: does: at 20 spreads 17 of 122 Fg pairs were left out, their mean yield change 67 kg against 19 kg for all
+    hold_event_limit: float = 0.0
     #: start from the weights of this checkpoint (a folder or a zoo name; of an ensemble, its member trained with
     #: this ``seed``) instead of fresh ones: the same family, hyper-parameters, channels, history and training data,
     #: whose normalisation the model keeps. Empty: fresh weights
@@ -128,7 +132,8 @@ class TrainConfig:
             raise ModelError(f"unknown {self.family} hyper-parameter(s) {', '.join(unknown)} "
                              f"(choose {', '.join(known)})")
         FAMILIES[self.family].check_hyper(dict(self.hyper))
-        for name in ("input_noise", "weight_decay", "pair_weight", "pair_yield_weight", "pair_event_limit"):
+        for name in ("input_noise", "weight_decay", "pair_weight", "pair_yield_weight", "pair_event_limit",
+                     "hold_event_limit"):
             v = getattr(self, name)
             if not (v >= 0 and math.isfinite(v)):
                 raise ModelError(f"{name} must be a finite number >= 0 (got {v})")
@@ -247,16 +252,17 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         floor = 0.01 * model.rate_std.detach() * float(tr.dt_h)
         # validation pairs on their own base batches; the best epoch is the best of all losses together
         pairs = _PairSet.simulate(cfg, sim, cfg.rollout_steps, cfg.pair_pulse, (0, 1), floor,
-                                  min(cfg.val_samples // 4, 1024), [cfg.seed, 1])
+                                  min(cfg.val_samples // 4, 1024), [cfg.seed, 1], cfg.pair_event_limit)
         if cfg.hold_steps:
             hold = _PairSet.simulate(cfg, sim, cfg.hold_steps, 0, (2, 3), floor, min(cfg.val_samples // 16, 256),
-                                     [cfg.seed, 2])
+                                     [cfg.seed, 2], cfg.hold_event_limit)
         pair_batch, hold_batch = max(1, cfg.batch_size // 4), max(1, cfg.batch_size // 8)
         log(f"{pairs.pairs.of.size} + {pairs.val_size} response pairs on {cfg.response_pairs} + "
             f"{pairs.val_batches} base batches"
             + (f", {hold.pairs.of.size} + {hold.val_size} held moves over {cfg.hold_steps} steps" if hold else "")
             + f" ({time.perf_counter() - t0:.0f} s)"
-            + (f"; {pairs.events[0]} + {pairs.events[1]} events left out" if cfg.pair_event_limit else ""))
+            + (f"; {pairs.events[0]} + {pairs.events[1]} events left out" if cfg.pair_event_limit else "")
+            + (f"; {hold.events[0]} + {hold.events[1]} held-move events left out" if cfg.hold_event_limit else ""))
 
     best, best_epoch, best_state, bad, history = math.inf, 0, None, 0, []
     for epoch in range(cfg.epochs):
@@ -314,8 +320,8 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
               "code": source_fingerprint(*CODE_PACKAGES)}
     if pairs is not None and cfg.pair_event_limit:
         record["pair_events"] = pairs.events                # left out: training, validation
-        if hold is not None:
-            record["hold_events"] = hold.events
+    if hold is not None and cfg.hold_event_limit:
+        record["hold_events"] = hold.events
     if start is not None:
         record["init_weights"] = weights_fingerprint(start)
     return model.eval(), record
@@ -332,7 +338,7 @@ class _PairSet:
 
     @classmethod
     def simulate(cls, cfg: TrainConfig, sim: dict, steps: int, pulse: int, parts: tuple, floor: torch.Tensor,
-                 n_val: int, val_seed: list) -> _PairSet:
+                 n_val: int, val_seed: list, event_limit: float) -> _PairSet:
         from . import pairs as pr
 
         sim = {**sim, "steps": steps, "pulse": pulse}
@@ -343,12 +349,11 @@ class _PairSet:
         vpairs = pr.simulate_pairs(max(2, cfg.response_pairs // 8), cfg.pair_moves, part=parts[1], **sim)
 
         def kept(p):            # the moved runs windows are drawn from: all, or all but the events
-            if not cfg.pair_event_limit:
+            if not event_limit:
                 return np.arange(p.of.size)
-            keep = np.flatnonzero(~pr.pair_events(p, n_hist, steps, pairs.scale, pairs.yield_scale,
-                                                  cfg.pair_event_limit))
+            keep = np.flatnonzero(~pr.pair_events(p, n_hist, steps, pairs.scale, pairs.yield_scale, event_limit))
             if keep.size == 0:
-                raise ModelError(f"pair_event_limit {cfg.pair_event_limit:g}: every pair is an event")
+                raise ModelError(f"event limit {event_limit:g}: every pair is an event")
             return keep
 
         keep, vkeep = kept(pairs), kept(vpairs)

@@ -128,7 +128,10 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # fno-pensim-v8's member of the same seed trained 3 epochs more at a quarter of the learning rate, with
             # (hold250) and without (more3) pairs whose moves are held to the end, trained over 250 steps (50 h)
             # from the switch (TrainConfig.hold_steps): the sustained response the 32-step windows do not reach
-            "v8-hold250": ("excite1000env", {**_V8, **_MORE3, "hold_steps": 250}),
+            "v8-hold250": ("excite1000env", {**_V8, **_MORE3, "hold_steps": 250, "hold_event_limit": 20.0}),
+            # the same with every held move kept: the dissolved CO2's inhibition answers a held move by as many
+            # spreads as an event (TrainConfig.hold_event_limit)
+            "v8-hold250-all": ("excite1000env", {**_V8, **_MORE3, "hold_steps": 250}),
             "v8-more3": ("excite1000env", {**_V8, **_MORE3})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
