@@ -432,6 +432,10 @@ def test_held_move_pairs_and_a_start_from_a_checkpoints_weights(tmp_path):
     e = hrec["history"][0]
     assert e["hold_loss"] > 0 and e["val_hold_loss"] > 0 and e["val_pair_loss"] > 0
     assert not all(torch.equal(a, b) for a, b in zip(plain.state_dict().values(), held.state_dict().values()))
+    assert "hold_events" not in hrec                # every held move kept by default
+    _, trec = train(ds, TrainConfig(**base, hold_steps=20, hold_event_limit=2.0), log=lambda s: None)
+    n_train, n_val = trec["hold_events"]
+    assert 0 < n_train < 12 and 0 <= n_val <= 4 and "pair_events" not in trec
     # seeds 0 and 1 as an ensemble; a start from it at a vanishing learning rate keeps the same seed's member
     other, _ = train(ds, TrainConfig(**{**base, "seed": 1}), log=lambda s: None)
     Ensemble.from_members([plain, other]).save(tmp_path / "ens")
@@ -451,7 +455,7 @@ def test_held_move_pairs_and_a_start_from_a_checkpoints_weights(tmp_path):
     with pytest.raises(ModelError, match="init 'no-such-model'"):
         train(ds, TrainConfig(**base, init="no-such-model"), log=lambda s: None)
     for bad, msg in (({"hold_steps": -1}, "hold_steps must be"), ({"hold_steps": 10}, "need response_pairs"),
-                     ({"init": 3}, "init must be")):
+                     ({"init": 3}, "init must be"), ({"hold_event_limit": -1.0}, "hold_event_limit")):
         with pytest.raises(ModelError, match=msg):
             TrainConfig(family="mlp", **bad)
 
