@@ -114,6 +114,9 @@ def main() -> int:
     ap.add_argument("--ensemble-hold-steps", type=int, default=0, metavar="STEPS",
                     help="with --ensemble-pulses: also pairs whose moves are held to the end, over STEPS-step "
                          "rollouts from the switch (operators train --hold-steps)")
+    ap.add_argument("--ensemble-hold-event-limit", type=float, default=0.0, metavar="SPREADS",
+                    help="with --ensemble-hold-steps: the held moves beyond this many spreads are left out "
+                         "(operators train --hold-event-limit); 0: all kept")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -276,7 +279,7 @@ def main() -> int:
                         "extra_states": list(model.config.training.get("extra_states", [])),
                         **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
                                                                    "pair_event_limit", "pair_time_bins",
-                                                                   "hold_steps")},
+                                                                   "hold_steps", "hold_event_limit")},
                         "init": model.config.training.get("init", ""),
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
@@ -304,7 +307,8 @@ def main() -> int:
 
 def _fine_tuning(args) -> dict:
     """The members' TrainConfig fields of --ensemble-init, --ensemble-lr and --ensemble-hold-steps."""
-    return {"init": args.ensemble_init, "lr": args.ensemble_lr, "hold_steps": args.ensemble_hold_steps}
+    return {"init": args.ensemble_init, "lr": args.ensemble_lr, "hold_steps": args.ensemble_hold_steps,
+            "hold_event_limit": args.ensemble_hold_event_limit}
 
 
 def _published_policies(out: Path) -> list[dict]:
@@ -441,6 +445,7 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                      + (f", events > {r['pair_event_limit']:g} out" if r.get("pair_event_limit") else "")
                      + (f", units per {r['pair_time_bins']} switch-time bins" if r.get("pair_time_bins") else "")
                      + (f"; held moves over {r['hold_steps']} steps" if r.get("hold_steps") else "")
+                     + (f", events > {r['hold_event_limit']:g} out" if r.get("hold_event_limit") else "")
                      + (f"; from {r['init']}'s members" if r.get("init") else "")
                      if r.get("response_pairs") and r.get("pair_pulse") else "–")
             feed = ("input" if r.get("paa_feed", True) else "predicted") + "".join(
