@@ -32,7 +32,11 @@ switch; results/response-ablation-v5); mlp-pensim-v5 is the MLP ensemble so trai
 flags, ``--ensembles mlp --ensemble-version v5``). The LSTM
 ensemble (lstm-pensim-v2: v6's config, ``--ensembles lstm --ensemble-hyper
 stateful=1``) carries each member's memory through a rollout (``operators.lstm``);
-lstm-pensim-v3 is the same trained for ``--ensemble-epochs 20``.
+lstm-pensim-v3 is the same trained for ``--ensemble-epochs 20``. v9 is v8's members
+trained 3 epochs more from their own weights (``--ensemble-init fno-pensim-v8
+--ensemble-epochs 3 --ensemble-lr 5e-4``) with pairs whose moves are held to the
+end, over 250-step rollouts from the switch (``--ensemble-hold-steps 250
+--ensemble-hold-event-limit 20``; results/response-ablation-v6).
 
 Writes each checkpoint folder (weights, config, card, metrics.json) plus
 ``cards/README.md`` and ``cards/zoo.json``. Models not rebuilt in a run keep
