@@ -280,6 +280,26 @@ def test_the_published_ensembles_load_as_one_model_and_predict(name, family, dat
     assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
 
 
+def test_fno_pensim_v9_is_v8s_members_trained_on_with_held_moves(data):
+    """fno-pensim-v9: each member started from fno-pensim-v8's member of its seed (the weights' fingerprint
+    recorded), trained as it was plus 3 epochs at 5e-4 with held-move pairs over 250 steps; it predicts."""
+    from operators.data import load_for_model
+    from operators.evaluate import one_step
+    from operators.train import weights_fingerprint
+    from operators.zoo import zoo_root
+
+    v9, v8 = load_pretrained("fno-pensim-v9"), load_pretrained("fno-pensim-v8")
+    assert v9.k == 5 and v9.config.dataset == v8.config.dataset and v9.config.stats == v8.config.stats
+    record = json.loads((zoo_root() / "fno-pensim-v9" / "metrics.json").read_text())["record"]
+    more = {"init": "fno-pensim-v8", "epochs": 3, "lr": 5e-4, "hold_steps": 250, "hold_event_limit": 20.0}
+    for k, (a, b) in enumerate(zip(v9.members, v8.members)):
+        assert a.config.training == {**b.config.training, **more}
+        assert record["members"][k]["init_weights"] == weights_fingerprint(b)
+        assert not all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    err = one_step(v9, load_for_model(data, "test", v9.config))
+    assert max(err[c] for c in ("X", "P", "V")) < 0.01, err
+
+
 @pytest.mark.parametrize("name,fno", [("lstm-pensim-v2", "fno-pensim-v6"), ("lstm-pensim-v3", "fno-pensim-v7")])
 def test_the_published_lstm_ensembles_are_the_fnos_training_with_stateful_members(data, name, fno):
     from operators.data import load_for_model
