@@ -327,14 +327,20 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     return model.eval(), record
 
 
+@dataclass
 class _PairSet:
     """A set of interventional pairs (``operators.pairs``) as training draws them: the moved runs kept (the events
     left out), their loss units, and a fixed sample of validation pairs on their own base batches."""
 
-    def __init__(self, pairs, keep, val, val_units, steps, n_hist, events, val_size, val_batches):
-        self.pairs, self.keep, self.val, self.val_units, self.steps, self.n_hist = (pairs, keep, val, val_units,
-                                                                                    steps, n_hist)
-        self.events, self.val_size, self.val_batches = events, val_size, val_batches
+    pairs: object           # operators.pairs.PairData, its scale and yield_scale set
+    keep: np.ndarray        # the moved runs training draws from
+    steps: int              # the windows' rollout steps
+    n_hist: int
+    val: tuple              # (base, moved) validation windows
+    val_units: tuple        # their loss units
+    events: list            # moved runs left out as events: training, validation
+    val_size: int           # validation moved runs, and their base batches
+    val_batches: int
 
     @classmethod
     def simulate(cls, cfg: TrainConfig, sim: dict, steps: int, pulse: int, parts: tuple, floor: torch.Tensor,
@@ -359,17 +365,10 @@ class _PairSet:
         keep, vkeep = kept(pairs), kept(vpairs)
         vrng = np.random.default_rng(val_seed)
         vidx = vkeep[vrng.integers(0, vkeep.size, n_val)]
-        out = cls(pairs, keep, pr.pair_windows(vpairs, n_hist, steps, vidx, vrng), None, steps, n_hist,
-                  [int(pairs.of.size - keep.size), int(vpairs.of.size - vkeep.size)], vpairs.of.size,
-                  vpairs.base.n_batches)
-        out.val_units = out.units(vpairs, vidx)
-        return out
-
-    def units(self, p, idx):
-        """The loss units of ``p``'s moved runs ``idx`` (this set's spreads, by the part of the batch they switch in)."""
-        from . import pairs as pr
-
-        return pr.scales_at(self.pairs.scale, self.pairs.yield_scale, p.switch[idx], self.pairs.base.t.shape[1])
+        val = pr.pair_windows(vpairs, n_hist, steps, vidx, vrng)
+        return cls(pairs, keep, steps, n_hist, val, _units(pairs, vpairs, vidx),
+                   [int(pairs.of.size - keep.size), int(vpairs.of.size - vkeep.size)], vpairs.of.size,
+                   vpairs.base.n_batches)
 
     def loss(self, model: WorldModel, rng: np.random.Generator, n: int, yield_weight: float) -> torch.Tensor:
         """The pair loss of ``n`` training pairs drawn with ``rng``."""
@@ -377,12 +376,19 @@ class _PairSet:
 
         idx = self.keep[rng.integers(0, self.keep.size, n)]
         base, moved = pr.pair_windows(self.pairs, self.n_hist, self.steps, idx, rng)
-        return pr.pair_loss(model, base, moved, *self.units(self.pairs, idx), yield_weight)
+        return pr.pair_loss(model, base, moved, *_units(self.pairs, self.pairs, idx), yield_weight)
 
     def val_loss(self, model: WorldModel, yield_weight: float) -> float:
         from . import pairs as pr
 
         return pr.pair_loss(model, *self.val, *self.val_units, yield_weight).item()
+
+
+def _units(pairs, p, idx):
+    """The loss units of ``p``'s moved runs ``idx``: ``pairs``' spreads, by the part of the batch they switch in."""
+    from . import pairs as pr
+
+    return pr.scales_at(pairs.scale, pairs.yield_scale, p.switch[idx], pairs.base.t.shape[1])
 
 
 def weights_fingerprint(model: WorldModel) -> str:
