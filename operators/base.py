@@ -65,7 +65,12 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 #: g/L) and the feed moves yield through it; in units of S's spread over a batch (0.5 g/L, the early
 #: phase's sugar) that range is a few thousandths. On development seeds it did not improve the response or
 #: the action gradient, alone or with pulse pairs (results/response-ablation-v2), so it stays off. 0: S as it is
-COMMON = {"balances": 0, "clock": 1, "sugar_scale": 0.0}
+#: ``action_rates``: 1: each history point also reads its actions' change from the point before (in units of
+#: the actions' spread). An input's step acts on the next interval at once (a 10 % cut in aeration raises the
+#: off-gas and dissolved CO2 by about 8 % within one 12-min step), and a model that sees only the actions'
+#: levels must difference them out of the window: the FNO's few Fourier modes blur the window's last points,
+#: and fno-pensim-v8 moves the off-gas CO2 by 1 % of the plant's step on its own test batches. 0: levels only
+COMMON = {"balances": 0, "clock": 1, "sugar_scale": 0.0, "action_rates": 0}
 #: the channel ``sugar_scale`` warps
 WARPED = "S"
 
@@ -103,8 +108,33 @@ def _short(v) -> str:
 
 
 def n_inputs(config: ModelConfig) -> int:
-    """Channels per history point: states, their rates of change, actions, time features."""
-    return 2 * len(config.states) + len(config.actions) + N_TIME
+    """Channels per history point: states, their rates of change, actions (and their changes, with the
+    common hyper-parameter ``action_rates``), time features."""
+    a = len(config.actions)
+    return 2 * len(config.states) + a * (1 + action_rates(config.hyper)) + N_TIME
+
+
+def action_rates(hyper: dict) -> int:
+    """The ``action_rates`` switch of (resolved or given) hyper-parameters: 0 or 1 (ModelError otherwise)."""
+    v = {**COMMON, **hyper}["action_rates"]
+    if isinstance(v, bool) or v not in (0, 1):
+        raise ModelError(f"action_rates must be 0 or 1 (got {v!r})")
+    return int(v)
+
+
+def encode_points(m: WorldModel, states: torch.Tensor, actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``WorldModel.encode`` for states (..., n, S) and actions (..., n, A) at times (B, n) that broadcast
+    against them (an ensemble's members share the times)."""
+    zs = (states - m.state_mean) / m.state_std
+    za = (actions - m.action_mean) / m.action_std
+    dt = torch.diff(t, dim=-1, prepend=t[..., :1] - m.config.train_dt_h)
+    rate = torch.diff(states, dim=-2) / dt[..., 1:, None].clamp_min(1e-6) / m.rate_std
+    zr = torch.cat([rate[..., :1, :], rate], dim=-2) if rate.shape[-2] else torch.zeros_like(zs)
+    time = torch.stack([t / BATCH_HOURS * m.clock, dt / 0.2], dim=-1).expand(zs.shape[:-1] + (N_TIME,))
+    parts = [zs, zr, za]
+    if m.action_rates:
+        parts.append(torch.diff(za, dim=-2, prepend=za[..., :1, :]))
+    return torch.cat([*parts, time], dim=-1)
 
 
 class ModelError(ValueError):
@@ -247,6 +277,7 @@ class WorldModel(nn.Module):
         self.clock = self.hyper["clock"]
         if self.clock not in (0, 1):
             raise ModelError(f"clock must be 0 or 1 (got {self.clock!r})")
+        self.action_rates = action_rates(self.hyper)
         self._warp_i, self.sugar_scale = warp_index(self.hyper, config.states)
         if self._warp_i is not None and self.balances:
             self._dil_w = self._dil.index(self._warp_i) if self._warp_i in self._dil else None
@@ -328,20 +359,15 @@ class WorldModel(nn.Module):
         return len(self.config.states)
 
     def encode(self, h: History) -> torch.Tensor:
-        """The normalised history tensor (B, n, n_inputs): states, rates, actions, time.
+        """The normalised history tensor (B, n, n_inputs): states, rates, actions (their changes), time.
 
         The rate at point i is the mean rate over the interval before it (the first
         point repeats the second's), in units of the training rates' spread: a slow
         channel's change per step is a thousandth of its spread, too fine for a network
-        to difference out of the states themselves.
+        to difference out of the states themselves. With ``action_rates`` the actions'
+        change from the point before follows the actions (zero at the first point).
         """
-        zs = (h.states - self.state_mean) / self.state_std
-        za = (h.actions - self.action_mean) / self.action_std
-        dt = torch.diff(h.t, dim=1, prepend=h.t[:, :1] - self.config.train_dt_h)
-        rate = torch.diff(h.states, dim=1) / dt[:, 1:, None].clamp_min(1e-6) / self.rate_std
-        zr = torch.cat([rate[:, :1], rate], dim=1) if rate.shape[1] else torch.zeros_like(zs)
-        time = torch.stack([h.t / BATCH_HOURS * self.clock, dt / 0.2], dim=-1)
-        return torch.cat([zs, zr, za, time], dim=-1)
+        return encode_points(self, h.states, h.actions, h.t)
 
     def forward(self, h: History, dt_next: torch.Tensor) -> torch.Tensor:
         """The state (B, S) at t_k + dt_next after the history's last point."""

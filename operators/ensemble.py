@@ -37,9 +37,7 @@ import math
 import torch
 from torch import nn
 
-from pendata.schema import BATCH_HOURS
-
-from .base import History, ModelConfig, ModelError, Rolling, WorldModel
+from .base import History, ModelConfig, ModelError, Rolling, WorldModel, encode_points
 
 FAMILY = "ensemble"
 
@@ -162,15 +160,7 @@ class Ensemble(WorldModel):
     # -- the members together
     def _encode(self, states: torch.Tensor, actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """``WorldModel.encode`` for states (K, B, n, S) under actions (K, B, n, A) and shared times (B, n)."""
-        m = self.members[0]
-        zs = (states - m.state_mean) / m.state_std
-        za = (actions - m.action_mean) / m.action_std
-        dt = torch.diff(t, dim=1, prepend=t[:, :1] - self.config.train_dt_h)
-        rate = torch.diff(states, dim=2) / dt[None, :, 1:, None].clamp_min(1e-6) / m.rate_std
-        zr = torch.cat([rate[:, :, :1], rate], dim=2) if rate.shape[2] else torch.zeros_like(zs)
-        time = torch.stack([t / BATCH_HOURS * m.clock, dt / 0.2], dim=-1)
-        k = states.shape[0]
-        return torch.cat([zs, zr, za, time.expand((k,) + time.shape)], dim=-1)
+        return encode_points(self.members[0], states, actions, t)
 
     def _core_fno(self, P: dict, z: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
         t0 = self.members[0]

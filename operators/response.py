@@ -28,6 +28,13 @@ same state (``pendata.sim.Engine.clone``). Compared as cosine similarity and
 magnitude ratio per batch, with the plant's own finite-difference
 reproducibility (step eps against 2 eps) beside it.
 
+**Step gains** (``step_gains``). The jump an input's step gives the next
+state: at every point of a dataset where one input steps and no other does,
+the least-squares slope of a state's relative one-step change on the input's
+relative step, in the data and in the model's one-step prediction from the
+data's own window (a 10 % cut in aeration raises the off-gas CO2 by about 8 %
+within one 12-min step).
+
 ``PlantModel`` is the simulator itself in the place of a model: the same
 scoring code must give it sign agreement 100 % and ratio 1 (tested).
 """
@@ -48,6 +55,7 @@ from pendata.sim.recipes import BOUNDS
 from pendata.strategies import Plan, plan_batches
 
 from .base import History, ModelError, WorldModel
+from .data import Trajectories, windows
 from .surrogate import PaaLoop, step_yield_kg
 
 #: the manipulated inputs an agent moves, the factors, switch times (h) and horizons (h; None: the batch's end)
@@ -534,4 +542,49 @@ def gradient_check(models: dict, plans: list[Plan], switch_h=SWITCH_H, horizons=
                 cell["models"][name] = _compare(model_gradients(model, ref, s, H), g)
             cell["plant_repro_cosine_median"] = float(np.nanmedian(cell["plant_repro_cosine"]))
             out["cells"].append(cell)
+    return out
+
+
+#: the (input, state) pairs of ``step_gains`` by default: aeration on the off-gas and the dissolved CO2, back
+#: pressure on the dissolved CO2 and O2 (it raises their solubility)
+STEP_PAIRS = (("Fg", "CO2outgas"), ("Fg", "CO2_d"), ("pressure", "CO2_d"), ("pressure", "DO2"))
+
+
+@torch.no_grad()
+def step_gains(model: WorldModel, tr: Trajectories, pairs=STEP_PAIRS, min_step: float = 0.02,
+               chunk: int = 1024) -> dict:
+    """Per (input, state) of ``pairs``: at every point of ``tr`` (in the model's channels) where the input's
+    action steps by more than ``min_step`` of its level from the action before and no other input moves, the
+    least-squares slope (through the origin) of the state's relative change over the next interval on the input's
+    relative step, in the data and in the model's one-step prediction from the data's window; ``ratio`` the
+    model's over the data's (None where fewer than 5 steps). Keys ``"Fg->CO2outgas"``, each {n, data, model,
+    ratio}, or None where the model lacks the input or the state."""
+    cfg = model.config
+    n_hist = window_points(cfg.history_hours, tr.dt_h)
+    a = tr.actions.astype(np.float64)
+    prev, cur = a[:, n_hist - 2:-2], a[:, n_hist - 1:-1]          # the action before point k and after it
+    rel = (cur - prev) / np.maximum(np.abs(prev), 1e-9)
+    moved = np.abs(cur - prev) > 1e-9
+    out = {}
+    for inp, state in pairs:
+        if inp not in cfg.actions or state not in cfg.states:
+            out[f"{inp}->{state}"] = None                   # not a channel of this model
+            continue
+        j, i = cfg.actions.index(inp), cfg.states.index(state)
+        only = (np.abs(rel[..., j]) > min_step) & (moved.sum(-1) == 1)
+        b, k = np.nonzero(only)
+        k = k + n_hist - 1
+        x = rel[only][:, j]
+        true = tr.states[b, k + 1, i] / np.maximum(tr.states[b, k, i], 1e-9) - 1.0
+        pred = []
+        for c in range(0, b.size, chunk):
+            w = windows(tr, n_hist, k[c:c + chunk], b[c:c + chunk], 1)
+            pred.append(model(History(w["states"], w["actions"], w["t"]), w["dts"][:, 0])[:, i].double().numpy())
+        pred = np.concatenate(pred) if pred else np.zeros(0)
+        pred = pred / np.maximum(tr.states[b, k, i], 1e-9) - 1.0
+        xx = float(x @ x)
+        d = float(x @ true) / xx if b.size >= 5 else None
+        m = float(x @ pred) / xx if b.size >= 5 else None
+        out[f"{inp}->{state}"] = {"n": int(b.size), "data": d, "model": m,
+                                  "ratio": m / d if d not in (None, 0.0) else None}
     return out

@@ -111,6 +111,13 @@ class TrainConfig:
     #: this ``seed``) instead of fresh ones: the same family, hyper-parameters, channels, history and training data,
     #: whose normalisation the model keeps. Empty: fresh weights
     init: str = ""
+    #: before the rollout epochs, this many optimizer steps on one-step predictions (``batch_size`` windows
+    #: each, the strides in turn; their own AdamW at ``lr``, cosine-annealed over the steps). The rollout epochs
+    #: take ``samples_per_epoch / batch_size`` steps each (320 in 10 epochs): too few for what one step in a
+    #: hundred shows, an input's step and the jump it gives the next state (a cut in aeration raises the
+    #: dissolved CO2 by 8 % within 12 min; in fno-pensim-v8 by 0.1 %); a one-step step costs a thirtieth of a
+    #: 32-step one. 0: none
+    pretrain_steps: int = 0
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -156,7 +163,8 @@ class TrainConfig:
         for name, lowest, what in (("response_pairs", 0, "an integer >= 0"), ("pair_moves", 1, "a positive integer"),
                                    ("pair_pulse", 0, "an integer number of steps >= 0"),
                                    ("pair_time_bins", 0, "an integer >= 0"),
-                                   ("hold_steps", 0, "an integer number of steps >= 0")):
+                                   ("hold_steps", 0, "an integer number of steps >= 0"),
+                                   ("pretrain_steps", 0, "an integer number of steps >= 0")):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lowest:
                 raise ModelError(f"{name} must be {what} (got {v!r})")
@@ -264,6 +272,7 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
             + (f"; {pairs.events[0]} + {pairs.events[1]} events left out" if cfg.pair_event_limit else "")
             + (f"; {hold.events[0]} + {hold.events[1]} held-move events left out" if cfg.hold_event_limit else ""))
 
+    pretrain = _pretrain(model, cfg, tr, hists, rng, gen, log) if cfg.pretrain_steps else None
     best, best_epoch, best_state, bad, history = math.inf, 0, None, 0, []
     for epoch in range(cfg.epochs):
         model.train()
@@ -324,7 +333,37 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         record["hold_events"] = hold.events
     if start is not None:
         record["init_weights"] = weights_fingerprint(start)
+    if pretrain is not None:
+        record["pretrain"] = pretrain
     return model.eval(), record
+
+
+def _pretrain(model: WorldModel, cfg: TrainConfig, tr, hists: dict, rng, gen, log) -> dict:
+    """``TrainConfig.pretrain_steps`` one-step optimizer steps; their loss at the start and at the end (the mean
+    of the first and the last 50 steps) and their seconds."""
+    t0 = time.perf_counter()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.pretrain_steps)
+    starts = {k: all_starts(tr, hists[k], 1, k) for k in cfg.strides}
+    model.train()
+    losses = []
+    for i in range(cfg.pretrain_steps):
+        k = cfg.strides[i % len(cfg.strides)]
+        tb, tk = starts[k]
+        idx = rng.choice(tb.size, size=min(cfg.batch_size, tb.size), replace=False)
+        loss = _loss(model, windows(tr, hists[k], tk[idx], tb[idx], 1, k), cfg.input_noise, gen)
+        losses.append(loss.item())
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+    n = min(50, len(losses))
+    out = {"steps": cfg.pretrain_steps, "first_loss": float(np.mean(losses[:n])), "last_loss": float(np.mean(losses[-n:])),
+           "seconds": time.perf_counter() - t0}
+    log(f"one-step pretraining: {cfg.pretrain_steps} steps, loss {out['first_loss']:.4f} -> {out['last_loss']:.4f} "
+        f"({out['seconds']:.0f} s)")
+    return out
 
 
 @dataclass
@@ -419,6 +458,8 @@ def _init_weights(cfg: TrainConfig, config: ModelConfig) -> WorldModel:
     c = start.config
     for name in ("family", "hyper", "states", "actions", "history_hours", "dataset"):
         a, b = getattr(c, name), getattr(config, name)
+        if name == "hyper":                  # a common key the checkpoint predates reads as COMMON's
+            a, b = {**COMMON, **a}, {**COMMON, **b}
         if json.loads(json.dumps(a)) != json.loads(json.dumps(b)):
             raise ModelError(f"init {cfg.init!r} is not this model: its {name} is {a!r}, this training's {b!r}")
     return start

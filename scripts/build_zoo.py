@@ -121,6 +121,9 @@ def main() -> int:
     ap.add_argument("--ensemble-hold-event-limit", type=float, default=0.0, metavar="SPREADS",
                     help="with --ensemble-hold-steps: the held moves beyond this many spreads are left out "
                          "(operators train --hold-event-limit); 0: all kept")
+    ap.add_argument("--ensemble-pretrain-steps", type=int, default=0, metavar="STEPS",
+                    help="the members' one-step optimizer steps before their epochs (operators train "
+                         "--pretrain-steps)")
     ap.add_argument("--ensembles-from-cards", action="store_true",
                     help="take the ensembles' weights and benchmark from their folders under --out (a build stopped "
                          "after writing them; training is deterministic) and only recompute their zoo entries")
@@ -283,7 +286,8 @@ def main() -> int:
                         "extra_states": list(model.config.training.get("extra_states", [])),
                         **{k: model.config.training.get(k, 0) for k in ("response_pairs", "pair_moves", "pair_pulse",
                                                                    "pair_event_limit", "pair_time_bins",
-                                                                   "hold_steps", "hold_event_limit")},
+                                                                   "hold_steps", "hold_event_limit",
+                                                                   "pretrain_steps")},
                         "init": model.config.training.get("init", ""),
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
@@ -310,9 +314,10 @@ def main() -> int:
 
 
 def _fine_tuning(args) -> dict:
-    """The members' TrainConfig fields of --ensemble-init, --ensemble-lr and --ensemble-hold-steps."""
+    """The members' TrainConfig fields of --ensemble-init, --ensemble-lr, --ensemble-hold-steps and
+    --ensemble-pretrain-steps."""
     return {"init": args.ensemble_init, "lr": args.ensemble_lr, "hold_steps": args.ensemble_hold_steps,
-            "hold_event_limit": args.ensemble_hold_event_limit}
+            "hold_event_limit": args.ensemble_hold_event_limit, "pretrain_steps": args.ensemble_pretrain_steps}
 
 
 def _published_policies(out: Path) -> list[dict]:

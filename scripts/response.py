@@ -65,6 +65,7 @@ from operators.response import (
     held_out_plans,
     plant_runs,
     response,
+    step_gains,
 )
 from operators.surrogate import PAA_FEED_VERSION, reads_paa_feed
 from operators.train import CODE_PACKAGES as TRAIN_CODE
@@ -132,7 +133,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # the same with every held move kept: the dissolved CO2's inhibition answers a held move by as many
             # spreads as an event (TrainConfig.hold_event_limit)
             "v8-hold250-all": ("excite1000env", {**_V8, **_MORE3, "hold_steps": 250}),
-            "v8-more3": ("excite1000env", {**_V8, **_MORE3})}
+            "v8-more3": ("excite1000env", {**_V8, **_MORE3}),
+            # fno-pensim-v8's members from fresh weights with each point's action changes as inputs (the common
+            # hyper-parameter action_rates) and 4000 one-step optimizer steps before the epochs
+            # (TrainConfig.pretrain_steps): the jump an input's step gives the next state, which v8's 320 rollout
+            # steps leave unlearned (its dissolved CO2 answers a cut in aeration by 1 % of the plant's step)
+            "v8-arates-pre4000": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),), "pretrain_steps": 4000})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -358,7 +364,10 @@ def main() -> int:
                                                   "feed": PAA_FEED_VERSION},
                            lambda m=model: gradient_check({"m": m}, held_out_plans(dev[:DEV_GRAD_SEEDS]),
                                                           GRAD_SWITCH_H, (10,)))
+            steps = _cached(root, "steps", {"model": fp, "data": dev_env.source},
+                            lambda m=model: step_gains(m, in_model_channels(dev_env, dev_ds, None, m.config)))
             ablation.append({"variant": v, "family": args.ablation_family, "seed": seed, "train_seconds": secs,
+                             "step_gains": steps,
                              "dev_env_full_nrmse": acc_env["rollout_nrmse"]["full"],
                              "dev_env_yield_error_pct_median": acc_env["yield_error_pct_median"],
                              "response": rec,
@@ -436,6 +445,11 @@ def main() -> int:
         refs = _cached(root, "references", {"data": ext.source},
                        lambda d=ext_ds, e=ext: references(d, e, list(STATES), split=None))
         sets[key] = {"tr": ext, "accuracy": acc, "references": refs, "loop": {}}
+        if key == "env":    # the jump an input's step gives the next state, on the plant agents act on
+            sets[key]["steps"] = {name: _cached(root, "steps", {"model": _fingerprint(folders[name]), "data": ext.source},
+                                                lambda m=model, e=ext, d=ext_ds: step_gains(
+                                                    m, in_model_channels(e, d, None, m.config)))
+                                  for name, model in models.items()}
         if key == "env":    # a model reading the PAA feed, closed on its own PAA as in control (not the logged feed)
             for name, model in models.items():
                 if reads_paa_feed(model.config):
@@ -468,6 +482,7 @@ def main() -> int:
              "gradient": grads,
              "accuracy": {k: {"dataset": v["tr"].source, "models": v["accuracy"], "references": v["references"]}
                           for k, v in sets.items()},
+             "step_gains": {"dataset": sets["env"]["tr"].source, "models": sets["env"]["steps"]},
              "ablation": _ablation_records(ablation)}, indent=1) + "\n")
         (tmp / "README.md").write_text(text)
     print(f"wrote {args.out} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
@@ -554,8 +569,9 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
          "| data | cells passing (of 108), per training seed | mean abs. error of the cells' mean change, 10 h / "
          "end of batch (kg) | Fs x1.1 8 h->end: model kg (plant) | Fg x1.1 8 h->end | pressure x1.1 8 h->end | "
          "Foil x1.1 8 h->end | gradient H = 10: median cosine at 50 / 120 / 180 h | default test split: full nRMSE P, "
-         "median yield error % | env plant (20 development batches): full nRMSE P, median yield error % |",
-         "|---|---|---|---|---|---|---|---|---|---|"]
+         "median yield error % | env plant (20 development batches): full nRMSE P, median yield error % | "
+         "one-step jump on them, the model's over the data's (`step_gains`): Fg → CO2 off-gas, pressure → DO2 |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
     for v, rs in _groups(ablation, variants):
         passes = ", ".join(str(a["summary"]["pass"]) for a in rs)
 
@@ -571,9 +587,36 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
                              if c["horizon_h"] == h]) for a in rs]
         err = ", ".join(f"{x:.1f} / {y:.0f}" for x, y in zip(mae(10.0), mae(None)))
         grad = ", ".join(" / ".join(f"{a['gradient_cosine_h10'][str(s)]:.2f}" for s in GRAD_SWITCH_H) for a in rs)
+        jump = "; ".join(", ".join("–" if a.get("step_gains", {}).get(k) is None
+                                   or a["step_gains"][k]["ratio"] is None
+                                   else f"{a['step_gains'][k]['ratio']:.2f}" for k in ("Fg->CO2outgas", "pressure->DO2"))
+                         for a in rs)
         L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | {grad} | "
-                 f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} |")
+                 f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} | {jump} |")
     return L + [""] + _gradient_input_lines(ablation, variants)
+
+
+def _step_text(g) -> str:
+    """A ``step_gains`` entry as a table cell: the model's slope / the data's (their ratio)."""
+    if g is None or g["ratio"] is None:
+        return "–"
+    return f"{g['model']:+.3f} / {g['data']:+.3f} ({g['ratio']:.2f})"
+
+
+def _step_lines(tr, steps: dict) -> list[str]:
+    """The jump an input's step gives the next state, per model (``operators.response.step_gains``)."""
+    pairs = list(next(iter(steps.values())))
+    n = {k: next((g["n"] for g in (m[k] for m in steps.values()) if g), 0) for k in pairs}
+    L = [f"## The jump an input's step gives the next state ({tr.n_batches} batches of `{tr.source['id']}`)", "",
+         "At every point where one input steps by more than 2 % of its level and no other input moves, the "
+         "least-squares slope of a state's relative change over the next 12 min on the input's relative step "
+         "(`operators.response.step_gains`): the model's one-step prediction from the batch's own window / the "
+         "data's, and their ratio (1: the model answers the step as the plant does); steps counted in brackets.", "",
+         "| model | " + " | ".join(f"{k.replace('->', ' → ')} ({n[k]})" for k in pairs) + " |",
+         "|---|" + "---|" * len(pairs)]
+    for name, g in steps.items():
+        L.append(f"| {name} | " + " | ".join(_step_text(g[k]) for k in pairs) + " |")
+    return L + [""]
 
 
 def _equation_lines(cfg, equations: dict) -> list[str]:
@@ -936,6 +979,7 @@ def _readme(args, cfg, seeds, gseeds, dev, runs, plant_rec, records, grads, abla
         if st["loop"]:
             L += [LOOP_NOTE, ""]
     L += [REFERENCE_NOTE, ""]
+    L += _step_lines(sets["env"]["tr"], sets["env"]["steps"])
     L += _ablation_lines(ablation, variants, dev)
     L += _acceptance_lines(cfg, names, records, grads, sets, equations)
     out = Path(args.out).resolve()

@@ -477,7 +477,8 @@ def test_cli_train_writes_a_checkpoint_with_a_card(data, tmp_path):
             "--quiet", "--hyper", "hidden=8", "--weight-decay", "0.05")
     assert r.returncode == 0, r.stderr
     written = json.loads((out / "config.json").read_text())
-    assert written["hyper"] == {"balances": 0, "clock": 1, "hidden": 8, "layers": 2, "sugar_scale": 0.0}
+    assert written["hyper"] == {"action_rates": 0, "balances": 0, "clock": 1, "hidden": 8, "layers": 2,
+                                "sugar_scale": 0.0}
     assert written["training"]["weight_decay"] == 0.05
     assert {p.name for p in out.iterdir()} >= {"model.safetensors", "config.json", "README.md", "metrics.json"}
     card = (out / "README.md").read_text()
@@ -786,6 +787,51 @@ def test_a_model_without_the_clock_reads_no_culture_time(data, trained, family):
         torch.testing.assert_close(ens(later, dt), model(later, dt), rtol=1e-4, atol=1e-4)
     with pytest.raises(ModelError, match="clock"):
         train(data, _small(family, hyper=(("clock", 2),)), log=lambda s: None)
+
+
+@pytest.mark.parametrize("family", FAMS)
+def test_action_rates_add_each_points_action_change_as_inputs(data, trained, family):
+    """``action_rates``: after the actions, their change from the point before in units of their spread (zero at
+    the first point); a model without it reads the levels only (its inputs as before); the members' batched path
+    of an ensemble reads them alike; a bad value is one ModelError."""
+    from operators.base import n_inputs
+    from operators.ensemble import Ensemble
+
+    model, _ = train(data, _small(family, hyper=(("action_rates", 1),)), log=lambda s: None)
+    plain = trained[family][0]
+    assert model.hyper["action_rates"] == 1 and plain.hyper["action_rates"] == 0
+    s, a = model.n_states, len(model.config.actions)
+    assert n_inputs(model.config) == n_inputs(plain.config) + a == 2 * s + 2 * a + 2
+    h = _history(model)
+    with torch.no_grad():
+        z, zp = model.encode(h), plain.encode(h)
+        za = (h.actions - model.action_mean) / model.action_std
+        torch.testing.assert_close(z[..., 2 * s + a:2 * s + 2 * a], torch.diff(za, dim=1, prepend=za[:, :1]))
+        assert not z[:, 0, 2 * s + a:2 * s + 2 * a].any()
+        torch.testing.assert_close(z[..., -2:], zp[..., -2:])                      # the time features follow
+        moved = History(h.states, h.actions.clone(), h.t)
+        moved.actions[:, -1] *= 1.1                                                # a step at the last point
+        dz = model.encode(moved) - z
+        assert dz[:, -1, 2 * s + a:2 * s + 2 * a].abs().sum() > 0 and not dz[:, :-1].any()
+        dt = torch.full((3,), 0.2)
+        ens = Ensemble.from_members([model, model])
+        torch.testing.assert_close(ens(h, dt), model(h, dt), rtol=1e-4, atol=1e-4)
+    for bad in (2, True):
+        with pytest.raises(ModelError, match="action_rates"):
+            train(data, _small(family, hyper=(("action_rates", bad),)), log=lambda s: None)
+
+
+def test_pretrain_steps_train_one_step_predictions_before_the_epochs(data, trained):
+    """``TrainConfig.pretrain_steps``: that many one-step optimizer steps before the epochs, recorded with their
+    loss at the start and the end (which falls); a model from other weights than without it; refused below 0."""
+    model, rec = train(data, _small("fno", pretrain_steps=60), log=lambda s: None)
+    pre = rec["pretrain"]
+    assert pre["steps"] == 60 and pre["last_loss"] < pre["first_loss"] and pre["seconds"] > 0
+    assert model.config.training["pretrain_steps"] == 60 and "pretrain" not in trained["fno"][1]
+    plain = trained["fno"][0]
+    assert any(not torch.equal(x, y) for x, y in zip(model.state_dict().values(), plain.state_dict().values()))
+    with pytest.raises(ModelError, match="pretrain_steps must be"):
+        TrainConfig(pretrain_steps=-1)
 
 
 @pytest.mark.parametrize("family", FAMS)

@@ -591,3 +591,39 @@ def test_the_zoo_build_refuses_bad_fine_tuning_flags_before_any_work(tmp_path, m
                                      *argv])
     assert script.main() == 2 and msg in capsys.readouterr().err
     assert not (tmp_path / "root").exists() and not (tmp_path / "out").exists()
+
+
+class _Oracle(torch.nn.Module):
+    """The data's own next state for each window it was made from (keyed by its last time and state)."""
+
+    def __init__(self, config, tr):
+        super().__init__()
+        self.config = config
+        self.next = {}
+        for b in range(tr.n_batches):
+            for k in range(tr.t.shape[1] - 1):
+                self.next[(round(float(tr.t[b, k]), 4), tr.states[b, k].tobytes())] = tr.states[b, k + 1]
+
+    def forward(self, h, dt):
+        return torch.tensor(np.stack([self.next[(round(float(t), 4), s.numpy().tobytes())]
+                                      for t, s in zip(h.t[:, -1], h.states[:, -1])]))
+
+
+def test_step_gains_are_one_for_the_data_itself_and_name_the_plants_jumps(data, model):
+    """``step_gains``: the data's own next states as the model give ratio 1 on every pair; on the data a step
+    in aeration moves the off-gas CO2 against it and one in back pressure moves the dissolved O2 with it, by
+    about the step's size within 12 min; a pair whose channel the model lacks is None."""
+    from operators.data import load_for_model
+    from operators.response import STEP_PAIRS, step_gains
+
+    tr = load_for_model(data, None, model.config)
+    oracle = step_gains(_Oracle(model.config, tr), tr)
+    assert set(oracle) == {f"{i}->{s}" for i, s in STEP_PAIRS}
+    assert oracle["Fg->CO2_d"] is None and oracle["pressure->CO2_d"] is None      # not in the default states
+    fg, pr = oracle["Fg->CO2outgas"], oracle["pressure->DO2"]
+    assert fg["n"] >= 5 and pr["n"] >= 5
+    assert fg["ratio"] == pytest.approx(1.0) and pr["ratio"] == pytest.approx(1.0)
+    assert -0.8 < fg["data"] < -0.3 and 0.2 < pr["data"] < 1.0
+    small = step_gains(model, tr)                                     # a one-epoch MLP: the same data slopes
+    assert small["Fg->CO2outgas"]["data"] == fg["data"] and small["Fg->CO2outgas"]["n"] == fg["n"]
+    assert small["Fg->CO2outgas"]["ratio"] == pytest.approx(small["Fg->CO2outgas"]["model"] / fg["data"])
