@@ -289,6 +289,7 @@ def main() -> int:
                                                                    "hold_steps", "hold_event_limit",
                                                                    "pretrain_steps")},
                         "init": model.config.training.get("init", ""),
+                        "action_rates": int(model.config.hyper.get("member.action_rates", 0)),
                         "one_step_nrmse": metrics["one_step_nrmse"], "rollout_nrmse": metrics["rollout_nrmse"],
                         "yield_error_pct": metrics["yield_error_pct"],
                         "yield_error_pct_median": metrics["yield_error_pct_median"],
@@ -456,9 +457,11 @@ def _write_readme(out: Path, dataset: dict, summary: list[dict], refs: list[dict
                      + (f"; held moves over {r['hold_steps']} steps" if r.get("hold_steps") else "")
                      + (f", events > {r['hold_event_limit']:g} out" if r.get("hold_event_limit") else "")
                      + (f"; from {r['init']}'s members" if r.get("init") else "")
+                     + (f"; {r['pretrain_steps']} one-step steps first" if r.get("pretrain_steps") else "")
                      if r.get("response_pairs") and r.get("pair_pulse") else "–")
             feed = ("input" if r.get("paa_feed", True) else "predicted") + "".join(
-                f"; {c} a state" for c in r.get("extra_states", []))
+                f"; {c} a state" for c in r.get("extra_states", [])) + (
+                "; the actions' changes read" if r.get("action_rates") else "")
             lines.append(f"| [{r['model']}]({r['model']}/README.md) | {r['members']} | {pairs} | {feed} | "
                          f"{r['params']:,} | "
                          f"{r['train_seconds']:.0f}; {r['epochs_run']} | {r['test_batches']} of `{r['test_dataset']['id']}` | "

@@ -138,7 +138,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # hyper-parameter action_rates) and 4000 one-step optimizer steps before the epochs
             # (TrainConfig.pretrain_steps): the jump an input's step gives the next state, which v8's 320 rollout
             # steps leave unlearned (its dissolved CO2 answers a cut in aeration by 1 % of the plant's step)
-            "v8-arates-pre4000": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),), "pretrain_steps": 4000})}
+            "v8-arates-pre4000": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),), "pretrain_steps": 4000}),
+            # its models of the same seed trained 3 epochs more with the 250-step held moves, as v8-hold250 trains
+            # v8's ("@VARIANT": the ablation's own model of that variant and seed)
+            "v8-arates-pre4000-hold250": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
+                                                            **_MORE3, "init": "@v8-arates-pre4000",
+                                                            "hold_steps": 250, "hold_event_limit": 20.0})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
@@ -194,6 +199,8 @@ def trained_model(root: Path, variant: str, family: str, seed: int) -> tuple[Pat
         if KEEP_STALE or rec.get("zoo") or rec.get("code") == source_fingerprint(*TRAIN_CODE):
             return folder, rec["train_seconds"]
     data, fields = TRAINING.get(variant, (variant, {}))
+    if fields.get("init", "").startswith("@"):       # from the ablation's own model of that variant and seed
+        fields = {**fields, "init": str(trained_model(root, fields["init"][1:], family, seed)[0])}
     ds = generate(DATA[data], root / "datasets", name=NAMES[data], workers=1).path
     cfg = TrainConfig(family=family, seed=seed, threads=1, **fields)
     model, record = _zoo_member(ds, cfg)

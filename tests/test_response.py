@@ -1,5 +1,6 @@
 """The response to every input and the action gradient: the plant as its own model is exact."""
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -627,3 +628,29 @@ def test_step_gains_are_one_for_the_data_itself_and_name_the_plants_jumps(data, 
     small = step_gains(model, tr)                                     # a one-epoch MLP: the same data slopes
     assert small["Fg->CO2outgas"]["data"] == fg["data"] and small["Fg->CO2outgas"]["n"] == fg["n"]
     assert small["Fg->CO2outgas"]["ratio"] == pytest.approx(small["Fg->CO2outgas"]["model"] / fg["data"])
+
+
+def test_an_ablation_variant_may_start_from_another_variants_model_of_its_seed(tmp_path, monkeypatch):
+    """scripts/response.py's trained_model: a TRAINING variant whose init is "@VARIANT" trains from that variant's
+    own cached model of the same seed (trained first if missing), the folder recorded as its init."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parent.parent / "scripts"))
+    import response as script
+
+    small = GenerateConfig(batches=10, split=(0.6, 0.2, 0.2), plant="env")
+    tiny = {"epochs": 1, "samples_per_epoch": 256, "val_samples": 128, "rollout_steps": 2, "batch_size": 64}
+    monkeypatch.setitem(script.DATA, "tiny", small)
+    monkeypatch.setitem(script.NAMES, "tiny", "indpensim-tiny")
+    monkeypatch.setitem(script.TRAINING, "tiny-a", ("tiny", tiny))
+    monkeypatch.setitem(script.TRAINING, "tiny-b", ("tiny", {**tiny, "init": "@tiny-a", "lr": 1e-4}))
+    folder, _ = script.trained_model(tmp_path, "tiny-b", "mlp", 1)
+    start = tmp_path / "models" / "tiny-a-mlp-s1"
+    assert (start / "record.json").exists()
+    from operators import load
+    from operators.train import weights_fingerprint
+
+    model, first = load(folder), load(start)
+    assert model.config.training["init"] == str(start) and model.config.training["seed"] == 1
+    rec = json.loads((folder / "record.json").read_text())
+    assert rec["init_weights"] == weights_fingerprint(first)
