@@ -68,8 +68,8 @@ BALANCES = {"volume": "V", "inflows": ("Fs", "Fw", "Fpaa", "Fa", "Fb"), "outflow
 #: ``action_rates``: 1: each history point also reads its actions' change from the point before (in units of
 #: the actions' spread). An input's step acts on the next interval at once (a 10 % cut in aeration raises the
 #: off-gas and dissolved CO2 by about 8 % within one 12-min step), and a model that sees only the actions'
-#: levels must difference them out of the window: the FNO's few Fourier modes blur the window's last points,
-#: and fno-pensim-v8 moves the off-gas CO2 by 1 % of the plant's step on its own test batches. 0: levels only
+#: levels must difference them out of the window, which the FNO's few Fourier modes blur (fno-pensim-v8's
+#: one-step answer to such a step is about none of the plant's: ``operators.response.step_gains``). 0: levels only
 COMMON = {"balances": 0, "clock": 1, "sugar_scale": 0.0, "action_rates": 0}
 #: the channel ``sugar_scale`` warps
 WARPED = "S"

@@ -114,9 +114,9 @@ class TrainConfig:
     #: before the rollout epochs, this many optimizer steps on one-step predictions (``batch_size`` windows
     #: each, the strides in turn; their own AdamW at ``lr``, cosine-annealed over the steps). The rollout epochs
     #: take ``samples_per_epoch / batch_size`` steps each (320 in 10 epochs): too few for what one step in a
-    #: hundred shows, an input's step and the jump it gives the next state (a cut in aeration raises the
-    #: dissolved CO2 by 8 % within 12 min; in fno-pensim-v8 by 0.1 %); a one-step step costs a thirtieth of a
-    #: 32-step one. 0: none
+    #: hundred shows, an input's step and the jump it gives the next state (a 10 % cut in aeration raises the
+    #: dissolved CO2 by about 8 % within 12 min; fno-pensim-v8 answers with about none of it,
+    #: ``operators.response.step_gains``); a one-step step costs a thirtieth of a 32-step one. 0: none
     pretrain_steps: int = 0
     seed: int = 0
     threads: int = 2
