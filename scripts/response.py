@@ -137,7 +137,7 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # fno-pensim-v8's members from fresh weights with each point's action changes as inputs (the common
             # hyper-parameter action_rates) and 4000 one-step optimizer steps before the epochs
             # (TrainConfig.pretrain_steps): the jump an input's step gives the next state, which v8's 320 rollout
-            # steps leave unlearned (its dissolved CO2 answers a cut in aeration by 1 % of the plant's step)
+            # steps leave unlearned (its one-step answer to a cut in aeration is about none of the plant's)
             "v8-arates-pre4000": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),), "pretrain_steps": 4000}),
             # its models of the same seed trained 3 epochs more with the 250-step held moves, as v8-hold250 trains
             # v8's ("@VARIANT": the ablation's own model of that variant and seed)
@@ -594,20 +594,23 @@ def _ablation_lines(ablation: list[dict], variants: list[str], dev: list[int]) -
                              if c["horizon_h"] == h]) for a in rs]
         err = ", ".join(f"{x:.1f} / {y:.0f}" for x, y in zip(mae(10.0), mae(None)))
         grad = ", ".join(" / ".join(f"{a['gradient_cosine_h10'][str(s)]:.2f}" for s in GRAD_SWITCH_H) for a in rs)
-        jump = "; ".join(", ".join("–" if a.get("step_gains", {}).get(k) is None
-                                   or a["step_gains"][k]["ratio"] is None
-                                   else f"{a['step_gains'][k]['ratio']:.2f}" for k in ("Fg->CO2outgas", "pressure->DO2"))
+        jump = "; ".join(", ".join(_step_ratio(a.get("step_gains", {}).get(k)) for k in ("Fg->CO2outgas", "pressure->DO2"))
                          for a in rs)
         L.append(f"| {v} | {passes} | {err} | {col('Fs')} | {col('Fg')} | {col('pressure')} | {col('Foil')} | {grad} | "
                  f"{np.mean(p):.4f}, {np.mean(y):.2f} | {np.mean(pe):.4f}, {np.mean(ye):.2f} | {jump} |")
     return L + [""] + _gradient_input_lines(ablation, variants)
 
 
+def _step_ratio(g) -> str:
+    """A ``step_gains`` entry's ratio, the model's slope over the data's ("–" where there is none)."""
+    return "–" if g is None or g["ratio"] is None else f"{g['ratio']:.2f}"
+
+
 def _step_text(g) -> str:
     """A ``step_gains`` entry as a table cell: the model's slope / the data's (their ratio)."""
     if g is None or g["ratio"] is None:
         return "–"
-    return f"{g['model']:+.3f} / {g['data']:+.3f} ({g['ratio']:.2f})"
+    return f"{g['model']:+.3f} / {g['data']:+.3f} ({_step_ratio(g)})"
 
 
 def _step_lines(tr, steps: dict) -> list[str]:
