@@ -51,7 +51,7 @@ def _cmd_train(args) -> int:
                       pair_time_bins=args.pair_time_bins, paa_feed=not args.no_paa_feed,
                       extra_states=tuple(c for c in args.extra_states.split(",") if c), lr=args.lr,
                       hold_steps=args.hold_steps, hold_event_limit=args.hold_event_limit, init=args.init,
-                      pretrain_steps=args.pretrain_steps)
+                      pretrain_steps=args.pretrain_steps, onestep_windows=args.onestep_windows)
     out = Path(args.out or f"{args.family}-model")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"--out {out}: exists and is not an empty folder")
@@ -203,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--pretrain-steps", type=int, default=TrainConfig.pretrain_steps, metavar="STEPS",
                    help="before the epochs, STEPS optimizer steps on one-step predictions (a thirtieth of a rollout "
                         "step's cost each): the jump an input's step gives the next state; 0: none")
+    t.add_argument("--onestep-windows", type=int, default=TrainConfig.onestep_windows, metavar="N",
+                   help="in every epoch step, also N one-step windows (their loss added with weight 1), so the "
+                        "rollout epochs keep the one-step answer; 0: none")
     t.add_argument("--init", default=TrainConfig.init, metavar="MODEL",
                    help="start from this checkpoint's weights (a folder or zoo name; of an ensemble, the member of "
                         "the same --seed) instead of fresh ones: the same family, hyper-parameters, channels and data")

@@ -118,6 +118,12 @@ class TrainConfig:
     #: dissolved CO2 by about 8 % within 12 min; fno-pensim-v8 answers with about none of it,
     #: ``operators.response.step_gains``); a one-step step costs a thirtieth of a 32-step one. 0: none
     pretrain_steps: int = 0
+    #: in every rollout-epoch step, also this many one-step windows (the step's stride; their loss, in the
+    #: rollout loss's units, added with weight 1): the rollout loss gives an input's jump in the next state
+    #: one step in ``rollout_steps``, and over the epochs a model loses part of the one-step answer its
+    #: pretraining gave it (``pretrain_steps`` alone: a third to a half of the plant's, against two thirds
+    #: after the pretraining). 1024 windows cost about a tenth of a 256 x 32-step rollout step. 0: none
+    onestep_windows: int = 0
     seed: int = 0
     threads: int = 2
     hyper: tuple = ()
@@ -164,7 +170,8 @@ class TrainConfig:
                                    ("pair_pulse", 0, "an integer number of steps >= 0"),
                                    ("pair_time_bins", 0, "an integer >= 0"),
                                    ("hold_steps", 0, "an integer number of steps >= 0"),
-                                   ("pretrain_steps", 0, "an integer number of steps >= 0")):
+                                   ("pretrain_steps", 0, "an integer number of steps >= 0"),
+                                   ("onestep_windows", 0, "an integer number of windows >= 0")):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lowest:
                 raise ModelError(f"{name} must be {what} (got {v!r})")
@@ -272,11 +279,13 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
             + (f"; {pairs.events[0]} + {pairs.events[1]} events left out" if cfg.pair_event_limit else "")
             + (f"; {hold.events[0]} + {hold.events[1]} held-move events left out" if cfg.hold_event_limit else ""))
 
-    pretrain = _pretrain(model, cfg, tr, hists, rng, gen, log) if cfg.pretrain_steps else None
+    one = {k: all_starts(tr, hists[k], 1, k) for k in cfg.strides} if cfg.pretrain_steps or cfg.onestep_windows \
+        else None                                      # one-step windows: every start with one point after it
+    pretrain = _pretrain(model, cfg, tr, hists, one, rng, gen, log) if cfg.pretrain_steps else None
     best, best_epoch, best_state, bad, history = math.inf, 0, None, 0, []
     for epoch in range(cfg.epochs):
         model.train()
-        losses, pair_losses, hold_losses = [], [], []
+        losses, pair_losses, hold_losses, onestep_losses = [], [], [], []
         for i in range(steps_per_epoch):
             k = cfg.strides[i % len(cfg.strides)]
             tb, tk = starts[k]
@@ -284,6 +293,12 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
             batch = windows(tr, hists[k], tk[idx], tb[idx], cfg.rollout_steps, k)
             loss = _loss(model, batch, cfg.input_noise, gen)
             losses.append(loss.item())
+            if cfg.onestep_windows:
+                ob, ok = one[k]
+                idx = rng.choice(ob.size, size=min(cfg.onestep_windows, ob.size), replace=False)
+                lo = _loss(model, windows(tr, hists[k], ok[idx], ob[idx], 1, k), cfg.input_noise, gen)
+                onestep_losses.append(lo.item())
+                loss = loss + lo
             if pairs is not None:
                 lp = pairs.loss(model, rng, pair_batch, cfg.pair_yield_weight)
                 pair_losses.append(lp.item())
@@ -306,10 +321,12 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
         history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_loss": v,
                         "seconds": time.perf_counter() - t0}
                        | ({"pair_loss": float(np.mean(pair_losses)), "val_pair_loss": vp} if pairs is not None else {})
-                       | ({"hold_loss": float(np.mean(hold_losses)), "val_hold_loss": vh} if hold is not None else {}))
+                       | ({"hold_loss": float(np.mean(hold_losses)), "val_hold_loss": vh} if hold is not None else {})
+                       | ({"onestep_loss": float(np.mean(onestep_losses))} if onestep_losses else {}))
         log(f"epoch {epoch + 1:>3}  train {np.mean(losses):.5f}  val {v:.5f}"
             + (f"  pairs {np.mean(pair_losses):.4f} val {vp:.4f}" if pairs is not None else "")
             + (f"  held {np.mean(hold_losses):.4f} val {vh:.4f}" if hold is not None else "")
+            + (f"  one-step {np.mean(onestep_losses):.4f}" if onestep_losses else "")
             + f"  ({time.perf_counter() - t0:.0f} s)")
         if pairs is not None:
             v = v + cfg.pair_weight * vp
@@ -338,13 +355,12 @@ def train(dataset: str | Path, cfg: TrainConfig, root: Path | None = None,
     return model.eval(), record
 
 
-def _pretrain(model: WorldModel, cfg: TrainConfig, tr, hists: dict, rng, gen, log) -> dict:
+def _pretrain(model: WorldModel, cfg: TrainConfig, tr, hists: dict, starts: dict, rng, gen, log) -> dict:
     """``TrainConfig.pretrain_steps`` one-step optimizer steps; their loss at the start and at the end (the mean
     of the first and the last 50 steps) and their seconds."""
     t0 = time.perf_counter()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg.pretrain_steps)
-    starts = {k: all_starts(tr, hists[k], 1, k) for k in cfg.strides}
     model.train()
     losses = []
     for i in range(cfg.pretrain_steps):

@@ -143,7 +143,13 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # v8's ("@VARIANT": the ablation's own model of that variant and seed)
             "v8-arates-pre4000-hold250": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
                                                             **_MORE3, "init": "@v8-arates-pre4000",
-                                                            "hold_steps": 250, "hold_event_limit": 20.0})}
+                                                            "hold_steps": 250, "hold_event_limit": 20.0}),
+            # the same with 1024 one-step windows in every epoch step (TrainConfig.onestep_windows), so the three
+            # epochs on held moves keep the one-step jumps the pretraining taught
+            "v8-arates-pre4000-hold250-os1024": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
+                                                                   **_MORE3, "init": "@v8-arates-pre4000",
+                                                                   "hold_steps": 250, "hold_event_limit": 20.0,
+                                                                   "onestep_windows": 1024})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)

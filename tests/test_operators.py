@@ -834,6 +834,22 @@ def test_pretrain_steps_train_one_step_predictions_before_the_epochs(data, train
         TrainConfig(pretrain_steps=-1)
 
 
+def test_onestep_windows_add_a_one_step_loss_to_every_epoch_step(data, trained):
+    """``TrainConfig.onestep_windows``: every epoch step also fits that many one-step windows; the epochs record
+    their loss (falling from the first epoch), the rollout loss stays recorded on its own; other weights than
+    without it; refused below 0."""
+    model, rec = train(data, dataclasses.replace(_small("fno", onestep_windows=256, patience=5), epochs=3), log=lambda s: None)
+    hist = rec["history"]
+    assert len(hist) == 3 and all(np.isfinite(h["onestep_loss"]) and h["onestep_loss"] > 0 for h in hist)
+    assert hist[-1]["onestep_loss"] < hist[0]["onestep_loss"]
+    assert "onestep_loss" not in trained["fno"][1]["history"][0]
+    assert model.config.training["onestep_windows"] == 256
+    plain = trained["fno"][0]
+    assert any(not torch.equal(x, y) for x, y in zip(model.state_dict().values(), plain.state_dict().values()))
+    with pytest.raises(ModelError, match="onestep_windows must be"):
+        TrainConfig(onestep_windows=-1)
+
+
 @pytest.mark.parametrize("family", FAMS)
 def test_a_warped_sugar_is_read_predicted_and_scored_as_asinh_and_its_dilution_follows_the_chain_rule(data, family):
     """``sugar_scale``: S in the model's units is asinh(S / c); the training statistics are of it; with the
