@@ -41,6 +41,7 @@ batches, as a new checkpoint.
 """
 from __future__ import annotations
 
+import copy
 import math
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -820,15 +821,29 @@ def _ratings(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: H
     model's training data; ``to_actor`` maps that model's view to the actor's (None: the same view)."""
     hist, k0, source = warmup_windows(imag.model, hyb.select, imag.n_hist, np.random.default_rng([seed, 11]),
                                        Path(hyb.root) if hyb.root else None)
-    n_act = len(ENV_ACTIONS)
-    recipe = imagined_yield(imag, hist, k0, lambda z, k: np.zeros((z.shape[0], n_act), np.float32), hyb.penalty)
-    gains = []
+    # the recipe and every snapshot in one imagined rollout of the windows repeated, a group of rows each:
+    # one world-model call per step instead of one per snapshot (the rows do not interact)
+    from operators.base import History
+
+    n, groups = hist.states.shape[0], len(snapshots) + 1
+    actors = []
     for _, sd in snapshots:
-        actor.load_state_dict(sd)
+        a = copy.deepcopy(actor)
+        a.load_state_dict(sd)
+        actors.append(a)
+    n_act = len(ENV_ACTIONS)
+
+    def act(z, k):
+        out = np.zeros((z.shape[0], n_act), np.float32)           # group 0: the recipe
+        z = z if to_actor is None else to_actor(z)
         with torch.no_grad():
-            gains.append(float(np.mean(imagined_yield(
-                imag, hist, k0, lambda z, k: actor(z if to_actor is None else to_actor(z)).numpy(), hyb.penalty)
-                - recipe)))
+            for j, a in enumerate(actors, start=1):
+                out[j * n:(j + 1) * n] = a(z[j * n:(j + 1) * n]).numpy()
+        return out
+
+    rep = History(*(torch.cat([x] * groups) for x in (hist.states, hist.actions, hist.t)))
+    total = imagined_yield(imag, rep, k0, act, hyb.penalty).reshape(groups, n)
+    gains = [float(np.mean(total[j] - total[0])) for j in range(1, groups)]
     return gains, source, k0
 
 
@@ -850,7 +865,6 @@ def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: Hy
     import time
 
     t0 = time.perf_counter()
-    keep = {k: v.clone() for k, v in actor.state_dict().items()}
     gains, source, k0 = _ratings(actor, snapshots, imag, hyb, seed)
     names = [n for n, _ in snapshots]
     log("snapshots rated by the world model (penalised imagined gain, kg): "
@@ -862,7 +876,6 @@ def _select(actor, snapshots: list[tuple[str, dict]], imag: Imagination, hyb: Hy
         rated[name], _, _ = _ratings(actor, snapshots, jimag, hyb, seed, _view_map(jview, imag.view))
         log(f"snapshots rated by the judge {name}: "
             + ", ".join(f"{n} {g:+.0f}" for n, g in zip(names, rated[name])))
-    actor.load_state_dict(keep)
     score = np.min([gains, *rated.values()], axis=0)
     best = int(np.argmax(score))
     log(f"keeping {names[best]}" + (f" (its lowest rating {score[best]:+.0f} kg)" if rated else ""))

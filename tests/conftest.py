@@ -29,3 +29,17 @@ def read_reference(seed: int) -> dict[str, np.ndarray]:
 @pytest.fixture(scope="session")
 def reference():
     return {s: read_reference(s) for s in (1, 2)}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """(The agents' tests, test_method and test_hybrid: one per module.) A tiny dataset and a small MLP world model trained on it (1 epoch): a model with the real contract."""
+    from operators.train import TrainConfig, train
+    from pendata.generate import GenerateConfig, generate
+
+    root = tmp_path_factory.mktemp("method")
+    ds = generate(GenerateConfig(batches=6, split=(0.5, 0.25, 0.25)), root / "datasets").path
+    model, _ = train(ds, TrainConfig(family="mlp", epochs=1, samples_per_epoch=256, val_samples=128, rollout_steps=2,
+                                     batch_size=64, hyper=(("hidden", 16),)), log=lambda s: None)
+    model.save(root / "wm")
+    return {"root": root, "dataset": ds, "model_dir": root / "wm", "model": model}
