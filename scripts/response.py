@@ -149,7 +149,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "v8-arates-pre4000-hold250-os1024": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
                                                                    **_MORE3, "init": "@v8-arates-pre4000",
                                                                    "hold_steps": 250, "hold_event_limit": 20.0,
-                                                                   "onestep_windows": 1024})}
+                                                                   "onestep_windows": 1024}),
+            # v8-arates-pre4000-hold250 with the moves held over 500 steps (100 h) from the switch: the end-of-batch
+            # response, where the cells' errors are largest, two times further out (the switches before 130 h)
+            "v8-arates-pre4000-hold500": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
+                                                            **_MORE3, "init": "@v8-arates-pre4000",
+                                                            "hold_steps": 500, "hold_event_limit": 20.0})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
