@@ -204,8 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="before the epochs, STEPS optimizer steps on one-step predictions (a thirtieth of a rollout "
                         "step's cost each): the jump an input's step gives the next state; 0: none")
     t.add_argument("--onestep-windows", type=int, default=TrainConfig.onestep_windows, metavar="N",
-                   help="in every epoch step, also N one-step windows (their loss added with weight 1), so the "
-                        "rollout epochs keep the one-step answer; 0: none")
+                   help="in every epoch step, also N one-step windows (their loss added with weight 1), meant to keep "
+                        "the one-step answer through the rollout epochs; 0: none")
     t.add_argument("--init", default=TrainConfig.init, metavar="MODEL",
                    help="start from this checkpoint's weights (a folder or zoo name; of an ensemble, the member of "
                         "the same --seed) instead of fresh ones: the same family, hyper-parameters, channels and data")

@@ -122,7 +122,10 @@ class TrainConfig:
     #: rollout loss's units, added with weight 1): the rollout loss gives an input's jump in the next state
     #: one step in ``rollout_steps``, and over the epochs a model loses part of the one-step answer its
     #: pretraining gave it (``pretrain_steps`` alone: a third to a half of the plant's, against two thirds
-    #: after the pretraining). 1024 windows cost about a tenth of a 256 x 32-step rollout step. 0: none
+    #: after the pretraining). 1024 windows cost about a tenth of a 256 x 32-step rollout step. Measured on
+    #: three held-move epochs from a pretrained model (scripts/response.py's ``v8-arates-pre4000-hold250-os1024``):
+    #: their loss still climbs over the epochs to three to four times the pretraining's last, and the one-step
+    #: answers, the response cells and the gradient move by less than two seeds differ. 0: none
     onestep_windows: int = 0
     seed: int = 0
     threads: int = 2
