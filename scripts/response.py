@@ -154,7 +154,12 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # response, where the cells' errors are largest, two times further out (the switches before 130 h)
             "v8-arates-pre4000-hold500": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
                                                             **_MORE3, "init": "@v8-arates-pre4000",
-                                                            "hold_steps": 500, "hold_event_limit": 20.0})}
+                                                            "hold_steps": 500, "hold_event_limit": 20.0}),
+            # v8-arates-pre4000-hold250 with every held move kept (as v8-hold250-all): the limit leaves out the
+            # held moves whose yield changes most, those that reach the dissolved CO2's inhibition switch
+            "v8-arates-pre4000-hold250-all": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
+                                                                **_MORE3, "init": "@v8-arates-pre4000",
+                                                                "hold_steps": 250})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
