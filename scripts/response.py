@@ -91,6 +91,10 @@ _PULSES_V2 = {**PULSES, "pair_event_limit": 0.0}
 _V8 = {**PULSES, "paa_feed": False, "pair_time_bins": 8, "extra_states": ("CO2_d",)}
 #: going on from fno-pensim-v8's member of the same training seed for 3 epochs at a quarter of its learning rate
 _MORE3 = {"init": "fno-pensim-v8", "epochs": 3, "lr": 5e-4}
+#: v8-arates-pre4000's model of the same seed trained 3 epochs more with the 250-step held moves, as v8-hold250
+#: trains v8's ("@VARIANT": the ablation's own model of that variant and seed); the base of the variants after it
+_PRE4000_HOLD250 = {**_V8, "hyper": (("action_rates", 1),), **_MORE3, "init": "@v8-arates-pre4000",
+                    "hold_steps": 250, "hold_event_limit": 20.0}
 #: variants that change the training, not the data: (data variant, TrainConfig fields)
 TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             "excite1000env-r128": ("excite1000env", {"rollout_steps": 128}),
@@ -139,27 +143,17 @@ TRAINING = {"excite1000-r128": ("excite1000", {"rollout_steps": 128}),
             # (TrainConfig.pretrain_steps): the jump an input's step gives the next state, which v8's 320 rollout
             # steps leave unlearned (its one-step answer to a cut in aeration is about none of the plant's)
             "v8-arates-pre4000": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),), "pretrain_steps": 4000}),
-            # its models of the same seed trained 3 epochs more with the 250-step held moves, as v8-hold250 trains
-            # v8's ("@VARIANT": the ablation's own model of that variant and seed)
-            "v8-arates-pre4000-hold250": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
-                                                            **_MORE3, "init": "@v8-arates-pre4000",
-                                                            "hold_steps": 250, "hold_event_limit": 20.0}),
-            # the same with 1024 one-step windows in every epoch step (TrainConfig.onestep_windows), so the three
-            # epochs on held moves keep the one-step jumps the pretraining taught
-            "v8-arates-pre4000-hold250-os1024": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
-                                                                   **_MORE3, "init": "@v8-arates-pre4000",
-                                                                   "hold_steps": 250, "hold_event_limit": 20.0,
-                                                                   "onestep_windows": 1024}),
-            # v8-arates-pre4000-hold250 with the moves held over 500 steps (100 h) from the switch: the end-of-batch
-            # response, where the cells' errors are largest, two times further out (the switches before 130 h)
-            "v8-arates-pre4000-hold500": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
-                                                            **_MORE3, "init": "@v8-arates-pre4000",
-                                                            "hold_steps": 500, "hold_event_limit": 20.0}),
-            # v8-arates-pre4000-hold250 with every held move kept (as v8-hold250-all): the limit leaves out the
-            # held moves whose yield changes most, those that reach the dissolved CO2's inhibition switch
-            "v8-arates-pre4000-hold250-all": ("excite1000env", {**_V8, "hyper": (("action_rates", 1),),
-                                                                **_MORE3, "init": "@v8-arates-pre4000",
-                                                                "hold_steps": 250})}
+            # its models of the same seed trained 3 epochs more with the 250-step held moves (_PRE4000_HOLD250)
+            "v8-arates-pre4000-hold250": ("excite1000env", _PRE4000_HOLD250),
+            # the same with 1024 one-step windows in every epoch step (TrainConfig.onestep_windows), meant to keep the
+            # one-step jumps the pretraining taught through the three epochs on held moves
+            "v8-arates-pre4000-hold250-os1024": ("excite1000env", {**_PRE4000_HOLD250, "onestep_windows": 1024}),
+            # the moves held over 500 steps (100 h) from the switch: the end-of-batch response, where the cells'
+            # errors are largest, two times further out (the switches before 130 h)
+            "v8-arates-pre4000-hold500": ("excite1000env", {**_PRE4000_HOLD250, "hold_steps": 500}),
+            # every held move kept (as v8-hold250-all): the limit leaves out the held moves whose yield changes
+            # most, those that reach the dissolved CO2's inhibition switch
+            "v8-arates-pre4000-hold250-all": ("excite1000env", {**_PRE4000_HOLD250, "hold_event_limit": 0.0})}
 GRAD_SWITCH_H = (50.0, 120.0, 180.0)
 #: compare_families' external set: 50 batches of the default mix, simulator seeds disjoint from every other here
 EXTERNAL = GenerateConfig(batches=50, seed=1)
